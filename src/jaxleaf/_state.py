@@ -1,0 +1,244 @@
+"""The device state: a Tissue packed into fixed-capacity, padded arrays (an ``eqx.Module``).
+
+Every array's leading size is a capacity (a power of two, never shrinking during a run), so a
+growing tissue recompiles only when it crosses a capacity; within capacity, every topology update
+produces arrays of the same shapes and dtypes and the jitted kernels are reused. Index arrays are
+padded with a sentinel equal to the capacity of what they index; masks are derived from that.
+Gathers clamp out-of-range indices (results are then masked) and scatters/segment sums drop them.
+
+The same pytree is jitted, vmapped over a batch (stack members of equal capacity), carried through
+diffrax (as constants of the vector field) and differentiated (positions, chemicals, parameters).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ._colouring import assign_colours
+from ._tissue import Tissue
+
+
+def _pow2(n: int, lo: int = 8) -> int:
+    n = max(int(n), lo)
+    return 1 << (n - 1).bit_length()
+
+
+class Capacity(NamedTuple):
+    """Capacities (static shapes). ``D``: corners per node, ``K``: elements per cell,
+    ``G``: colours, ``S``: nodes per colour, ``B``: margin elements, ``Sm``: margin nodes per colour."""
+
+    N: int
+    E: int
+    C: int
+    W: int
+    D: int
+    K: int
+    G: int
+    S: int
+    B: int
+    Sm: int
+
+    def grow(self, other: Capacity) -> Capacity:
+        return Capacity(*[max(a, b) for a, b in zip(self, other)])
+
+
+class TissueState(eqx.Module):
+    """Padded device arrays of a tissue. Shapes use the capacities of :class:`Capacity`.
+
+    Positions are in VirtualLeaf length units; chemicals per cell are concentrations (amount per
+    area) unless a model says otherwise; wall chemicals are amounts per membrane side.
+    """
+
+    pos: jnp.ndarray  # (N, 2)
+    node_mask: jnp.ndarray  # (N,) bool
+    node_fixed: jnp.ndarray  # (N,) bool
+    node_boundary: jnp.ndarray  # (N,) bool
+    he_node: jnp.ndarray  # (E,) int32, sentinel N
+    he_next: jnp.ndarray  # (E,) int32
+    he_prev: jnp.ndarray  # (E,) int32
+    he_cell: jnp.ndarray  # (E,) int32, sentinel C
+    he_previ: jnp.ndarray  # (E,) int32 index of the previous corner's half-edge, sentinel E
+    he_margin: jnp.ndarray  # (E,) bool: the element lies on the outline
+    he_wall: jnp.ndarray  # (E,) int32 wall id, sentinel W
+    he_side: jnp.ndarray  # (E,) int32 0/1 side of the wall the cell is on
+    he_mask: jnp.ndarray  # (E,) bool
+    cell_mask: jnp.ndarray  # (C,) bool
+    cell_ref: jnp.ndarray  # (C,) int32 reference node (first ring node), for round-off
+    target_area: jnp.ndarray  # (C,)
+    target_length: jnp.ndarray  # (C,)
+    lambda_length: jnp.ndarray  # (C,)
+    cell_type: jnp.ndarray  # (C,) int32
+    chem: jnp.ndarray  # (C, n_chem)
+    wall_cells: jnp.ndarray  # (W, 2) int32, outside and padding = C
+    wall_mask: jnp.ndarray  # (W,) bool
+    wall_type: jnp.ndarray  # (W,) int32
+    wall_chem: jnp.ndarray  # (W, 2, n_wall_chem)
+    node_corners: jnp.ndarray  # (N, D) int32 half-edges at each node, sentinel E
+    cell_hes: jnp.ndarray  # (C, K) int32 half-edges of each cell, sentinel E
+    colour_nodes: jnp.ndarray  # (G, S) int32 movable nodes of each colour, sentinel N
+    colour_margin: jnp.ndarray  # (G, Sm) int32 margin nodes of each colour as ranks into colour_nodes, sentinel S
+    n_colours: jnp.ndarray  # () int32 colours in use
+    margin_hes: jnp.ndarray  # (B,) int32 margin half-edges, sentinel E
+    out_prev: jnp.ndarray  # (N,) int32 previous outline node (margin nodes), else N
+    out_next: jnp.ndarray  # (N,) int32 next outline node
+    time: jnp.ndarray  # ()
+    step: jnp.ndarray  # () int32
+
+    @property
+    def capacity(self) -> Capacity:
+        G, S = self.colour_nodes.shape
+        return Capacity(
+            N=self.pos.shape[0], E=self.he_node.shape[0], C=self.cell_mask.shape[0],
+            W=self.wall_mask.shape[0], D=self.node_corners.shape[1], K=self.cell_hes.shape[1],
+            G=G, S=S, B=self.margin_hes.shape[0], Sm=self.colour_margin.shape[1],
+        )
+
+
+def needed_capacity(t: Tissue) -> Capacity:
+    topo = t.topology
+    col = assign_colours(t)
+    movable = ~t.node_fixed
+    G = int(col.max()) + 1 if len(col) else 1
+    cnt = np.bincount(col[movable], minlength=G) if movable.any() else np.zeros(G, int)
+    bcnt = np.bincount(col[movable & topo.node_boundary], minlength=G)
+    deg = np.bincount(topo.he_node, minlength=t.n_nodes)
+    lens = np.diff(topo.offsets)
+    return Capacity(
+        N=_pow2(t.n_nodes), E=_pow2(len(topo.he_node)), C=_pow2(t.n_cells),
+        W=_pow2(len(topo.wall_keys)), D=_pow2(deg.max(initial=1), 4), K=_pow2(lens.max(initial=3), 8),
+        G=_pow2(G, 8), S=_pow2(cnt.max(initial=1), 8), B=_pow2(int((topo.he_twin < 0).sum()), 8),
+        Sm=_pow2(bcnt.max(initial=1), 4),
+    )
+
+
+def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueState:
+    """Pack a host Tissue into a :class:`TissueState` of at least capacity ``cap``."""
+    need = needed_capacity(t)
+    cap = need if cap is None else cap.grow(need)
+    topo = t.topology
+    N, E, C, W = cap.N, cap.E, cap.C, cap.W
+    n, m, c, w = t.n_nodes, len(topo.he_node), t.n_cells, len(topo.wall_keys)
+    fdt = np.dtype(dtype)
+
+    def padi(a, size, fill):
+        out = np.full(size, fill, np.int32)
+        out[: len(a)] = a
+        return out
+
+    def padf(a, size, fill=0.0):
+        out = np.full((size,) + np.shape(a)[1:], fill, fdt)
+        out[: len(a)] = a
+        return out
+
+    def padb(a, size):
+        out = np.zeros(size, bool)
+        out[: len(a)] = a
+        return out
+
+    pos = padf(t.pos, N)
+    node_mask = padb(np.ones(n, bool), N)
+    # node -> corners table
+    order = np.argsort(topo.he_node, kind="stable")
+    sn = topo.he_node[order]
+    first = np.searchsorted(sn, np.arange(n))
+    rank = np.arange(m) - first[sn]
+    node_corners = np.full((N, cap.D), E, np.int32)
+    node_corners[sn, rank] = order
+    # cell -> half-edges table
+    lens = np.diff(topo.offsets)
+    local = np.arange(m) - topo.offsets[topo.he_cell]
+    cell_hes = np.full((C, cap.K), E, np.int32)
+    cell_hes[topo.he_cell, local] = np.arange(m)
+    # colour tables (movable nodes only)
+    col = t.colour
+    movable = np.nonzero(~t.node_fixed)[0]
+    G = int(col.max()) + 1 if n else 1
+
+    def colour_table(nodes, width):
+        tab = np.full((cap.G, width), N, np.int32)
+        cn = col[nodes]
+        o = np.argsort(cn, kind="stable")
+        nodes, cn = nodes[o], cn[o]
+        f = np.searchsorted(cn, np.arange(G))
+        r = np.arange(len(nodes)) - f[cn]
+        tab[cn, r] = nodes
+        return tab
+
+    colour_nodes = colour_table(movable, cap.S)
+    # Margin nodes per colour, stored as their rank in the colour's node list (sentinel S), so the
+    # kernel can reuse the proposals it drew for them.
+    rank_of = np.full(n, cap.S, np.int32)
+    gg, rr = np.nonzero(colour_nodes < N)
+    rank_of[colour_nodes[gg, rr]] = rr
+    mnodes = movable[topo.node_boundary[movable]]
+    colour_margin = colour_table(mnodes, cap.Sm)
+    colour_margin = np.where(colour_margin < N, rank_of[np.minimum(colour_margin, n - 1)], cap.S)
+    colour_margin = colour_margin.astype(np.int32)
+    margin = topo.he_twin < 0
+    margin_hes = padi(np.nonzero(margin)[0], cap.B, E)
+    out_prev = np.full(N, N, np.int32)
+    out_next = np.full(N, N, np.int32)
+    ol = topo.outline
+    if len(ol):
+        out_next[ol] = np.roll(ol, -1)
+        out_prev[ol] = np.roll(ol, 1)
+    wall_cells = np.where(topo.wall_cells < 0, C, topo.wall_cells)
+    wc = np.full((W, 2), C, np.int32)
+    wc[:w] = wall_cells
+    wchem = np.zeros((W, 2, t.n_wall_chem), fdt)
+    wchem[:w] = t.wall_chem_array()
+    return TissueState(
+        pos=jnp.asarray(pos),
+        node_mask=jnp.asarray(node_mask),
+        node_fixed=jnp.asarray(padb(t.node_fixed, N)),
+        node_boundary=jnp.asarray(padb(topo.node_boundary, N)),
+        he_node=jnp.asarray(padi(topo.he_node, E, N)),
+        he_next=jnp.asarray(padi(topo.he_next, E, N)),
+        he_prev=jnp.asarray(padi(topo.he_prev, E, N)),
+        he_cell=jnp.asarray(padi(topo.he_cell, E, C)),
+        he_previ=jnp.asarray(padi(topo.he_previ, E, E)),
+        he_margin=jnp.asarray(padb(margin, E)),
+        he_wall=jnp.asarray(padi(topo.he_wall, E, W)),
+        he_side=jnp.asarray(padi(topo.he_side, E, 0)),
+        he_mask=jnp.asarray(padb(np.ones(m, bool), E)),
+        cell_mask=jnp.asarray(padb(np.ones(c, bool), C)),
+        cell_ref=jnp.asarray(padi(topo.he_node[topo.offsets[:-1]], C, N)),
+        target_area=jnp.asarray(padf(t.cell["target_area"], C, 1.0)),
+        target_length=jnp.asarray(padf(t.cell["target_length"], C)),
+        lambda_length=jnp.asarray(padf(t.cell["lambda_length"], C)),
+        cell_type=jnp.asarray(padi(t.cell["cell_type"], C, 0)),
+        chem=jnp.asarray(padf(t.chem, C)),
+        wall_cells=jnp.asarray(wc),
+        wall_mask=jnp.asarray(padb(np.ones(w, bool), W)),
+        wall_type=jnp.asarray(padi(t.wall_type_array(), W, 0)),
+        wall_chem=jnp.asarray(wchem),
+        node_corners=jnp.asarray(node_corners),
+        cell_hes=jnp.asarray(cell_hes),
+        colour_nodes=jnp.asarray(colour_nodes),
+        colour_margin=jnp.asarray(colour_margin),
+        n_colours=jnp.asarray(G, jnp.int32),
+        margin_hes=jnp.asarray(margin_hes),
+        out_prev=jnp.asarray(out_prev),
+        out_next=jnp.asarray(out_next),
+        time=jnp.asarray(t.time, fdt),
+        step=jnp.asarray(t.step, jnp.int32),
+    )
+
+
+def unpack_into(state: TissueState, t: Tissue) -> Tissue:
+    """Copy the dynamic parts of a state (positions, chemicals, target areas, transporters, time)
+    back into the host tissue it was packed from (same topology)."""
+    n, c = t.n_nodes, t.n_cells
+    t.pos = np.asarray(state.pos[:n], np.float64).copy()
+    t.chem = np.asarray(state.chem[:c], np.float64).copy()
+    t.cell["target_area"] = np.asarray(state.target_area[:c], np.float64).copy()
+    if t.n_wall_chem:
+        wchem = np.asarray(state.wall_chem, np.float64)
+        for w, k in enumerate(t.topology.wall_keys):
+            t.wall_state[k] = wchem[w].copy()
+    t.time = float(state.time)
+    return t

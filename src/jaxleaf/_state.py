@@ -98,6 +98,10 @@ class TissueState(eqx.Module):
         )
 
 
+#: Smallest capacities: small tissues all share one compiled program.
+MIN_CAPACITY = Capacity(N=64, E=128, C=16, W=64, D=8, K=16, G=16, S=16, B=32, Sm=8)
+
+
 def needed_capacity(t: Tissue) -> Capacity:
     topo = t.topology
     col = assign_colours(t)
@@ -118,7 +122,11 @@ def needed_capacity(t: Tissue) -> Capacity:
 def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueState:
     """Pack a host Tissue into a :class:`TissueState` of at least capacity ``cap``."""
     need = needed_capacity(t)
-    cap = need if cap is None else cap.grow(need)
+    if cap is None or any(n > c for n, c in zip(need, cap)):
+        # Overflow (or first pack): grow every capacity together with 2x headroom, so a growing
+        # tissue recompiles about once per doubling instead of once per array that overflows.
+        head = Capacity(*[_pow2(2 * n, lo) for n, lo in zip(need, MIN_CAPACITY)])
+        cap = head if cap is None else cap.grow(head)
     topo = t.topology
     N, E, C, W = cap.N, cap.E, cap.C, cap.W
     n, m, c, w = t.n_nodes, len(topo.he_node), t.n_cells, len(topo.wall_keys)

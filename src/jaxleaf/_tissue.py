@@ -98,6 +98,7 @@ class Tissue:
     step: int = 0
     colour: np.ndarray = None  # (N,) node colours for the checkerboard sweep (-1 = none yet)
     _topo: Topology = dataclasses.field(default=None, repr=False, compare=False)
+    _edges: dict = dataclasses.field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         self.pos = np.asarray(self.pos, dtype=np.float64).reshape(-1, 2)
@@ -171,9 +172,12 @@ class Tissue:
             colour=self.colour.copy(),
         )
 
-    def touch(self) -> None:
-        """Invalidate derived tables after a topology edit."""
+    def touch(self, edges: bool = False) -> None:
+        """Invalidate derived tables after a topology edit. The element map kept by
+        :mod:`jaxleaf._topology` edits is reset too when ``edges`` (after editing rings by hand)."""
         self._topo = None
+        if edges:
+            self._edges = None
 
     @property
     def topology(self) -> Topology:

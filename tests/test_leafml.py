@@ -47,7 +47,7 @@ def test_auxin_growth_contents():
     assert t.base_area == 293.893 and t.time == 11660
     assert t.chem[0].tolist() == [0.251808, 0.481961]
     assert t.cell["target_area"][0] == 548.609 and t.cell["div_counter"][0] == 2
-    # VirtualLeaf wall 4 has c1=2, c2=1: its transporters1 are cell 2's side = side 1 of key (1, 2, 0).
+    # VirtualLeaf wall 4 has c1=2, c2=1: its transporters1 are cell 2's side, side 1 of (1, 2, 0).
     assert t.wall_state[(1, 2, 0)].tolist() == [[0, 0.254701], [0, 0.217027]]
     assert t.wall_type == {(0, -1, 0): WALL_SOURCE, (1, -1, 0): WALL_SOURCE,
                            (2, -1, 0): WALL_SOURCE, (3, -1, 0): WALL_SOURCE}
@@ -189,7 +189,8 @@ def test_small_good_file(tmp_path):
 @pytest.mark.parametrize(
     "over, match",
     [
-        (dict(CELL0NODE="999"), r"bad\.xml: cell 0 refers to node 999, which does not exist \(0\.\.5\)"),
+        (dict(CELL0NODE="999"),
+         r"bad\.xml: cell 0 refers to node 999, which does not exist \(0\.\.5\)"),
         (dict(NODE5X="abc"), r"bad\.xml: node 5: x='abc' is not a number"),
         (dict(WALLC2="7"), r"wall 1 refers to cell 7, which does not exist"),
         (dict(CELLWALL="42"), r"cell 0 refers to wall 42, which does not exist"),

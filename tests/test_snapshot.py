@@ -61,7 +61,8 @@ def test_round_trip_exact(tmp_path, name):
     assert tissue_diff(t, back) == []
     assert back.pos.tobytes() == t.pos.tobytes()
     assert back.cell["source"].dtype == np.int32 and back.cell["stiffness"].dtype == np.float64
-    assert extra["key"].dtype == np.uint32 and extra["key"].tolist() == [1, 2] and int(extra["n"]) == 7
+    assert extra["key"].dtype == np.uint32 and extra["key"].tolist() == [1, 2]
+    assert int(extra["n"]) == 7
     back.validate()
     # Readable with numpy alone, with the documented names.
     with np.load(p, allow_pickle=False) as z:
@@ -71,6 +72,7 @@ def test_round_trip_exact(tmp_path, name):
         assert z["chem_names"].tolist() == ["auxin", "pin"]
         assert np.array_equal(z["node_boundary"], t.topology.node_boundary)
         assert np.array_equal(z["cell_target_area"], t.cell["target_area"])
+        assert np.array_equal(z["cell_type"], t.cell["cell_type"]) and "cell_stiffness" in z
 
 
 def test_wall_state_keys_and_types_preserved(tmp_path):
@@ -83,7 +85,7 @@ def test_wall_state_keys_and_types_preserved(tmp_path):
 
 def test_stored_fields_cover_tissue():
     fields = {f.name for f in dataclasses.fields(Tissue) if not f.name.startswith("_")}
-    assert fields <= STORED_FIELDS, f"snapshot does not store new Tissue fields {fields - STORED_FIELDS}"
+    assert fields <= STORED_FIELDS, f"snapshots do not store Tissue fields {fields - STORED_FIELDS}"
 
 
 def test_atomic_write_leaves_no_temp(tmp_path):
@@ -114,7 +116,8 @@ def test_truncated_file(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "content", [b"hello, not a snapshot\n" * 10, b"", b"PK\x03\x04garbage" * 5, b"\x93NUMPY\x01\x00xx"]
+    "content",
+    [b"hello, not a snapshot\n" * 10, b"", b"PK\x03\x04garbage" * 5, b"\x93NUMPY\x01\x00xx"],
 )
 def test_garbage_file(tmp_path, content):
     q = tmp_path / "g.npz"

@@ -73,7 +73,8 @@ KNOWN_PARAMETERS = frozenset(
 # Integer-typed VirtualLeaf parameters (VirtualLeaf parses these with toInt: never write "1.0").
 _INT_PARAMETERS = frozenset(
     "arrowsize cellnumsize nodenumsize outlinewidth resize_stride export_interval storage_stride "
-    "xml_storage_stride nit rseed constituous_expansion_limit i1 i2 i3 i4 i5 compatibility_level".split()
+    "xml_storage_stride nit rseed constituous_expansion_limit i1 i2 i3 i4 i5 "
+    "compatibility_level".split()
 )
 
 _BOOL = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False}
@@ -281,7 +282,9 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
     rings = [[r.ref(n, "n", f"cell {ci}", N, "node") for n in c.findall("node")]
              for ci, c in enumerate(cell_els)]
     bp_el = cells_el.find("boundary_polygon")
-    bp = [r.ref(n, "n", "boundary_polygon", N, "node") for n in bp_el.findall("node")] if bp_el is not None else None
+    bp = None
+    if bp_el is not None:
+        bp = [r.ref(n, "n", "boundary_polygon", N, "node") for n in bp_el.findall("node")]
 
     # Orientation: jaxleaf needs CCW rings (positive area, y up).
     def area(ring):
@@ -332,7 +335,7 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
             raw = [c.get(a) for c in cell_els]
             low = [s.strip().lower() for s in raw if s is not None]
             if all(s in ("true", "false") for s in low):
-                cols[a] = np.array([_BOOL.get((s or "false").strip().lower()) for s in raw], np.int32)
+                cols[a] = np.array([(s or "").strip().lower() == "true" for s in raw], np.int32)
                 continue
             try:
                 vals = [float(s) if s is not None else 0.0 for s in raw]
@@ -521,7 +524,7 @@ def write_leafml(path, tissue: Tissue, params: dict | None = None) -> Path:
             "fixed": flag("fixed", c), "pin_fixed": flag("pin_fixed", c),
             "at_boundary": "true" if margin_cell[c] else "false",
             "dead": flag("dead", c), "source": flag("source", c),
-            "boundary": BOUNDARY_TYPES[int(cf["boundary_type"][c])] if "boundary_type" in cf else "None",
+            "boundary": BOUNDARY_TYPES[int(cf["boundary_type"][c]) if "boundary_type" in cf else 0],
             "div_counter": str(int(cf["div_counter"][c])) if "div_counter" in cf else "0",
             "cell_type": str(int(cf["cell_type"][c])),
         }
@@ -567,7 +570,8 @@ def write_leafml(path, tissue: Tissue, params: dict | None = None) -> Path:
         el = ET.SubElement(walls_el, "wall", {
             "index": str(int(vl_index[w])), "c1": str(k[0]), "c2": str(k[1]),
             "n1": str(int(wn[w, 0])), "n2": str(int(wn[w, 1])), "length": _fmt(wlen[w]),
-            "viz_flux": "0", "wall_type": WALL_TYPE_NAMES[int(tissue.wall_type.get(k, WALL_NORMAL))]})
+            "viz_flux": "0",
+            "wall_type": WALL_TYPE_NAMES[int(tissue.wall_type.get(k, WALL_NORMAL))]})
         s = tissue.wall_state.get(k, np.zeros((2, tissue.n_wall_chem)))
         for side, tag in enumerate(("transporters1", "transporters2")):
             tr = ET.SubElement(el, tag)

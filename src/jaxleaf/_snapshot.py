@@ -13,6 +13,7 @@ array                    shape / dtype           meaning
 ``cell_offsets``         (C+1,) int64            ring ``c`` is ``cell_nodes[off[c]:off[c+1]]``
 ``cell_nodes``           (M,) int64              the rings, counter-clockwise
 ``cell_<name>``          (C,) any                every per-cell field of ``tissue.cell``
+                                                 (``cell_type`` is stored as ``cell_type``)
 ``chem``                 (C, n_chem) float64     cell chemicals; names in ``chem_names`` (str)
 ``wall_cells``           (W, 2) int64            walls in ``topology.wall_keys`` order, -1 outside
 ``wall_nodes``           (W, 2) int64            junction nodes, in the first cell's CCW order
@@ -70,11 +71,16 @@ def _str_array(names) -> np.ndarray:
     return np.asarray(list(names), dtype=np.str_) if len(names) else np.zeros(0, "<U1")
 
 
+def _cell_key(name: str) -> str:
+    return name if name == "cell_type" else f"cell_{name}"
+
+
 def _snapshot_arrays(tissue: Tissue, extra: dict | None) -> dict:
     unknown = {f.name for f in dataclasses.fields(tissue) if not f.name.startswith("_")}
     unknown -= STORED_FIELDS
     if unknown:
-        warnings.warn(f"write_snapshot: Tissue fields {sorted(unknown)} are not stored", stacklevel=3)
+        warnings.warn(f"write_snapshot: Tissue fields {sorted(unknown)} are not stored",
+                      stacklevel=3)
     topo = derive_topology(tissue.cells, tissue.n_nodes)  # fresh: never trust a stale cache
     keys = topo.wall_keys
     W, nw = len(keys), tissue.n_wall_chem
@@ -116,11 +122,15 @@ def _snapshot_arrays(tissue: Tissue, extra: dict | None) -> dict:
         "step": np.int64(tissue.step),
     }
     for name, v in tissue.cell.items():
-        arrays[f"cell_{name}"] = np.asarray(v)
+        if name in ("type", "offsets", "nodes"):
+            raise ValueError(f"write_snapshot: a per-cell field may not be called {name!r} "
+                             "(it would collide with a snapshot array name)")
+        arrays[_cell_key(name)] = np.asarray(v)
     for key, v in (extra or {}).items():
         a = np.asarray(v)
         if a.dtype == object:
-            raise TypeError(f"write_snapshot: extra[{key!r}] is not a numeric/str array ({type(v)})")
+            raise TypeError(f"write_snapshot: extra[{key!r}] is not a numeric or str array "
+                            f"({type(v).__name__})")
         arrays[f"extra_{key}"] = a
     return arrays
 
@@ -174,7 +184,7 @@ def read_snapshot(path, with_extra: bool = False):
     Returns the :class:`Tissue` (equal to the written one: positions bitwise, rings, every cell
     field with its dtype, chemicals, wall state and types by key, base area, time, step, node
     colours), or ``(tissue, extra)`` with ``with_extra=True`` (``extra`` without the prefix).
-    Raises :class:`SnapshotError` (one line naming the file) for any unreadable or inconsistent file.
+    Raises :class:`SnapshotError` (one line naming the file) for an unreadable or inconsistent file.
     """
     path = Path(path)
     z = _load(path)
@@ -195,7 +205,8 @@ def read_snapshot(path, with_extra: bool = False):
         raise bad(f"nodes has shape {pos.shape} and dtype {pos.dtype}, expected (N, 2) float64")
     N = len(pos)
     off, flat = z["cell_offsets"], z["cell_nodes"]
-    if off.ndim != 1 or len(off) < 1 or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] != len(flat):
+    if (off.ndim != 1 or len(off) < 1 or off[0] != 0 or np.any(np.diff(off) < 0)
+            or off[-1] != len(flat)):
         raise bad("cell_offsets do not describe cell_nodes")
     if len(flat) and (flat.min() < 0 or flat.max() >= N):
         raise bad(f"cell_nodes refer to nodes outside 0..{N - 1}")
@@ -204,7 +215,8 @@ def read_snapshot(path, with_extra: bool = False):
     for name in ("node_fixed", "node_sam", "node_colour"):
         if z[name].shape != (N,):
             raise bad(f"{name} has shape {z[name].shape}, expected ({N},)")
-    cell = {k[5:]: v for k, v in z.items() if k.startswith("cell_") and k not in ("cell_offsets", "cell_nodes")}
+    cell = {(k if k == "cell_type" else k[5:]): v for k, v in z.items()
+            if k.startswith("cell_") and k not in ("cell_offsets", "cell_nodes")}
     for k, v in cell.items():
         if v.shape != (C,):
             raise bad(f"cell_{k} has shape {v.shape}, expected ({C},)")

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import functools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -76,59 +78,68 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
                  proposal: str = "square", check_simple: bool = True):
     """Propose and accept/reject moves of all nodes of colour ``g``.
 
-    Returns the new positions ``(N, 2)``, the updated cell sums, and per-colour accepted dH and
-    counts. ``ref`` ``(C, 2)`` are the reference points the ``sums`` were taken relative to.
+    Work is laid out flat per colour: ``S`` node slots, ``Sc`` corner slots (each corner knows its
+    node's slot) and ``P`` (corner, element of the same cell) pairs for the crossing test; per-node
+    results are segment sums / maxima over corners and pairs. Returns the new positions
+    ``(N, 2)``, the updated cell sums, and the colour's accepted dH, accepted and proposed counts.
+    ``ref`` ``(C, 2)`` are the reference points the ``sums`` are relative to.
     """
     N = state.pos.shape[0]
     E = state.he_node.shape[0]
+    C = state.cell_mask.shape[0]
     moments = ham.needs_moments
     nodes = state.colour_nodes[g]  # (S,)
+    S = nodes.shape[0]
     valid = nodes < N
     kp, ku = jax.random.split(key)
     dx = _propose(kp, nodes.shape, pos.dtype, params.mc_stepsize, proposal)
     x = pos[nodes]
     x_new = x + dx
-    corners = state.node_corners[nodes]  # (S, D)
-    cmask = (corners < E) & valid[:, None]
-    cell = state.he_cell[corners]
-    ip, inx = state.he_prev[corners], state.he_next[corners]
+    hc = state.col_corners[g]  # (Sc,)
+    rank = state.col_corner_rank[g]
+    cmask = hc < E
+    rk = jnp.minimum(rank, S - 1)
+    cell = state.he_cell[hc]
+    ip, inx = state.he_prev[hc], state.he_next[hc]
     r = ref[cell]
-    xr, xnr = x[:, None, :] - r, x_new[:, None, :] - r
+    xr, xnr = x[rk] - r, x_new[rk] - r
     xpr, xnnr = pos[ip] - r, pos[inx] - r
     old = [edge_sums(xpr, xr, moments), edge_sums(xr, xnnr, moments)]
     new = [edge_sums(xpr, xnr, moments), edge_sums(xnr, xnnr, moments)]
     dsums = CellSums(
         *[None if a is None else (c + d) - (a + b) for a, b, c, d in zip(*old, *new)]
     )
-    csums = CellSums(*[None if s is None else s[cell] for s in sums])
+    csums = CellSums(*[None if v is None else v[cell] for v in sums])
     w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
     k = Corner(
         x=xr, x_new=xnr, xp=xpr, xn=xnnr, cell=cell, sums=csums, dsums=dsums,
-        w_prev=w[state.he_previ[corners]], w_next=w[corners],
+        w_prev=w[state.he_previ[hc]], w_next=w[hc],
     )
-    dH_c = ham.corner_dH(state, params, k)
-    dH = jnp.sum(jnp.where(cmask, dH_c, 0.0), axis=1)
-    # Geometric admissibility.
-    ok_c = (csums.a + dsums.a) > 0
+    dH = jax.ops.segment_sum(jnp.where(cmask, ham.corner_dH(state, params, k), 0.0), rank, S)
+    # Geometric admissibility: no cell area may become non-positive ...
+    bad_c = cmask & ((csums.a + dsums.a) <= 0)
+    bad = jax.ops.segment_max(bad_c, rank, S) > 0
     if check_simple:
-        hes = state.cell_hes[cell]  # (S, D, K)
-        emask = hes < E
-        eu, ev = state.he_node[hes], state.he_next[hes]
+        # ... no new element may cross another element of the same cell ...
+        pc = state.col_pair_corner[g]  # (P,)
+        pe = state.col_pair_edge[g]
+        pmask = pe < E
+        pcc = jnp.minimum(pc, hc.shape[0] - 1)
+        v = nodes[rk[pcc]]
+        a1, a2 = ip[pcc], inx[pcc]
+        xa = x_new[rk[pcc]]
+        eu, ev = state.he_node[pe], state.he_next[pe]
         pu, pv = pos[eu], pos[ev]
-        xa = x_new[:, None, :]
-        nn = jnp.broadcast_to(nodes[:, None], ip.shape)
-        xa = jnp.broadcast_to(xa, pos[ip].shape)
-        hit1 = _segment_hits(pos[ip], xa, ip, nn, eu, ev, pu, pv, emask)
-        hit2 = _segment_hits(xa, pos[inx], nn, inx, eu, ev, pu, pv, emask)
-        ok_c = ok_c & ~hit1 & ~hit2
-    ok = jnp.all(ok_c | ~cmask, axis=1)
-    if check_simple:
-        # Outline: margin nodes of this colour, by their rank in the colour's node list.
-        S = nodes.shape[0]
+        free1 = (eu != a1) & (ev != a1) & (eu != v) & (ev != v)
+        free2 = (eu != a2) & (ev != a2) & (eu != v) & (ev != v)
+        hit = (_crosses(pos[a1], xa, pu, pv) & free1) | (_crosses(xa, pos[a2], pu, pv) & free2)
+        bad = bad | (jax.ops.segment_max(hit & pmask, rank[pcc], S) > 0)
+        # ... and (margin nodes) no new outline element may cross another outline element.
         mrank = state.colour_margin[g]  # (Sm,) rank into nodes, sentinel S
         mvalid = mrank < S
-        mnode = nodes[jnp.minimum(mrank, S - 1)]
-        mx = x_new[jnp.minimum(mrank, S - 1)]
+        mr = jnp.minimum(mrank, S - 1)
+        mnode = nodes[mr]
+        mx = x_new[mr]
         op, on = state.out_prev[mnode], state.out_next[mnode]
         B = state.margin_hes
         bmask = (B < E)[None, :]
@@ -136,23 +147,20 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
         pbu, pbv = pos[bu], pos[bv]
         h1 = _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
         h2 = _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
-        bad = (h1 | h2) & mvalid
-        ok = ok & ~jnp.zeros(S, bool).at[mrank].max(bad, mode="drop")
+        bad = bad | jnp.zeros(S, bool).at[mrank].max((h1 | h2) & mvalid, mode="drop")
     u = jax.random.uniform(ku, nodes.shape, pos.dtype)
     # Metropolis: accept if dH < -T log u (at T = 0: only strictly downhill moves).
-    acc = valid & ok & (dH < -params.T * jnp.log(u))
+    acc = valid & ~bad & (dH < -params.T * jnp.log(u))
     pos = pos.at[nodes].set(jnp.where(acc[:, None], x_new, x), mode="drop")
-    amask = acc[:, None] & cmask
-    C = state.cell_mask.shape[0]
+    amask = acc[rk] & cmask
+    tgt = jnp.where(amask, cell, C)
     sums = CellSums(
-        *[
-            None if s is None
-            else s.at[jnp.where(amask, cell, C)].add(jnp.where(amask, d, 0.0), mode="drop")
-            for s, d in zip(sums, dsums)
-        ]
+        *[None if v is None else v.at[tgt].add(jnp.where(amask, d, 0.0), mode="drop")
+          for v, d in zip(sums, dsums)]
     )
     i32 = jnp.int32
-    return pos, sums, jnp.sum(jnp.where(acc, dH, 0.0)), jnp.sum(acc, dtype=i32), jnp.sum(valid, dtype=i32)
+    return (pos, sums, jnp.sum(jnp.where(acc, dH, 0.0)), jnp.sum(acc, dtype=i32),
+            jnp.sum(valid, dtype=i32))
 
 
 def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
@@ -181,7 +189,7 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
     return pos, dh, na, npr
 
 
-@eqx.filter_jit
+@functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple"))
 def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_sweeps,
           criterion: str = "virtualleaf", proposal: str = "square", min_sweeps=1,
           check_simple: bool = True):

@@ -139,9 +139,9 @@ class Simulation:
                                 (hk.target_area, hk.cell_type))
             self.state = state
             unpack_into(state, t)
-            t.cell["cell_type"] = np.asarray(hk.cell_type[: t.n_cells], np.int32).copy()
+            t.cell["cell_type"] = np.array(hk.cell_type, np.int32)[: t.n_cells]
             if self.topology is not None and self.topology.division:
-                divide = np.nonzero(np.asarray(hk.divide[: t.n_cells]))[0]
+                divide = np.nonzero(np.asarray(hk.divide)[: t.n_cells])[0]
                 if divide.size:
                     old_topo, old_pos = t.topology, t.pos.copy()
                     old_state, old_type = dict(t.wall_state), dict(t.wall_type)

@@ -28,17 +28,18 @@ def _pow2(n: int, lo: int = 8) -> int:
 
 
 class Capacity(NamedTuple):
-    """Capacities (static shapes). ``D``: corners per node, ``K``: elements per cell,
-    ``G``: colours, ``S``: nodes per colour, ``B``: margin elements, ``Sm``: margin nodes per colour."""
+    """Capacities (static shapes). ``G``: colours, ``S``: nodes per colour, ``Sc``: corners per
+    colour, ``P``: (corner, element of the same cell) pairs per colour, tested for crossings,
+    ``B``: margin elements, ``Sm``: margin nodes per colour."""
 
     N: int
     E: int
     C: int
     W: int
-    D: int
-    K: int
     G: int
     S: int
+    Sc: int
+    P: int
     B: int
     Sm: int
 
@@ -77,9 +78,11 @@ class TissueState(eqx.Module):
     wall_mask: jnp.ndarray  # (W,) bool
     wall_type: jnp.ndarray  # (W,) int32
     wall_chem: jnp.ndarray  # (W, 2, n_wall_chem)
-    node_corners: jnp.ndarray  # (N, D) int32 half-edges at each node, sentinel E
-    cell_hes: jnp.ndarray  # (C, K) int32 half-edges of each cell, sentinel E
     colour_nodes: jnp.ndarray  # (G, S) int32 movable nodes of each colour, sentinel N
+    col_corners: jnp.ndarray  # (G, Sc) int32 half-edges (corners) of each colour's nodes, sentinel E
+    col_corner_rank: jnp.ndarray  # (G, Sc) int32 rank of the corner's node in colour_nodes, sentinel S
+    col_pair_corner: jnp.ndarray  # (G, P) int32 slot in col_corners of the moving corner, sentinel Sc
+    col_pair_edge: jnp.ndarray  # (G, P) int32 element (half-edge) of the same cell to test, sentinel E
     colour_margin: jnp.ndarray  # (G, Sm) int32 margin nodes of each colour as ranks into colour_nodes, sentinel S
     n_colours: jnp.ndarray  # () int32 colours in use
     margin_hes: jnp.ndarray  # (B,) int32 margin half-edges, sentinel E
@@ -93,13 +96,17 @@ class TissueState(eqx.Module):
         G, S = self.colour_nodes.shape
         return Capacity(
             N=self.pos.shape[0], E=self.he_node.shape[0], C=self.cell_mask.shape[0],
-            W=self.wall_mask.shape[0], D=self.node_corners.shape[1], K=self.cell_hes.shape[1],
-            G=G, S=S, B=self.margin_hes.shape[0], Sm=self.colour_margin.shape[1],
+            W=self.wall_mask.shape[0], G=G, S=S, Sc=self.col_corners.shape[1],
+            P=self.col_pair_edge.shape[1], B=self.margin_hes.shape[0],
+            Sm=self.colour_margin.shape[1],
         )
 
 
 #: Smallest capacities: small tissues all share one compiled program.
-MIN_CAPACITY = Capacity(N=64, E=128, C=16, W=64, D=8, K=16, G=16, S=16, B=32, Sm=8)
+MIN_CAPACITY = Capacity(N=64, E=128, C=16, W=64, G=16, S=16, Sc=32, P=256, B=32, Sm=8)
+#: Capacities that get headroom when they overflow (sizes that grow with the tissue); the others
+#: (colour count, margin nodes per colour) are structural and only rounded to a power of two.
+_HEADROOM = Capacity(N=1.5, E=1.5, C=1.5, W=1.5, G=1.0, S=1.5, Sc=1.5, P=1.5, B=1.5, Sm=1.0)
 
 
 def needed_capacity(t: Tissue) -> Capacity:
@@ -109,13 +116,15 @@ def needed_capacity(t: Tissue) -> Capacity:
     G = int(col.max()) + 1 if len(col) else 1
     cnt = np.bincount(col[movable], minlength=G) if movable.any() else np.zeros(G, int)
     bcnt = np.bincount(col[movable & topo.node_boundary], minlength=G)
-    deg = np.bincount(topo.he_node, minlength=t.n_nodes)
     lens = np.diff(topo.offsets)
+    hcol = col[topo.he_node]
+    hmov = movable[topo.he_node]
+    ccnt = np.bincount(hcol[hmov], minlength=G)
+    pcnt = np.bincount(hcol[hmov], weights=lens[topo.he_cell][hmov], minlength=G)
     return Capacity(
-        N=_pow2(t.n_nodes), E=_pow2(len(topo.he_node)), C=_pow2(t.n_cells),
-        W=_pow2(len(topo.wall_keys)), D=_pow2(deg.max(initial=1), 4), K=_pow2(lens.max(initial=3), 8),
-        G=_pow2(G, 8), S=_pow2(cnt.max(initial=1), 8), B=_pow2(int((topo.he_twin < 0).sum()), 8),
-        Sm=_pow2(bcnt.max(initial=1), 4),
+        N=t.n_nodes, E=len(topo.he_node), C=t.n_cells, W=len(topo.wall_keys), G=G,
+        S=int(cnt.max(initial=1)), Sc=int(ccnt.max(initial=1)), P=int(pcnt.max(initial=1)),
+        B=int((topo.he_twin < 0).sum()), Sm=int(bcnt.max(initial=1)),
     )
 
 
@@ -125,7 +134,8 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueSta
     if cap is None or any(n > c for n, c in zip(need, cap)):
         # Overflow (or first pack): grow every capacity together with 2x headroom, so a growing
         # tissue recompiles about once per doubling instead of once per array that overflows.
-        head = Capacity(*[_pow2(2 * n, lo) for n, lo in zip(need, MIN_CAPACITY)])
+        head = Capacity(*[_pow2(int(np.ceil(h * n)), lo)
+                          for n, h, lo in zip(need, _HEADROOM, MIN_CAPACITY)])
         cap = head if cap is None else cap.grow(head)
     topo = t.topology
     N, E, C, W = cap.N, cap.E, cap.C, cap.W
@@ -149,18 +159,6 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueSta
 
     pos = padf(t.pos, N)
     node_mask = padb(np.ones(n, bool), N)
-    # node -> corners table
-    order = np.argsort(topo.he_node, kind="stable")
-    sn = topo.he_node[order]
-    first = np.searchsorted(sn, np.arange(n))
-    rank = np.arange(m) - first[sn]
-    node_corners = np.full((N, cap.D), E, np.int32)
-    node_corners[sn, rank] = order
-    # cell -> half-edges table
-    lens = np.diff(topo.offsets)
-    local = np.arange(m) - topo.offsets[topo.he_cell]
-    cell_hes = np.full((C, cap.K), E, np.int32)
-    cell_hes[topo.he_cell, local] = np.arange(m)
     # colour tables (movable nodes only)
     col = t.colour
     movable = np.nonzero(~t.node_fixed)[0]
@@ -186,6 +184,28 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueSta
     colour_margin = colour_table(mnodes, cap.Sm)
     colour_margin = np.where(colour_margin < N, rank_of[np.minimum(colour_margin, n - 1)], cap.S)
     colour_margin = colour_margin.astype(np.int32)
+    # Corners of each colour, and (corner, element of the same cell) pairs for the crossing test.
+    lens = np.diff(topo.offsets)
+    hmov = ~t.node_fixed[topo.he_node]
+    hs = np.nonzero(hmov)[0]
+    hcol = col[topo.he_node[hs]]
+    o = np.argsort(hcol, kind="stable")
+    hs, hcol = hs[o], hcol[o]
+    slot = np.arange(len(hs)) - np.searchsorted(hcol, np.arange(G))[hcol]
+    col_corners = np.full((cap.G, cap.Sc), E, np.int32)
+    col_corners[hcol, slot] = hs
+    col_corner_rank = np.full((cap.G, cap.Sc), cap.S, np.int32)
+    col_corner_rank[hcol, slot] = rank_of[topo.he_node[hs]]
+    plen = lens[topo.he_cell[hs]]
+    pc = np.repeat(np.arange(len(hs)), plen)  # index into hs
+    within = np.arange(len(pc)) - np.repeat(np.cumsum(plen) - plen, plen)
+    pe = topo.offsets[topo.he_cell[hs[pc]]] + within
+    pg = hcol[pc]
+    pslot = np.arange(len(pc)) - np.searchsorted(pg, np.arange(G))[pg]
+    col_pair_corner = np.full((cap.G, cap.P), cap.Sc, np.int32)
+    col_pair_corner[pg, pslot] = slot[pc]
+    col_pair_edge = np.full((cap.G, cap.P), E, np.int32)
+    col_pair_edge[pg, pslot] = pe
     margin = topo.he_twin < 0
     margin_hes = padi(np.nonzero(margin)[0], cap.B, E)
     out_prev = np.full(N, N, np.int32)
@@ -224,9 +244,11 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueSta
         wall_mask=jnp.asarray(padb(np.ones(w, bool), W)),
         wall_type=jnp.asarray(padi(t.wall_type_array(), W, 0)),
         wall_chem=jnp.asarray(wchem),
-        node_corners=jnp.asarray(node_corners),
-        cell_hes=jnp.asarray(cell_hes),
         colour_nodes=jnp.asarray(colour_nodes),
+        col_corners=jnp.asarray(col_corners),
+        col_corner_rank=jnp.asarray(col_corner_rank),
+        col_pair_corner=jnp.asarray(col_pair_corner),
+        col_pair_edge=jnp.asarray(col_pair_edge),
         colour_margin=jnp.asarray(colour_margin),
         n_colours=jnp.asarray(G, jnp.int32),
         margin_hes=jnp.asarray(margin_hes),
@@ -241,9 +263,11 @@ def unpack_into(state: TissueState, t: Tissue) -> Tissue:
     """Copy the dynamic parts of a state (positions, chemicals, target areas, transporters, time)
     back into the host tissue it was packed from (same topology)."""
     n, c = t.n_nodes, t.n_cells
-    t.pos = np.asarray(state.pos[:n], np.float64).copy()
-    t.chem = np.asarray(state.chem[:c], np.float64).copy()
-    t.cell["target_area"] = np.asarray(state.target_area[:c], np.float64).copy()
+    # Convert whole arrays, then slice in numpy: slicing a jax array to a new length would
+    # compile a new slice program for every tissue size.
+    t.pos = np.array(state.pos, np.float64)[:n]
+    t.chem = np.array(state.chem, np.float64)[:c]
+    t.cell["target_area"] = np.array(state.target_area, np.float64)[:c]
     if t.n_wall_chem:
         wchem = np.asarray(state.wall_chem, np.float64)
         for w, k in enumerate(t.topology.wall_keys):

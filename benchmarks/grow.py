@@ -1,0 +1,133 @@
+"""Grow VirtualLeaf's Tutorial 1B from the one-cell start to N cells; report speed and statistics.
+
+    python benchmarks/grow.py --cells 1024 --json [--criterion virtualleaf|per_node] [--out DIR]
+
+Tutorial 1B parameters: lambda_length 100, T 1, mc_stepsize 0.4, yielding_threshold 4,
+rel_perimeter_stiffness 2, cell_expansion_rate 5 per step, division at 2x base area. Prints one JSON
+line with cells, nodes, steps, sweeps, proposals, wall_s (including compilation), compile_s (time
+spent tracing and compiling, measured with JAX's compilation log), run_s = wall_s - compile_s,
+proposals_per_s (over run_s), host_s (time in host-side topology updates and packing), and the
+final tissue's statistics. ``--out DIR`` writes the final tissue as a snapshot.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+
+
+def tissue_stats(t):
+    """Mean neighbour number of interior cells, fraction of hexagons, convexity."""
+    import numpy as np
+
+    topo = t.topology
+    nb = {}
+    for c, d in zip(topo.he_cell.tolist(), topo.he_nb.tolist()):
+        nb.setdefault(c, set()).add(d)
+    interior = [c for c in range(t.n_cells) if -1 not in nb[c]]
+    counts = np.array([len(nb[c]) for c in interior]) if interior else np.zeros(0)
+    out = t.pos[topo.outline]
+    area = float(t.areas().sum())
+    try:
+        from scipy.spatial import ConvexHull  # optional
+
+        hull = ConvexHull(out).volume
+    except Exception:  # monotone chain
+        pts = sorted(map(tuple, out))
+
+        def cross(o, a, b):
+            return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+        lo, hi = [], []
+        for p in pts:
+            while len(lo) >= 2 and cross(lo[-2], lo[-1], p) <= 0:
+                lo.pop()
+            lo.append(p)
+        for p in reversed(pts):
+            while len(hi) >= 2 and cross(hi[-2], hi[-1], p) <= 0:
+                hi.pop()
+            hi.append(p)
+        h = np.array(lo[:-1] + hi[:-1])
+        hull = 0.5 * abs(np.sum(h[:, 0] * np.roll(h[:, 1], -1) - np.roll(h[:, 0], -1) * h[:, 1]))
+    return {
+        "interior_cells": len(interior),
+        "mean_neighbours_interior": float(counts.mean()) if counts.size else float("nan"),
+        "fraction_hexagons": float((counts == 6).mean()) if counts.size else float("nan"),
+        "convexity": area / hull if hull > 0 else float("nan"),
+    }
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cells", type=int, default=256)
+    ap.add_argument("--criterion", default="virtualleaf", choices=["virtualleaf", "per_node"])
+    ap.add_argument("--energy-threshold", type=float, default=None,
+                    help="default: 1000 (virtualleaf) or 0.5 per node (per_node)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--validate", action="store_true", help="validate() after every step")
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+
+    import jax
+
+    import jaxleaf as jl
+    from jaxleaf._simulate import MechanicsOptions, Simulation
+
+    compile_s = [0.0]
+
+    # Measure compilation from JAX's own event durations (tracing + lowering + XLA compile).
+    def listener(event, duration, **kw):
+        if event in ("/jax/core/compile/jaxpr_trace_duration",
+                     "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                     "/jax/core/compile/backend_compile_duration"):
+            compile_s[0] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    thr = a.energy_threshold
+    if thr is None:
+        thr = 1000.0 if a.criterion == "virtualleaf" else 0.5
+    t = jl.one_cell()
+    params = jl.MechParams(lambda_length=100.0, T=1.0, mc_stepsize=0.4,
+                           rel_perimeter_stiffness=2.0, energy_threshold=thr)
+    sim = Simulation(t, params=params, mechanics=MechanicsOptions(criterion=a.criterion),
+                     seed=a.seed)
+    t0 = time.perf_counter()
+    sweeps = proposals = steps = caps = 0
+    device_s = 0.0
+    while t.n_cells < a.cells:
+        r = sim.step()
+        steps += 1
+        sweeps += r["sweeps"]
+        proposals += r["proposals"]
+        caps += r["hit_cap"]
+        if a.validate:
+            t.validate()
+        if steps > 20000:
+            break
+    wall = time.perf_counter() - t0
+    out = {
+        "cells": t.n_cells, "nodes": t.n_nodes, "steps": steps, "sweeps": sweeps,
+        "proposals": proposals, "wall_s": round(wall, 3), "compile_s": round(compile_s[0], 3),
+        "run_s": round(wall - compile_s[0], 3),
+        "proposals_per_s": round(proposals / max(wall - compile_s[0], 1e-9)),
+        "sweep_cap_hits": caps, "repacks": sim.n_packs, "criterion": a.criterion,
+        "energy_threshold": thr, "capacity": sim.capacity._asdict(),
+        "backend": jax.default_backend(), "device": str(jax.devices()[0]),
+    }
+    out.update(tissue_stats(t))
+    if a.out:
+        os.makedirs(a.out, exist_ok=True)
+        from jaxleaf._snapshot import write_snapshot
+
+        write_snapshot(os.path.join(a.out, "final.npz"), t)
+    print(json.dumps(out) if a.json else out)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,210 @@
+"""The ``jaxleaf`` command line.
+
+    jaxleaf run SCENE [--out DIR] [--set section.key=value ...] [--seed N] [--quiet]
+    jaxleaf render DIR [--color-by QUANTITY] [--walls-by CHEMICAL] [--fps N] [--dpi N]
+    jaxleaf info SNAPSHOT|RUN_DIR|LEAFML
+
+Bad input prints one line ``jaxleaf: error: <file>: <key>: <message>`` to stderr and exits with
+status 2 (nothing written); a failed run exits with 1.
+
+More subcommands are plugged in by :data:`EXTERNAL`: ``name -> "module:function"``, imported only
+when used; the function gets the remaining arguments (``list[str]``) and returns an exit status.
+Adding a subcommand is one line there, e.g. ``"convert": "jaxleaf._leafml_cli:main"``.
+
+The JAX persistent compilation cache is on by default (``~/.cache/jaxleaf/jax``, or
+``$XDG_CACHE_HOME/jaxleaf/jax``), so a second run of a scene starts without recompiling; set
+``JAXLEAF_CACHE_DIR`` to move it, or to the empty string to switch it off.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from pathlib import Path
+
+#: Subcommands implemented elsewhere: name -> "module:function(argv) -> int" (imported lazily).
+EXTERNAL = {
+    "convert": "jaxleaf._leafml_cli:main",
+    "fit": "jaxleaf._fit_cli:main",
+    "screen": "jaxleaf._screen_cli:main",
+}
+EXTERNAL_HELP = {
+    "convert": "convert between LeafML and snapshots",
+    "fit": "fit parameters to data",
+    "screen": "parameter screens",
+}
+
+
+def _err(msg: str, code: int = 2) -> int:
+    sys.stderr.write(f"jaxleaf: error: {msg}\n")
+    sys.stderr.flush()
+    return code
+
+
+def cache_dir() -> Path | None:
+    """The persistent compilation cache directory (``None`` when switched off)."""
+    env = os.environ.get("JAXLEAF_CACHE_DIR")
+    if env is not None:
+        return Path(env).expanduser() if env.strip() else None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "jaxleaf" / "jax"
+
+
+def enable_compilation_cache() -> Path | None:
+    """Switch on JAX's persistent compilation cache (see the module docstring)."""
+    d = cache_dir()
+    if d is None:
+        return None
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # read-only home etc.: run without a cache
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    try:
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    except AttributeError:  # older JAX
+        pass
+    return d
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="jaxleaf", description="jaxleaf: VirtualLeaf plant-tissue simulations in JAX.",
+        epilog="other subcommands: " + ", ".join(f"{k} ({v})" for k, v in EXTERNAL_HELP.items()),
+    )
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
+    r = sub.add_parser("run", help="run a scene file", description="Run a scene (TOML) file.")
+    r.add_argument("scene", help="scene file (configs/*.toml)")
+    r.add_argument("--out", help="output directory (default runs/<scene name>)")
+    r.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="override a scene key (value parsed as TOML, else a string); repeatable")
+    r.add_argument("--seed", type=int, help="shorthand for --set run.seed=N")
+    r.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    r.add_argument("--no-pictures", action="store_true", help="skip pictures and movie")
+    d = sub.add_parser("render", help="re-render pictures and movie of a run directory")
+    d.add_argument("dir", help="run directory (with frames/*.npz)")
+    d.add_argument("--color-by", help="cell quantity: area, cell_type, a chemical name, ...")
+    d.add_argument("--walls-by", help="wall chemical drawn per membrane side (e.g. PIN)")
+    d.add_argument("--fps", type=int)
+    d.add_argument("--dpi", type=int)
+    d.add_argument("--no-movie", action="store_true")
+    i = sub.add_parser("info", help="counts and statistics of a snapshot")
+    i.add_argument("path", help="snapshot .npz, run directory (its last frame) or LeafML .xml")
+    return p
+
+
+def _cmd_run(a) -> int:
+    from ._runner import run
+    from ._scene import SceneError, load_scene
+
+    sets = list(a.sets) + ([f"run.seed={a.seed}"] if a.seed is not None else [])
+    try:
+        scene = load_scene(a.scene, sets=sets)
+        out = Path(a.out) if a.out else Path("runs") / Path(a.scene).stem
+        from ._runner import prepare_out
+
+        prepare_out(out, scene.path)
+    except SceneError as e:
+        return _err(str(e))
+    enable_compilation_cache()
+    try:
+        res = run(scene, out=out, progress=not a.quiet,
+                  render=False if a.no_pictures else None)
+    except SceneError as e:
+        return _err(str(e))
+    except (RuntimeError, ValueError) as e:  # SimulationError, TissueError: a failed run
+        return _err(f"{a.scene}: run failed: {e}", 1)
+    print(f"output:   {res.out}")
+    print(f"summary:  {res.out / 'summary.csv'}")
+    print(f"frames:   {res.out / 'frames'} ({len(res.frames)} snapshots)")
+    if res.pictures:
+        print(f"pictures: {res.out / 'pictures'} ({len(res.pictures)} PNG)")
+    for m in res.movies:
+        print(f"movie:    {m}")
+    return 130 if res.interrupted else 0
+
+
+def _cmd_render(a) -> int:
+    from ._render import render_run
+
+    d = Path(a.dir)
+    if not d.is_dir():
+        return _err(f"{d}: no such run directory")
+    try:
+        pngs, movies = render_run(d, color_by=a.color_by, walls_by=a.walls_by, fps=a.fps,
+                                  dpi=a.dpi, movie=not a.no_movie)
+    except ValueError as e:
+        msg = str(e)
+        return _err(msg if msg.startswith(str(d)) else f"{d}: {msg}")
+    print(f"pictures: {d / 'pictures'} ({len(pngs)} PNG)")
+    for m in movies:
+        print(f"movie:    {m}")
+    return 0
+
+
+def _read_any(path: Path):
+    if path.is_dir():
+        snaps = sorted((path / "frames").glob("*.npz"))
+        if not snaps:
+            raise ValueError(f"{path}: no snapshots in {path / 'frames'}")
+        path = snaps[-1]
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    if path.suffix.lower() in (".xml", ".leafml"):
+        from ._leafml import read_leafml
+
+        return path, read_leafml(path)
+    from ._snapshot import read_snapshot
+
+    return path, read_snapshot(path)
+
+
+def _cmd_info(a) -> int:
+    from ._stats import format_stats, stats
+
+    try:
+        path, t = _read_any(Path(a.path))
+    except ValueError as e:  # SnapshotError, LeafMLError
+        return _err(str(e))
+    print(f"file                   {path}")
+    print(f"chemicals              {', '.join(t.chem_names) or '-'}")
+    print(f"wall chemicals         {', '.join(t.wall_chem_names) or '-'}")
+    print(format_stats(stats(t)))
+    return 0
+
+
+def _external(name: str, argv: list) -> int:
+    target = EXTERNAL[name]
+    mod, _, fn = target.partition(":")
+    try:
+        m = importlib.import_module(mod)
+    except ModuleNotFoundError as e:
+        if e.name and mod.startswith(e.name):
+            return _err(f"subcommand {name!r} is not available in this installation ({mod})")
+        raise
+    return int(getattr(m, fn)(argv) or 0)
+
+
+def main(argv: list | None = None) -> int:
+    """Entry point of the ``jaxleaf`` script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in EXTERNAL:
+        return _external(argv[0], argv[1:])
+    p = _parser()
+    try:
+        a = p.parse_args(argv)
+    except SystemExit as e:  # argparse already printed the usage line
+        return int(e.code or 0)
+    if a.cmd is None:
+        p.print_help()
+        return 2
+    return {"run": _cmd_run, "render": _cmd_render, "info": _cmd_info}[a.cmd](a)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

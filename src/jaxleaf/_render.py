@@ -1,0 +1,263 @@
+"""Pictures and movies of tissues (matplotlib's Agg canvas: no display, no pyplot state).
+
+- :func:`render` draws one tissue: cells as polygons coloured by a quantity (a per-cell field, a
+  chemical, ``area``, ``neighbours``, ``aspect_ratio``, ``cell_type``, ``margin``, ``none``),
+  margin (outline) nodes marked as dots, as in the paper's figures, and optionally the wall-side
+  amounts of a transporter (``walls_by="PIN"``): one thick line per wall element, drawn slightly
+  inside the cell that owns that membrane side, width and colour by amount (the paper's PIN
+  pictures, Figs. 4-5).
+- :func:`render_run` re-renders every snapshot of a run directory to ``pictures/NNNNNN.png`` with
+  common axis limits and colour range, then :func:`write_movie` writes ``movie.gif`` (pillow) and
+  ``movie.mp4`` when ``ffmpeg`` is on the PATH.
+"""
+
+from __future__ import annotations
+
+import difflib
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from ._tissue import Tissue
+
+#: Quantities every tissue can be coloured by (besides its cell fields and chemicals).
+BUILTIN_QUANTITIES = ("area", "neighbours", "aspect_ratio", "margin", "none")
+CATEGORICAL = ("cell_type", "margin")
+
+
+def cell_quantities(tissue: Tissue, extra_names=()) -> list:
+    return sorted(set(BUILTIN_QUANTITIES) | set(tissue.cell) | set(tissue.chem_names)
+                  | set(extra_names))
+
+
+def check_quantity(tissue: Tissue, name: str, kind: str = "cell", extra_names=()) -> None:
+    """Raise ValueError (one line, with the allowed names) if ``name`` cannot be drawn."""
+    allowed = (cell_quantities(tissue, extra_names) if kind == "cell"
+               else sorted(set(tissue.wall_chem_names) | set(extra_names)))
+    if name in allowed:
+        return
+    close = difflib.get_close_matches(name, allowed, n=1, cutoff=0.5)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    what = "cell quantity" if kind == "cell" else "wall chemical"
+    raise ValueError(f"unknown {what} {name!r}; {hint}allowed: {', '.join(allowed) or '(none)'}")
+
+
+def cell_values(tissue: Tissue, name: str) -> np.ndarray:
+    """``(C,)`` values of a cell quantity (see :func:`cell_quantities`)."""
+    check_quantity(tissue, name)
+    if name == "area":
+        return tissue.areas()
+    if name == "none":
+        return np.zeros(tissue.n_cells)
+    if name in ("neighbours", "aspect_ratio", "margin"):
+        from . import _stats
+
+        return {"neighbours": _stats.neighbour_counts, "aspect_ratio": _stats.aspect_ratios,
+                "margin": _stats.margin_cells}[name](tissue).astype(float)
+    if name in tissue.cell:
+        return np.asarray(tissue.cell[name], float)
+    return tissue.chem[:, tissue.chem_names.index(name)]
+
+
+def _wall_segments(tissue: Tissue, name: str):
+    """Per half-edge: the element inset into its cell ``(M, 2, 2)`` and its side's amount ``(M,)``."""
+    topo = tissue.topology
+    k = tissue.wall_chem_names.index(name)
+    amounts = tissue.wall_chem_array()[topo.he_wall, topo.he_side, k]
+    a, b = tissue.pos[topo.he_node], tissue.pos[topo.he_next]
+    cen = np.array([p.mean(axis=0) for p in tissue.polygons()])[topo.he_cell]
+    areas = tissue.areas()
+    inset = 0.06 * np.sqrt(np.median(areas)) if len(areas) else 0.0
+
+    def pull(p):
+        d = cen - p
+        dist = np.linalg.norm(d, axis=1, keepdims=True)
+        f = np.minimum(0.3, inset / np.maximum(dist, 1e-12))
+        return p + f * d
+
+    return np.stack([pull(a), pull(b)], axis=1), amounts
+
+
+def _figure(figsize, dpi):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def render(tissue: Tissue, color_by: str = "area", walls_by: str | None = None, path=None,
+           ax=None, limits=None, vrange=None, wall_max=None, margin_nodes: bool = True,
+           colorbar: bool = True, title: str | None = None, cmap: str = "viridis",
+           figsize=(6.0, 6.0), dpi: int = 100):
+    """Draw a tissue.
+
+    Args:
+        color_by: cell quantity (see :func:`cell_quantities`); ``cell_type``/``margin`` are
+            drawn with a categorical palette.
+        walls_by: a wall chemical name (transporter) to draw per membrane side, or ``None``.
+        path: write a PNG there (and return the path) instead of returning the figure.
+        ax: draw into an existing matplotlib Axes.
+        limits: ``(xmin, xmax, ymin, ymax)``; default the tissue's bounding box plus 5 %.
+        vrange: ``(vmin, vmax)`` of the colour scale; wall_max: amount drawn at full width.
+    Returns:
+        the matplotlib Figure, or ``path``.
+    """
+    from matplotlib import colormaps
+    from matplotlib.collections import LineCollection, PolyCollection
+    from matplotlib.colors import Normalize
+
+    vals = cell_values(tissue, color_by)
+    if walls_by:
+        check_quantity(tissue, walls_by, "wall")
+    fig = ax.figure if ax is not None else _figure(figsize, dpi)
+    if ax is None:
+        ax = fig.add_axes([0.02, 0.02, 0.8 if colorbar else 0.96, 0.9])
+    polys = tissue.polygons()
+    if color_by in CATEGORICAL:
+        pal = colormaps["tab10"]
+        faces = [pal(int(v) % 10) for v in vals]
+        norm, cm = None, None
+    elif color_by == "none":
+        faces = ["#cfe8c0"] * len(polys)
+        norm, cm = None, None
+    else:
+        lo, hi = vrange if vrange is not None else (
+            (float(np.min(vals)), float(np.max(vals))) if len(vals) else (0.0, 1.0))
+        if not hi > lo:
+            hi = lo + (abs(lo) or 1.0) * 1e-6
+        norm, cm = Normalize(lo, hi), colormaps[cmap]
+        faces = cm(norm(vals))
+    ax.add_collection(PolyCollection(polys, facecolors=faces, edgecolors="#202020",
+                                     linewidths=0.5))
+    if walls_by:
+        seg, amt = _wall_segments(tissue, walls_by)
+        top = wall_max if wall_max else (float(amt.max()) if amt.size and amt.max() > 0 else 1.0)
+        frac = np.clip(amt / top, 0, 1)
+        keep = frac > 1e-3
+        ax.add_collection(LineCollection(seg[keep], linewidths=0.5 + 3.5 * frac[keep],
+                                         colors=colormaps["Reds"](0.35 + 0.65 * frac[keep])))
+    if margin_nodes:
+        m = tissue.pos[tissue.topology.outline]
+        ax.scatter(m[:, 0], m[:, 1], s=4, c="#c0392b", zorder=3, linewidths=0)
+    if limits is None:
+        limits = _bbox([tissue])
+    ax.set_xlim(limits[0], limits[1])
+    ax.set_ylim(limits[2], limits[3])
+    ax.set_aspect("equal")
+    ax.set_axis_off()
+    if title is None:
+        title = f"step {tissue.step}   {tissue.n_cells} cells   colour: {color_by}"
+        if walls_by:
+            title += f"   walls: {walls_by}"
+    ax.set_title(title, fontsize=9)
+    if colorbar and norm is not None:
+        from matplotlib.cm import ScalarMappable
+
+        cax = fig.add_axes([0.85, 0.1, 0.03, 0.75])
+        fig.colorbar(ScalarMappable(norm=norm, cmap=cm), cax=cax, label=color_by)
+    if path is not None:
+        fig.savefig(path)
+        return path
+    return fig
+
+
+def _bbox(tissues) -> tuple:
+    lo = np.min([t.pos.min(axis=0) for t in tissues], axis=0)
+    hi = np.max([t.pos.max(axis=0) for t in tissues], axis=0)
+    c, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2 * 1.05, 1.0)
+    return (c[0] - half, c[0] + half, c[1] - half, c[1] + half)
+
+
+def render_frames(tissues: list, out_dir, color_by: str = "area", walls_by: str | None = None,
+                  dpi: int = 100, names=None) -> list:
+    """Render tissues to ``out_dir/NNNNNN.png`` (step numbers) with common limits and colours."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if not tissues:
+        return []
+    limits = _bbox(tissues)
+    vrange = None
+    if color_by not in CATEGORICAL and color_by != "none":
+        allv = np.concatenate([cell_values(t, color_by) for t in tissues])
+        vrange = (float(allv.min()), float(allv.max())) if allv.size else None
+    wall_max = None
+    if walls_by:
+        mx = [float(_wall_segments(t, walls_by)[1].max(initial=0.0)) for t in tissues]
+        wall_max = max(mx) or None
+    paths = []
+    for i, t in enumerate(tissues):
+        name = names[i] if names is not None else f"{t.step:06d}.png"
+        paths.append(render(t, color_by, walls_by, path=out_dir / name, limits=limits,
+                            vrange=vrange, wall_max=wall_max, dpi=dpi))
+    return paths
+
+
+def write_movie(pngs: list, out_base, fps: int = 10) -> list:
+    """``out_base.gif`` from the PNGs (pillow), plus ``out_base.mp4`` if ffmpeg is available."""
+    if not pngs:
+        return []
+    from PIL import Image
+
+    out_base = Path(out_base)
+    frames = [Image.open(p).convert("RGB") for p in pngs]
+    frames = [f.quantize(colors=255, method=Image.Quantize.MEDIANCUT) for f in frames]
+    gif = out_base.with_suffix(".gif")
+    tmp = gif.with_name("." + gif.name + ".tmp")
+    frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
+                   duration=max(20, int(1000 / fps)), loop=0)
+    tmp.replace(gif)
+    out = [gif]
+    ffmpeg = shutil.which("ffmpeg")
+    if ffmpeg and len(pngs) > 1:
+        mp4 = out_base.with_suffix(".mp4")
+        listing = out_base.with_name(".movie_frames.txt")
+        listing.write_text("".join(f"file '{Path(p).resolve()}'\nduration {1 / fps}\n"
+                                   for p in pngs))
+        r = subprocess.run([ffmpeg, "-y", "-loglevel", "error", "-f", "concat", "-safe", "0",
+                            "-i", str(listing), "-vf", "scale=trunc(iw/2)*2:trunc(ih/2)*2",
+                            "-pix_fmt", "yuv420p", str(mp4)], capture_output=True)
+        listing.unlink(missing_ok=True)
+        if r.returncode == 0:
+            out.append(mp4)
+    return out
+
+
+def render_run(run_dir, color_by: str | None = None, walls_by: str | None = None,
+               fps: int | None = None, dpi: int | None = None, movie: bool = True):
+    """Re-render a run directory's ``frames/*.npz`` to ``pictures/*.png`` and the movie.
+
+    Defaults come from the run's ``scene.toml`` ``[output]`` section when present. Returns
+    ``(png_paths, movie_paths)``. Raises ValueError (one line) for an unknown quantity or a
+    directory without snapshots.
+    """
+    import tomllib
+
+    from ._snapshot import read_snapshot
+
+    run_dir = Path(run_dir)
+    out_cfg = {}
+    scene = run_dir / "scene.toml"
+    if scene.is_file():
+        out_cfg = tomllib.loads(scene.read_text()).get("output", {})
+    color_by = color_by or out_cfg.get("color_by", "area")
+    walls_by = walls_by if walls_by is not None else (out_cfg.get("walls_by") or None)
+    fps = fps or out_cfg.get("fps", 10)
+    dpi = dpi or out_cfg.get("dpi", 100)
+    snaps = sorted((run_dir / "frames").glob("*.npz"))
+    if not snaps:
+        raise ValueError(f"{run_dir}: no snapshots in {run_dir / 'frames'}")
+    tissues = [read_snapshot(p) for p in snaps]
+    check_quantity(tissues[-1], color_by)
+    if walls_by:
+        check_quantity(tissues[-1], walls_by, "wall")
+    pic_dir = run_dir / "pictures"
+    for old in pic_dir.glob("*.png") if pic_dir.is_dir() else ():
+        old.unlink()
+    pngs = render_frames(tissues, pic_dir, color_by, walls_by, dpi=dpi,
+                         names=[p.with_suffix(".png").name for p in snaps])
+    movies = write_movie(pngs, run_dir / "movie", fps) if movie else []
+    return pngs, movies

@@ -1,0 +1,249 @@
+"""The model interface: what a chemistry/growth model of a plant tissue defines.
+
+A model is an ``eqx.Module`` whose fields are its parameters (arrays, so they can be traced,
+vmapped and differentiated; changing a rate never recompiles), with two class-level tuples naming
+its chemicals:
+
+- ``cell_chemicals``: chemicals inside each cell (the columns of ``Tissue.chem``); concentrations
+  (amount per unit area) in the default "physical" convention.
+- ``wall_chemicals``: chemicals on each membrane side of a wall (transporters such as PIN), as
+  amounts (side 0 is the membrane of the wall key's first cell ``c1``, side 1 that of ``c2``).
+
+and ``cell_fields``: per-cell host fields (``Tissue.cell[name]``, float arrays) the model reads on
+the device, e.g. ``("source",)``.
+
+The methods are written for *one tissue at once* over padded arrays; the framework masks padded
+cells and walls, gathers the two cells of every wall and scatters fluxes back, so a model author
+never loops over cells or looks at padding:
+
+- :meth:`AbstractModel.cell_dynamics` ``(c, cell) -> dc/dt`` reactions inside each cell;
+- :meth:`AbstractModel.transport` ``(c1, c2, w, wall) -> flux`` from cell 1 to cell 2 per unit
+  wall length across internal walls (diffusion, active export);
+- :meth:`AbstractModel.boundary_flux` ``(c1, w, wall) -> influx`` from the outside into the cell
+  of a margin wall, per unit length. The default is zero: **the outside is no-flux** (VirtualLeaf
+  instead treats it as a zero-concentration sink; a model asks for that explicitly, like
+  Meinhardt's sink for A). Source/sink walls (``wall.wall_type`` aux_source/aux_sink) act only in
+  models that use them here;
+- :meth:`AbstractModel.wall_dynamics` ``(c1, c2, w, wall) -> WallRates`` rates of the transporters
+  on both sides, and optionally the matching exchange with the cytosol (amount per time into each
+  side's cell), so that e.g. PIN is conserved between membranes and cytosol;
+- :meth:`AbstractModel.housekeeping` ``(state, areas, base_area) -> Housekeeping`` growth of the
+  target area, division decision and type changes (vectorised, padded cells masked by the caller);
+- :meth:`AbstractModel.on_divide` ``(tissue, divisions)`` host hook after divisions (default:
+  concentrations copied, i.e. amounts split by area, which :func:`jaxleaf._topology.divide_cell`
+  already did);
+- :meth:`AbstractModel.initial_conditions` ``(tissue)`` host: names, initial values, wall types.
+
+Units. In the physical convention (:class:`jaxleaf._chemistry.Chemistry`, default), a flux across
+a wall is an amount per time, ``L_wall * transport(...)``, and the cells' concentrations change by
+``flux / area``; in VirtualLeaf's convention the flux is added to the cell value directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar, NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._growth import Housekeeping
+from .._state import TissueState
+from .._tissue import WALL_NORMAL, WALL_SINK, WALL_SOURCE, Tissue
+
+
+class CellView(NamedTuple):
+    """Read-only per-cell quantities given to :meth:`AbstractModel.cell_dynamics` (all ``(C,)``).
+
+    area: cell area (from the relaxed state, constant over a solve); cell_type: int type;
+    boundary: the cell has an element on the tissue outline (margin/epidermis); mask: live cell;
+    target_area: current target area; fields: the model's ``cell_fields`` by name (float).
+    """
+
+    area: jnp.ndarray
+    cell_type: jnp.ndarray
+    boundary: jnp.ndarray
+    mask: jnp.ndarray
+    target_area: jnp.ndarray
+    fields: dict
+
+    @property
+    def source(self) -> jnp.ndarray:
+        """``(C,)`` source flag (``cell_fields`` "source"; zeros if the model has none)."""
+        s = self.fields.get("source")
+        return jnp.zeros_like(self.area) if s is None else s
+
+
+class WallView(NamedTuple):
+    """Read-only per-wall quantities (all ``(W,)``).
+
+    length: wall length; inv_length: ``1 / length`` (0 on padded or zero-length walls);
+    wall_type: 0 normal, 1 aux_source, 2 aux_sink; internal: both sides are live cells;
+    margin: side 1 is the outside; mask: live wall.
+    """
+
+    length: jnp.ndarray
+    inv_length: jnp.ndarray
+    wall_type: jnp.ndarray
+    internal: jnp.ndarray
+    margin: jnp.ndarray
+    mask: jnp.ndarray
+
+    @property
+    def source(self) -> jnp.ndarray:
+        return (self.wall_type == WALL_SOURCE).astype(self.length.dtype)
+
+    @property
+    def sink(self) -> jnp.ndarray:
+        return (self.wall_type == WALL_SINK).astype(self.length.dtype)
+
+
+class WallRates(NamedTuple):
+    """Rates of wall-side chemicals ``membrane`` ``(W, 2, nw)`` (amounts per time) and, optionally,
+    ``cytosol`` ``(W, 2, n_chem)``: the amount per time that moves *into* the cell on each side
+    (side 0: ``c1``, side 1: ``c2``). Returning ``cytosol = -membrane`` (mapped to the cytosolic
+    chemical) conserves the transporter between membrane and cytosol exactly."""
+
+    membrane: jnp.ndarray
+    cytosol: jnp.ndarray | None = None
+
+
+def param(default) -> eqx.field:
+    """A model parameter: stored as a float array (traced under jit, so changing it never
+    recompiles)."""
+    return eqx.field(default=default, converter=lambda x: jnp.asarray(x, dtype=float))
+
+
+class AbstractModel(eqx.Module):
+    """Base of every model (see the module docstring). Subclasses define parameters with
+    :func:`param` and override what they need; the defaults are "nothing happens"."""
+
+    cell_chemicals: ClassVar[tuple[str, ...]] = ()
+    wall_chemicals: ClassVar[tuple[str, ...]] = ()
+    cell_fields: ClassVar[tuple[str, ...]] = ()
+    name: ClassVar[str] = "abstract"
+
+    # ------------------------------------------------------------------ device (vectorised)
+    def cell_dynamics(self, c, cell: CellView):
+        """``(C, n_chem)`` rates of change of the concentrations from reactions inside cells."""
+        return jnp.zeros_like(c)
+
+    def transport(self, c1, c2, w, wall: WallView):
+        """``(W, n_chem)`` flux from cell 1 to cell 2 per unit wall length (internal walls)."""
+        return jnp.zeros_like(c1)
+
+    def boundary_flux(self, c1, w, wall: WallView):
+        """``(W, n_chem)`` influx from the outside into the cell of each margin wall, per unit
+        length. Default: none (no-flux outside)."""
+        return jnp.zeros_like(c1)
+
+    def wall_dynamics(self, c1, c2, w, wall: WallView) -> WallRates:
+        """Rates of the wall-side chemicals ``w`` ``(W, 2, nw)``; see :class:`WallRates`."""
+        return WallRates(membrane=jnp.zeros_like(w))
+
+    def housekeeping(self, state: TissueState, areas, base_area) -> Housekeeping:
+        """Default: no growth, no division, types unchanged."""
+        return Housekeeping(target_area=state.target_area,
+                            divide=jnp.zeros_like(state.cell_mask), cell_type=state.cell_type)
+
+    # ------------------------------------------------------------------ host
+    def on_divide(self, tissue: Tissue, divisions: list) -> None:
+        """Host hook after divisions (``DivisionResult(parent, daughter, new_nodes)`` each).
+
+        Default: nothing; the daughters already carry the parent's concentrations (so amounts are
+        split by area) and wall amounts were shared by length.
+        """
+
+    def initial_conditions(self, tissue: Tissue, seed: int = 0) -> Tissue:
+        """Set chemical names, initial values, wall chemicals and wall types on ``tissue``.
+
+        Default: every chemical zero, every transporter zero, cell fields zero where missing.
+        """
+        set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals)
+        for f in self.cell_fields:
+            tissue.cell.setdefault(f, np.zeros(tissue.n_cells))
+        return tissue
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def param_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def from_params(cls, params: dict):
+        """Build the model from VirtualLeaf-named parameters (missing names keep their defaults).
+
+        Raises ValueError for a name the model does not have, listing the allowed names.
+        """
+        allowed = cls.param_names()
+        for k in params:
+            if k not in allowed:
+                raise ValueError(f"unknown parameter {k!r} for model {cls.name!r}; "
+                                 f"allowed: {', '.join(allowed)}")
+        return cls(**{k: np.asarray(v, float) for k, v in params.items()})
+
+
+# ---------------------------------------------------------------------- host helpers
+def set_chemicals(tissue: Tissue, cell_chemicals, wall_chemicals, values=None) -> None:
+    """Give ``tissue`` the named chemicals; ``values`` ``(n_chem,)`` or ``(C, n_chem)`` (default 0).
+
+    Wall-side amounts are reset to zero on every wall (shape ``(2, nw)``).
+    """
+    C = tissue.n_cells
+    n = len(cell_chemicals)
+    v = np.zeros((C, n)) if values is None else np.broadcast_to(np.asarray(values, float), (C, n))
+    tissue.chem = np.array(v, float)
+    tissue.chem_names = tuple(cell_chemicals) or tuple()
+    tissue.wall_chem_names = tuple(wall_chemicals)
+    nw = len(wall_chemicals)
+    tissue.wall_state = {k: np.zeros((2, nw)) for k in tissue.topology.wall_keys} if nw else {}
+
+
+def margin_cells(tissue: Tissue) -> np.ndarray:
+    """``(C,)`` bool: cells with an element on the outline."""
+    topo = tissue.topology
+    out = np.zeros(tissue.n_cells, bool)
+    out[topo.he_cell[topo.he_twin < 0]] = True
+    return out
+
+
+def cell_centroids_host(tissue: Tissue) -> np.ndarray:
+    """``(C, 2)`` vertex-mean positions (a cheap centre for picking tips and zones)."""
+    return np.array([tissue.pos[r].mean(axis=0) for r in tissue.cells])
+
+
+def set_tip_source_walls(tissue: Tissue, n_walls: int = 1, direction=(0.0, 1.0),
+                         wall_type: int = WALL_SOURCE) -> list:
+    """Mark the ``n_walls`` margin walls furthest along ``direction`` (the "tip") as ``wall_type``.
+
+    Returns their keys. Used for static scenes made from generated tissues (VirtualLeaf's leaf
+    files carry their own wall types).
+    """
+    topo = tissue.topology
+    d = np.asarray(direction, float)
+    d = d / np.linalg.norm(d)
+    keys = [k for k in topo.wall_keys if k[1] == -1]
+    idx = {k: i for i, k in enumerate(topo.wall_keys)}
+    mid = {k: tissue.pos[topo.wall_nodes[idx[k]]].mean(axis=0) for k in keys}
+    keys.sort(key=lambda k: -float(mid[k] @ d))
+    chosen = keys[:n_walls]
+    for k in chosen:
+        tissue.wall_type[k] = wall_type
+    return chosen
+
+
+def wall_neighbours(tissue: Tissue, c: int) -> list:
+    """Indices of the cells sharing a wall with cell ``c``."""
+    out = []
+    for a, b, _ in tissue.topology.wall_keys:
+        if a == c and b >= 0:
+            out.append(b)
+        elif b == c:
+            out.append(a)
+    return out
+
+
+__all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "param", "set_chemicals",
+           "margin_cells", "cell_centroids_host", "set_tip_source_walls", "wall_neighbours",
+           "WALL_NORMAL", "WALL_SOURCE", "WALL_SINK"]

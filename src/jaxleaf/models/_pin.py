@@ -1,0 +1,57 @@
+"""Shared PIN machinery (Tutorials 4-5, AuxinGrowth; Jonsson et al. 2006, Smith et al. 2006,
+Merks et al. 2007): up-the-gradient PIN polarisation and PIN-driven active auxin export.
+
+Conventions: cell chemical 0 is auxin, cell chemical 1 cytosolic PIN ``P_i``; wall chemical 0 is
+membrane PIN ``P_ij`` (an amount on cell i's side of the wall facing j).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._base import WallRates, WallView
+
+
+def receptor(c, r, kr):
+    """Auxin-receptor level ``R(c) = r c / (kr + c)``."""
+    return r * c / (kr + c)
+
+
+def pin_rates(model, c1, c2, w, wall: WallView) -> WallRates:
+    """``dP_ij/dt = k1 P_i R(c_j) / (km + P_i) - k2 P_ij`` on both sides of every wall; the
+    cytosolic PIN of each side's cell loses exactly what its membrane gains (PIN conserved).
+
+    VirtualLeaf computes the same rates (Tutorial4::WallDynamics and complex_PijAj); the outside
+    has no auxin, so margin membranes only lose PIN.
+    """
+    a1, a2 = c1[:, 0], c2[:, 0]
+    p1, p2 = c1[:, 1], c2[:, 1]
+    ins1 = model.k1 * p1 * receptor(a2, model.r, model.kr) / (model.km + p1)
+    ins2 = model.k1 * p2 * receptor(a1, model.r, model.kr) / (model.km + p2)
+    d1 = ins1 - model.k2 * w[:, 0, 0]
+    d2 = ins2 - model.k2 * w[:, 1, 0]
+    membrane = jnp.stack([d1, d2], axis=1)[..., None]  # (W, 2, 1)
+    cyt = jnp.zeros(c1.shape[:1] + (2, c1.shape[1]), c1.dtype)
+    cyt = cyt.at[:, :, 1].set(-membrane[..., 0])
+    return WallRates(membrane=membrane, cytosol=cyt)
+
+
+def pin_export(model, c1, c2, w, wall: WallView):
+    """Net auxin flux 1 -> 2 per unit length: diffusion ``D (c1 - c2)`` plus PIN export
+    ``transport * P_12 * c1 / (ka + c1) - transport * P_21 * c2 / (ka + c2)`` (the PIN amounts are
+    per wall, so the per-length flux uses ``P / L``: the total flux is VirtualLeaf's)."""
+    a1, a2 = c1[:, 0], c2[:, 0]
+    j12 = model.transport * w[:, 0, 0] * a1 / (model.ka + a1)
+    j21 = model.transport * w[:, 1, 0] * a2 / (model.ka + a2)
+    aux = model.D[0] * (a1 - a2) + (j12 - j21) * wall.inv_length
+    pin = model.D[1] * (c1[:, 1] - c2[:, 1]) if model.D.shape[0] > 1 else jnp.zeros_like(a1)
+    return jnp.stack([aux, pin], axis=1)
+
+
+def auxin_boundary(model, c1, wall: WallView):
+    """Source walls inject ``leaf_tip_source`` per unit length; sink walls drain
+    ``sam_efflux * c / (ka + c)`` per wall (VirtualLeaf's CelltoCellTransport)."""
+    a = c1[:, 0]
+    src = model.leaf_tip_source * wall.source
+    snk = model.sam_efflux * a / (model.ka + a) * wall.sink * wall.inv_length
+    return jnp.stack([src - snk, jnp.zeros_like(a)], axis=1)

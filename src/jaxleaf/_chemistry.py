@@ -74,8 +74,7 @@ class SolverConfig:
     atol: float = 1e-8
     max_steps: int = 4096
     convention: str = "physical"
-    dt0: float | None = None
-    fixed_dt: float | None = None  # constant step size (no error control), e.g. order tests
+    fixed: bool = False  # constant step size ``dt0`` (no error control), e.g. order tests
 
     def __post_init__(self):
         if self.solver not in SOLVERS:
@@ -83,9 +82,8 @@ class SolverConfig:
         if self.convention not in CONVENTIONS:
             raise ValueError(f"unknown convention {self.convention!r}; choose one of "
                              f"{', '.join(CONVENTIONS)}")
-        if self.solver in ("euler", "heun") and self.fixed_dt is None:
-            if self.solver == "euler":
-                raise ValueError("solver 'euler' has no error estimate: give fixed_dt")
+        if self.solver == "euler" and not self.fixed:
+            raise ValueError("solver 'euler' has no error estimate: give a fixed step (fixed_dt)")
 
 
 class Context(NamedTuple):
@@ -198,16 +196,14 @@ def _masks(ctx: Context, y):
             jnp.broadcast_to(ctx.side_mask[..., None], w.shape))
 
 
-def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig):
+def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
     field = VectorField(cfg.convention)
     solver = SOLVERS[cfg.solver]()
-    if cfg.fixed_dt is not None:
+    if cfg.fixed:
         controller = diffrax.ConstantStepSize()
-        dt0 = cfg.fixed_dt
     else:
         controller = diffrax.PIDController(rtol=cfg.rtol, atol=cfg.atol,
                                            norm=MaskedRMSNorm(_masks(ctx, y0)))
-        dt0 = cfg.dt0
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field), solver, t0, t1, dt0, y0, args=(model, ctx),
         saveat=diffrax.SaveAt(t1=True), stepsize_controller=controller,
@@ -226,10 +222,10 @@ def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig):
 
 # ---------------------------------------------------------------------- pure, differentiable API
 @eqx.filter_jit
-def _integrate_jit(model, state, fields, chem, wall_chem, t0, t1, cfg):
+def _integrate_jit(model, state, fields, chem, wall_chem, t0, t1, dt0, cfg):
     TRACE_COUNT["integrate"] += 1
     ctx = make_context(model, state, fields)
-    return _diffeqsolve(model, ctx, (chem, wall_chem), t0, t1, cfg)
+    return _diffeqsolve(model, ctx, (chem, wall_chem), t0, t1, cfg, dt0)
 
 
 def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
@@ -246,12 +242,14 @@ def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None
     is elementwise). Gradients use diffrax's ``RecursiveCheckpointAdjoint``.
     """
     cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol), max_steps=int(max_steps),
-                       convention=convention, dt0=dt0, fixed_dt=fixed_dt)
+                       convention=convention, fixed=fixed_dt is not None)
     chem = state.chem if chem is None else chem
     wall_chem = state.wall_chem if wall_chem is None else wall_chem
     dt = state.pos.dtype
+    h = fixed_dt if fixed_dt is not None else dt0
+    h = None if h is None else jnp.asarray(h, dt)
     return _integrate_jit(model, state, fields, chem, wall_chem, jnp.asarray(t0, dt),
-                          jnp.asarray(t1, dt), cfg)
+                          jnp.asarray(t1, dt), h, cfg)
 
 
 def solve_chemistry(model: AbstractModel, state: TissueState, t1, **kw):
@@ -274,7 +272,7 @@ def _rates_jit(model, state, fields, convention):
 
 # ---------------------------------------------------------------------- the growth-loop stage
 @eqx.filter_jit
-def _solve_step(model, state, fields, ref_area, cfg, rd_dt):
+def _solve_step(model, state, fields, ref_area, cfg, rd_dt, dt0):
     TRACE_COUNT["solve"] += 1
     ctx = make_context(model, state, fields)
     chem = state.chem
@@ -285,7 +283,7 @@ def _solve_step(model, state, fields, ref_area, cfg, rd_dt):
         ratio = jnp.where(ok, ref_area / jnp.where(ok, a, 1.0), 1.0)
         chem = jnp.where(ctx.cell.mask[:, None], chem * ratio[:, None], chem)
     t0 = state.time
-    sol = _diffeqsolve(model, ctx, (chem, state.wall_chem), t0, t0 + rd_dt, cfg)
+    sol = _diffeqsolve(model, ctx, (chem, state.wall_chem), t0, t0 + rd_dt, cfg, dt0)
     return sol, chem, ctx.cell.area
 
 
@@ -318,8 +316,8 @@ class Chemistry:
         self.model = model
         self.rd_dt = float(rd_dt)
         self.cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol),
-                                max_steps=int(max_steps), convention=convention,
-                                dt0=None if dt0 is None else float(dt0))
+                                max_steps=int(max_steps), convention=convention)
+        self.dt0 = None if dt0 is None else float(dt0)
         self.dilution = (convention == "physical") if dilution is None else bool(dilution)
         if self.dilution and convention != "physical":
             raise ValueError("dilution needs convention='physical'")
@@ -351,8 +349,9 @@ class Chemistry:
         self._tissue = tissue
         self._ref_area = None
 
-    def initial_conditions(self, tissue: Tissue, seed: int = 0) -> Tissue:
-        self.model.initial_conditions(tissue, seed=seed)
+    def initial_conditions(self, tissue: Tissue, seed: int = 0, **kw) -> Tissue:
+        """``model.initial_conditions(tissue, seed, **kw)``, then :meth:`bind`."""
+        self.model.initial_conditions(tissue, seed=seed, **kw)
         self.bind(tissue)
         return tissue
 
@@ -401,7 +400,8 @@ class Chemistry:
         fields = self.fields(C)
         dt = state.pos.dtype
         sol, chem0, areas = _solve_step(self.model, state, fields, jnp.asarray(ref, dt), self.cfg,
-                                        jnp.asarray(self.rd_dt, dt))
+                                        jnp.asarray(self.rd_dt, dt),
+                                        None if self.dt0 is None else jnp.asarray(self.dt0, dt))
         if not bool(sol.ok):
             state0 = eqx.tree_at(lambda s: s.chem, state, chem0)
             raise ChemistryError(self._diagnose(state0, fields, sol, step))
@@ -435,6 +435,7 @@ class Chemistry:
             else:
                 score = np.abs(dc) / (self.cfg.atol + self.cfg.rtol * np.abs(c0))
                 flat = np.argsort(score, axis=None)[::-1][:5]
+                flat = flat[score.ravel()[flat] >= 0.1 * score.max()]
                 cells, chems = np.unravel_index(flat, score.shape)
                 what = "fastest-changing values"
         cells_u = list(dict.fromkeys(int(x) for x in cells))[:10]

@@ -144,10 +144,16 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
         B = state.margin_hes
         bmask = (B < E)[None, :]
         bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
-        pbu, pbv = pos[bu], pos[bv]
-        h1 = _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
-        h2 = _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
-        bad = bad | jnp.zeros(S, bool).at[mrank].max((h1 | h2) & mvalid, mode="drop")
+        # Same-coloured margin nodes share the outline polygon, so test against both the current
+        # outline and the outline with every proposal of this colour applied: whichever of the
+        # other moves is accepted, the new elements cannot cross it (conservative).
+        pos_t = pos.at[nodes].set(x_new, mode="drop")
+        hits = jnp.zeros(mnode.shape, bool)
+        for P_ in (pos, pos_t):
+            pbu, pbv = P_[bu], P_[bv]
+            hits = hits | _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
+            hits = hits | _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
+        bad = bad | jnp.zeros(S, bool).at[mrank].max(hits & mvalid, mode="drop")
     u = jax.random.uniform(ku, nodes.shape, pos.dtype)
     # Metropolis: accept if dH < -T log u (at T = 0: only strictly downhill moves).
     acc = valid & ~bad & (dH < -params.T * jnp.log(u))

@@ -157,6 +157,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "check_simple": Key("bool", True),
     },
     "growth": {
+        "rule": Key("str", "auto", choices=("auto", "constant", "model")),
         "cell_expansion_rate": Key("float", 5.0, lo=0.0),
         "rel_cell_div_threshold": Key("float", 2.0, lo=0.0, lo_open=True),
     },
@@ -171,11 +172,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "chemistry": {
         "model": Key("str", REQUIRED),
         "rd_dt": Key("float", None, lo=0.0, lo_open=True),
+        "ode_accuracy": Key("float", None, lo=0.0, lo_open=True),
+        "dt": Key("float", None, lo=0.0, lo_open=True),
         "rtol": Key("float", None, lo=0.0, lo_open=True),
         "atol": Key("float", None, lo=0.0, lo_open=True),
         "solver": Key("str", None),
         "max_steps": Key("int", None, lo=1),
-        "convention": Key("str", None),
+        "convention": Key("str", None, choices=("physical", "virtualleaf")),
+        "dilution": Key("bool", None),
+        "initial_conditions": Key("bool", None),
     },
     "run": {
         "steps": Key("int", 100, lo=0),
@@ -367,7 +372,7 @@ def dumps_toml(data: dict) -> str:
     def table(prefix: list, d: dict):
         scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
         subs = {k: v for k, v in d.items() if isinstance(v, dict)}
-        if prefix and (scalars or not subs):
+        if prefix and scalars:  # empty tables are left out
             if lines:
                 lines.append("")
             lines.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
@@ -457,34 +462,56 @@ class Scene:
                                yielding_threshold=tp["yielding_threshold"],
                                collapse_node_threshold=tp["collapse_node_threshold"])
 
-    def housekeeping(self):
-        """The growth/division rule (:class:`ConstantGrowth`), or ``None`` when neither is on."""
+    def growth_rule(self) -> str | None:
+        """``"constant"``, ``"model"`` or ``None`` (neither growth nor division enabled).
+
+        ``growth.rule = "auto"`` picks the chemistry model's housekeeping when the ``chemistry``
+        effect is on (the model decides growth and division, e.g. morphogen thresholds), and
+        :class:`ConstantGrowth` otherwise.
+        """
+        if not (self.enabled("growth") or self.enabled("division")):
+            return None
+        rule = self.data["growth"]["rule"]
+        if rule == "auto":
+            rule = "model" if self.enabled("chemistry") else "constant"
+        return rule
+
+    def housekeeping(self, chemistry=None):
+        """The growth/division rule, or ``None`` when neither effect is on.
+
+        ``constant``: :class:`ConstantGrowth` with ``growth``/``division`` switched as enabled;
+        ``model``: the chemistry model's own rule (``chemistry.housekeeping``); then disabling
+        "division" still stops divisions (the topology step skips them).
+        """
+        rule = self.growth_rule()
+        if rule is None:
+            return None
+        if rule == "model":
+            chemistry = chemistry if chemistry is not None else self.chemistry()
+            return chemistry.housekeeping
         from ._growth import ConstantGrowth
 
-        grow, div = self.enabled("growth"), self.enabled("division")
-        if not (grow or div):
-            return None
         g = self.data["growth"]
         return ConstantGrowth(cell_expansion_rate=g["cell_expansion_rate"],
                               rel_cell_div_threshold=g["rel_cell_div_threshold"],
-                              growth=grow, division=div)
+                              growth=self.enabled("growth"), division=self.enabled("division"))
 
-    def chemistry(self):
-        """The :class:`jaxleaf._chemistry.Chemistry` of the scene's model, or ``None``.
+    def chemistry(self, tissue: Tissue | None = None):
+        """A fresh :class:`jaxleaf._chemistry.Chemistry` of the scene's model, or ``None``.
 
         Imported only here, only when the ``chemistry`` effect is enabled: a mechanics-only scene
-        never imports or builds an ODE solve.
+        never imports or builds an ODE solve. ``tissue`` (already carrying the model's initial
+        conditions, see :attr:`tissue`) is bound to it.
         """
         if not self.enabled("chemistry"):
             return None
-        model = _build_model(self.path, self.data)
-        from ._chemistry import Chemistry
-
-        kw = {k: v for k, v in self.data["chemistry"].items() if k != "model" and v is not None}
-        return Chemistry(model, **kw)
+        chem = _build_chemistry(self.path, self.data)
+        if tissue is not None:
+            chem.bind(tissue)
+        return chem
 
     def initial_tissue(self) -> Tissue:
-        """A fresh copy of the initial tissue, with the scene's per-cell settings applied."""
+        """A fresh copy of the initial tissue (scene settings and initial conditions applied)."""
         t = self.tissue.copy()
         t.touch(edges=True)
         return t
@@ -495,13 +522,15 @@ class Scene:
 
         from ._simulate import Simulation
 
+        tissue = self.initial_tissue() if tissue is None else tissue
+        chem = self.chemistry(tissue)
         return Simulation(
-            self.initial_tissue() if tissue is None else tissue,
+            tissue,
             params=self.mech_params(),
             mechanics=self.mechanics_options(),
             topology=self.topology_options(),
-            housekeeping=self.housekeeping(),
-            chemistry=self.chemistry(),
+            housekeeping=self.housekeeping(chem),
+            chemistry=chem,
             seed=self.seed,
             dtype=jnp.float32 if self.data["run"]["dtype"] == "float32" else jnp.float64,
         )
@@ -516,13 +545,39 @@ def _build_model(file, data):
     if name not in MODELS:
         raise SceneError(file, "chemistry.model", f"unknown model {name!r}; {_suggest(name, MODELS)}")
     cls = get_model(name)
+    params = data.get("model", {})
+    for k, v in params.items():
+        ok = (not isinstance(v, bool) and isinstance(v, (int, float))) or (
+            isinstance(v, list) and all(not isinstance(x, bool) and isinstance(x, (int, float))
+                                        for x in v))
+        if not ok:
+            raise SceneError(file, f"model.{k}",
+                             f"expected a number or a list of numbers, got {_kind_name(v)}")
+        vals = v if isinstance(v, list) else [v]
+        if not all(math.isfinite(x) for x in vals):
+            raise SceneError(file, f"model.{k}", "must be finite")
     try:
-        return cls.from_params(dict(data.get("model", {})))
-    except SceneError:
-        raise
+        return cls.from_params(dict(params))
     except (ValueError, TypeError, KeyError) as e:
         msg = str(e).strip("'\"").splitlines()[0] if str(e) else type(e).__name__
-        raise SceneError(file, "model", f"{name}: {msg}") from None
+        key = next((f"model.{k}" for k in params if repr(k) in msg), "model")
+        raise SceneError(file, key, msg) from None
+
+
+def _build_chemistry(file, data):
+    """Model + :class:`Chemistry` from ``[model]`` and ``[chemistry]`` (errors -> SceneError)."""
+    model = _build_model(file, data)
+    from ._chemistry import Chemistry
+
+    opts = {k: v for k, v in data["chemistry"].items()
+            if k not in ("model", "initial_conditions") and v is not None}
+    try:
+        return Chemistry.from_params(model, opts)
+    except (ValueError, TypeError) as e:
+        msg = str(e).splitlines()[0]
+        key = next((f"chemistry.{k}" for k in opts if k in msg or repr(opts[k]) in msg),
+                   "chemistry")
+        raise SceneError(file, key, msg) from None
 
 
 # ----------------------------------------------------------------------------- loading
@@ -712,12 +767,41 @@ def build_tissue(data: dict, file, base: Path | None = None) -> Tissue:
         cl = data["cell_length"]
         tissue.cell["target_length"] = np.full(tissue.n_cells, cl["target_length"])
         tissue.cell["lambda_length"] = np.full(tissue.n_cells, cl["lambda_celllength"])
+    if "chemistry" in data["effects"]["enabled"]:
+        _apply_initial_conditions(data, tissue, file)
     try:
         tissue.validate()
     except ValueError as e:
         key = next((f"tissue.{k}" for k in TISSUE_SOURCES if k in t), "tissue")
         raise SceneError(file, key, f"invalid tissue: {e}") from None
     return tissue
+
+
+def _apply_initial_conditions(data: dict, tissue: Tissue, file) -> None:
+    """Chemistry on: give the tissue the model's chemicals (``chemistry.initial_conditions``,
+    default on for a built-in start), or check a file's tissue already carries them."""
+    chem = _build_chemistry(file, data)  # validates [model] and [chemistry] completely
+    model = chem.model
+    ic = data["chemistry"].get("initial_conditions")
+    src = next((k for k in ("snapshot", "leafml") if k in data["tissue"]), None)
+    if ic is None:
+        ic = src is None
+    if ic:
+        try:
+            chem.initial_conditions(tissue, seed=data["run"]["seed"])
+        except (ValueError, TypeError, KeyError) as e:
+            raise SceneError(file, "chemistry.model",
+                             f"initial conditions of {model.name!r} failed: {e}") from None
+        return
+    want, have = tuple(model.cell_chemicals), tuple(tissue.chem_names)
+    wwant, whave = tuple(model.wall_chemicals), tuple(tissue.wall_chem_names)
+    if want != have or wwant != whave:
+        raise SceneError(file, f"tissue.{src}" if src else "chemistry.initial_conditions",
+                         f"the tissue has chemicals {list(have)} / wall chemicals {list(whave)}, "
+                         f"model {model.name!r} needs {list(want)} / {list(wwant)}; set "
+                         "chemistry.initial_conditions = true to start from the model's")
+    for f in model.cell_fields:
+        tissue.cell.setdefault(f, np.zeros(tissue.n_cells))
 
 
 def _check_against_tissue(scene: Scene) -> None:
@@ -734,20 +818,7 @@ def _check_against_tissue(scene: Scene) -> None:
         v = out[key]
         if kind == "wall" and v == "":
             continue
-        names = ((), ())
-        if scene.enabled("chemistry"):
-            names = _model_chem_names(scene)
-            if not names[0 if kind == "cell" else 1]:
-                continue  # the model does not declare its chemicals: checked when rendering
         try:
-            check_quantity(scene.tissue, v, kind, extra_names=names[0 if kind == "cell" else 1])
+            check_quantity(scene.tissue, v, kind)
         except ValueError as e:
             raise SceneError(scene.path, f"output.{key}", str(e)) from None
-
-
-def _model_chem_names(scene: Scene):
-    """Chemical names a chemistry model will add (checked only when chemistry is enabled)."""
-    model = _build_model(scene.path, scene.data)
-    cells = tuple(getattr(model, "chem_names", ()) or ())
-    walls = tuple(getattr(model, "wall_chem_names", ()) or ())
-    return cells, walls

@@ -123,6 +123,8 @@ class AbstractModel(eqx.Module):
     wall_chemicals: ClassVar[tuple[str, ...]] = ()
     cell_fields: ClassVar[tuple[str, ...]] = ()
     name: ClassVar[str] = "abstract"
+    #: VirtualLeaf parameter names that differ from the field names (``transport`` is a method).
+    param_aliases: ClassVar[dict] = {"transport": "transport_rate"}
 
     # ------------------------------------------------------------------ device (vectorised)
     def cell_dynamics(self, c, cell: CellView):
@@ -168,7 +170,9 @@ class AbstractModel(eqx.Module):
     # ------------------------------------------------------------------ construction
     @classmethod
     def param_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in dataclasses.fields(cls))
+        """Field names, with VirtualLeaf's names where they differ (see ``param_aliases``)."""
+        inv = {v: k for k, v in cls.param_aliases.items()}
+        return tuple(inv.get(f.name, f.name) for f in dataclasses.fields(cls))
 
     @classmethod
     def from_params(cls, params: dict):
@@ -177,11 +181,14 @@ class AbstractModel(eqx.Module):
         Raises ValueError for a name the model does not have, listing the allowed names.
         """
         allowed = cls.param_names()
-        for k in params:
-            if k not in allowed:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        kw = {}
+        for k, v in params.items():
+            if k not in allowed and k not in fields:
                 raise ValueError(f"unknown parameter {k!r} for model {cls.name!r}; "
                                  f"allowed: {', '.join(allowed)}")
-        return cls(**{k: np.asarray(v, float) for k, v in params.items()})
+            kw[cls.param_aliases.get(k, k)] = np.asarray(v, float)
+        return cls(**kw)
 
 
 # ---------------------------------------------------------------------- host helpers

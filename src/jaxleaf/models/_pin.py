@@ -41,8 +41,8 @@ def pin_export(model, c1, c2, w, wall: WallView):
     ``transport * P_12 * c1 / (ka + c1) - transport * P_21 * c2 / (ka + c2)`` (the PIN amounts are
     per wall, so the per-length flux uses ``P / L``: the total flux is VirtualLeaf's)."""
     a1, a2 = c1[:, 0], c2[:, 0]
-    j12 = model.transport * w[:, 0, 0] * a1 / (model.ka + a1)
-    j21 = model.transport * w[:, 1, 0] * a2 / (model.ka + a2)
+    j12 = model.transport_rate * w[:, 0, 0] * a1 / (model.ka + a1)
+    j21 = model.transport_rate * w[:, 1, 0] * a2 / (model.ka + a2)
     aux = model.D[0] * (a1 - a2) + (j12 - j21) * wall.inv_length
     pin = model.D[1] * (c1[:, 1] - c2[:, 1]) if model.D.shape[0] > 1 else jnp.zeros_like(a1)
     return jnp.stack([aux, pin], axis=1)

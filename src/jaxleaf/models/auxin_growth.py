@@ -1,0 +1,73 @@
+"""Fig. 5 of Merks et al. (2011), VirtualLeaf's AuxinGrowth plugin: upstream (up-the-gradient)
+auxin transport (Jonsson et al. 2006; Heisler and Jonsson 2006) driving growth.
+
+Same chemistry as :mod:`jaxleaf.models.venation` (auxin, cytosolic PIN, membrane PIN; PIN
+polarises toward the neighbour with more auxin and pumps auxin there), with auxin produced along
+the tissue perimeter: every margin wall is an ``aux_source`` wall injecting ``leaf_tip_source`` per
+unit length (new margin walls inherit the type through divisions). Housekeeping: cells of type 0
+("non-special") grow ``A_T += c / (1 + c) * cell_expansion_rate`` and divide over the short axis
+at ``a > rel_cell_div_threshold * base_area``. Defaults: VirtualLeaf's AuxinGrowth values
+(MODEL.md).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .._growth import Housekeeping
+from .._tissue import WALL_SOURCE
+from . import _pin
+from ._base import AbstractModel, WallRates, param, set_chemicals
+
+
+class AuxinGrowth(AbstractModel):
+    name = "auxin_growth"
+    cell_chemicals = ("auxin", "pin")
+    wall_chemicals = ("pin",)
+
+    D: jnp.ndarray = param((1e-6, 0.0))
+    k1: jnp.ndarray = param(1.0)
+    k2: jnp.ndarray = param(0.3)
+    r: jnp.ndarray = param(1.0)
+    kr: jnp.ndarray = param(1.0)
+    km: jnp.ndarray = param(1.0)
+    ka: jnp.ndarray = param(1.0)
+    transport_rate: jnp.ndarray = param(0.36)
+    pin_prod: jnp.ndarray = param(0.001)
+    pin_prod_in_epidermis: jnp.ndarray = param(0.1)
+    pin_breakdown: jnp.ndarray = param(0.001)
+    leaf_tip_source: jnp.ndarray = param(1e-4)
+    sam_efflux: jnp.ndarray = param(0.0)
+    aux_breakdown: jnp.ndarray = param(1e-4)
+    cell_expansion_rate: jnp.ndarray = param(10.0)
+    rel_cell_div_threshold: jnp.ndarray = param(2.0)
+
+    def cell_dynamics(self, c, cell):
+        aux, pin = c[:, 0], c[:, 1]
+        prod = jnp.where(cell.boundary, self.pin_prod_in_epidermis, self.pin_prod)
+        return jnp.stack([-self.aux_breakdown * aux, prod * aux - self.pin_breakdown * pin], axis=1)
+
+    def transport(self, c1, c2, w, wall):
+        return _pin.pin_export(self, c1, c2, w, wall)
+
+    def boundary_flux(self, c1, w, wall):
+        return _pin.auxin_boundary(self, c1, wall)
+
+    def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
+        return _pin.pin_rates(self, c1, c2, w, wall)
+
+    def housekeeping(self, state, areas, base_area):
+        aux = state.chem[:, 0]
+        grow = state.cell_mask & (state.cell_type == 0)
+        ta = jnp.where(grow, state.target_area + aux / (1 + aux) * self.cell_expansion_rate,
+                       state.target_area)
+        divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+
+    def initial_conditions(self, tissue, seed: int = 0):
+        """No auxin or PIN; every margin wall becomes an aux_source wall (perimeter production)."""
+        set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals)
+        for k in tissue.topology.wall_keys:
+            if k[1] == -1:
+                tissue.wall_type[k] = WALL_SOURCE
+        return tissue

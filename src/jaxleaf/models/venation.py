@@ -1,0 +1,70 @@
+"""Fig. 4 of Merks et al. (2011): leaf venation by a travelling auxin wave (Merks et al. 2007),
+VirtualLeaf Tutorials 4-5, on a static tissue.
+
+Chemicals: cell ``auxin`` and cytosolic ``pin`` (``P_i``), wall-side ``pin`` (``P_ij``).
+- Auxin enters through ``aux_source`` walls (``leaf_tip_source`` per unit wall length) and leaves
+  through ``aux_sink`` walls (``sam_efflux * c / (ka + c)``); the rest of the outside is no-flux.
+- Auxin decays, ``-aux_breakdown * c`` (Tutorial 5), diffuses (``D[0]``) and is exported by PIN,
+  ``J_ij = transport * P_ij * c_i / (ka + c_i)``.
+- Up-the-gradient PIN polarisation: ``dP_ij/dt = k1 P_i R(c_j) / (km + P_i) - k2 P_ij``,
+  ``R(c) = r c / (kr + c)``; the cytosol loses what the membranes gain.
+- Auxin induces PIN: ``dP_i/dt = (pin_prod_in_epidermis at the margin, else pin_prod) * c_i
+  - pin_breakdown * P_i`` (Tutorial4::CellDynamics).
+Defaults are VirtualLeaf's (MODEL.md), with Tutorial 5's ``aux_breakdown``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from .._tissue import WALL_SINK, WALL_SOURCE
+from . import _pin
+from ._base import AbstractModel, WallRates, param, set_chemicals, set_tip_source_walls
+
+
+class Venation(AbstractModel):
+    name = "venation"
+    cell_chemicals = ("auxin", "pin")
+    wall_chemicals = ("pin",)
+
+    D: jnp.ndarray = param((0.0, 0.0))
+    k1: jnp.ndarray = param(1.0)
+    k2: jnp.ndarray = param(0.3)
+    r: jnp.ndarray = param(1.0)
+    kr: jnp.ndarray = param(1.0)
+    km: jnp.ndarray = param(1.0)
+    ka: jnp.ndarray = param(1.0)
+    transport_rate: jnp.ndarray = param(0.036)
+    pin_prod: jnp.ndarray = param(0.001)
+    pin_prod_in_epidermis: jnp.ndarray = param(0.1)
+    pin_breakdown: jnp.ndarray = param(0.001)
+    leaf_tip_source: jnp.ndarray = param(0.001)
+    sam_efflux: jnp.ndarray = param(0.0)
+    aux_breakdown: jnp.ndarray = param(0.005)
+
+    def cell_dynamics(self, c, cell):
+        aux, pin = c[:, 0], c[:, 1]
+        prod = jnp.where(cell.boundary, self.pin_prod_in_epidermis, self.pin_prod)
+        return jnp.stack([-self.aux_breakdown * aux, prod * aux - self.pin_breakdown * pin], axis=1)
+
+    def transport(self, c1, c2, w, wall):
+        return _pin.pin_export(self, c1, c2, w, wall)
+
+    def boundary_flux(self, c1, w, wall):
+        return _pin.auxin_boundary(self, c1, wall)
+
+    def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
+        return _pin.pin_rates(self, c1, c2, w, wall)
+
+    def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
+                           direction=(0.0, 1.0), sink_walls: int = 0):
+        """No auxin or PIN. If the tissue has no source walls yet (generated tissues; VirtualLeaf's
+        leaf files carry them), the ``n_source_walls`` margin walls furthest along ``direction``
+        (the leaf tip) become aux_source walls and ``sink_walls`` at the opposite end aux_sink."""
+        set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals)
+        if not any(v == WALL_SOURCE for v in tissue.wall_type.values()):
+            set_tip_source_walls(tissue, n_source_walls, direction, WALL_SOURCE)
+            if sink_walls:
+                set_tip_source_walls(tissue, sink_walls, -np.asarray(direction, float), WALL_SINK)
+        return tissue

@@ -1,0 +1,208 @@
+"""Energy terms and the checkerboard Metropolis kernel: exact local dH, T = 0 monotonicity,
+analytic balance of a single cell, checkerboard against sequential sweeps, reproducibility."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxleaf as jl
+from jaxleaf._geometry import cell_areas, cell_sums, reference_points
+from jaxleaf._metropolis import colour_batch, relax
+from jaxleaf._state import pack
+
+ALL = ("area", "wall_springs", "cell_length")
+
+
+def _params(**kw):
+    base = dict(lambda_length=100.0, T=1.0, mc_stepsize=0.4, rel_perimeter_stiffness=2.0)
+    base.update(kw)
+    return jl.MechParams(**base)
+
+
+def _tissue_with_length():
+    t = jl.random_tissue(11, 25)
+    t.cell["lambda_length"] = np.full(t.n_cells, 3.0)
+    t.cell["target_length"] = np.full(t.n_cells, 25.0)
+    return t
+
+
+@pytest.mark.parametrize("terms", [("area",), ("wall_springs",), ("cell_length",), ALL])
+def test_colour_batch_dH_equals_full_energy_difference(terms):
+    """Within one colour the summed local dH is the exact change of the full energy."""
+    t = _tissue_with_length()
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(terms)
+    p = _params(T=1e12, mc_stepsize=1.0)  # accept (almost) every admissible move
+    ref = reference_points(s)
+    sums = cell_sums(s, s.pos, ref, moments=ham.needs_moments)
+    e0 = ham.energy(s, p)
+    for g in range(int(s.n_colours)):
+        key = jax.random.PRNGKey(g)
+        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.pos, ref, sums, g, key)
+        assert int(nacc) > 0
+        e1 = ham.energy(s, p, pos)
+        np.testing.assert_allclose(float(dh), float(e1 - e0), rtol=1e-9, atol=1e-9 * abs(float(e0)))
+
+
+def test_single_node_dH_equals_energy_difference_for_random_moves(rng):
+    """Fix all but one node: the accepted dH of each random move equals the full difference."""
+    t = _tissue_with_length()
+    ham = jl.Hamiltonian.from_names(ALL)
+    p = _params(T=1e12, mc_stepsize=2.0)
+    for trial in range(6):
+        v = int(rng.integers(t.n_nodes))
+        t2 = t.copy()
+        t2.node_fixed[:] = True
+        t2.node_fixed[v] = False
+        s = pack(t2)
+        ref = reference_points(s)
+        sums = cell_sums(s, s.pos, ref, moments=True)
+        g = int(t2.colour[v])
+        pos, _, dh, nacc, nprop = colour_batch(s, ham, p, s.pos, ref, sums, g,
+                                               jax.random.PRNGKey(trial))
+        assert int(nprop) == 1
+        diff = ham.energy(s, p, pos) - ham.energy(s, p)
+        assert float(dh) == pytest.approx(float(diff), rel=1e-9, abs=1e-7)
+
+
+def test_energy_never_increases_at_zero_temperature():
+    t = jl.random_tissue(2, 30)
+    t.cell["target_area"] *= 1.3
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    p = _params(T=0.0)
+    e_prev = float(ham.energy(s, p))
+    key = jax.random.PRNGKey(0)
+    for i in range(15):
+        s, st = relax(s, ham, p, jax.random.fold_in(key, i), 2, "fixed")
+        e = float(ham.energy(s, p))
+        assert e <= e_prev + 1e-9 * abs(e_prev)
+        assert float(st.dH) <= 0
+        e_prev = e
+    assert e_prev < float(ham.energy(pack(t), p))
+
+
+def _analytic_regular_polygon_area(n, target, lam_a, lam_m, L, w):
+    """Minimise H(R) = lam_a (a(R) - A_T)^2 + lam_m n w (l(R) - L)^2 for a regular n-gon."""
+    ka = 0.5 * n * np.sin(2 * np.pi / n)  # a = ka R^2
+    kl = 2 * np.sin(np.pi / n)  # l = kl R
+
+    def dH(R):
+        return lam_a * 2 * (ka * R * R - target) * 2 * ka * R + lam_m * n * w * 2 * (kl * R - L) * kl
+
+    lo, hi = 1e-3, 1e3
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if dH(mid) < 0 else (lo, mid)
+    return ka * lo * lo
+
+
+def test_relaxed_single_cell_matches_analytic_balance():
+    t = jl.one_cell()
+    target = 600.0
+    t.cell["target_area"][:] = target
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    p = _params(T=0.0, mc_stepsize=0.05, lambda_length=1.0)
+    s, st = relax(s, ham, p, jax.random.PRNGKey(3), 3000, "fixed")
+    a = float(cell_areas(s)[0])
+    expect = _analytic_regular_polygon_area(10, target, 1.0, 1.0, 3.09017, 2.0)
+    assert 300 < expect < target  # the springs hold the cell below its target area
+    assert a == pytest.approx(expect, rel=2e-3)
+
+
+def test_checkerboard_and_sequential_agree_in_distribution():
+    """Mean energy and area after relaxation at T > 0 agree between colour-batched sweeps and
+    one-node-at-a-time sweeps (each node its own colour) over many seeds."""
+    base = jl.grid(2, 2, size=6.0, sub=2)
+    base.cell["target_area"][:] = 45.0
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    p = _params(T=20.0, mc_stepsize=0.5, lambda_length=1.0)
+    seq = base.copy()
+    seq.colour = np.arange(seq.n_nodes, dtype=np.int32)
+    s_cb, s_sq = pack(base.copy()), pack(seq)
+    assert int(s_cb.n_colours) < int(s_sq.n_colours) == base.n_nodes
+    run = jax.jit(jax.vmap(lambda s, k: relax(s, ham, p, k, 40, "fixed")[0], in_axes=(None, 0)))
+    keys = jax.random.split(jax.random.PRNGKey(0), 400)
+    out = {}
+    for name, s in (("cb", s_cb), ("seq", s_sq)):
+        fin = run(s, keys)
+        e = jax.vmap(lambda q: ham.energy(s, p, q))(fin.pos)
+        a = jax.vmap(lambda q: cell_areas(s, q)[:4].sum())(fin.pos)
+        out[name] = (np.asarray(e), np.asarray(a))
+    for i in range(2):
+        x, y = out["cb"][i], out["seq"][i]
+        se = np.sqrt(x.var() / len(x) + y.var() / len(y))
+        assert abs(x.mean() - y.mean()) < 4 * se, (i, x.mean(), y.mean(), se)
+
+
+def test_moves_never_invert_or_tangle_polygons_at_high_temperature():
+    t = jl.random_tissue(4, 20)
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    p = _params(T=1e6, mc_stepsize=8.0)  # huge steps, almost everything energetically accepted
+    s, st = relax(s, ham, p, jax.random.PRNGKey(0), 30, "fixed")
+    assert int(st.accepted) > 0
+    jl.unpack_into(s, t)
+    t.validate()
+
+
+def test_fixed_nodes_never_move():
+    t = jl.grid(3, 3)
+    t.node_fixed[::2] = True
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    s2, _ = relax(s, ham, _params(T=100.0), jax.random.PRNGKey(0), 10, "fixed")
+    np.testing.assert_array_equal(np.asarray(s2.pos)[: t.n_nodes][::2], t.pos[::2])
+    assert not np.array_equal(np.asarray(s2.pos)[: t.n_nodes], t.pos)
+
+
+def test_relaxation_criteria_and_cap():
+    t = jl.random_tissue(1, 20)
+    t.cell["target_area"] *= 2
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    _, st = relax(s, ham, _params(energy_threshold=1e-9), jax.random.PRNGKey(0), 7, "virtualleaf")
+    assert int(st.sweeps) == 7 and bool(st.hit_cap)
+    _, st = relax(s, ham, _params(energy_threshold=1e12), jax.random.PRNGKey(0), 7, "virtualleaf")
+    assert int(st.sweeps) == 1 and not bool(st.hit_cap)
+    _, st = relax(s, ham, _params(energy_threshold=1e12), jax.random.PRNGKey(0), 7, "per_node")
+    assert int(st.sweeps) == 1
+
+
+def test_same_seed_bit_identical_different_seed_differs():
+    from jaxleaf._simulate import Simulation
+
+    def grow(seed):
+        t = jl.one_cell()
+        sim = Simulation(t, seed=seed)
+        sim.run(150)
+        return t
+
+    a, b, c = grow(5), grow(5), grow(6)
+    assert a.n_nodes == b.n_nodes and np.array_equal(a.pos, b.pos)
+    assert not (a.n_nodes == c.n_nodes and np.array_equal(a.pos, c.pos))
+
+
+def test_term_not_enabled_is_not_in_program():
+    """A Hamiltonian without cell_length never computes moments (no moment sums traced)."""
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    assert not ham.needs_moments
+    s = pack(jl.grid(2, 2))
+    jaxpr = str(jax.make_jaxpr(lambda st: ham.energy(st, _params()))(s))
+    ham2 = jl.Hamiltonian.from_names(ALL)
+    jaxpr2 = str(jax.make_jaxpr(lambda st: ham2.energy(st, _params()))(s))
+    assert len(jaxpr2) > len(jaxpr) and "sqrt" in jaxpr2
+    with pytest.raises(ValueError, match="unknown energy term"):
+        jl.Hamiltonian.from_names(("area", "bending"))
+
+
+def test_float32_relaxation_stays_valid():
+    t = jl.random_tissue(9, 20)
+    s = pack(t, dtype=jnp.float32)
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    s2, st = relax(s, ham, _params(), jax.random.PRNGKey(0), 20, "fixed")
+    assert s2.pos.dtype == jnp.float32
+    jl.unpack_into(s2, t)
+    t.validate()

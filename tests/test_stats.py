@@ -1,0 +1,108 @@
+"""Tissue statistics against hand-computed values."""
+
+import math
+
+import numpy as np
+import pytest
+
+from jaxleaf._construct import grid, hex_tissue, one_cell, rectangle
+from jaxleaf._stats import convex_hull, format_stats, neighbour_counts, stats
+from jaxleaf._tissue import Tissue
+
+
+def test_grid_3x3():
+    s = stats(grid(3, 3, size=10.0))
+    assert s["cells"] == 9 and s["nodes"] == 16
+    # Only the centre cell is interior; it shares walls with 4 cells (diagonals meet at a node).
+    assert s["interior_cells"] == 1 and s["margin_cells"] == 8
+    assert s["mean_neighbours"] == 4.0
+    assert s["neighbour_histogram"] == {4: 1}
+    assert s["fraction_hexagons"] == 0.0
+    assert s["tissue_area"] == pytest.approx(900.0)
+    assert s["perimeter"] == pytest.approx(120.0)
+    assert s["convexity"] == pytest.approx(1.0)
+    assert s["isoperimetric_ratio"] == pytest.approx(4 * math.pi * 900 / 120**2)
+    assert s["cell_area_cv"] == pytest.approx(0.0, abs=1e-12)
+    assert s["mean_aspect_ratio"] == pytest.approx(1.0)
+    assert s["mean_cell_area"] == pytest.approx(100.0)
+
+
+def test_grid_subdivided_sides_same_stats():
+    s = stats(grid(3, 3, size=10.0, sub=3))
+    assert s["mean_neighbours"] == 4.0
+    assert s["tissue_area"] == pytest.approx(900.0)
+    assert s["convexity"] == pytest.approx(1.0)
+
+
+def test_neighbour_counts_grid():
+    nb = neighbour_counts(grid(3, 3))
+    # corners 2, edge middles 3, centre 4 (cells numbered row by row)
+    np.testing.assert_array_equal(nb, [2, 3, 2, 3, 4, 3, 2, 3, 2])
+
+
+def test_hex_4x4():
+    r = 10.0
+    s = stats(hex_tissue(4, 4, radius=r))
+    # Rows 1 and 2, columns 1 and 2 are interior: 4 cells with 6 neighbours each.
+    assert s["interior_cells"] == 4
+    assert s["neighbour_histogram"] == {6: 4}
+    assert s["mean_neighbours"] == 6.0
+    assert s["fraction_hexagons"] == 1.0
+    assert s["tissue_area"] == pytest.approx(16 * 1.5 * math.sqrt(3) * r * r)
+    assert s["mean_aspect_ratio"] == pytest.approx(1.0)
+    assert s["cell_area_cv"] == pytest.approx(0.0, abs=1e-12)
+    assert s["convexity"] < 1.0  # zig-zag outline
+
+
+def test_single_hexagon_isoperimetric():
+    s = stats(hex_tissue(1, 1, radius=2.0))
+    assert s["isoperimetric_ratio"] == pytest.approx(math.pi * math.sqrt(3) / 6)
+    assert s["convexity"] == pytest.approx(1.0)
+    assert s["interior_cells"] == 0
+    assert math.isnan(s["mean_neighbours"]) and s["neighbour_histogram"] == {}
+
+
+def test_l_shape_convexity():
+    # A 2x2 grid minus its top-right cell: area 300, hull area 400 - 50.
+    t = grid(2, 2, size=10.0)
+    rings = t.cells[:3]
+    used = sorted({i for r in rings for i in r})
+    m = {o: n for n, o in enumerate(used)}
+    lt = Tissue(pos=t.pos[used], cells=[[m[i] for i in r] for r in rings])
+    s = stats(lt)
+    assert s["tissue_area"] == pytest.approx(300.0)
+    assert s["convexity"] == pytest.approx(300.0 / 350.0)
+    assert s["perimeter"] == pytest.approx(80.0)
+
+
+def test_rectangle_aspect_ratio():
+    s = stats(rectangle(20.0, 10.0, nx=4, ny=2))
+    assert s["mean_aspect_ratio"] == pytest.approx(2.0)
+
+
+def test_one_cell_regular_polygon():
+    s = stats(one_cell(10, 10.0))
+    assert s["mean_aspect_ratio"] == pytest.approx(1.0)
+    per = 10 * 2 * 10 * math.sin(math.pi / 10)
+    area = 0.5 * 10 * 100 * math.sin(2 * math.pi / 10)
+    assert s["isoperimetric_ratio"] == pytest.approx(4 * math.pi * area / per**2)
+
+
+def test_area_cv():
+    t = grid(2, 1, size=10.0)
+    t.pos[t.pos[:, 0] > 9] *= [2.0, 1.0]  # stretch the right cell: areas 100 and 200 + ...
+    a = t.areas()
+    s = stats(t)
+    assert s["cell_area_cv"] == pytest.approx(np.std(a) / np.mean(a))
+    assert s["cell_area_cv"] > 0
+
+
+def test_convex_hull_square_with_inner_points():
+    pts = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5], [0.5, 0]])
+    h = convex_hull(pts)
+    assert len(h) == 4
+
+
+def test_format_stats_lines():
+    txt = format_stats(stats(hex_tissue(4, 4)))
+    assert "mean_neighbours" in txt and "6: 4" in txt

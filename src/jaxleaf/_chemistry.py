@@ -220,6 +220,21 @@ def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
                         num_rejected=sol.stats["num_rejected_steps"])
 
 
+def canonical_model(model: AbstractModel) -> AbstractModel:
+    """Float leaves as strongly typed arrays (a Python float or a weakly typed array set with
+    ``eqx.tree_at`` would otherwise retrace the jitted solve)."""
+
+    def fix(x):
+        if isinstance(x, float) or (isinstance(x, (np.ndarray, np.floating)) and
+                                    np.issubdtype(np.asarray(x).dtype, np.floating)):
+            return jnp.asarray(x, dtype=float)
+        if isinstance(x, jax.Array) and x.weak_type:
+            return jnp.asarray(x, dtype=x.dtype)
+        return x
+
+    return jax.tree.map(fix, model)
+
+
 # ---------------------------------------------------------------------- pure, differentiable API
 @eqx.filter_jit
 def _integrate_jit(model, state, fields, chem, wall_chem, t0, t1, dt0, cfg):
@@ -248,7 +263,8 @@ def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None
     dt = state.pos.dtype
     h = fixed_dt if fixed_dt is not None else dt0
     h = None if h is None else jnp.asarray(h, dt)
-    return _integrate_jit(model, state, fields, chem, wall_chem, jnp.asarray(t0, dt),
+    return _integrate_jit(canonical_model(model), state, fields, chem, wall_chem,
+                          jnp.asarray(t0, dt),
                           jnp.asarray(t1, dt), h, cfg)
 
 
@@ -399,7 +415,7 @@ class Chemistry:
             ref[:n_live] = self._ref_area
         fields = self.fields(C)
         dt = state.pos.dtype
-        sol, chem0, areas = _solve_step(self.model, state, fields, jnp.asarray(ref, dt), self.cfg,
+        sol, chem0, areas = _solve_step(canonical_model(self.model), state, fields, jnp.asarray(ref, dt), self.cfg,
                                         jnp.asarray(self.rd_dt, dt),
                                         None if self.dt0 is None else jnp.asarray(self.dt0, dt))
         if not bool(sol.ok):

@@ -142,8 +142,8 @@ def make_context(model: AbstractModel, state: TissueState, fields: dict | None =
                                  f"Chemistry.initial_conditions(tissue) or Chemistry.bind(tissue)")
         fields[f] = jnp.where(state.cell_mask, jnp.asarray(fields[f], dt), 0.0)
     cm = state.cell_mask
-    cell = CellView(area=jnp.where(cm, areas, 0.0), cell_type=state.cell_type, boundary=boundary & cm,
-                    mask=cm, target_area=state.target_area, fields=fields)
+    cell = CellView(area=jnp.where(cm, areas, 0.0), cell_type=state.cell_type,
+                    boundary=boundary & cm, mask=cm, target_area=state.target_area, fields=fields)
     wc = state.wall_cells
     live = (wc < C) & state.wall_mask[:, None]
     wall = WallView(length=jnp.where(state.wall_mask, lengths, 0.0),
@@ -321,7 +321,7 @@ class Chemistry:
     (e.g. "source") are read at each solve.
     """
 
-    #: Parameter names accepted by :meth:`from_params` (VirtualLeaf's, plus jaxleaf's solver options).
+    #: Names accepted by :meth:`from_params` (VirtualLeaf's, plus jaxleaf's solver options).
     OPTION_NAMES = ("rd_dt", "ode_accuracy", "dt", "rtol", "atol", "solver", "max_steps",
                     "convention", "dilution")
 
@@ -415,7 +415,8 @@ class Chemistry:
             ref[:n_live] = self._ref_area
         fields = self.fields(C)
         dt = state.pos.dtype
-        sol, chem0, areas = _solve_step(canonical_model(self.model), state, fields, jnp.asarray(ref, dt), self.cfg,
+        sol, chem0, areas = _solve_step(canonical_model(self.model), state, fields,
+                                        jnp.asarray(ref, dt), self.cfg,
                                         jnp.asarray(self.rd_dt, dt),
                                         None if self.dt0 is None else jnp.asarray(self.dt0, dt))
         if not bool(sol.ok):

@@ -69,12 +69,13 @@ class Meinhardt(AbstractModel):
         Y, S = state.chem[:, 0], state.chem[:, 3]
         n = jnp.sum(state.cell_mask)
         vessel = Y >= 0.5
-        late = jnp.where(vessel, self.vessel_expansion_rate,
-                         jnp.maximum(0.0, (1 - self.vessel_inh_level * S) * self.cell_expansion_rate))
+        inhibited = (1 - self.vessel_inh_level * S) * self.cell_expansion_rate
+        late = jnp.where(vessel, self.vessel_expansion_rate, jnp.maximum(0.0, inhibited))
         rate = jnp.where(n < self.growth_switch_cells, self.cell_expansion_rate, late)
         ta = jnp.where(state.cell_mask, state.target_area + rate, state.target_area)
         divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
-        ctype = jnp.where(state.cell_mask & vessel, 1, state.cell_type).astype(state.cell_type.dtype)
+        ctype = jnp.where(state.cell_mask & vessel, 1, state.cell_type)
+        ctype = ctype.astype(state.cell_type.dtype)
         return Housekeeping(target_area=ta, divide=divide, cell_type=ctype)
 
     def initial_conditions(self, tissue, seed: int = 0):

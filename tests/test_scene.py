@@ -109,7 +109,8 @@ def test_non_finite(tmp_path, value):
 
 
 @pytest.mark.parametrize("text,key,frag", [
-    ('[mechanics]\ncriterion = "virtualeaf"\n', "mechanics.criterion", "did you mean 'virtualleaf'"),
+    ('[mechanics]\ncriterion = "virtualeaf"\n', "mechanics.criterion",
+     "did you mean 'virtualleaf'"),
     ('[mechanics]\nproposal = "circle"\n', "mechanics.proposal", "allowed: disk, square"),
     ('[run]\ndtype = "float16"\n', "run.dtype", "allowed: float32, float64"),
     ('[tissue]\nstart = "hexagons"\n', "tissue.start", "did you mean 'hex'"),
@@ -159,16 +160,19 @@ def test_size_parameter_of_another_start(tmp_path):
 
 def test_size_parameter_with_snapshot(tmp_path):
     (tmp_path / "s.npz").write_bytes(b"")
-    bad(tmp_path, '[tissue]\nsnapshot = "s.npz"\nradius = 3\n', "tissue.radius", "tissue.start only")
+    bad(tmp_path, '[tissue]\nsnapshot = "s.npz"\nradius = 3\n', "tissue.radius",
+        "tissue.start only")
 
 
 def test_cell_length_needs_target(tmp_path):
-    bad(tmp_path, '[effects]\nenabled = ["area", "cell_length"]\n[cell_length]\nlambda_celllength = 5\n',
+    bad(tmp_path, '[effects]\nenabled = ["area", "cell_length"]\n'
+        '[cell_length]\nlambda_celllength = 5\n',
         "cell_length.target_length", "required when effect 'cell_length' is enabled")
 
 
 def test_cell_length_needs_lambda(tmp_path):
-    bad(tmp_path, '[effects]\nenabled = ["area", "cell_length"]\n[cell_length]\ntarget_length = 60\n',
+    bad(tmp_path, '[effects]\nenabled = ["area", "cell_length"]\n'
+        '[cell_length]\ntarget_length = 60\n',
         "cell_length.lambda_celllength", "required")
 
 

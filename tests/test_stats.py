@@ -106,3 +106,39 @@ def test_convex_hull_square_with_inner_points():
 def test_format_stats_lines():
     txt = format_stats(stats(hex_tissue(4, 4)))
     assert "mean_neighbours" in txt and "6: 4" in txt
+
+
+# ----------------------------------------------------------------------------- Fig. 2 (slow)
+
+CONFIGS = __import__("pathlib").Path(__file__).resolve().parents[1] / "configs"
+
+
+def _grow(name, cells=200, seed=1):
+    from jaxleaf._runner import run
+    from jaxleaf._scene import load_scene
+
+    res = run(load_scene(CONFIGS / f"{name}.toml", run={"max_cells": cells, "seed": seed}),
+              progress=False)
+    assert res.tissue.n_cells >= cells, f"{name} stopped at {res.tissue.n_cells} cells"
+    return stats(res.tissue)
+
+
+@pytest.fixture(scope="module")
+def fig2a():
+    return _grow("fig2a_stiff_margin")
+
+
+@pytest.mark.slow
+def test_fig2b_soft_margin_less_round_than_fig2a(fig2a):
+    soft = _grow("fig2b_soft_margin")
+    # Measured (seed 1, ~215 cells): convexity 0.98 vs 0.92, isoperimetric 0.93 vs 0.64.
+    assert soft["convexity"] < fig2a["convexity"] - 0.02
+    assert soft["isoperimetric_ratio"] < fig2a["isoperimetric_ratio"] - 0.1
+    assert fig2a["convexity"] > 0.95 and fig2a["isoperimetric_ratio"] > 0.85  # round callus
+
+
+@pytest.mark.slow
+def test_fig2c_cells_elongate(fig2a):
+    long = _grow("fig2c_elongation")
+    # Measured (seed 1): mean aspect ratio 3.1 vs 1.4.
+    assert long["mean_aspect_ratio"] > 1.5 * fig2a["mean_aspect_ratio"]

@@ -99,8 +99,8 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     rank = state.col_corner_rank[g]
     cmask = hc < E
     rk = jnp.minimum(rank, S - 1)
-    cell = state.he_cell[hc]
-    ip, inx = state.he_prev[hc], state.he_next[hc]
+    cell = state.col_corner_cell[g]
+    ip, inx = state.col_corner_prev[g], state.col_corner_next[g]
     r = ref[cell]
     xr, xnr = x[rk] - r, x_new[rk] - r
     xpr, xnnr = pos[ip] - r, pos[inx] - r
@@ -110,10 +110,11 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
         *[None if a is None else (c + d) - (a + b) for a, b, c, d in zip(*old, *new)]
     )
     csums = CellSums(*[None if v is None else v[cell] for v in sums])
-    w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
+    rps = params.rel_perimeter_stiffness
     k = Corner(
         x=xr, x_new=xnr, xp=xpr, xn=xnnr, cell=cell, sums=csums, dsums=dsums,
-        w_prev=w[state.he_previ[hc]], w_next=w[hc],
+        w_prev=jnp.where(state.col_corner_mprev[g], rps, 1.0),
+        w_next=jnp.where(state.col_corner_mnext[g], rps, 1.0),
     )
     dH = jax.ops.segment_sum(jnp.where(cmask, ham.corner_dH(state, params, k), 0.0), rank, S)
     # Geometric admissibility: no cell area may become non-positive ...
@@ -121,19 +122,13 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     bad = jax.ops.segment_max(bad_c, rank, S) > 0
     if check_simple:
         # ... no new element may cross another element of the same cell ...
-        pc = state.col_pair_corner[g]  # (P,)
-        pe = state.col_pair_edge[g]
-        pmask = pe < E
-        pcc = jnp.minimum(pc, hc.shape[0] - 1)
-        v = nodes[rk[pcc]]
-        a1, a2 = ip[pcc], inx[pcc]
-        xa = x_new[rk[pcc]]
-        eu, ev = state.he_node[pe], state.he_next[pe]
-        pu, pv = pos[eu], pos[ev]
-        free1 = (eu != a1) & (ev != a1) & (eu != v) & (ev != v)
-        free2 = (eu != a2) & (ev != a2) & (eu != v) & (ev != v)
-        hit = (_crosses(pos[a1], xa, pu, pv) & free1) | (_crosses(xa, pos[a2], pu, pv) & free2)
-        bad = bad | (jax.ops.segment_max(hit & pmask, rank[pcc], S) > 0)
+        prank = state.col_pair_rank[g]  # (P,)
+        pmask = prank < S
+        xa = x_new[jnp.minimum(prank, S - 1)]
+        pu, pv = pos[state.col_pair_u[g]], pos[state.col_pair_v[g]]
+        hit = (_crosses(pos[state.col_pair_a1[g]], xa, pu, pv) & state.col_pair_free1[g]) | (
+            _crosses(xa, pos[state.col_pair_a2[g]], pu, pv) & state.col_pair_free2[g])
+        bad = bad | (jax.ops.segment_max(hit & pmask, prank, S) > 0)
         # ... and (margin nodes) no new outline element may cross another outline element.
         mrank = state.colour_margin[g]  # (Sm,) rank into nodes, sentinel S
         mvalid = mrank < S
@@ -144,15 +139,19 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
         B = state.margin_hes
         bmask = (B < E)[None, :]
         bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
-        # Same-coloured margin nodes share the outline polygon, so test against both the current
-        # outline and the outline with every proposal of this colour applied: whichever of the
-        # other moves is accepted, the new elements cannot cross it (conservative).
-        pos_t = pos.at[nodes].set(x_new, mode="drop")
-        hits = jnp.zeros(mnode.shape, bool)
-        for P_ in (pos, pos_t):
-            pbu, pbv = P_[bu], P_[bv]
-            hits = hits | _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
-            hits = hits | _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
+        pbu, pbv = pos[bu], pos[bv]
+        hits = _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
+        hits = hits | _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
+        # Same-coloured margin nodes share the outline polygon: also test against the proposed
+        # outline elements of the other margin nodes of this colour (whichever of those moves is
+        # accepted, the new elements cannot cross it; conservative).
+        qu = jnp.concatenate([op, mnode])[None, :]
+        qv = jnp.concatenate([mnode, on])[None, :]
+        qmask = jnp.concatenate([mvalid, mvalid])[None, :]
+        pq_u = jnp.concatenate([pos[op], mx])[None, :]
+        pq_v = jnp.concatenate([mx, pos[on]])[None, :]
+        hits = hits | _segment_hits(pos[op], mx, op, mnode, qu, qv, pq_u, pq_v, qmask)
+        hits = hits | _segment_hits(mx, pos[on], mnode, on, qu, qv, pq_u, pq_v, qmask)
         bad = bad | jnp.zeros(S, bool).at[mrank].max(hits & mvalid, mode="drop")
     u = jax.random.uniform(ku, nodes.shape, pos.dtype)
     # Metropolis: accept if dH < -T log u (at T = 0: only strictly downhill moves).

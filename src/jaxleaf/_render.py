@@ -62,7 +62,7 @@ def cell_values(tissue: Tissue, name: str) -> np.ndarray:
 
 
 def _wall_segments(tissue: Tissue, name: str):
-    """Per half-edge: the element inset into its cell ``(M, 2, 2)`` and its side's amount ``(M,)``."""
+    """Per half-edge: the element inset into its cell ``(M, 2, 2)``, its side's amount ``(M,)``."""
     topo = tissue.topology
     k = tissue.wall_chem_names.index(name)
     amounts = tissue.wall_chem_array()[topo.he_wall, topo.he_side, k]

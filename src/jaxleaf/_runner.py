@@ -86,7 +86,9 @@ class Progress:
     @staticmethod
     def _fmt(s: float) -> str:
         s = int(round(s))
-        return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}" if s >= 3600 else f"{s // 60}:{s % 60:02d}"
+        if s >= 3600:
+            return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+        return f"{s // 60}:{s % 60:02d}"
 
     def update(self, rec: dict) -> None:
         if not self.enabled:
@@ -230,8 +232,16 @@ def run(scene, out=None, progress: bool = True, stream=None, render: bool | None
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        # Keep the last state (also after Ctrl-C or a failed step), unless the stop came in the
+        # middle of a topology edit and the tissue is not consistent.
         if sim.tissue.step != last_saved:
-            save(sim.tissue)
+            try:
+                sim.tissue.touch()
+                sim.tissue.validate()
+            except ValueError:
+                pass
+            else:
+                save(sim.tissue)
         if summary is not None:
             summary.close(records)
     wall = time.perf_counter() - t0

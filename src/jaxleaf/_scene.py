@@ -10,8 +10,9 @@ Layout (VirtualLeaf parameter names and defaults where they exist)::
     description = "free text"            # optional
 
     [tissue]                             # exactly one source; default start = "one_cell"
-    start = "one_cell"                   # "one_cell" (n, radius) | "grid" (nx, ny, size, sub)
-                                         # | "hex" (nx, ny, radius) | "rectangle" (width, height, nx, ny)
+    start = "one_cell"                   # "one_cell" (n, radius)
+                                         # | "grid" (nx, ny, size, sub) | "hex" (nx, ny, radius)
+                                         # | "rectangle" (width, height, nx, ny)
     # snapshot = "frames/000100.npz"     # or a jaxleaf snapshot (path relative to the scene file)
     # leafml = "leaf.xml"                # or a VirtualLeaf LeafML file
 
@@ -543,7 +544,8 @@ def _build_model(file, data):
     except ImportError as e:
         raise SceneError(file, "chemistry.model", f"chemistry is not available ({e})") from None
     if name not in MODELS:
-        raise SceneError(file, "chemistry.model", f"unknown model {name!r}; {_suggest(name, MODELS)}")
+        raise SceneError(file, "chemistry.model",
+                         f"unknown model {name!r}; {_suggest(name, MODELS)}")
     cls = get_model(name)
     params = data.get("model", {})
     for k, v in params.items():
@@ -682,7 +684,8 @@ def resolve(raw: dict, file, base: Path) -> dict:
     m = data["mechanics"]
     if m["min_sweeps"] > m["max_sweeps"]:
         raise SceneError(file, "mechanics.min_sweeps",
-                         f"({m['min_sweeps']}) must not exceed mechanics.max_sweeps ({m['max_sweeps']})")
+                         f"({m['min_sweeps']}) must not exceed mechanics.max_sweeps "
+                         f"({m['max_sweeps']})")
     if data["model"] and "chemistry" not in enabled and "chemistry" not in raw:
         raise SceneError(file, "model", "model parameters given without a [chemistry] section; "
                          "add [chemistry] model = \"...\" and enable effect \"chemistry\"")
@@ -705,8 +708,9 @@ def _resolve_tissue(t: dict, file, base: Path) -> dict:
         if not isinstance(start, str):
             raise SceneError(file, "tissue.start", f"expected a string, got {_kind_name(start)}")
         if start not in START_PARAMS:
-            raise SceneError(file, "tissue.start", f"unknown start {start!r}; "
-                             f"{_suggest(start, START_PARAMS)} (or tissue.snapshot / tissue.leafml)")
+            raise SceneError(file, "tissue.start",
+                             f"unknown start {start!r}; {_suggest(start, START_PARAMS)} "
+                             "(or tissue.snapshot / tissue.leafml)")
         params = START_PARAMS[start]
         out = {"start": start}
         for k in t:
@@ -744,7 +748,8 @@ def build_tissue(data: dict, file, base: Path | None = None) -> Tissue:
         try:
             from ._snapshot import read_snapshot
         except ImportError as e:
-            raise SceneError(file, "tissue.snapshot", f"snapshots are not available ({e})") from None
+            raise SceneError(file, "tissue.snapshot",
+                             f"snapshots are not available ({e})") from None
         try:
             tissue = read_snapshot(t["snapshot"])
         except ValueError as e:  # SnapshotError

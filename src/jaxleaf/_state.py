@@ -79,10 +79,24 @@ class TissueState(eqx.Module):
     wall_type: jnp.ndarray  # (W,) int32
     wall_chem: jnp.ndarray  # (W, 2, n_wall_chem)
     colour_nodes: jnp.ndarray  # (G, S) int32 movable nodes of each colour, sentinel N
-    col_corners: jnp.ndarray  # (G, Sc) int32 half-edges (corners) of each colour's nodes, sentinel E
-    col_corner_rank: jnp.ndarray  # (G, Sc) int32 rank of the corner's node in colour_nodes, sentinel S
-    col_pair_corner: jnp.ndarray  # (G, P) int32 slot in col_corners of the moving corner, sentinel Sc
-    col_pair_edge: jnp.ndarray  # (G, P) int32 element (half-edge) of the same cell to test, sentinel E
+    # Per-colour corner tables (a corner = one cell's view of a moving node), precomputed on the
+    # host so the kernel does no index-of-index gathers:
+    col_corners: jnp.ndarray  # (G, Sc) int32 half-edge of the corner, sentinel E
+    col_corner_rank: jnp.ndarray  # (G, Sc) int32 slot of the corner's node in colour_nodes, sentinel S
+    col_corner_cell: jnp.ndarray  # (G, Sc) int32 cell, sentinel C
+    col_corner_prev: jnp.ndarray  # (G, Sc) int32 previous node in the ring
+    col_corner_next: jnp.ndarray  # (G, Sc) int32 next node in the ring
+    col_corner_mprev: jnp.ndarray  # (G, Sc) bool: element prev -> node is on the margin
+    col_corner_mnext: jnp.ndarray  # (G, Sc) bool: element node -> next is on the margin
+    # (moving corner, element of the same cell) pairs for the crossing test; elements incident to
+    # the moving node are left out on the host.
+    col_pair_rank: jnp.ndarray  # (G, P) int32 slot of the moving node, sentinel S
+    col_pair_a1: jnp.ndarray  # (G, P) int32 corner's previous node
+    col_pair_a2: jnp.ndarray  # (G, P) int32 corner's next node
+    col_pair_u: jnp.ndarray  # (G, P) int32 element start node
+    col_pair_v: jnp.ndarray  # (G, P) int32 element end node
+    col_pair_free1: jnp.ndarray  # (G, P) bool: element not incident to a1 (test a1 -> x')
+    col_pair_free2: jnp.ndarray  # (G, P) bool: element not incident to a2 (test x' -> a2)
     colour_margin: jnp.ndarray  # (G, Sm) int32 margin nodes of each colour as ranks into colour_nodes, sentinel S
     n_colours: jnp.ndarray  # () int32 colours in use
     margin_hes: jnp.ndarray  # (B,) int32 margin half-edges, sentinel E
@@ -97,7 +111,7 @@ class TissueState(eqx.Module):
         return Capacity(
             N=self.pos.shape[0], E=self.he_node.shape[0], C=self.cell_mask.shape[0],
             W=self.wall_mask.shape[0], G=G, S=S, Sc=self.col_corners.shape[1],
-            P=self.col_pair_edge.shape[1], B=self.margin_hes.shape[0],
+            P=self.col_pair_rank.shape[1], B=self.margin_hes.shape[0],
             Sm=self.colour_margin.shape[1],
         )
 
@@ -196,16 +210,39 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueSta
     col_corners[hcol, slot] = hs
     col_corner_rank = np.full((cap.G, cap.Sc), cap.S, np.int32)
     col_corner_rank[hcol, slot] = rank_of[topo.he_node[hs]]
+    def ctab(vals, fill, dtype=np.int32):
+        out = np.full((cap.G, cap.Sc), fill, dtype)
+        out[hcol, slot] = vals
+        return out
+
+    hmargin = topo.he_twin < 0
+    col_corner_cell = ctab(topo.he_cell[hs], C)
+    col_corner_prev = ctab(topo.he_prev[hs], N)
+    col_corner_next = ctab(topo.he_next[hs], N)
+    col_corner_mprev = ctab(hmargin[topo.he_previ[hs]], False, bool)
+    col_corner_mnext = ctab(hmargin[hs], False, bool)
     plen = lens[topo.he_cell[hs]]
     pc = np.repeat(np.arange(len(hs)), plen)  # index into hs
     within = np.arange(len(pc)) - np.repeat(np.cumsum(plen) - plen, plen)
     pe = topo.offsets[topo.he_cell[hs[pc]]] + within
+    pv_, pu_ = topo.he_node[hs[pc]], topo.he_node[pe]
+    pw_ = topo.he_next[pe]
+    keep = (pu_ != pv_) & (pw_ != pv_)  # elements incident to the moving node never cross its new ones
+    pc, pe, pu_, pw_ = pc[keep], pe[keep], pu_[keep], pw_[keep]
+    a1, a2 = topo.he_prev[hs[pc]], topo.he_next[hs[pc]]
     pg = hcol[pc]
     pslot = np.arange(len(pc)) - np.searchsorted(pg, np.arange(G))[pg]
-    col_pair_corner = np.full((cap.G, cap.P), cap.Sc, np.int32)
-    col_pair_corner[pg, pslot] = slot[pc]
-    col_pair_edge = np.full((cap.G, cap.P), E, np.int32)
-    col_pair_edge[pg, pslot] = pe
+
+    def ptab(vals, fill, dtype=np.int32):
+        out = np.full((cap.G, cap.P), fill, dtype)
+        out[pg, pslot] = vals
+        return out
+
+    col_pair_rank = ptab(rank_of[topo.he_node[hs[pc]]], cap.S)
+    col_pair_a1, col_pair_a2 = ptab(a1, N), ptab(a2, N)
+    col_pair_u, col_pair_v = ptab(pu_, N), ptab(pw_, N)
+    col_pair_free1 = ptab((pu_ != a1) & (pw_ != a1), False, bool)
+    col_pair_free2 = ptab((pu_ != a2) & (pw_ != a2), False, bool)
     margin = topo.he_twin < 0
     margin_hes = padi(np.nonzero(margin)[0], cap.B, E)
     out_prev = np.full(N, N, np.int32)
@@ -247,8 +284,18 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueSta
         colour_nodes=jnp.asarray(colour_nodes),
         col_corners=jnp.asarray(col_corners),
         col_corner_rank=jnp.asarray(col_corner_rank),
-        col_pair_corner=jnp.asarray(col_pair_corner),
-        col_pair_edge=jnp.asarray(col_pair_edge),
+        col_corner_cell=jnp.asarray(col_corner_cell),
+        col_corner_prev=jnp.asarray(col_corner_prev),
+        col_corner_next=jnp.asarray(col_corner_next),
+        col_corner_mprev=jnp.asarray(col_corner_mprev),
+        col_corner_mnext=jnp.asarray(col_corner_mnext),
+        col_pair_rank=jnp.asarray(col_pair_rank),
+        col_pair_a1=jnp.asarray(col_pair_a1),
+        col_pair_a2=jnp.asarray(col_pair_a2),
+        col_pair_u=jnp.asarray(col_pair_u),
+        col_pair_v=jnp.asarray(col_pair_v),
+        col_pair_free1=jnp.asarray(col_pair_free1),
+        col_pair_free2=jnp.asarray(col_pair_free2),
         colour_margin=jnp.asarray(colour_margin),
         n_colours=jnp.asarray(G, jnp.int32),
         margin_hes=jnp.asarray(margin_hes),

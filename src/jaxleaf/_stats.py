@@ -86,7 +86,8 @@ def stats(tissue: Tissue) -> dict:
     std / mean), ``mean_aspect_ratio``, ``step``, ``time``.
     """
     C = tissue.n_cells
-    out = {"cells": C, "nodes": tissue.n_nodes, "step": int(tissue.step), "time": float(tissue.time)}
+    out = {"cells": C, "nodes": tissue.n_nodes, "step": int(tissue.step),
+           "time": float(tissue.time)}
     if C == 0:
         return out
     nb = neighbour_counts(tissue)

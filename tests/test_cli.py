@@ -1,0 +1,278 @@
+"""The jaxleaf command line: run / render / info end to end, errors, overrides, hooks."""
+
+import csv
+import io
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from jaxleaf import _cli
+from jaxleaf._runner import Progress, run
+from jaxleaf._scene import load_scene
+
+REPO = Path(__file__).resolve().parents[1]
+DEMO = REPO / "configs" / "demo.toml"
+#: A tiny, fast scene: 2x2 grid of big cells that divide within a few steps.
+TINY = """\
+[tissue]
+start = "grid"
+nx = 2
+ny = 2
+size = 20.0
+sub = 4
+[growth]
+rel_cell_div_threshold = 1.0
+[run]
+steps = 6
+save_every = 2
+seed = 3
+[output]
+dpi = 40
+fps = 5
+"""
+
+
+@pytest.fixture(scope="session")
+def cache_env(tmp_path_factory):
+    d = tmp_path_factory.mktemp("jaxcache")
+    return dict(os.environ, JAXLEAF_CACHE_DIR=str(d), PYTHONUNBUFFERED="1")
+
+
+def jaxleaf_cmd(args, env, cwd=REPO, timeout=300):
+    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True,
+                          text=True, env=env, cwd=cwd, timeout=timeout)
+
+
+@pytest.fixture(autouse=True)
+def no_cache(monkeypatch):
+    """In-process runs must not write the user's compilation cache."""
+    monkeypatch.setenv("JAXLEAF_CACHE_DIR", "")
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    p = tmp_path / "tiny.toml"
+    p.write_text(TINY)
+    return p
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One in-process CLI run of the tiny scene, shared by the output tests."""
+    d = tmp_path_factory.mktemp("tinyrun")
+    scene = d / "tiny.toml"
+    scene.write_text(TINY)
+    out = d / "out"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAXLEAF_CACHE_DIR", "")
+        code = _cli.main(["run", str(scene), "--out", str(out), "--quiet",
+                          "--set", "output.color_by=cell_type", "--seed", "5"])
+    assert code == 0
+    return out
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def test_demo_end_to_end_subprocess(tmp_path, cache_env):
+    out = tmp_path / "demo"
+    r = jaxleaf_cmd(["run", DEMO, "--out", out, "--set", "run.steps=12", "--set",
+                     "run.save_every=5"], cache_env)
+    assert r.returncode == 0, r.stderr
+    assert "Traceback" not in r.stderr
+    # Not a terminal: plain log lines, then where the pictures are.
+    assert "step 1/12" in r.stderr and "done:" in r.stderr
+    assert f"pictures: {out / 'pictures'}" in r.stdout and "movie.gif" in r.stdout
+    frames = sorted(p.name for p in (out / "frames").glob("*.npz"))
+    assert frames == ["000000.npz", "000005.npz", "000010.npz", "000012.npz"]
+    pics = sorted(p.name for p in (out / "pictures").glob("*.png"))
+    assert pics == [f.replace(".npz", ".png") for f in frames]
+    assert (out / "movie.gif").stat().st_size > 0
+    rows = list(csv.DictReader(open(out / "summary.csv")))
+    assert [int(r["step"]) for r in rows] == list(range(1, 13))
+    for col in ("step", "time", "cells", "nodes", "energy", "sweeps", "accept_rate", "wall_s"):
+        assert col in rows[0]
+    sc = tomllib.loads((out / "scene.toml").read_text())
+    assert sc["run"]["steps"] == 12 and sc["run"]["save_every"] == 5
+    assert sc["mechanics"]["lambda_length"] == 100.0  # defaults written out
+    # the resolved scene re-loads as the same scene
+    assert load_scene(out / "scene.toml").data == load_scene(
+        DEMO, sets=["run.steps=12", "run.save_every=5"]).data
+
+
+def test_bad_input_subprocess_one_line_exit_2(tmp_path, cache_env):
+    out = tmp_path / "never"
+    r = jaxleaf_cmd(["run", DEMO, "--out", out, "--set", "mechanics.lambda_lenght=3"], cache_env)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0] == (f"jaxleaf: error: {DEMO}: mechanics.lambda_lenght: unknown key; did you "
+                        "mean 'lambda_length'? allowed: " + lines[0].split("allowed: ")[1])
+    assert not out.exists()
+
+
+def test_output_directory_contents(tiny_run):
+    out = tiny_run
+    names = {p.name for p in out.iterdir()}
+    assert {"scene.toml", "summary.csv", "frames", "pictures", "movie.gif"} <= names
+    sc = tomllib.loads((out / "scene.toml").read_text())
+    assert sc["run"]["seed"] == 5 and sc["output"]["color_by"] == "cell_type"
+    frames = sorted(p.name for p in (out / "frames").glob("*.npz"))
+    assert frames[0] == "000000.npz" and frames[-1] == "000006.npz"
+    from jaxleaf._snapshot import read_snapshot
+
+    t = read_snapshot(out / "frames" / "000006.npz")
+    assert t.step == 6 and t.n_cells > 4  # the big cells divided
+    rows = list(csv.DictReader(open(out / "summary.csv")))
+    assert len(rows) == 6 and int(rows[-1]["cells"]) == t.n_cells
+
+
+def test_render_command(tiny_run, capsys):
+    assert _cli.main(["render", str(tiny_run), "--color-by", "area", "--no-movie"]) == 0
+    out = capsys.readouterr().out
+    assert "pictures:" in out and "PNG" in out
+    assert len(list((tiny_run / "pictures").glob("*.png"))) == 4
+
+
+def test_render_command_errors(tiny_run, tmp_path, capsys):
+    assert _cli.main(["render", str(tiny_run), "--color-by", "aera"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("jaxleaf: error: ") and "did you mean 'area'" in err
+    assert "\n" not in err
+    assert _cli.main(["render", str(tmp_path / "nope")]) == 2
+    assert "no such run directory" in capsys.readouterr().err
+
+
+def test_info_command(tiny_run, capsys):
+    snap = tiny_run / "frames" / "000006.npz"
+    assert _cli.main(["info", str(snap)]) == 0
+    out = capsys.readouterr().out
+    for k in ("cells", "nodes", "mean_neighbours", "convexity", "isoperimetric_ratio",
+              "mean_aspect_ratio", "cell_area_cv"):
+        assert k in out
+    assert _cli.main(["info", str(tiny_run)]) == 0  # a run directory: its last frame
+    assert "000006.npz" in capsys.readouterr().out
+
+
+def test_info_bad_file(tmp_path, capsys):
+    p = tmp_path / "x.npz"
+    p.write_bytes(b"garbage")
+    assert _cli.main(["info", str(p)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"jaxleaf: error: {p}") and "\n" not in err
+    assert _cli.main(["info", str(tmp_path / "missing.npz")]) == 2
+
+
+def test_rerun_into_same_directory_replaces_outputs(tiny, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures"]) == 0
+    assert len(list((out / "frames").glob("*.npz"))) == 4
+    assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures",
+                      "--set", "run.steps=2"]) == 0
+    assert sorted(p.name for p in (out / "frames").glob("*.npz")) == ["000000.npz", "000002.npz"]
+    assert not (out / "pictures").exists()
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+@pytest.mark.parametrize("args,fragment", [
+    (["--set", "run.steps=-1"], "run.steps: must be >= 0"),
+    (["--set", "effects.enabled=[\"area\", \"growht\"]"], "did you mean 'growth'"),
+    (["--set", "tissue.snapshot=nowhere.npz"], "conflicts with tissue.start"),
+    (["--set", "mechanics.T=nan"], "mechanics.T: must be finite"),
+    (["--set", "nodot=3"], "section.key"),
+])
+def test_cli_bad_input(tiny, tmp_path, capsys, args, fragment):
+    out = tmp_path / "o"
+    assert _cli.main(["run", str(tiny), "--out", str(out), "-q", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith(f"jaxleaf: error: {tiny}")
+    assert fragment in err
+    assert not out.exists()
+
+
+def test_cli_missing_scene(tmp_path, capsys):
+    assert _cli.main(["run", str(tmp_path / "none.toml")]) == 2
+    assert "no such scene file" in capsys.readouterr().err
+
+
+def test_cli_refuses_foreign_directory(tiny, tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious")
+    assert _cli.main(["run", str(tiny), "--out", str(out), "-q"]) == 2
+    assert "not a jaxleaf run" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["thesis.tex"]
+
+
+def test_unknown_subcommand_and_help(capsys):
+    assert _cli.main(["frobnicate"]) == 2
+    assert _cli.main([]) == 2
+    assert "run" in capsys.readouterr().out
+
+
+# ----------------------------------------------------------------------------- hooks, options
+
+
+def test_external_subcommand_hook(monkeypatch, tmp_path, capsys):
+    mod = tmp_path / "jl_fake_cmd.py"
+    mod.write_text("def main(argv):\n    print('GOT', argv)\n    return 3\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(_cli.EXTERNAL, "fake", "jl_fake_cmd:main")
+    assert _cli.main(["fake", "a", "--b"]) == 3
+    assert "GOT ['a', '--b']" in capsys.readouterr().out
+
+
+def test_external_subcommand_missing(monkeypatch, capsys):
+    monkeypatch.setitem(_cli.EXTERNAL, "fit", "jaxleaf._no_such_module:main")
+    assert _cli.main(["fit", "x"]) == 2
+    assert "not available" in capsys.readouterr().err
+
+
+def test_cache_dir_env(monkeypatch, tmp_path):
+    monkeypatch.setenv("JAXLEAF_CACHE_DIR", "")
+    assert _cli.cache_dir() is None and _cli.enable_compilation_cache() is None
+    monkeypatch.setenv("JAXLEAF_CACHE_DIR", str(tmp_path / "c"))
+    assert _cli.cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("JAXLEAF_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert _cli.cache_dir() == tmp_path / "xdg" / "jaxleaf" / "jax"
+
+
+def test_progress_bar_terminal_and_log():
+    class TTY(io.StringIO):
+        def isatty(self):
+            return True
+
+    rec = {"step": 5, "cells": 7, "nodes": 30, "energy": 1.0, "sweeps": 2}
+    s = TTY()
+    p = Progress(10, stream=s)
+    p.update(rec)
+    p.close("done")
+    txt = s.getvalue()
+    assert "\r[" in txt and "5/10 steps" in txt and "7 cells" in txt and "ETA" in txt
+    s = io.StringIO()
+    p = Progress(10, stream=s)
+    p.update(dict(rec, step=1))
+    assert s.getvalue().startswith("step 1/10 cells 7") and "\r" not in s.getvalue()
+    s = io.StringIO()
+    Progress(10, stream=s, enabled=False).update(rec)
+    assert s.getvalue() == ""
+
+
+def test_python_api_run(tiny):
+    res = run(load_scene(tiny, run__steps=3), out=None, progress=False)
+    assert res.tissue.step == 3 and res.frames == [] and res.out is None
+    assert list(res.history["step"]) == [1, 2, 3]
+    assert res.history["cells"].dtype.kind == "i" and len(res.history["energy"]) == 3
+
+
+def test_max_cells_stops_run(tiny):
+    res = run(load_scene(tiny, run={"steps": 50, "max_cells": 5}), progress=False)
+    assert res.tissue.n_cells >= 5 and res.tissue.step < 50

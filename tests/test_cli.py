@@ -184,7 +184,7 @@ def test_rerun_into_same_directory_replaces_outputs(tiny, tmp_path, capsys):
 @pytest.mark.parametrize("args,fragment", [
     (["--set", "run.steps=-1"], "run.steps: must be >= 0"),
     (["--set", "effects.enabled=[\"area\", \"growht\"]"], "did you mean 'growth'"),
-    (["--set", "tissue.snapshot=nowhere.npz"], "conflicts with tissue.start"),
+    (["--set", "tissue.snapshot=nowhere.npz"], "tissue.snapshot: no such file"),
     (["--set", "mechanics.T=nan"], "mechanics.T: must be finite"),
     (["--set", "nodot=3"], "section.key"),
 ])

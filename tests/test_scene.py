@@ -321,6 +321,18 @@ def test_overrides_every_form(tmp_path):
     assert load_scene(p, sets=["run.max_cells=0"]).max_cells is None
 
 
+def test_set_tissue_source_replaces_the_files(tmp_path):
+    snap = pytest.importorskip("jaxleaf._snapshot")
+    from jaxleaf._construct import hex_tissue
+
+    snap.write_snapshot(tmp_path / "s.npz", hex_tissue(2, 2))
+    p = scene_file(tmp_path, '[tissue]\nstart = "grid"\nnx = 5\n')
+    sc = load_scene(p, sets=[f"tissue.snapshot={tmp_path / 's.npz'}"])
+    assert sc.tissue.n_cells == 4 and "start" not in sc.data["tissue"]
+    sc = load_scene(p, sets=["tissue.start=hex"])  # nx = 5 is a hex parameter too
+    assert sc.tissue.n_cells == 5 * 4
+
+
 def test_dict_scene():
     sc = load_scene({"tissue": {"start": "grid", "nx": 2, "ny": 2}, "run": {"steps": 3}})
     assert sc.tissue.n_cells == 4 and sc.path == "<dict>"

@@ -2,18 +2,41 @@
 
 Importing jaxleaf enables 64-bit floats in JAX (``jax_enable_x64``): the chemistry, fitting and the
 energy tests need them. Scenes can still run in float32 (``[run] dtype = "float32"``).
+
+Public surface (everything else is private and may change):
+- tissues: :class:`Tissue` (host, numpy), :class:`TissueState` (padded device pytree), ``pack``,
+  ``unpack_into``, constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``,
+  ``random_tissue``;
+- mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`;
+- chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry``, ``models``;
+- files: ``read_snapshot``/``write_snapshot``, ``read_leafml``/``write_leafml``, ``write_vtu``,
+  ``write_pvd``, ``write_cell_csv``, ``write_wall_csv``.
 """
 
 import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from . import models as models
+from ._chemistry import Chemistry as Chemistry, ChemistryError as ChemistryError
+from ._chemistry import integrate as integrate, solve_chemistry as solve_chemistry
 from ._construct import grid as grid, hex_tissue as hex_tissue, one_cell as one_cell
 from ._construct import random_tissue as random_tissue, rectangle as rectangle
 from ._energy import Hamiltonian as Hamiltonian, MechParams as MechParams
+from ._export import cell_table as cell_table, wall_table as wall_table
+from ._export import write_cell_csv as write_cell_csv, write_pvd as write_pvd
+from ._export import write_vtu as write_vtu, write_wall_csv as write_wall_csv
+from ._export import write_wall_vtu as write_wall_vtu
+from ._leafml import LeafMLError as LeafMLError, map_parameters as map_parameters
+from ._leafml import read_leafml as read_leafml, write_leafml as write_leafml
 from ._metropolis import relax as relax
+from ._simulate import MechanicsOptions as MechanicsOptions, Simulation as Simulation
+from ._simulate import SimulationError as SimulationError, TopologyOptions as TopologyOptions
+from ._snapshot import SnapshotError as SnapshotError
+from ._snapshot import read_snapshot as read_snapshot, write_snapshot as write_snapshot
 from ._state import Capacity as Capacity, TissueState as TissueState, pack as pack
 from ._state import unpack_into as unpack_into
 from ._tissue import Tissue as Tissue, TissueError as TissueError
+from .models import MODELS as MODELS, get_model as get_model
 
 __version__ = "0.1.0"

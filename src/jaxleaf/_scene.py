@@ -308,6 +308,12 @@ def apply_overrides(raw: dict, overrides: dict, file) -> dict:
         sec = out.setdefault(parts[0], {})
         if not isinstance(sec, dict):
             raise SceneError(file, parts[0], f"expected a table, got {_kind_name(sec)}")
+        if parts[0] == "tissue" and len(parts) == 2 and parts[1] in TISSUE_SOURCES:
+            # Overriding the tissue source replaces the file's source (and its size parameters
+            # when switching to a file), instead of contradicting it.
+            for k in list(sec):
+                if k in TISSUE_SOURCES or parts[1] != "start":
+                    del sec[k]
         node = sec
         for p in parts[1:-1]:  # nested tables (free-form model parameters)
             node = node.setdefault(p, {})

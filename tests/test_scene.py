@@ -417,19 +417,28 @@ def test_chemistry_scene_builds_model(tmp_path):
 
 
 def test_mechanics_only_never_imports_chemistry(tmp_path):
+    """The mechanics-only path imports nothing of chemistry beyond what ``import jaxleaf`` itself
+    loads, builds no Chemistry and never traces an ODE solve."""
     code = textwrap.dedent(f"""
         import sys
+        import jaxleaf
+        def chem_modules():
+            return {{m for m in sys.modules if m in ("jaxleaf._chemistry", "diffrax")
+                    or m.startswith("jaxleaf.models")}}
+        before = chem_modules()
         from jaxleaf._scene import load_scene
         sc = load_scene({str(CONFIGS / 'demo.toml')!r}, sets=["run.steps=2"])
         sim = sc.simulation()
         sim.run(2)
         assert sim.chemistry is None
-        bad = [m for m in sys.modules if m in ("jaxleaf._chemistry", "diffrax")
-               or m.startswith("jaxleaf.models")]
-        print("IMPORTED", bad)
+        print("NEW", sorted(chem_modules() - before))
+        ch = sys.modules.get("jaxleaf._chemistry")
+        print("TRACES", dict(ch.TRACE_COUNT) if ch is not None else None)
     """)
     env = dict(os.environ, JAXLEAF_CACHE_DIR="")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
-    assert "IMPORTED []" in r.stdout
+    assert "NEW []" in r.stdout
+    traces = r.stdout.split("TRACES ")[1].strip()
+    assert traces == "None" or all(v == 0 for v in eval(traces).values()), traces

@@ -120,7 +120,7 @@ class TissueState(eqx.Module):
 MIN_CAPACITY = Capacity(N=64, E=128, C=16, W=64, G=16, S=16, Sc=32, P=256, B=32, Sm=8)
 #: Capacities that get headroom when they overflow (sizes that grow with the tissue); the others
 #: (colour count, margin nodes per colour) are structural and only rounded to a power of two.
-_HEADROOM = Capacity(N=1.5, E=1.5, C=1.5, W=1.5, G=1.0, S=1.5, Sc=1.5, P=1.5, B=1.5, Sm=1.0)
+_HEADROOM = Capacity(N=2.0, E=2.0, C=2.0, W=2.0, G=1.0, S=2.0, Sc=2.0, P=2.0, B=2.0, Sm=2.0)
 
 
 def needed_capacity(t: Tissue) -> Capacity:

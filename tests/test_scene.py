@@ -417,8 +417,8 @@ def test_chemistry_scene_builds_model(tmp_path):
 
 
 def test_mechanics_only_never_imports_chemistry(tmp_path):
-    """The mechanics-only path imports nothing of chemistry beyond what ``import jaxleaf`` itself
-    loads, builds no Chemistry and never traces an ODE solve."""
+    """The mechanics-only path never imports the chemistry (or diffrax), builds no Chemistry and
+    never traces an ODE solve."""
     code = textwrap.dedent(f"""
         import sys
         import jaxleaf
@@ -426,6 +426,7 @@ def test_mechanics_only_never_imports_chemistry(tmp_path):
             return {{m for m in sys.modules if m in ("jaxleaf._chemistry", "diffrax")
                     or m.startswith("jaxleaf.models")}}
         before = chem_modules()
+        print("BEFORE", sorted(before))
         from jaxleaf._scene import load_scene
         sc = load_scene({str(CONFIGS / 'demo.toml')!r}, sets=["run.steps=2"])
         sim = sc.simulation()
@@ -439,6 +440,7 @@ def test_mechanics_only_never_imports_chemistry(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
+    assert "BEFORE []" in r.stdout  # import jaxleaf loads no chemistry (lazy)
     assert "NEW []" in r.stdout
     traces = r.stdout.split("TRACES ")[1].strip()
     assert traces == "None" or all(v == 0 for v in eval(traces).values()), traces

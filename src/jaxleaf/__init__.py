@@ -17,9 +17,6 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
-from . import models as models
-from ._chemistry import Chemistry as Chemistry, ChemistryError as ChemistryError
-from ._chemistry import integrate as integrate, solve_chemistry as solve_chemistry
 from ._construct import grid as grid, hex_tissue as hex_tissue, one_cell as one_cell
 from ._construct import random_tissue as random_tissue, rectangle as rectangle
 from ._energy import Hamiltonian as Hamiltonian, MechParams as MechParams
@@ -37,6 +34,22 @@ from ._snapshot import read_snapshot as read_snapshot, write_snapshot as write_s
 from ._state import Capacity as Capacity, TissueState as TissueState, pack as pack
 from ._state import unpack_into as unpack_into
 from ._tissue import Tissue as Tissue, TissueError as TissueError
-from .models import MODELS as MODELS, get_model as get_model
+from ._runner import Result as Result, run as run
+from ._scene import Scene as Scene, SceneError as SceneError, load_scene as load_scene
+from ._stats import stats as stats
+
+# Chemistry (and so diffrax) is imported on first use: a mechanics-only scene never loads it.
+_LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate": "._chemistry",
+         "solve_chemistry": "._chemistry", "models": ".models", "MODELS": ".models",
+         "get_model": ".models"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        mod = importlib.import_module(_LAZY[name], __name__)
+        return mod if name == "models" else getattr(mod, name)
+    raise AttributeError(f"module 'jaxleaf' has no attribute {name!r}")
 
 __version__ = "0.1.0"

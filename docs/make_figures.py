@@ -1,0 +1,87 @@
+"""Regenerate every README picture in docs/images/ (small versions of the paper's figures).
+
+    .venv/bin/python docs/make_figures.py            # all of them (~10 minutes on 2 cores)
+    .venv/bin/python docs/make_figures.py fig3 turing  # some of them
+
+Each picture is the last state of a shipped scene (configs/*.toml) run with the overrides below:
+cells coloured by the scene's ``output.color_by`` (a chemical where the model has one), membranes
+drawn by PIN where the model has PIN, margin (outline) nodes marked as dots. A line per figure
+with the cell count, the run time and the colour range is printed (and written to
+docs/images/figures.txt), so the README can quote what each picture shows.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "docs" / "images"
+
+#: picture name -> (scene, overrides, title)
+FIGURES = {
+    "fig2a_stiff_margin": ("fig2a_stiff_margin", ["run.max_cells=200"],
+                           "Fig. 2A: stiff margin, round"),
+    "fig2b_soft_margin": ("fig2b_soft_margin", ["run.max_cells=200"],
+                          "Fig. 2B: soft margin, bulging"),
+    "fig2c_elongation": ("fig2c_elongation", ["run.max_cells=200"],
+                         "Fig. 2C: cell length constraint"),
+    "fig3_morphogen": ("fig3_morphogen", [], "Fig. 3: tip morphogen, three zones"),
+    "fig4_venation": ("fig4_venation", [], "Fig. 4: auxin from the tip, PIN (red)"),
+    "fig5_auxin_growth": ("fig5_auxin_growth", [], "Fig. 5: auxin-driven growth, PIN (red)"),
+    "meinhardt": ("meinhardt", [], "Meinhardt: Y (vessel differentiation)"),
+    "turing": ("turing", [], "Turing: activator A, 50x50 grid"),
+}
+
+
+def make(name: str, dpi: int = 80) -> str:
+    from jaxleaf import load_scene, run
+    from jaxleaf._render import render
+
+    scene_name, sets, title = FIGURES[name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unknown VirtualLeaf parameters in leaf files
+        scene = load_scene(REPO / "configs" / f"{scene_name}.toml", sets=sets)
+    t0 = time.perf_counter()
+    res = run(scene, out=None, progress=False)
+    wall = time.perf_counter() - t0
+    t = res.tissue
+    o = scene["output"]
+    OUT.mkdir(parents=True, exist_ok=True)
+    path = OUT / f"{name}.png"
+    render(t, color_by=o["color_by"], walls_by=o["walls_by"] or None, path=path,
+           title=f"{title}\nstep {t.step}, {t.n_cells} cells", figsize=(5.0, 5.0), dpi=dpi)
+    from jaxleaf._render import cell_values
+
+    v = cell_values(t, o["color_by"])
+    line = (f"{name}: {t.n_cells} cells after {t.step} steps in {wall:.0f} s; "
+            f"{o['color_by']} {np.min(v):.3g}..{np.max(v):.3g}"
+            + (f"; max {o['walls_by']} {t.wall_chem_array().max():.3g}" if o["walls_by"] else "")
+            + f"; {path.stat().st_size // 1024} KB")
+    print(line, flush=True)
+    return line
+
+
+def main(argv: list[str]) -> int:
+    names = argv or list(FIGURES)
+    unknown = [n for n in names if not any(k.startswith(n) for k in FIGURES)]
+    if unknown:
+        print(f"unknown figure(s) {unknown}; choose from {', '.join(FIGURES)}", file=sys.stderr)
+        return 2
+    chosen = [k for k in FIGURES if any(k.startswith(n) for n in names)]
+    lines = [make(n) for n in chosen]
+    log = OUT / "figures.txt"
+    old = {}
+    if log.is_file():
+        old = {ln.split(":")[0]: ln for ln in log.read_text().splitlines() if ":" in ln}
+    old.update({ln.split(":")[0]: ln for ln in lines})
+    log.write_text("".join(old[k] + "\n" for k in FIGURES if k in old))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -110,6 +110,7 @@ def test_random_divisions_keep_tissue_valid():
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
     p = jl.MechParams(lambda_length=1.0, T=0.5, mc_stepsize=0.2)
     done, refused, i = 0, 0, 0
+    cap = None  # one capacity for all relaxations: compile once
     while done < 500:
         c = int(rng.integers(t.n_cells))
         r = divide_cell(t, c, L_T / 8)
@@ -120,7 +121,12 @@ def test_random_divisions_keep_tissue_valid():
             t.validate()
         i += 1
         if i % 100 == 0:
-            s = pack(t)
+            if cap is None:
+                cap = pack(t).capacity
+                cap = cap._replace(**{f: 8 * getattr(cap, f) for f in ("N", "E", "C", "W", "S",
+                                                                         "Sc", "P", "B")})
+            s = pack(t, cap)
+            cap = s.capacity
             s, _ = relax(s, ham, p, jax.random.PRNGKey(i), 3, "fixed")
             jl.unpack_into(s, t)
             t.validate()

@@ -1,11 +1,14 @@
 """The ``jaxleaf`` command line.
 
     jaxleaf run SCENE [--out DIR] [--set section.key=value ...] [--seed N] [--quiet]
+    jaxleaf run --resume DIR [--set run.steps=N ...] [--quiet]
     jaxleaf render DIR [--color-by QUANTITY] [--walls-by CHEMICAL] [--fps N] [--dpi N]
     jaxleaf info SNAPSHOT|RUN_DIR|LEAFML
 
 Bad input prints one line ``jaxleaf: error: <file>: <key>: <message>`` to stderr and exits with
-status 2 (nothing written); a failed run exits with 1.
+status 2 (nothing written); so does an unreadable (corrupt, truncated) snapshot or a run directory
+that cannot be resumed. A failed run exits with 1, an interrupted one (Ctrl-C) with 130 after
+writing a checkpoint; ``jaxleaf run --resume DIR`` continues it bit-identically.
 
 More subcommands are plugged in by :data:`EXTERNAL`: ``name -> "module:function"``, imported only
 when used; the function gets the remaining arguments (``list[str]``) and returns an exit status.
@@ -78,8 +81,13 @@ def _parser() -> argparse.ArgumentParser:
         epilog="other subcommands: " + ", ".join(f"{k} ({v})" for k, v in EXTERNAL_HELP.items()),
     )
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
-    r = sub.add_parser("run", help="run a scene file", description="Run a scene (TOML) file.")
-    r.add_argument("scene", help="scene file (configs/*.toml)")
+    r = sub.add_parser("run", help="run a scene file (or resume a run)",
+                       description="Run a scene (TOML) file, or resume an interrupted run.")
+    r.add_argument("scene", nargs="?", help="scene file (configs/*.toml)")
+    r.add_argument("--resume", metavar="DIR",
+                   help="continue the run in DIR from its last checkpoint (bit-identical to an "
+                        "uninterrupted run); --set may change run.steps, run.max_cells, "
+                        "run.save_every and output.*")
     r.add_argument("--out", help="output directory (default runs/<scene name>)")
     r.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scene key (value parsed as TOML, else a string); repeatable")
@@ -98,9 +106,48 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _print_result(res) -> None:
+    print(f"output:   {res.out}")
+    print(f"summary:  {res.out / 'summary.csv'}")
+    print(f"frames:   {res.out / 'frames'} ({len(res.frames)} snapshots)")
+    if res.pictures:
+        print(f"pictures: {res.out / 'pictures'} ({len(res.pictures)} PNG)")
+    for m in res.movies:
+        print(f"movie:    {m}")
+
+
+def _cmd_resume(a) -> int:
+    from ._runner import ResumeError, resume
+    from ._scene import SceneError
+
+    if a.scene or a.out or a.seed is not None:
+        what = "SCENE" if a.scene else ("--out" if a.out else "--seed")
+        return _err(f"--resume {a.resume}: {what} cannot be given with --resume (the run "
+                    "directory has its scene)")
+    enable_compilation_cache()
+    try:
+        res = resume(a.resume, progress=not a.quiet, sets=list(a.sets),
+                     render=False if a.no_pictures else None)
+    except (ResumeError, SceneError) as e:
+        return _err(str(e))
+    except KeyboardInterrupt:
+        return _err(f"{a.resume}: interrupted", 130)
+    except (RuntimeError, ValueError) as e:  # SimulationError, TissueError: a failed run
+        return _err(f"{a.resume}: run failed: {e}", 1)
+    print(f"resumed:  from step {res.resumed_from} to step {res.tissue.step}")
+    _print_result(res)
+    return 130 if res.interrupted else 0
+
+
 def _cmd_run(a) -> int:
     from ._runner import run
-    from ._scene import SceneError, load_scene
+    from ._scene import SceneError
+
+    if a.resume:
+        return _cmd_resume(a)
+    if not a.scene:
+        return _err("run: give a SCENE file, or --resume DIR")
+    from ._scene import load_scene
 
     sets = list(a.sets) + ([f"run.seed={a.seed}"] if a.seed is not None else [])
     try:
@@ -117,27 +164,26 @@ def _cmd_run(a) -> int:
                   render=False if a.no_pictures else None)
     except SceneError as e:
         return _err(str(e))
+    except KeyboardInterrupt:  # a second Ctrl-C: the last complete checkpoint stays
+        return _err(f"{a.scene}: interrupted; resume with: jaxleaf run --resume {out}", 130)
     except (RuntimeError, ValueError) as e:  # SimulationError, TissueError: a failed run
         return _err(f"{a.scene}: run failed: {e}", 1)
-    print(f"output:   {res.out}")
-    print(f"summary:  {res.out / 'summary.csv'}")
-    print(f"frames:   {res.out / 'frames'} ({len(res.frames)} snapshots)")
-    if res.pictures:
-        print(f"pictures: {res.out / 'pictures'} ({len(res.pictures)} PNG)")
-    for m in res.movies:
-        print(f"movie:    {m}")
+    _print_result(res)
+    if res.interrupted:
+        sys.stderr.write(f"jaxleaf: interrupted at step {res.tissue.step}; resume with: "
+                         f"jaxleaf run --resume {out}\n")
     return 130 if res.interrupted else 0
 
 
 def _cmd_render(a) -> int:
-    from ._render import render_run
+    from ._runner import render_outputs
 
     d = Path(a.dir)
     if not d.is_dir():
         return _err(f"{d}: no such run directory")
     try:
-        pngs, movies = render_run(d, color_by=a.color_by, walls_by=a.walls_by, fps=a.fps,
-                                  dpi=a.dpi, movie=not a.no_movie)
+        pngs, movies = render_outputs(d, color_by=a.color_by, walls_by=a.walls_by, fps=a.fps,
+                                      dpi=a.dpi, movie=not a.no_movie)
     except ValueError as e:
         msg = str(e)
         return _err(msg if msg.startswith(str(d)) else f"{d}: {msg}")

@@ -1,26 +1,49 @@
-"""The run driver: scene -> :class:`Simulation` -> output directory.
+"""The run driver: scene -> :class:`Simulation` -> output directory; resuming a run.
 
 Output directory layout (``run(scene, out=DIR)``)::
 
     DIR/scene.toml          the resolved scene (every default written out; re-runnable)
     DIR/summary.csv         one row per growth step (step, time, cells, nodes, energy, sweeps, ...)
     DIR/frames/NNNNNN.npz   snapshots (jaxleaf._snapshot), step 0 and every run.save_every steps
-                            and the last step
+                            and the last step; every one is a checkpoint (see below)
     DIR/pictures/NNNNNN.png one picture per snapshot (output.pictures)
     DIR/movie.gif           the pictures as a movie (output.movie); movie.mp4 too if ffmpeg exists
 
 Everything is validated (the scene is loaded and its tissue built) before DIR is created, so a bad
 scene never leaves a half-written directory. DIR may already hold an earlier jaxleaf run (it has
 a ``scene.toml``): its outputs are replaced. A non-empty directory that is not a run is refused.
+
+Runs that lose nothing:
+
+- Every file is written atomically: to a hidden temporary file (or directory) beside it, then
+  renamed over it. ``summary.csv`` is rewritten that way after every step, snapshots by
+  :func:`jaxleaf._snapshot.write_snapshot`, the pictures are rendered into a hidden staging
+  directory that replaces ``pictures/`` in one rename, the movies are renamed into place. A run
+  killed at any moment (even by SIGKILL) leaves only complete files (plus hidden temporaries,
+  which the next run or resume removes).
+- Each snapshot is a checkpoint: besides the tissue (positions, rings, chemicals, wall state,
+  step, time and the node colours of the checkerboard sweep) it stores, as ``extra_*`` arrays,
+  the seed, the device capacity, the step the run started from and the chemistry's dilution
+  reference areas. The key of step ``s`` is ``fold_in(PRNGKey(seed), s)`` (see
+  :mod:`jaxleaf._simulate`), so :func:`resume` continues from the last checkpoint bit-identically
+  to an uninterrupted run with the same seed.
+- Ctrl-C (SIGINT) stops after the step in progress and writes a checkpoint of it (a second Ctrl-C
+  stops at once; the last complete checkpoint stays). A failed chemistry solve (ChemistryError)
+  leaves the tissue of the last complete step, which is checkpointed before the error propagates.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import math
+import os
 import shutil
+import signal
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +67,7 @@ class Result:
         frames: snapshot paths written (empty without ``out``).
         pictures: PNG paths; movies: movie paths; out: the output directory or ``None``.
         scene: the scene that ran. interrupted: stopped by Ctrl-C.
+        resumed_from: the checkpoint step a resumed run continued from (``None``: a fresh run).
     """
 
     tissue: object
@@ -55,6 +79,7 @@ class Result:
     scene: Scene
     interrupted: bool = False
     wall_s: float = 0.0
+    resumed_from: int | None = None
 
 
 def history_arrays(records: list) -> dict:
@@ -74,8 +99,10 @@ def history_arrays(records: list) -> dict:
 class Progress:
     """A small progress display: a bar with steps, cells and ETA on a terminal, log lines else."""
 
-    def __init__(self, total: int, stream=None, enabled: bool = True, width: int = 28):
+    def __init__(self, total: int, stream=None, enabled: bool = True, width: int = 28,
+                 start: int = 0):
         self.total, self.width = max(int(total), 1), width
+        self.start = int(start)  # step number the run starts from (resumed runs, snapshots)
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
         self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
@@ -93,8 +120,8 @@ class Progress:
     def update(self, rec: dict) -> None:
         if not self.enabled:
             return
-        step, el = rec["step"], time.perf_counter() - self.t0
-        done = min(step, self.total)
+        step, el = rec["step"] - self.start, time.perf_counter() - self.t0
+        done = min(max(step, 0), self.total)
         eta = el / done * (self.total - done) if done else 0.0
         if self.tty:
             n = int(self.width * done / self.total)
@@ -104,7 +131,7 @@ class Progress:
             self.stream.flush()
         elif step == 1 or step % self.log_every == 0 or el - self.last_log > 10:
             self.last_log = el
-            self.stream.write(f"step {step}/{self.total} cells {rec['cells']} nodes {rec['nodes']} "
+            self.stream.write(f"step {done}/{self.total} cells {rec['cells']} nodes {rec['nodes']} "
                               f"energy {rec['energy']:.6g} sweeps {rec['sweeps']} "
                               f"elapsed {el:.1f}s eta {eta:.0f}s\n")
             self.stream.flush()
@@ -130,7 +157,24 @@ def prepare_out(out, file="<out>") -> Path:
     return out
 
 
+#: Hidden temporaries a killed run can leave behind (removed by the next run, resume or render).
+_TEMP_PATTERNS = (".render-*", ".pictures-old-*", ".*.tmp", ".movie_frames.txt")
+
+
+def _remove_temporaries(out: Path) -> None:
+    for d in (out, out / "frames"):
+        if not d.is_dir():
+            continue
+        for pat in _TEMP_PATTERNS:
+            for p in d.glob(pat):
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+                else:
+                    p.unlink(missing_ok=True)
+
+
 def _clear_outputs(out: Path) -> None:
+    _remove_temporaries(out)
     for name in RUN_OUTPUTS:
         p = out / name
         if p.is_dir():
@@ -139,33 +183,274 @@ def _clear_outputs(out: Path) -> None:
             p.unlink()
 
 
-class _Summary:
-    """summary.csv written row by row (so a killed run keeps its history), rewritten at the end
-    if later records brought new columns."""
+def _atomic_write_text(path: Path, text: str, fsync: bool = False) -> None:
+    """Write ``text`` to a hidden temporary file beside ``path``, then rename it over ``path``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
 
-    def __init__(self, path: Path):
-        self.path, self.f, self.w, self.cols = path, None, None, None
+
+class _Summary:
+    """summary.csv, rewritten atomically after every step (so a killed run keeps its history and
+    never a half-written row). ``rows`` are earlier rows (dicts of strings, from a resumed run)."""
+
+    def __init__(self, path: Path, rows: list | None = None):
+        self.path = path
+        self.rows = list(rows or [])
+        self.cols = list(self.rows[0]) if self.rows else None
+        self.lines = []
+        if self.rows:
+            self._format_all()
+
+    def _line(self, rec: dict) -> str:
+        buf = io.StringIO()
+        csv.DictWriter(buf, self.cols, extrasaction="ignore").writerow(rec)
+        return buf.getvalue()
+
+    def _format_all(self) -> None:
+        self.lines = [self._line(r) for r in self.rows]
+
+    def _write(self, fsync: bool = False) -> None:
+        buf = io.StringIO()
+        csv.writer(buf).writerow(self.cols)
+        _atomic_write_text(self.path, buf.getvalue() + "".join(self.lines), fsync)
 
     def add(self, rec: dict) -> None:
-        if self.f is None:
+        if self.cols is None:
             self.cols = [c for c in SUMMARY_COLUMNS if c in rec] + [
                 k for k in rec if k not in SUMMARY_COLUMNS]
-            self.f = open(self.path, "w", newline="")
-            self.w = csv.DictWriter(self.f, self.cols, extrasaction="ignore")
-            self.w.writeheader()
-        self.w.writerow(rec)
-        self.f.flush()
+        self.rows.append(rec)
+        new = [k for k in rec if k not in self.cols]
+        if new:  # a later record brought new columns: re-format every row
+            self.cols += new
+            self._format_all()
+        else:
+            self.lines.append(self._line(rec))
+        self._write()
 
-    def close(self, records: list) -> None:
-        if self.f is not None:
-            self.f.close()
-        keys = {k for r in records for k in r}
-        if self.cols is not None and keys - set(self.cols):
-            cols = list(history_arrays(records))
-            with open(self.path, "w", newline="") as f:
-                w = csv.DictWriter(f, cols)
-                w.writeheader()
-                w.writerows(records)
+    def close(self, records: list | None = None) -> None:
+        if self.cols is not None:
+            self._write(fsync=True)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+#: Version of the resume information stored in every snapshot's ``extra``.
+CHECKPOINT_VERSION = 1
+
+
+class ResumeError(ValueError):
+    """A run directory cannot be resumed; the message (one line) names the file and the problem."""
+
+
+def checkpoint_extra(sim, scene: Scene, start_step: int) -> dict:
+    """The run state a resumed run needs beyond the tissue (stored as snapshot ``extra``)."""
+    extra = {
+        "checkpoint_version": np.int64(CHECKPOINT_VERSION),
+        "seed": np.asarray(scene.seed),
+        "capacity": np.asarray(tuple(sim.capacity), np.int64),
+        "start_step": np.int64(start_step),
+        "dtype": np.asarray(scene.data["run"]["dtype"]),
+    }
+    chem = sim.chemistry
+    if chem is not None:
+        # Chemistry keeps the cell areas of its last solve (dilution by growth): host state that
+        # the tissue does not carry.
+        ref = getattr(chem, "_ref_area", None)
+        extra["chem_has_ref_area"] = np.bool_(ref is not None)
+        extra["chem_ref_area"] = np.asarray(ref if ref is not None else np.zeros(0), np.float64)
+    return extra
+
+
+def _frame_step(p: Path) -> int:
+    try:
+        return int(p.stem)
+    except ValueError:
+        return -1
+
+
+def list_frames(out: Path) -> list:
+    """``out/frames/*.npz`` sorted by step (hidden temporaries excluded)."""
+    frames = [p for p in (Path(out) / "frames").glob("*.npz") if not p.name.startswith(".")]
+    return sorted((p for p in frames if _frame_step(p) >= 0), key=_frame_step)
+
+
+def _parse_cell(v: str):
+    if v in ("True", "False"):
+        return v == "True"
+    for conv in (int, float):
+        try:
+            return conv(v)
+        except ValueError:
+            pass
+    return v
+
+
+class _SigintStop:
+    """While active (main thread only), the first SIGINT sets :attr:`requested` (the run stops
+    after the step in progress, with a checkpoint); a second one raises KeyboardInterrupt."""
+
+    def __init__(self):
+        self.requested = False
+        self.old = None
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            cur = signal.getsignal(signal.SIGINT)
+            if cur is signal.default_int_handler:  # leave ignored or custom handlers alone
+                self.old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            signal.signal(signal.SIGINT, self.old)
+        return False
+
+
+# ----------------------------------------------------------------------------- rendering
+def render_outputs(out, color_by: str | None = None, walls_by: str | None = None,
+                   fps: int | None = None, dpi: int | None = None, movie: bool = True):
+    """:func:`jaxleaf._render.render_run` on a run directory, atomically: the pictures are
+    rendered into a hidden staging directory that then replaces ``out/pictures`` in one rename,
+    and the movies are renamed into place. Returns ``(png_paths, movie_paths)``; raises
+    ValueError like ``render_run``."""
+    from ._render import render_run
+
+    out = Path(out)
+    _remove_temporaries(out)
+    stage = Path(tempfile.mkdtemp(prefix=".render-", dir=out))
+    try:
+        (stage / "frames").symlink_to((out / "frames").resolve(), target_is_directory=True)
+        if (out / "scene.toml").is_file():
+            shutil.copy2(out / "scene.toml", stage / "scene.toml")
+        try:
+            pngs, movies = render_run(stage, color_by=color_by, walls_by=walls_by, fps=fps,
+                                      dpi=dpi, movie=movie)
+        except ValueError as e:  # name the run directory, not the staging one
+            raise ValueError(str(e).replace(str(stage), str(out))) from None
+        pics = out / "pictures"
+        old = None
+        if pics.exists():
+            old = out / f".pictures-old-{os.getpid()}"
+            pics.rename(old)
+        (stage / "pictures").rename(pics)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+        final = []
+        for m in movies:
+            os.replace(m, out / m.name)
+            final.append(out / m.name)
+        return [pics / Path(p).name for p in pngs], final
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)  # the frames link is removed, not followed
+
+
+# ----------------------------------------------------------------------------- driving a run
+def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bool, stream,
+           render, summary_rows=None, frames=None, resumed_from=None) -> Result:
+    """Step ``sim`` to ``start_step + scene.steps`` (or ``max_cells``), writing outputs to
+    ``out``; the common part of :func:`run` and :func:`resume`."""
+    rcfg, ocfg = scene.data["run"], scene.data["output"]
+    frames = list(frames or [])
+    records = []
+    summary = _Summary(out / "summary.csv", summary_rows) if out is not None else None
+    write_snapshot = None
+    if out is not None:
+        from ._snapshot import write_snapshot
+
+    def save(t):
+        if write_snapshot is not None:
+            p = out / "frames" / f"{t.step:06d}.npz"
+            write_snapshot(p, t, extra=checkpoint_extra(sim, scene, start_step))
+            if p not in frames:
+                frames.append(p)
+
+    last_saved = sim.tissue.step
+    if resumed_from is None:
+        save(sim.tissue)
+    end_step = start_step + scene.steps
+    every = rcfg["save_every"]
+    max_cells = scene.max_cells
+    bar = Progress(end_step - sim.tissue.step, stream=stream, enabled=progress,
+                   start=sim.tissue.step)
+    chem_error = None
+    if sim.chemistry is not None:
+        from ._chemistry import ChemistryError as chem_error
+    t0 = time.perf_counter()
+    interrupted = False
+    in_step = False
+    failure = None
+    with _SigintStop() as sigint:
+        try:
+            while sim.tissue.step < end_step:
+                if max_cells is not None and sim.tissue.n_cells >= max_cells:
+                    break
+                in_step = True
+                rec = sim.step()
+                in_step = False
+                records.append(rec)
+                if summary is not None:
+                    summary.add(rec)
+                if rec["step"] % every == 0:
+                    save(sim.tissue)
+                    last_saved = sim.tissue.step
+                bar.update(rec)
+                if sigint.requested:
+                    interrupted = True
+                    break
+        except KeyboardInterrupt:
+            interrupted = True
+        except BaseException as e:
+            failure = e
+            raise
+        finally:
+            # Checkpoint the last complete step, unless it is saved already or the stop came in
+            # the middle of a step (a second Ctrl-C, or an error in the host topology update:
+            # the tissue may be half-edited). A failed chemistry solve happens before any host
+            # change, so the tissue is still the last complete step's.
+            intact = not in_step or (chem_error is not None and isinstance(failure, chem_error))
+            if intact and sim.tissue.step != last_saved:
+                try:
+                    sim.tissue.touch()
+                    sim.tissue.validate()
+                except ValueError:
+                    pass
+                else:
+                    save(sim.tissue)
+            if summary is not None:
+                summary.close()
+    wall = time.perf_counter() - t0
+    what = "interrupted" if interrupted else "done"
+    if resumed_from is not None:
+        what += f" (resumed from step {resumed_from})"
+    bar.close(f"{what}: {sim.tissue.n_cells} cells, {sim.tissue.n_nodes} nodes after "
+              f"{sim.tissue.step} steps in {wall:.1f} s")
+    render = ocfg["pictures"] if render is None else render
+    pictures, movies = [], []
+    if out is not None and render and frames:
+        try:
+            pictures, movies = render_outputs(out, movie=ocfg["movie"])
+        except ValueError as e:  # e.g. colour quantity a model did not provide
+            if progress:
+                (stream or sys.stderr).write(f"jaxleaf: warning: pictures not written: {e}\n")
+    # A resumed run's history: the earlier rows (read back from summary.csv), then this run's.
+    rows = [{k: _parse_cell(v) for k, v in r.items()} for r in summary_rows or []] + records
+    return Result(tissue=sim.tissue, history=history_arrays(rows),
+                  frames=frames, pictures=pictures, movies=movies, out=out, scene=scene,
+                  interrupted=interrupted, wall_s=wall, resumed_from=resumed_from)
 
 
 def run(scene, out=None, progress: bool = True, stream=None, render: bool | None = None,
@@ -188,74 +473,95 @@ def run(scene, out=None, progress: bool = True, stream=None, render: bool | None
     elif overrides:
         raise TypeError("overrides apply to a scene path; pass them to load_scene instead")
     sim = scene.simulation()  # builds every engine object before anything is written
-    rcfg, ocfg = scene.data["run"], scene.data["output"]
-    frames, pictures, movies, records = [], [], [], []
-    summary = None
-    write_snapshot = None
     if out is not None:
         out = prepare_out(out, scene.path)
-        from ._snapshot import write_snapshot
-
         out.mkdir(parents=True, exist_ok=True)
         _clear_outputs(out)
         (out / "frames").mkdir()
-        tmp = out / ".scene.toml.tmp"
-        tmp.write_text(scene.to_toml())
-        tmp.replace(out / "scene.toml")
-        summary = _Summary(out / "summary.csv")
+        _atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
+    return _drive(scene, sim, out, start_step=sim.tissue.step, progress=progress, stream=stream,
+                  render=render)
 
-    def save(t):
-        if write_snapshot is not None:
-            p = out / "frames" / f"{t.step:06d}.npz"
-            write_snapshot(p, t, extra={"seed": np.asarray(scene.seed)})
-            frames.append(p)
 
-    save(sim.tissue)
-    bar = Progress(scene.steps, stream=stream, enabled=progress)
-    every = rcfg["save_every"]
-    last_saved = sim.tissue.step
+#: Scene keys a resumed run may change (they do not change the simulated dynamics).
+RESUME_SETTABLE = ("run.steps", "run.max_cells", "run.save_every", "output.")
 
-    def callback(s, rec):
-        nonlocal last_saved
-        records.append(rec)
-        if summary is not None:
-            summary.add(rec)
-        if rec["step"] % every == 0:
-            save(s.tissue)
-            last_saved = s.tissue.step
-        bar.update(rec)
 
-    t0 = time.perf_counter()
-    interrupted = False
+def resume(out, progress: bool = True, stream=None, render: bool | None = None,
+           sets: list | tuple = ()) -> Result:
+    """Continue the interrupted run in directory ``out`` from its last checkpoint.
+
+    The scene is ``out/scene.toml``; the last snapshot in ``out/frames`` gives the tissue, the
+    step (so the RNG key, ``fold_in(PRNGKey(seed), step)``), the device capacity, the node colours
+    and the chemistry's dilution reference, so the continued run is bit-identical to one that was
+    never interrupted. Rows of ``summary.csv`` after the checkpoint are dropped (their steps are
+    run again). ``sets`` (``"section.key=value"``) may change only :data:`RESUME_SETTABLE` keys,
+    e.g. ``run.steps`` to extend a finished run.
+
+    Raises:
+        ResumeError: ``out`` is not a resumable run (one line naming the file and the problem).
+        SceneError: its ``scene.toml`` (or a ``--set``) is invalid.
+    """
+    from ._snapshot import read_snapshot
+    from ._state import Capacity, pack
+
+    out = Path(out)
+    if not out.is_dir():
+        raise ResumeError(f"{out}: no such run directory")
+    if not (out / "scene.toml").is_file():
+        raise ResumeError(f"{out}: not a jaxleaf run directory (no scene.toml)")
+    for item in sets:
+        key = item.split("=", 1)[0].strip()
+        if not any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUME_SETTABLE):
+            raise ResumeError(f"{out}: --set {key}: cannot change on --resume (it would change "
+                              f"the simulation); allowed: {', '.join(RESUME_SETTABLE)}*")
+    scene = load_scene(out / "scene.toml", sets=list(sets))
+    _remove_temporaries(out)
+    frames = list_frames(out)
+    if not frames:
+        raise ResumeError(f"{out}: no checkpoint to resume from (no snapshots in "
+                          f"{out / 'frames'})")
+    ckpt = frames[-1]
     try:
-        sim.run(scene.steps, max_cells=scene.max_cells, callback=callback)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        # Keep the last state (also after Ctrl-C or a failed step), unless the stop came in the
-        # middle of a topology edit and the tissue is not consistent.
-        if sim.tissue.step != last_saved:
-            try:
-                sim.tissue.touch()
-                sim.tissue.validate()
-            except ValueError:
-                pass
-            else:
-                save(sim.tissue)
-        if summary is not None:
-            summary.close(records)
-    wall = time.perf_counter() - t0
-    bar.close(f"{'interrupted' if interrupted else 'done'}: {sim.tissue.n_cells} cells, "
-              f"{sim.tissue.n_nodes} nodes after {sim.tissue.step} steps in {wall:.1f} s")
-    render = ocfg["pictures"] if render is None else render
-    if out is not None and render and frames:
-        from ._render import render_run
-
-        try:
-            pictures, movies = render_run(out, movie=ocfg["movie"])
-        except ValueError as e:  # e.g. colour quantity a model did not provide
-            if progress:
-                (stream or sys.stderr).write(f"jaxleaf: warning: pictures not written: {e}\n")
-    return Result(tissue=sim.tissue, history=history_arrays(records), frames=frames,
-                  pictures=pictures, movies=movies, out=out, scene=scene,
-                  interrupted=interrupted, wall_s=wall)
+        tissue, extra = read_snapshot(ckpt, with_extra=True)
+    except ValueError as e:  # SnapshotError: one line naming the file
+        raise ResumeError(f"{e}; remove it to resume from the checkpoint before it") from None
+    if "checkpoint_version" not in extra or "capacity" not in extra:
+        raise ResumeError(f"{ckpt}: has no resume information (written by an older jaxleaf); "
+                          "start the run again")
+    if int(extra["checkpoint_version"]) > CHECKPOINT_VERSION:
+        raise ResumeError(f"{ckpt}: checkpoint version {int(extra['checkpoint_version'])} is "
+                          f"newer than this jaxleaf reads ({CHECKPOINT_VERSION})")
+    if int(extra["seed"]) != scene.seed:
+        raise ResumeError(f"{ckpt}: written with seed {int(extra['seed'])} but "
+                          f"{out / 'scene.toml'} has run.seed = {scene.seed}")
+    if "dtype" in extra and str(extra["dtype"]) != scene.data["run"]["dtype"]:
+        raise ResumeError(f"{ckpt}: written with dtype {extra['dtype']} but "
+                          f"{out / 'scene.toml'} has run.dtype = {scene.data['run']['dtype']}")
+    try:
+        cap = Capacity(*[int(x) for x in np.asarray(extra["capacity"]).tolist()])
+    except TypeError:
+        raise ResumeError(f"{ckpt}: corrupt checkpoint (capacity "
+                          f"{np.asarray(extra['capacity']).tolist()})") from None
+    step = tissue.step
+    sim = scene.simulation(tissue)
+    # The capacity the interrupted run had at this step (Simulation alone would choose fresh
+    # headroom: same numbers, different rounding, different program); colours are the tissue's.
+    sim.state = pack(tissue, cap, sim.dtype)
+    if sim.chemistry is not None and bool(extra.get("chem_has_ref_area", False)):
+        sim.chemistry._ref_area = np.asarray(extra["chem_ref_area"], float).copy()
+    # Drop what came after the checkpoint: frames (none, normally) and summary rows.
+    for p in frames:
+        if _frame_step(p) > step:
+            p.unlink()
+    frames = [p for p in frames if _frame_step(p) <= step]
+    rows = []
+    if (out / "summary.csv").is_file():
+        with open(out / "summary.csv", newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("step", "").isdigit()
+                    and int(r["step"]) <= step]
+    if sets:
+        _atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
+    return _drive(scene, sim, out, start_step=int(extra["start_step"]), progress=progress,
+                  stream=stream, render=render, summary_rows=rows, frames=frames,
+                  resumed_from=step)

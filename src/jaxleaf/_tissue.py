@@ -191,13 +191,19 @@ class Tissue:
         return [self.pos[r] for r in self.cells]
 
     def areas(self) -> np.ndarray:
-        """``(C,)`` signed polygon areas (positive for CCW rings)."""
-        out = np.empty(len(self.cells))
-        for i, r in enumerate(self.cells):
-            p = self.pos[r]
-            q = np.roll(p, -1, axis=0)
-            out[i] = 0.5 * np.sum(p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1])
-        return out
+        """``(C,)`` signed polygon areas (positive for CCW rings), relative to each cell's first
+        node for round-off."""
+        C = len(self.cells)
+        if C == 0:
+            return np.zeros(0)
+        lens = np.fromiter((len(r) for r in self.cells), np.int64, C)
+        node = np.fromiter((i for r in self.cells for i in r), np.int64, int(lens.sum()))
+        cell = np.repeat(np.arange(C), lens)
+        start = np.repeat(np.cumsum(lens) - lens, lens)
+        nxt = node[start + (np.arange(len(node)) - start + 1) % np.repeat(lens, lens)]
+        o = self.pos[node[start]]
+        p, q = self.pos[node] - o, self.pos[nxt] - o
+        return 0.5 * np.bincount(cell, p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1], minlength=C)
 
     def wall_chem_array(self) -> np.ndarray:
         """``(W, 2, n_wall_chem)`` wall-side amounts in the order of ``topology.wall_keys``."""

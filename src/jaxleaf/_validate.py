@@ -84,10 +84,28 @@ def validate(t: Tissue) -> None:
     if np.any(areas <= 0):
         c = int(np.argmin(areas))
         raise TissueError(f"cell {c} has non-positive area {areas[c]:.6g} (clockwise or degenerate)")
-    for c, p in enumerate(t.polygons()):
-        bad = polygon_self_intersections(p)
-        if bad:
-            raise TissueError(f"cell {c} is not a simple polygon: edges {bad[0]} cross")
+    # Simple polygons: all-pairs crossing test, vectorised over cells of equal ring length.
+    lens = np.array([len(r) for r in t.cells])
+    for k in np.unique(lens):
+        cs = np.nonzero(lens == k)[0]
+        rings = np.array([t.cells[c] for c in cs])
+        a = t.pos[rings]  # (n, k, 2)
+        b = np.roll(a, -1, axis=1)
+
+        def orient(P, Q, R):
+            return (Q[..., 0] - P[..., 0]) * (R[..., 1] - P[..., 1]) - (
+                Q[..., 1] - P[..., 1]) * (R[..., 0] - P[..., 0])
+
+        A, B = a[:, :, None], b[:, :, None]
+        Cc, D = a[:, None, :], b[:, None, :]
+        cross = (orient(A, B, Cc) * orient(A, B, D) < 0) & (orient(Cc, D, A) * orient(Cc, D, B) < 0)
+        i, j = np.meshgrid(np.arange(k), np.arange(k), indexing="ij")
+        nonadj = (j > i) & ((j - i) % k != 1) & ((j - i) % k != k - 1)
+        hit = cross & nonadj
+        if hit.any():
+            n_, i_, j_ = np.argwhere(hit)[0]
+            raise TissueError(f"cell {int(cs[n_])} is not a simple polygon: edges "
+                              f"{(int(i_), int(j_))} cross")
 
     margin = topo.he_twin < 0
     n_margin = int(margin.sum())

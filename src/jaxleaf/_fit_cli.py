@@ -1,0 +1,364 @@
+"""``jaxleaf fit FIT.toml --out DIR``: fit model rates to data from a fit file.
+
+A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[effects]``,
+``[chemistry]``, ``[model]``, ``[mechanics]``, ``[growth]``, ``[run]`` ...) plus::
+
+    [fit]
+    params = ["D", "aux_breakdown"]      # required: model parameters to fit ("D[0]", VirtualLeaf names)
+    setting = "auto"                     # "fixed" tissue | "growth" (replay a recorded growth run)
+                                         # | "auto": growth when any mechanics/growth effect is on
+    loss = "mse"                         # "mse" | "sse" | "log_mse" | "huber" (huber_delta)
+    optimizer = "adam"                   # "adam" | "adamw" | "sgd" | "rmsprop" | "adabelief"
+    learning_rate = 0.05                 # peak learning rate
+    schedule = "warmup_cosine"           # "constant" | "warmup_cosine" | "cosine" | "exponential"
+    warmup_steps = 15                    # default 5 % of steps
+    end_fraction = 0.01                  # final learning rate / peak
+    steps = 300
+    clip = 1.0                           # global-norm gradient clipping (0: off)
+    tol = 1e-8                           # early stop: relative improvement over `patience` steps
+    patience = 60                        # default max(50, steps // 5)
+    loss_tol = 0.0                       # early stop once the loss is below this (0: off)
+    adjoint = "recursive"                # "recursive" (RecursiveCheckpointAdjoint) | "direct"
+    starts = 1                           # > 1: multi-start (vmapped), within a factor `spread`
+    spread = 5.0
+    seed = 0
+    uncertainty = true                   # Gauss-Newton standard errors + correlations
+    [fit.start]                          # starting values of fitted parameters (default: [model])
+    D = 0.4
+    [fit.bounds]                         # "positive" (default, log space) | "free" | [lo, hi]
+    aux_breakdown = [1e-4, 1.0]          # | {lo = .., hi = .., scale = "log"}
+    [fit.initial]                        # initial chemicals after the model's initial conditions:
+    auxin = [0.2, 1.0]                   # a number (every cell) or [lo, hi] (uniform, seeded)
+
+    [data]
+    file = "data/fit_morphogen.csv"      # CSV (time, cell | x, y, chemical, value[, sigma]) or .npz
+
+    [synthetic]                          # only read by `python -m jaxleaf._fit --make-synthetic`
+    truth = { D = 2.0, aux_breakdown = 0.05 }
+    times = [10.0, 25.0, 50.0]
+    chemicals = ["morphogen"]            # default: all
+    noise = 0.0                          # relative Gaussian noise
+    missing = 0.0                        # fraction of values left out (NaN)
+    by_position = false                  # x, y columns instead of cell indices
+    seed = 0
+
+Paths are relative to the fit file. The growth setting runs the scene's simulation for
+``run.steps`` steps (with the ``[model]`` values) once, records it and replays the chemistry.
+Outputs in DIR: ``params.csv``, ``correlation.csv``, ``loss.csv``, ``loss.png``,
+``predictions.csv``, ``predicted_vs_observed.png``, ``summary.txt``, ``fit.toml`` (the input).
+Errors print ``jaxleaf: error: FILE: KEY: message`` and return 2; a failed fit returns 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import difflib
+import math
+import shutil
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+from ._fit import (LOSSES, SCHEDULES, FitError, FitResult, GrowthHistory, fit, fit_batch,
+                   record_history, synthetic_columns, write_data_csv)
+
+FIT_KEYS = {
+    "params": list, "setting": str, "loss": str, "optimizer": str, "learning_rate": float,
+    "schedule": str, "warmup_steps": int, "end_fraction": float, "steps": int, "clip": float,
+    "tol": float, "patience": int, "loss_tol": float, "adjoint": str, "starts": int,
+    "spread": float, "seed": int, "uncertainty": bool, "huber_delta": float, "start": dict,
+    "bounds": dict, "initial": dict,
+}
+DATA_KEYS = {"file": str}
+SYNTHETIC_KEYS = {"truth": dict, "times": list, "chemicals": list, "cells": list, "noise": float,
+                  "missing": float, "by_position": bool, "seed": int}
+OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
+SETTINGS = ("auto", "fixed", "growth")
+FIT_DEFAULTS = dict(setting="auto", loss="mse", optimizer="adam", learning_rate=0.05,
+                    schedule="warmup_cosine", warmup_steps=None, end_fraction=0.01, steps=300,
+                    clip=1.0, tol=1e-8, patience=None, loss_tol=0.0, adjoint="recursive",
+                    starts=1, spread=5.0, seed=0, uncertainty=True, huber_delta=1.0)
+
+
+@dataclasses.dataclass
+class FitConfig:
+    """A loaded fit file: the scene, the ``[fit]`` options (defaults filled), the data path and
+    the ``[synthetic]`` section."""
+
+    path: Path
+    scene: object
+    fit: dict
+    data_file: Path | None
+    synthetic: dict
+    raw: dict
+
+
+def _suggest(name, allowed) -> str:
+    close = difflib.get_close_matches(str(name), sorted(allowed), n=1, cutoff=0.5)
+    return (f"did you mean {close[0]!r}? " if close else "") + "allowed: " + ", ".join(
+        sorted(allowed))
+
+
+def _check_section(file, sec: str, given: dict, keys: dict) -> dict:
+    if not isinstance(given, dict):
+        raise FitError(f"expected a table [{sec}]", sec, file)
+    out = {}
+    for k, v in given.items():
+        if k not in keys:
+            raise FitError(f"unknown key; {_suggest(k, keys)}", f"{sec}.{k}", file)
+        kind = keys[k]
+        ok = (isinstance(v, bool) if kind is bool else
+              (isinstance(v, (int, float)) and not isinstance(v, bool)) if kind is float else
+              (isinstance(v, int) and not isinstance(v, bool)) if kind is int else
+              isinstance(v, kind))
+        if not ok:
+            raise FitError(f"expected {kind.__name__}, got {type(v).__name__} {v!r}",
+                           f"{sec}.{k}", file)
+        if kind is float and not math.isfinite(v):
+            raise FitError("must be finite", f"{sec}.{k}", file)
+        out[k] = float(v) if kind is float else v
+    return out
+
+
+def _choice(file, key, v, allowed):
+    if v not in allowed:
+        raise FitError(f"{v!r} is not one of {', '.join(allowed)}", key, file)
+
+
+def load_fit(path, sets=()) -> FitConfig:
+    """Read and validate a fit file (and build its scene and tissue). Raises :class:`FitError`
+    (one line, naming the file and key)."""
+    from ._scene import SceneError, apply_overrides, load_scene, parse_set
+
+    p = Path(path)
+    if not p.is_file():
+        raise FitError("no such fit file", None, p)
+    try:
+        with open(p, "rb") as f:
+            raw = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise FitError(f"not valid TOML: {e}", None, p) from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise FitError(f"cannot read: {e}", None, p) from None
+    flat = {}
+    for item in sets:
+        try:
+            k, v = parse_set(item)
+        except ValueError as e:
+            raise FitError(str(e), "--set", p) from None
+        flat[k] = v
+    if flat:
+        try:
+            raw = apply_overrides(raw, flat, p)
+        except SceneError as e:
+            raise FitError(e.message, e.key, p) from None
+    base = p.resolve().parent
+    fit_raw = raw.pop("fit", None)
+    data_raw = raw.pop("data", None)
+    syn_raw = raw.pop("synthetic", {})
+    if fit_raw is None:
+        raise FitError("missing section [fit] (with params = [...])", "fit", p)
+    if data_raw is None:
+        raise FitError("missing section [data] (with file = \"...\")", "data", p)
+    fopt = dict(FIT_DEFAULTS)
+    fopt.update(_check_section(p, "fit", fit_raw, FIT_KEYS))
+    data = _check_section(p, "data", data_raw, DATA_KEYS)
+    syn = _check_section(p, "synthetic", syn_raw, SYNTHETIC_KEYS)
+    if "params" not in fopt:
+        raise FitError("required: the list of parameters to fit", "fit.params", p)
+    if not fopt["params"] or not all(isinstance(x, str) for x in fopt["params"]):
+        raise FitError("expected a non-empty list of parameter names", "fit.params", p)
+    for key, allowed in (("setting", SETTINGS), ("loss", LOSSES), ("optimizer", OPTIMIZERS),
+                         ("schedule", SCHEDULES), ("adjoint", ("recursive", "direct"))):
+        _choice(p, f"fit.{key}", fopt[key], allowed)
+    for key, lo in (("steps", 1), ("patience", 1), ("starts", 1)):
+        if fopt[key] is not None and fopt[key] < lo:
+            raise FitError(f"must be >= {lo}", f"fit.{key}", p)
+    for key in ("learning_rate", "spread"):
+        if fopt[key] <= 0:
+            raise FitError("must be > 0", f"fit.{key}", p)
+    if "file" not in data:
+        raise FitError("required: the data file (CSV or .npz)", "data.file", p)
+    dfile = Path(data["file"]).expanduser()
+    dfile = dfile if dfile.is_absolute() else base / dfile
+    # The scene: every other section; tissue file paths relative to the fit file.
+    tissue = dict(raw.get("tissue", {}))
+    for k in ("snapshot", "leafml"):
+        if isinstance(tissue.get(k), str) and not Path(tissue[k]).expanduser().is_absolute():
+            tissue[k] = str(base / tissue[k])
+    if tissue:
+        raw["tissue"] = tissue
+    eff = raw.setdefault("effects", {}).get("enabled")
+    if eff is not None and "chemistry" not in eff:
+        raise FitError("a fit needs the effect 'chemistry'", "effects.enabled", p)
+    if eff is None:
+        raw["effects"]["enabled"] = ["chemistry"]
+    try:
+        scene = load_scene(raw)
+    except SceneError as e:
+        raise FitError(e.message, e.key, p) from None
+    return FitConfig(path=p, scene=scene, fit=fopt, data_file=dfile, synthetic=syn, raw=raw)
+
+
+def _setting(cfg: FitConfig) -> str:
+    s = cfg.fit["setting"]
+    if s != "auto":
+        return s
+    sc = cfg.scene
+    moving = sc.mechanics_options() is not None or sc.topology_options() is not None or \
+        sc.growth_rule() is not None
+    return "growth" if moving else "fixed"
+
+
+def _apply_initial(cfg: FitConfig, tissue) -> None:
+    init = cfg.fit.get("initial", {})
+    rng = np.random.default_rng(cfg.fit["seed"])
+    names = list(tissue.chem_names)
+    for name, v in init.items():
+        key = f"fit.initial.{name}"
+        if name not in names:
+            raise FitError(f"unknown chemical; the model has {', '.join(names)}", key, cfg.path)
+        j = names.index(name)
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            tissue.chem[:, j] = float(v)
+        elif isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v):
+            tissue.chem[:, j] = rng.uniform(float(v[0]), float(v[1]), tissue.n_cells)
+        else:
+            raise FitError("expected a number or [lo, hi]", key, cfg.path)
+
+
+def prepare(cfg: FitConfig, progress: bool = False):
+    """The model, the tissue (fixed setting) or recorded :class:`GrowthHistory`, and the
+    :class:`Chemistry` of a loaded fit file."""
+    scene = cfg.scene
+    tissue = scene.initial_tissue()
+    chem = scene.chemistry(tissue)
+    _apply_initial(cfg, tissue)
+    if _setting(cfg) == "fixed":
+        chem.bind(tissue)
+        return chem.model, tissue, chem
+    sim = scene.simulation(tissue)
+    history = record_history(sim, scene.steps, scene.max_cells, progress=progress)
+    return sim.chemistry.model, history, sim.chemistry
+
+
+def _optimizer(name):
+    import optax
+
+    return {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd,
+            "rmsprop": optax.rmsprop, "adabelief": optax.adabelief}[name]
+
+
+def run_fit(cfg: FitConfig, progress: bool = True, stream=None) -> FitResult | list:
+    """Run the fit of a loaded fit file; returns the :class:`FitResult` (the best of a
+    multi-start, the others in ``result.members``)."""
+    f = cfg.fit
+    model, source, chem = prepare(cfg, progress)
+    kw = dict(bounds=f.get("bounds"), start=f.get("start"), loss=f["loss"],
+              optimizer=_optimizer(f["optimizer"]), learning_rate=f["learning_rate"],
+              schedule=f["schedule"], steps=f["steps"], warmup_steps=f["warmup_steps"],
+              end_fraction=f["end_fraction"], clip=f["clip"] or None, tol=f["tol"],
+              patience=f["patience"], loss_tol=f["loss_tol"] or None, adjoint=f["adjoint"],
+              chemistry=chem, uncertainty=f["uncertainty"], huber_delta=f["huber_delta"],
+              progress=progress, stream=stream)
+    try:
+        if f["starts"] > 1:
+            res = fit_batch(model, source, cfg.data_file, f["params"], n_starts=f["starts"],
+                            spread=f["spread"], seed=f["seed"], **kw)
+            best = min(res, key=lambda r: r.loss if math.isfinite(r.loss) else math.inf)
+            best.members = res
+            return best
+        return fit(model, source, cfg.data_file, f["params"], **kw)
+    except FitError as e:
+        raise e.located(cfg.path) from None
+
+
+def make_synthetic(path, out=None) -> Path:
+    """Write the data file of a fit file from its ``[synthetic]`` section (true values in
+    ``truth``; the rest of the scene as for the fit). Returns the path written."""
+    cfg = load_fit(path)
+    syn = cfg.synthetic
+    p = cfg.path
+    if "truth" not in syn or "times" not in syn:
+        raise FitError("[synthetic] needs truth = {...} and times = [...]", "synthetic", p)
+    model, source, chem = prepare(cfg)
+    params = {}
+    for k, v in syn["truth"].items():
+        params[k] = v
+    try:
+        from .models import get_model
+
+        merged = dict(cfg.scene.data.get("model", {}))
+        merged.update(params)
+        truth = get_model(model.name).from_params(merged)
+    except ValueError as e:
+        raise FitError(str(e), "synthetic.truth", p) from None
+    times = [float(x) for x in syn["times"]]
+    if isinstance(source, GrowthHistory):
+        avail = source.times
+        for t in times:
+            if np.min(np.abs(avail - t)) > 1e-9 * max(1.0, abs(t)):
+                raise FitError(f"time {t:g} is not a step end of the growth run (step ends: "
+                               f"{', '.join(f'{x:g}' for x in avail[:8])} ...)",
+                               "synthetic.times", p)
+    try:
+        cols = synthetic_columns(truth, source, times, chemicals=syn.get("chemicals"),
+                                 cells=syn.get("cells"), noise=syn.get("noise", 0.0),
+                                 seed=syn.get("seed", 0), by_position=syn.get("by_position",
+                                                                              False),
+                                 missing=syn.get("missing", 0.0), chemistry=chem, cfg=chem.cfg)
+    except FitError as e:
+        raise e.located(p) from None
+    return write_data_csv(cols, out or cfg.data_file)
+
+
+def _err(msg: str, code: int = 2) -> int:
+    sys.stderr.write(f"jaxleaf: error: {msg}\n")
+    sys.stderr.flush()
+    return code
+
+
+def main(argv=None) -> int:
+    """``jaxleaf fit FIT.toml [--out DIR] [--set section.key=value] [--quiet]``."""
+    ap = argparse.ArgumentParser(prog="jaxleaf fit",
+                                 description="Fit model parameters to measured concentrations.")
+    ap.add_argument("fitfile", help="fit file (configs/fit_*.toml)")
+    ap.add_argument("--out", help="output directory (default runs/<fit file name>)")
+    ap.add_argument("--set", dest="sets", action="append", default=[],
+                    metavar="SECTION.KEY=VALUE", help="override a key (value parsed as TOML)")
+    ap.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    try:
+        a = ap.parse_args(list(sys.argv[1:] if argv is None else argv))
+    except SystemExit as e:
+        return int(e.code or 0)
+    try:
+        cfg = load_fit(a.fitfile, a.sets)
+    except FitError as e:
+        return _err(str(e))
+    from ._cli import enable_compilation_cache
+
+    enable_compilation_cache()
+    out = Path(a.out) if a.out else Path("runs") / Path(a.fitfile).stem
+    if out.exists() and not out.is_dir():
+        return _err(f"{out}: exists and is not a directory")
+    try:
+        res = run_fit(cfg, progress=not a.quiet)
+    except FitError as e:
+        return _err(str(e))
+    except (RuntimeError, ValueError) as e:  # SimulationError/ChemistryError in the growth run
+        return _err(f"{cfg.path}: fit failed: {str(e).splitlines()[0]}", 1)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = res.write(out)
+    shutil.copyfile(cfg.path, out / "fit.toml")
+    print(res.summary())
+    print(f"output:   {out}")
+    for k in ("params", "loss_png", "predicted_png"):
+        print(f"{k + ':':10s}{paths[k]}")
+    return 0 if res.ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

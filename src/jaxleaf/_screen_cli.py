@@ -1,0 +1,64 @@
+"""``jaxleaf screen SCREEN.toml --out DIR [--scheduler ADDRESS|local:N] [--batch-size N]``.
+
+Runs a parameter screen (:mod:`jaxleaf._screen`); rerunning into the same ``--out`` resumes.
+Bad input prints ``jaxleaf: error: FILE: KEY: message`` and exits 2; a screen whose members all
+fail exits 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _err(msg: str, code: int = 2) -> int:
+    sys.stderr.write(f"jaxleaf: error: {msg}\n")
+    sys.stderr.flush()
+    return code
+
+
+def main(argv: list | None = None) -> int:
+    p = argparse.ArgumentParser(prog="jaxleaf screen",
+                                description="Run a scene over a sample of parameters and seeds.")
+    p.add_argument("screen", help="screen file (configs/screen_*.toml)")
+    p.add_argument("--out", help="output directory (default runs/<screen name>); resumable")
+    p.add_argument("--scheduler", help="Dask scheduler address, or local:N for a LocalCluster "
+                   "of N worker processes on 127.0.0.1")
+    p.add_argument("--batch-size", type=int, help="override screen.batch_size")
+    p.add_argument("--mode", choices=("vmap", "map"), help="override screen.mode")
+    p.add_argument("--no-plot", action="store_true", help="skip plot.png")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    try:
+        a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+    except SystemExit as e:
+        return int(e.code or 0)
+    from ._screen import ScreenError, load_screen, screen
+
+    ov = {}
+    if a.batch_size is not None:
+        ov["batch_size"] = a.batch_size
+    if a.mode is not None:
+        ov["mode"] = a.mode
+    out = Path(a.out) if a.out else Path("runs") / Path(a.screen).stem
+    try:
+        spec = load_screen(a.screen, **ov)
+    except ScreenError as e:
+        return _err(str(e))
+    from ._cli import enable_compilation_cache
+
+    enable_compilation_cache()
+    try:
+        res = screen(spec, out=out, scheduler=a.scheduler, progress=not a.quiet,
+                     plot=not a.no_plot)
+    except ScreenError as e:
+        return _err(str(e))
+    except (OSError, ValueError) as e:  # e.g. an unreachable scheduler
+        return _err(f"{a.screen}: screen failed: {e}", 1)
+    n_ok = sum(r["status"] == "ok" for r in res.rows)
+    print(f"members:  {len(res.rows)} ({res.ran} run, {res.skipped} already done, {n_ok} ok)")
+    for t in res.table:
+        print(f"table:    {t}")
+    if res.plot:
+        print(f"plot:     {res.plot}")
+    return 0 if n_ok or not res.rows else 1

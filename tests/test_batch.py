@@ -1,0 +1,132 @@
+"""Batched simulation (jaxleaf._batch): members run together equal the same members run alone.
+
+Equality is bit for bit and needs the *same capacity*: the Metropolis kernel's random draws are
+shaped by the capacity (colour and node tables), so every single-member reference run below is a
+``Simulation(..., capacity=CAP)`` at the batch's capacity, and the capacity is chosen large enough
+that the batch never grows it (checked).
+"""
+
+import numpy as np
+import pytest
+
+import jaxleaf
+from jaxleaf import Capacity, Simulation
+from jaxleaf._batch import BatchSimulation, integrate_batch, stack_trees
+
+CAP = Capacity(N=256, E=512, C=64, W=256, G=16, S=64, Sc=256, P=2048, B=128, Sm=16)
+
+GROW = {
+    "tissue": {"start": "grid", "nx": 2, "ny": 2, "size": 10.0},
+    "effects": {"enabled": ["area", "wall_springs", "growth", "division", "yielding"]},
+    "mechanics": {"lambda_length": 100.0, "max_sweeps": 200},
+    "growth": {"cell_expansion_rate": 15.0},
+    "run": {"steps": 14, "seed": 1},
+    "output": {"pictures": False},
+}
+
+CHEM = {
+    "tissue": {"start": "grid", "nx": 3, "ny": 3},
+    "effects": {"enabled": ["chemistry"]},
+    "chemistry": {"model": "venation", "rd_dt": 10.0, "max_steps": 64},
+    "model": {"leaf_tip_source": 0.1},
+    "run": {"steps": 3},
+}
+
+
+def scene(base, **ov):
+    return jaxleaf.load_scene(base, **ov)
+
+
+def alone(sc, capacity):
+    """The member run as a plain Simulation at the batch capacity."""
+    t = sc.initial_tissue()
+    chem = sc.chemistry(t)
+    sim = Simulation(t, params=sc.mech_params(), mechanics=sc.mechanics_options(),
+                     topology=sc.topology_options(), housekeeping=sc.housekeeping(chem),
+                     chemistry=chem, seed=sc.seed, capacity=capacity)
+    sim.run(sc.steps, max_cells=sc.max_cells)
+    return sim
+
+
+def test_batched_growth_equals_alone():
+    members = [{"run.seed": 1}, {"run.seed": 2},
+               {"run.seed": 1, "growth.cell_expansion_rate": 25.0,
+                "mechanics.rel_perimeter_stiffness": 1.0}]
+    scenes = [scene(GROW, **m) for m in members]
+    b = BatchSimulation([s.simulation() for s in scenes], capacity=CAP)
+    b.run(GROW["run"]["steps"])
+    assert b.capacity == CAP, "the capacity grew: enlarge CAP for a same-capacity comparison"
+    assert [st.label for st in b.status] == ["ok"] * 3
+    assert max(b.sims[m].tissue.n_cells for m in range(3)) > 4, "no division happened"
+    for m, sc in enumerate(scenes):
+        ref = alone(sc, CAP)
+        got = b.sims[m].tissue
+        assert ref.capacity == CAP
+        assert got.cells == ref.tissue.cells
+        np.testing.assert_array_equal(got.pos, ref.tissue.pos)
+        np.testing.assert_array_equal(got.cell["target_area"], ref.tissue.cell["target_area"])
+        assert got.step == ref.tissue.step
+        assert [r["sweeps"] for r in b.records[m]] == [
+            r["sweeps"] for r in _records(sc, CAP)]
+
+
+def _records(sc, cap):
+    t = sc.initial_tissue()
+    sim = Simulation(t, params=sc.mech_params(), mechanics=sc.mechanics_options(),
+                     topology=sc.topology_options(), housekeeping=sc.housekeeping(), seed=sc.seed,
+                     capacity=cap)
+    return sim.run(sc.steps)
+
+
+def test_diverged_member_is_frozen_and_others_finish():
+    scenes = [scene(GROW, **{"run.seed": s}) for s in (1, 2)]
+    sims = [s.simulation() for s in scenes]
+    sims[1].tissue.pos[0] = np.nan  # poisoned positions: must not stall or poison member 0
+    b = BatchSimulation(sims, capacity=CAP)
+    b.run(GROW["run"]["steps"])
+    assert b.status[0].label == "ok" and b.status[1].label == "diverged"
+    assert b.status[1].steps == 0
+    np.testing.assert_array_equal(b.sims[0].tissue.pos, alone(scenes[0], CAP).tissue.pos)
+
+
+def test_failed_chemistry_member_reported_others_equal_alone():
+    Ds = ([0.01, 0.0], [1e7, 0.0], [0.1, 0.0])  # the middle one is far too stiff for Tsit5
+    scenes = [scene(CHEM, **{"model.D": d}) for d in Ds]
+    b = BatchSimulation([s.simulation() for s in scenes])
+    b.run(3)
+    assert b.status[0].label == "ok" and b.status[2].label == "ok"
+    st = b.status[1]
+    assert st.status == "failed" and "ChemistryError" in st.message
+    assert "maximum number of solver steps" in st.message and st.steps == 0
+    for m in (0, 2):
+        ref = alone(scenes[m], b.capacity)
+        np.testing.assert_array_equal(b.sims[m].tissue.chem, ref.tissue.chem)
+        assert b.sims[m].tissue.time == ref.tissue.time
+
+
+@pytest.mark.parametrize("mode", ["vmap", "map"])
+def test_integrate_batch_equals_integrate(mode):
+    from jaxleaf._chemistry import integrate
+
+    sc = scene(CHEM)
+    t = sc.initial_tissue()
+    chem = sc.chemistry(t)
+    state = jaxleaf.pack(t)
+    models = [chem.model.from_params({"D": [d, 0.0], "leaf_tip_source": 0.1})
+              for d in (0.01, 0.05, 1e7)]
+    sol = integrate_batch(models, state, 20.0, mode=mode, max_steps=64)
+    assert np.asarray(sol.ok).tolist() == [True, True, False]
+    for k in range(2):
+        ref = integrate(models[k], state, 20.0, max_steps=64)
+        np.testing.assert_allclose(np.asarray(sol.chem[k]), np.asarray(ref.chem),
+                                   rtol=1e-12, atol=1e-15)
+    stacked = stack_trees(models[:2])
+    sol2 = integrate_batch(stacked, state, 20.0, mode=mode, max_steps=64)
+    np.testing.assert_array_equal(np.asarray(sol2.chem), np.asarray(sol.chem[:2]))
+
+
+def test_incompatible_members_rejected():
+    a = scene(GROW).simulation()
+    b = scene(GROW, **{"mechanics.criterion": "per_node"}).simulation()
+    with pytest.raises(ValueError, match="static configuration"):
+        BatchSimulation([a, b])

@@ -72,9 +72,15 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--validate", action="store_true", help="validate() after every step")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--cache", default=None,
+                    help="JAX persistent compilation cache dir (a second run then compiles ~nothing)")
     a = ap.parse_args(argv)
 
     import jax
+
+    if a.cache:
+        jax.config.update("jax_compilation_cache_dir", a.cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
     import jaxleaf as jl
     from jaxleaf._simulate import MechanicsOptions, Simulation

@@ -13,14 +13,14 @@ import jaxleaf
 from jaxleaf import Capacity, Simulation
 from jaxleaf._batch import BatchSimulation, integrate_batch, stack_trees
 
-CAP = Capacity(N=256, E=512, C=64, W=256, G=16, S=64, Sc=256, P=2048, B=128, Sm=16)
+CAP = Capacity(N=128, E=256, C=16, W=64, G=16, S=32, Sc=64, P=512, B=64, Sm=8)
 
 GROW = {
-    "tissue": {"start": "grid", "nx": 2, "ny": 2, "size": 10.0},
+    "tissue": {"start": "one_cell"},
     "effects": {"enabled": ["area", "wall_springs", "growth", "division", "yielding"]},
     "mechanics": {"lambda_length": 100.0, "max_sweeps": 200},
-    "growth": {"cell_expansion_rate": 15.0},
-    "run": {"steps": 14, "seed": 1},
+    "growth": {"cell_expansion_rate": 40.0},
+    "run": {"steps": 26, "seed": 1},
     "output": {"pictures": False},
 }
 
@@ -50,14 +50,14 @@ def alone(sc, capacity):
 
 def test_batched_growth_equals_alone():
     members = [{"run.seed": 1}, {"run.seed": 2},
-               {"run.seed": 1, "growth.cell_expansion_rate": 25.0,
+               {"run.seed": 1, "growth.cell_expansion_rate": 60.0,
                 "mechanics.rel_perimeter_stiffness": 1.0}]
     scenes = [scene(GROW, **m) for m in members]
     b = BatchSimulation([s.simulation() for s in scenes], capacity=CAP)
     b.run(GROW["run"]["steps"])
     assert b.capacity == CAP, "the capacity grew: enlarge CAP for a same-capacity comparison"
     assert [st.label for st in b.status] == ["ok"] * 3
-    assert max(b.sims[m].tissue.n_cells for m in range(3)) > 4, "no division happened"
+    assert max(b.sims[m].tissue.n_cells for m in range(3)) > 1, "no division happened"
     for m, sc in enumerate(scenes):
         ref = alone(sc, CAP)
         got = b.sims[m].tissue

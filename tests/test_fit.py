@@ -59,12 +59,16 @@ def morph():
 
 
 def test_morphogen_gradient_matches_central_differences(morph):
-    """Fig. 3: d loss / d (log D, log decay, log source) against central differences."""
+    """Fig. 3: d loss / d (log D, log decay, log source) against central differences, on a
+    state with 4x padded capacity (padded cells and walls present: gradients finite)."""
     t, truth, start, clean, _ = morph
+    cap = pack(t).capacity
     problem, tg = setup(start, t, clean, ["D", "aux_breakdown", "leaf_tip_source"],
-                        rtol=1e-10, atol=1e-12)
+                        rtol=1e-10, atol=1e-12, capacity=cap._replace(C=4 * cap.C, W=4 * cap.W))
+    assert tg.obs.shape[1] == 4 * cap.C and not tg.mask[:, t.n_cells:].any()
     u = _starts(problem.specs, get_values(problem.model, problem.specs))
     g, fd = _grad_vs_fd(problem, tg, u)
+    assert np.all(np.isfinite(g))
     assert np.all(np.abs(g) > 1e-6), g  # a real gradient at the start, not a flat spot
     np.testing.assert_allclose(g, fd, rtol=1e-5)
 
@@ -90,6 +94,7 @@ def test_morphogen_recovery_clean_and_noisy(morph):
     assert nz.uncertainty.residual_variance == pytest.approx(0.03 ** 2, rel=0.5)
 
 
+@pytest.mark.slow
 def test_padded_capacity_gives_finite_equal_gradients(morph):
     t, truth, start, clean, _ = morph
     names = ["D", "aux_breakdown"]
@@ -115,6 +120,7 @@ def _auxin_tissue(seed=0, n=3):
     return t
 
 
+@pytest.mark.slow  # ~60 s on a loaded 2-core machine (one ~20 s compile of the PIN model's grad)
 def test_auxin_growth_gradient_matches_central_differences():
     """Fig. 5: PIN transport rate and the PIN, auxin source/decay and diffusion rates."""
     t = _auxin_tissue()

@@ -210,6 +210,8 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
     Returns:
         ``(state, RelaxStats)``.
     """
+    # Work in the state's precision (a float32 state is not silently promoted by float64 params).
+    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.pos.dtype), params)
     n_mov = jnp.maximum(jnp.sum(state.node_mask & ~state.node_fixed), 1)
 
     def cond(c):

@@ -4,13 +4,10 @@ rates, padding, growth-history replay, data matching, one-line errors, the noteb
 float64 throughout. Compiles are shared through module-scoped problems of equal shapes.
 """
 
-import math
 import os
-import subprocess
 import sys
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -279,6 +276,7 @@ def test_fit_api_errors_are_fit_errors():
 @pytest.mark.parametrize("name,true", [
     ("fit_morphogen", {"D": 2.0, "aux_breakdown": 0.05}),
     ("fit_auxin_transport", {"transport": 0.36, "D[0]": 0.01}),
+    ("fit_morphogen_growth", {"D": 0.5, "aux_breakdown": 0.05}),
 ])
 def test_cli_recovers_shipped_configs(tmp_path, name, true):
     """`jaxleaf fit configs/<name>.toml --out DIR` from the committed synthetic data: every rate

@@ -31,8 +31,8 @@ optional ``sigma`` per row), or ``.npz`` with the same columns or a dense ``valu
 ``times``; missing values (NaN, or absent rows) are masked out of the loss.
 
 Uncertainty (:func:`uncertainty`): the Gauss-Newton curvature ``J^T J`` of the residuals at the
-optimum, with ``J`` from ``jax.jacfwd`` (diffrax ``ForwardMode``) in the transformed space, scaled by
-the residual variance ``s^2 = SSR / (n_obs - n_params)`` into a covariance, mapped to the
+optimum, with ``J`` from ``jax.jacfwd`` (diffrax ``ForwardMode``) in the transformed space,
+scaled by the residual variance ``s^2 = SSR / (n_obs - n_params)`` into a covariance, mapped to the
 parameters by the delta method. Caveat: this is a local, linearised estimate; it assumes Gaussian,
 independent noise of equal variance (or the given ``sigma``), a model that can fit the data, and an
 identifiable optimum. Strongly correlated parameters show up as large standard errors and
@@ -56,7 +56,7 @@ import re
 import sys
 import time as _time
 from pathlib import Path
-from typing import Any, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -414,8 +414,8 @@ def build_targets(cols: dict, chem_names, times: np.ndarray, n_cells, capacity: 
                   cell_centres: Callable[[int], np.ndarray] | None = None,
                   time_tol: float = 1e-6) -> Targets:
     """Match data columns to the prediction grid ``times (T,)``: each row's time must be one of
-    ``times`` (relative tolerance ``time_tol``), its cell exist at that time (``n_cells[t]``), or its
-    position ``x, y`` lie within the tissue (nearest centroid, ``cell_centres(t) (C_t, 2)``).
+    ``times`` (relative tolerance ``time_tol``), its cell exist at that time (``n_cells[t]``), or
+    its position ``x, y`` lie within the tissue (nearest centroid, ``cell_centres(t) (C_t, 2)``).
     Duplicate ``(time, cell, chemical)`` rows are averaged (weight ``sqrt(count) / sigma``)."""
     p = cols.get("_file", "<data>")
     times = np.asarray(times, float)
@@ -1318,7 +1318,8 @@ def fit_batch(model: AbstractModel, tissue_or_history, data, params, bounds=None
     start = kw.pop("start", None)
     unc = kw.pop("uncertainty", True)
     progress, stream = kw.pop("progress", False), kw.pop("stream", None)
-    tol, patience, loss_tol = kw.pop("tol", 1e-8), kw.pop("patience", None), kw.pop("loss_tol", None)
+    tol, patience = kw.pop("tol", 1e-8), kw.pop("patience", None)
+    loss_tol = kw.pop("loss_tol", None)
     clip = kw.pop("clip", 1.0)
     opt_args = dict(optimizer=kw.pop("optimizer", None),
                     learning_rate=kw.pop("learning_rate", 0.05),

@@ -4,7 +4,7 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
 ``[chemistry]``, ``[model]``, ``[mechanics]``, ``[growth]``, ``[run]`` ...) plus::
 
     [fit]
-    params = ["D", "aux_breakdown"]      # required: model parameters to fit ("D[0]", VirtualLeaf names)
+    params = ["D", "aux_breakdown"]      # required: parameters to fit ("D[0]", VirtualLeaf names)
     setting = "auto"                     # "fixed" tissue | "growth" (replay a recorded growth run)
                                          # | "auto": growth when any mechanics/growth effect is on
     loss = "mse"                         # "mse" | "sse" | "log_mse" | "huber" (huber_delta)

@@ -5,6 +5,7 @@
 :mod:`jaxleaf.models._base`.
 """
 
+from .._growth import Housekeeping as Housekeeping
 from ._base import AbstractModel as AbstractModel
 from ._base import CellView as CellView
 from ._base import WallRates as WallRates

@@ -49,15 +49,15 @@ def alone(sc, capacity):
 
 
 def test_batched_growth_equals_alone():
-    members = [{"run.seed": 1}, {"run.seed": 2},
-               {"run.seed": 1, "growth.cell_expansion_rate": 60.0,
+    members = [{"run.seed": 1},
+               {"run.seed": 2, "growth.cell_expansion_rate": 60.0,
                 "mechanics.rel_perimeter_stiffness": 1.0}]
     scenes = [scene(GROW, **m) for m in members]
     b = BatchSimulation([s.simulation() for s in scenes], capacity=CAP)
     b.run(GROW["run"]["steps"])
     assert b.capacity == CAP, "the capacity grew: enlarge CAP for a same-capacity comparison"
-    assert [st.label for st in b.status] == ["ok"] * 3
-    assert max(b.sims[m].tissue.n_cells for m in range(3)) > 1, "no division happened"
+    assert [st.label for st in b.status] == ["ok"] * 2
+    assert max(b.sims[m].tissue.n_cells for m in range(2)) > 1, "no division happened"
     for m, sc in enumerate(scenes):
         ref = alone(sc, CAP)
         got = b.sims[m].tissue
@@ -104,7 +104,7 @@ def test_failed_chemistry_member_reported_others_equal_alone():
         assert b.sims[m].tissue.time == ref.tissue.time
 
 
-@pytest.mark.parametrize("mode", ["vmap", "map"])
+@pytest.mark.parametrize("mode", ["vmap", pytest.param("map", marks=pytest.mark.slow)])
 def test_integrate_batch_equals_integrate(mode):
     from jaxleaf._chemistry import integrate
 

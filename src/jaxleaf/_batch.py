@@ -98,7 +98,8 @@ class _Mesh:
         """Batch width for ``n_active`` running members: all of them at first (``current`` 0),
         later the next power of two once that is narrower than ``current``; a multiple of the
         device count."""
-        w = n_active if not current else min(current, _pow2(n_active))
+        # (a batch of two keeps its width: a new compile costs more than the spare slot)
+        w = n_active if not current or current <= 2 else min(current, _pow2(n_active))
         return -(-max(w, 1) // self.n) * self.n
 
 

@@ -725,17 +725,15 @@ def write_table(rows: list, out: Path) -> list:
 def plot_results(rows: list, spec: ScreenSpec, path: Path, metric: str | None = None):
     """Heatmap of ``metric`` over two parameters (mean over seeds; random/lhs: a scatter), or
     lines over one parameter (one line per seed and the mean). Failed members are left blank."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: leaves the caller's backend alone
 
     plot = dict(spec.plot)
     keys = spec.param_keys
     skip = {"member", "seed", "status", "steps", "wall_s"} | set(keys)
     mcols = [k for r in rows for k in r if k not in skip]
     metric = metric or plot.get("metric") or (mcols[0] if mcols else None)
-    fig, ax = plt.subplots(figsize=(5.5, 4.2), dpi=100)
+    fig = Figure(figsize=(5.5, 4.2), dpi=100)
+    ax = fig.subplots()
     ok = [r for r in rows if r.get("status") == "ok"]
 
     def hv(v):  # vector parameters (lists) plot as categories
@@ -798,7 +796,6 @@ def plot_results(rows: list, spec: ScreenSpec, path: Path, metric: str | None = 
                  fontsize=9)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
     return path
 
 

@@ -1,0 +1,199 @@
+"""Screen throughput: simulations per hour against batch size, batched vs one after another.
+
+    python benchmarks/screen.py [--quick] [--json] [--sizes 1,8,32,128] [--cells 128]
+                                [--modes vmap,map] [--what growth,chemistry]
+
+Two workloads:
+- growth: the Fig. 2A scene (configs/fig2a_stiff_margin.toml) grown from one cell to ``--cells``
+  cells, members differing in seed (and margin stiffness), as :class:`BatchSimulation`;
+- chemistry: a chemistry-only screen on VirtualLeaf's 293-cell leaf (tutorial3_init.xml, read with
+  ``jaxleaf.read_leafml``), the venation model over a log sample of ``transport`` and ``D``
+  rates, ``--t1`` time units in one solve per member, as :func:`integrate_batch`.
+
+Baseline ("sequential"): the same members run one after another with the ordinary engine
+(``Simulation.run`` / ``integrate``), warm (compiled once before timing). Batched numbers are
+first runs: ``compile_s`` (time in tracing and XLA compilation, from JAX's monitoring events) is
+reported apart from ``run_s = wall_s - compile_s``; throughput uses ``run_s``. Prints a table, or
+one JSON object per line with ``--json``. Runs unchanged on a GPU (``--sizes`` up to 128+).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+LEAF = None
+for cand in (os.path.join(ROOT, "..", "shared", "virtualleaf-leaves", "tutorial3_init.xml"),
+             os.path.join(ROOT, "shared", "virtualleaf-leaves", "tutorial3_init.xml")):
+    if os.path.isfile(cand):
+        LEAF = cand
+
+
+class CompileClock:
+    """Seconds spent tracing/compiling (JAX monitoring events) since ``reset``."""
+
+    def __init__(self):
+        from jax._src import monitoring
+
+        self.t = 0.0
+
+        def listen(event, duration, **kw):
+            if event.endswith(("backend_compile_duration", "jaxpr_trace_duration",
+                               "jaxpr_to_mlir_module_duration")):
+                self.t += duration
+
+        monitoring.register_event_duration_secs_listener(listen)
+
+    def reset(self):
+        self.t = 0.0
+
+
+def machine() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    kind = getattr(d, "device_kind", d.platform)
+    return f"{platform.machine()} {os.cpu_count()} cores, {len(jax.devices())}x {kind}"
+
+
+def growth(sizes, cells, modes, clock, emit):
+    import jaxleaf
+    from jaxleaf._batch import BatchSimulation
+
+    cfg = os.path.join(ROOT, "configs", "fig2a_stiff_margin.toml")
+
+    def scene(i):
+        return jaxleaf.load_scene(cfg, **{"run.max_cells": cells, "run.seed": 1 + i,
+                                          "mechanics.rel_perimeter_stiffness":
+                                              (1.0, 1.5, 2.0, 2.5)[i % 4]})
+
+    # sequential baseline: warm-up (compiles every capacity on the way), then timed members
+    sc = scene(0)
+    clock.reset()
+    t0 = time.perf_counter()
+    sc.simulation().run(sc.steps, max_cells=cells)
+    seq_compile = clock.t
+    n_seq = min(4, max(sizes))
+    t0 = time.perf_counter()
+    steps = 0
+    for i in range(n_seq):
+        s = scene(i)
+        sim = s.simulation()
+        steps += len(sim.run(s.steps, max_cells=cells))
+    seq = (time.perf_counter() - t0) / n_seq
+    emit({"workload": "growth", "cells": cells, "mode": "sequential", "batch": 1,
+          "members": n_seq, "wall_s": seq * n_seq, "compile_s": seq_compile, "run_s": seq * n_seq,
+          "sims_per_hour": 3600 / seq, "speedup": 1.0, "steps_per_member": steps / n_seq})
+    for mode in modes:
+        for B in sizes:
+            scenes = [scene(i) for i in range(B)]
+            clock.reset()
+            t0 = time.perf_counter()
+            b = BatchSimulation([s.simulation() for s in scenes], mode=mode)
+            b.run([s.steps for s in scenes], [cells] * B)
+            wall = time.perf_counter() - t0
+            comp = clock.t
+            run = max(wall - comp, 1e-9)
+            ok = sum(st.status == "ok" for st in b.status)
+            emit({"workload": "growth", "cells": cells, "mode": mode, "batch": B, "members": B,
+                  "ok": ok, "wall_s": wall, "compile_s": comp, "run_s": run,
+                  "sims_per_hour": 3600 * B / run, "speedup": seq * B / run,
+                  "rebuilds": b.n_rebuilds, "capacity_C": b.capacity.C})
+
+
+def chemistry(sizes, modes, t1, clock, emit):
+    import jax
+    import numpy as np
+
+    import jaxleaf
+    from jaxleaf._batch import integrate_batch
+    from jaxleaf._chemistry import integrate
+    from jaxleaf.models import Venation
+
+    if LEAF is None:
+        emit({"workload": "chemistry", "skipped": "tutorial3_init.xml not found"})
+        return
+    t = jaxleaf.read_leafml(LEAF)
+    base = Venation()
+    base.initial_conditions(t)
+    state = jaxleaf.pack(t)
+    rng = np.random.default_rng(0)
+
+    def models(n):
+        tr = np.exp(rng.uniform(np.log(0.01), np.log(0.1), n))
+        D = np.exp(rng.uniform(np.log(1e-3), np.log(1e-1), n))
+        return [Venation.from_params({"transport": a, "D": [d, 0.0]}) for a, d in zip(tr, D)]
+
+    ms = models(max(sizes))
+    clock.reset()
+    jax.block_until_ready(integrate(ms[0], state, t1).chem)
+    seq_compile = clock.t
+    n_seq = min(8, max(sizes))
+    t0 = time.perf_counter()
+    for m in ms[:n_seq]:
+        jax.block_until_ready(integrate(m, state, t1).chem)
+    seq = (time.perf_counter() - t0) / n_seq
+    emit({"workload": "chemistry", "cells": t.n_cells, "mode": "sequential", "batch": 1,
+          "members": n_seq, "wall_s": seq * n_seq, "compile_s": seq_compile, "run_s": seq * n_seq,
+          "sims_per_hour": 3600 / seq, "speedup": 1.0})
+    for mode in modes:
+        for B in sizes:
+            clock.reset()
+            t0 = time.perf_counter()
+            sol = integrate_batch(ms[:B], state, t1, mode=mode)
+            jax.block_until_ready(sol.chem)
+            wall = time.perf_counter() - t0
+            comp = clock.t
+            t0 = time.perf_counter()  # second call: warm
+            jax.block_until_ready(integrate_batch(ms[:B], state, t1, mode=mode).chem)
+            warm = time.perf_counter() - t0
+            emit({"workload": "chemistry", "cells": t.n_cells, "mode": mode, "batch": B,
+                  "members": B, "ok": int(np.sum(np.asarray(sol.ok))), "wall_s": wall,
+                  "compile_s": comp, "run_s": warm, "sims_per_hour": 3600 * B / warm,
+                  "speedup": seq * B / warm})
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="small sizes (a minute or two)")
+    p.add_argument("--json", action="store_true", help="one JSON object per line")
+    p.add_argument("--sizes", help="batch sizes, e.g. 1,8,32,128")
+    p.add_argument("--cells", type=int, help="grow Fig. 2A to this many cells (default 128)")
+    p.add_argument("--modes", default="vmap,map", help="batch modes: vmap, map")
+    p.add_argument("--what", default="growth,chemistry", help="workloads")
+    p.add_argument("--t1", type=float, default=100.0, help="chemistry: time integrated")
+    a = p.parse_args(argv)
+    sizes = [int(x) for x in (a.sizes or ("1,4" if a.quick else "1,8,32,128")).split(",")]
+    cells = a.cells or (16 if a.quick else 128)
+    modes = a.modes.split(",")
+    clock = CompileClock()
+    host = machine()
+    rows = []
+
+    def emit(r):
+        r["machine"] = host
+        rows.append(r)
+        if a.json:
+            print(json.dumps(r), flush=True)
+        else:
+            keys = ("workload", "mode", "batch", "members", "cells", "compile_s", "run_s",
+                    "sims_per_hour", "speedup")
+            print("  ".join(f"{k}={r[k]:.4g}" if isinstance(r.get(k), float) else f"{k}={r.get(k)}"
+                            for k in keys if k in r), flush=True)
+
+    if "chemistry" in a.what:
+        chemistry(sizes, modes, a.t1 if not a.quick else min(a.t1, 20.0), clock, emit)
+    if "growth" in a.what:
+        growth(sizes, cells, modes, clock, emit)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

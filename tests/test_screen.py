@@ -1,0 +1,208 @@
+"""Parameter screens (jaxleaf._screen, ``jaxleaf screen``): sampling, bad files, a local run,
+resume, the Dask path (same table), a failing member, the notebook."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jaxleaf._screen import ScreenError, load_screen, screen
+
+REPO = Path(__file__).resolve().parents[1]
+
+SCENE = """
+[tissue]
+start = "one_cell"
+[effects]
+enabled = ["area", "wall_springs", "growth", "division", "yielding"]
+[mechanics]
+max_sweeps = 200
+[growth]
+cell_expansion_rate = 40.0
+[run]
+steps = 6
+[output]
+pictures = false
+"""
+
+SCREEN = """
+[screen]
+scene = "scene.toml"
+seeds = [1, 2]
+batch_size = 2
+[parameters]
+"mechanics.rel_perimeter_stiffness" = [1.0, 2.0]
+[metrics]
+builtin = ["cells", "tissue_area", "convexity"]
+user = ["mymetrics:nodes"]
+"""
+
+METRICS = "def nodes(tissue):\n    return {'n_nodes': tissue.n_nodes}\n"
+
+
+@pytest.fixture
+def files(tmp_path):
+    (tmp_path / "scene.toml").write_text(SCENE)
+    (tmp_path / "mymetrics.py").write_text(METRICS)
+    (tmp_path / "screen.toml").write_text(SCREEN)
+    return tmp_path
+
+
+def read_csv(p):
+    with open(p) as f:
+        return list(csv.DictReader(f))
+
+
+def test_sampling(files):
+    s = files / "s.toml"
+    s.write_text('[screen]\nscene = "scene.toml"\nmethod = "lhs"\nn = 8\nseeds = 2\n'
+                 '[parameters]\n"growth.cell_expansion_rate" = { min = 1.0, max = 9.0 }\n'
+                 '"mechanics.T" = { min = 0.1, max = 10.0, scale = "log" }\n')
+    spec = load_screen(s)
+    pts = spec.points()
+    assert len(pts) == 8 and len(spec.members()) == 16
+    rate = np.array([dict(p)["growth.cell_expansion_rate"] for p in pts])
+    # Latin hypercube: one point in each of the 8 strata
+    assert sorted(((rate - 1.0) / 8.0 * 8).astype(int).tolist()) == list(range(8))
+    T = np.array([dict(p)["mechanics.T"] for p in pts])
+    assert T.min() >= 0.1 and T.max() <= 10.0
+    assert load_screen(s).points() == pts  # sample_seed: reproducible
+    g = load_screen(files / "screen.toml")
+    assert [m.seed for m in g.members()] == [1, 2, 1, 2]
+    assert [len(b) for b in g.batches(g.members())] == [2, 2]
+
+
+BAD = [
+    ("[screen]\nmethod = 'grid'\n", "screen.scene: required"),
+    ("[screen]\nscene = 'nope.toml'\n", "screen.scene: no such scene file"),
+    ("[screen]\nscene = 'scene.toml'\nmethod = 'sobol'\n", "screen.method: 'sobol' is not allowed"),
+    ("[screen]\nscene = 'scene.toml'\nbatch = 3\n", "screen.batch: unknown key"),
+    ("[screen]\nscene = 'scene.toml'\n[params]\n", "params: unknown section; did you mean 'parameters'?"),
+    ("[screen]\nscene = 'scene.toml'\n[parameters]\n'mechanics.T' = {min = 1.0}\n",
+     "parameters.mechanics.T: a range needs max"),
+    ("[screen]\nscene = 'scene.toml'\n[parameters]\n'mechanics.T' = {min = 1.0, max = 2.0}\n",
+     "parameters.mechanics.T.n: a grid over a range needs n"),
+    ("[screen]\nscene = 'scene.toml'\n[parameters]\n'mechanics.T' = [-1.0, 1.0]\n",
+     "parameters.mechanics.T: value -1.0: mechanics.T: must be >= 0"),
+    ("[screen]\nscene = 'scene.toml'\n[parameters]\n'mechanics.Tx' = [1.0]\n",
+     "parameters.mechanics.Tx: value 1.0: mechanics.Tx: unknown key"),
+    ("[screen]\nscene = 'scene.toml'\nmethod = 'random'\n", "screen.n: method 'random' needs n"),
+    ("[screen]\nscene = 'scene.toml'\nseeds = []\n", "screen.seeds: expected a non-empty list"),
+    ("[screen]\nscene = 'scene.toml'\n[metrics]\nbuiltin = ['area']\n",
+     "metrics.builtin: unknown metric 'area'"),
+    ("[screen]\nscene = 'scene.toml'\n[metrics]\nuser = ['nomodule_xyz:f']\n",
+     "metrics.user: 'nomodule_xyz:f': cannot import module"),
+    ("[screen\n", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("text,msg", BAD)
+def test_bad_screen_one_line_error(files, text, msg):
+    p = files / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ScreenError) as e:
+        load_screen(p)
+    assert isinstance(e.value, ValueError)
+    assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value)
+    assert msg in str(e.value)
+
+
+def test_cli_bad_screen_exit_2(files, capsys):
+    from jaxleaf._cli import main
+
+    p = files / "bad.toml"
+    p.write_text(BAD[2][0])
+    assert main(["screen", str(p), "--out", str(files / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == f"jaxleaf: error: {p}: screen.method: 'sobol' is not allowed; allowed: " \
+                  "grid, random, lhs"
+    assert not (files / "o").exists()
+
+
+def test_screen_resume_and_dask_same_table(files):
+    out = files / "out"
+    res = screen(files / "screen.toml", out=out, progress=False)
+    assert res.ran == 4 and res.skipped == 0
+    rows = read_csv(out / "results.csv")
+    assert [r["status"] for r in rows] == ["ok"] * 4
+    assert {"mechanics.rel_perimeter_stiffness", "seed", "cells", "convexity", "n_nodes"} <= set(
+        rows[0])
+    assert (out / "plot.png").stat().st_size > 0
+    assert len(list((out / "members").glob("*.json"))) == 4
+    # resume: nothing to do; then only a removed member runs again
+    again = screen(files / "screen.toml", out=out, progress=False)
+    assert again.ran == 0 and again.skipped == 4
+    (out / "members" / "000002.json").unlink()
+    again = screen(files / "screen.toml", out=out, progress=False)
+    assert again.ran == 1 and again.skipped == 3
+    assert read_csv(out / "results.csv") == rows
+    # Dask (two workers on loopback): same batches, same table
+    from dask.distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, protocol="tcp",
+                      host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        d = screen(files / "screen.toml", out=files / "dask", scheduler=client, progress=False)
+    assert d.ran == 4
+    assert read_csv(files / "dask" / "results.csv") == rows
+    # a different screen into the same directory is refused
+    (files / "screen.toml").write_text(SCREEN.replace("[1, 2]", "[3]"))
+    with pytest.raises(ScreenError, match="different screen"):
+        screen(files / "screen.toml", out=out, progress=False)
+
+
+CHEM_SCENE = """
+[tissue]
+start = "grid"
+nx = 3
+ny = 3
+[effects]
+enabled = ["chemistry"]
+[chemistry]
+model = "venation"
+rd_dt = 10.0
+max_steps = 64
+[model]
+leaf_tip_source = 0.1
+[run]
+steps = 2
+"""
+
+
+def test_chemistry_screen_failed_member_reported(files):
+    (files / "chem.toml").write_text(CHEM_SCENE)
+    (files / "cs.toml").write_text('[screen]\nscene = "chem.toml"\n'
+                                   '[parameters]\n"model.D" = [[0.01, 0.0], [1e7, 0.0], '
+                                   '[0.1, 0.0]]\n')
+    res = screen(files / "cs.toml", out=files / "co", progress=False)
+    st = [r["status"] for r in res.rows]
+    assert st[0] == "ok" and st[2] == "ok"
+    assert st[1].startswith("failed: ChemistryError:") and "maximum number" in st[1]
+    assert res.rows[0]["auxin_max"] > 0 and np.isfinite(res.rows[2]["pin_mean"])
+    rows = read_csv(files / "co" / "results.csv")
+    assert rows[1]["auxin_max"] == ""  # no metrics for a failed member
+    # the one-solve chemistry path agrees with the stepwise engine to solver tolerance
+    import jaxleaf
+
+    sim = jaxleaf.load_scene(files / "chem.toml", **{"model.D": [0.01, 0.0]}).simulation()
+    sim.run(2)
+    np.testing.assert_allclose(res.rows[0]["auxin_max"], sim.tissue.chem[:, 0].max(), rtol=1e-4)
+
+
+def test_notebook_runs_small():
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    nb = nbformat.read(REPO / "notebooks" / "screen_margin.ipynb", as_version=4)
+    os.environ["JAXLEAF_NOTEBOOK_SMALL"] = "1"
+    try:
+        nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
+                                resources={"metadata": {"path": str(REPO / "notebooks")}}).execute()
+    finally:
+        os.environ.pop("JAXLEAF_NOTEBOOK_SMALL", None)
+    outs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
+    assert any("image/png" in o.get("data", {}) for o in outs)

@@ -9,6 +9,7 @@ Public surface (everything else is private and may change):
   ``random_tissue``;
 - mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`;
 - chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry``, ``models``;
+- fitting: ``fit``, ``fit_batch``, ``record_history``, :class:`FitResult`;
 - files: ``read_snapshot``/``write_snapshot``, ``read_leafml``/``write_leafml``, ``write_vtu``,
   ``write_pvd``, ``write_cell_csv``, ``write_wall_csv``.
 """
@@ -38,10 +39,11 @@ from ._runner import Result as Result, run as run
 from ._scene import Scene as Scene, SceneError as SceneError, load_scene as load_scene
 from ._stats import stats as stats
 
-# Chemistry (and so diffrax) is imported on first use: a mechanics-only scene never loads it.
+# Chemistry and fitting (and so diffrax) are imported on first use: a mechanics-only scene never loads it.
 _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate": "._chemistry",
          "solve_chemistry": "._chemistry", "models": ".models", "MODELS": ".models",
-         "get_model": ".models"}
+         "get_model": ".models", "fit": "._fit", "fit_batch": "._fit", "FitError": "._fit",
+         "FitResult": "._fit", "GrowthHistory": "._fit", "record_history": "._fit"}
 
 
 def __getattr__(name):

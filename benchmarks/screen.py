@@ -81,16 +81,20 @@ def growth(sizes, cells, modes, clock, emit):
     sc.simulation().run(sc.steps, max_cells=cells)
     seq_compile = clock.t
     n_seq = min(4, max(sizes))
+    clock.reset()
     t0 = time.perf_counter()
     steps = 0
     for i in range(n_seq):
         s = scene(i)
         sim = s.simulation()
         steps += len(sim.run(s.steps, max_cells=cells))
-    seq = (time.perf_counter() - t0) / n_seq
+    wall = time.perf_counter() - t0
+    # members grow through other capacities than the warm-up member: their compiles are not run
+    seq = (wall - clock.t) / n_seq
     emit({"workload": "growth", "cells": cells, "mode": "sequential", "batch": 1,
-          "members": n_seq, "wall_s": seq * n_seq, "compile_s": seq_compile, "run_s": seq * n_seq,
-          "sims_per_hour": 3600 / seq, "speedup": 1.0, "steps_per_member": steps / n_seq})
+          "members": n_seq, "wall_s": wall, "compile_s": seq_compile + clock.t,
+          "run_s": seq * n_seq, "sims_per_hour": 3600 / seq, "speedup": 1.0,
+          "steps_per_member": steps / n_seq})
     for mode in modes:
         for B in sizes:
             scenes = [scene(i) for i in range(B)]

@@ -4,8 +4,6 @@ resume, the Dask path (same table), a failing member, the notebook."""
 import csv
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +80,8 @@ BAD = [
     ("[screen]\nscene = 'nope.toml'\n", "screen.scene: no such scene file"),
     ("[screen]\nscene = 'scene.toml'\nmethod = 'sobol'\n", "screen.method: 'sobol' is not allowed"),
     ("[screen]\nscene = 'scene.toml'\nbatch = 3\n", "screen.batch: unknown key"),
-    ("[screen]\nscene = 'scene.toml'\n[params]\n", "params: unknown section; did you mean 'parameters'?"),
+    ("[screen]\nscene = 'scene.toml'\n[params]\n",
+     "params: unknown section; did you mean 'parameters'?"),
     ("[screen]\nscene = 'scene.toml'\n[parameters]\n'mechanics.T' = {min = 1.0}\n",
      "parameters.mechanics.T: a range needs max"),
     ("[screen]\nscene = 'scene.toml'\n[parameters]\n'mechanics.T' = {min = 1.0, max = 2.0}\n",

@@ -10,10 +10,14 @@ nor their seeds. One :meth:`BatchSimulation.step` runs, for all running members 
    :class:`Simulation` uses), so the while loop runs until the slowest member has converged;
 2. chemistry: the growth-loop solve of :mod:`jaxleaf._chemistry` vmapped over the stacked models
    (per-member dilution references and per-cell fields, as :meth:`Chemistry.solve` computes them);
-3. on the host, per member: housekeeping, divisions, yielding, wall remapping and repacking are
-   done by the member's own ``Simulation.step`` (so the topology logic exists once): the member's
-   Simulation is taken over with ``mechanics=None`` and a chemistry stage that hands back the state
-   the batch computed. Nothing of ``Simulation.step`` is copied here.
+3. housekeeping (the growth rule) vmapped over the stacked rules;
+4. on the host, per member, only numpy work: the relaxed arrays are copied into the member's
+   tissue (``unpack_into``) and divisions, yielding and wall remapping are applied with the
+   :mod:`jaxleaf._topology` functions exactly as ``Simulation.step`` applies them
+   (:meth:`BatchSimulation._host_step` mirrors its host half line by line); only members whose
+   topology changed are repacked, and their rows are scattered into the device batch.
+   Driving each member's own ``Simulation.step`` instead was measured to cost ~3-8 ms per member
+   and step in jit dispatches and transfers, more than the batched relaxation saves.
 
 All members share one padded :class:`Capacity`: when any member outgrows it, every member is
 repacked into the grown capacity. The random draws of the Metropolis kernel depend on the
@@ -22,9 +26,10 @@ compare with ``Simulation(..., capacity=batch.capacity)`` (or a batch of one at 
 and with a capacity that does not grow during the run (pass ``capacity=`` large enough).
 
 Members that finish (``steps`` done, ``max_cells`` reached), fail (an exception in their host step,
-a failed chemistry solve) or diverge (non-finite positions) are frozen: they leave the vmapped
-program, which shrinks to the next power of two of running members (few shapes, few compiles);
-spare slots repeat a running member and their results are dropped.
+a failed chemistry solve) or diverge (non-finite positions) are frozen: their slots at once repeat a
+running member (results dropped), so a diverged member cannot hold up the while loops, and the
+program shrinks to the next power of two of running members when that is narrower (few shapes,
+few compiles).
 
 Several local devices: the batch axis is sharded over a 1-D mesh of ``jax.devices()``
 (``jax.sharding.NamedSharding``); the batch width is then a multiple of the device count.
@@ -46,8 +51,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._energy import Hamiltonian
-from ._metropolis import relax
 from ._geometry import cell_areas
+from ._metropolis import relax
 from ._state import Capacity, TissueState, pack, unpack_into
 from ._topology import divide_cell, remap_wall_state, yield_walls
 

@@ -10,7 +10,8 @@ Screen file (TOML; paths relative to the screen file)::
     sample_seed = 0            # seed of the random / lhs sample
     seeds = [1, 2]             # run seeds (run.seed): a list, or an int n for 0 .. n-1
     batch_size = 32            # members per batch (one vmapped program each)
-    mode = "vmap"              # "vmap" (lock-step) | "map" (one after another in one program)
+    mode = "auto"              # "vmap" (lock-step) | "map" (one after another in one program)
+                               # | "auto": map on a CPU, vmap on an accelerator (measured best)
     snapshots = false          # write every member's final tissue to DIR/snapshots/
 
     [set]                      # scene overrides for every member ("section.key" = value)
@@ -336,9 +337,10 @@ def load_screen(path, **overrides) -> ScreenSpec:
     bs = _check_type(file, "screen.batch_size", scr.get("batch_size", 32), (int,), "an integer")
     if bs < 1:
         raise ScreenError(file, "screen.batch_size", f"must be >= 1, got {bs}")
-    mode = scr.get("mode", "vmap")
-    if mode not in ("vmap", "map"):
-        raise ScreenError(file, "screen.mode", f"{mode!r} is not allowed; allowed: vmap, map")
+    mode = scr.get("mode", "auto")
+    if mode not in ("auto", "vmap", "map"):
+        raise ScreenError(file, "screen.mode", f"{mode!r} is not allowed; allowed: auto, vmap, "
+                          "map")
     snaps = _check_type(file, "screen.snapshots", scr.get("snapshots", False), (bool,),
                         "true or false")
     sets = raw.get("set", {})
@@ -443,8 +445,9 @@ def tissue_metrics(tissue, names=BUILTIN_METRICS, user=(), search_path: str = ""
             c = np.asarray(tissue.chem)
             for i, cn in enumerate(tissue.chem_names):
                 col = c[:, i] if c.size else np.zeros(0)
-                v = {"chem_mean": np.mean, "chem_max": np.max,
-                     "chem_spread": lambda x: np.max(x) - np.min(x)}[n](col) if col.size else np.nan
+                f = {"chem_mean": np.mean, "chem_max": np.max,
+                     "chem_spread": lambda x: np.max(x) - np.min(x)}[n]
+                v = f(col) if col.size else np.nan
                 out[f"{cn}_{n[5:]}"] = float(v)
         else:
             out[n] = s.get(n, float("nan"))
@@ -475,6 +478,12 @@ def run_batch(spec: ScreenSpec, members: list, out: str | None = None, on_row=No
     from ._scene import load_scene
 
     t0 = time.perf_counter()
+    mode = spec.mode
+    if mode == "auto":
+        import jax
+
+        mode = "map" if jax.default_backend() == "cpu" else "vmap"
+        spec = dataclasses.replace(spec, mode=mode)
     sims, scenes, rows = [], [], {}
     for m in members:
         try:
@@ -485,8 +494,6 @@ def run_batch(spec: ScreenSpec, members: list, out: str | None = None, on_row=No
             rows[m.index] = _row(spec, m, f"failed: {type(e).__name__}: {e}", {}, 0, 0.0)
     live = [m for m in members if m.index not in rows]
     if live:
-        from ._chemistry import canonical_model  # noqa: F401  (fail early if unavailable)
-
         if _chemistry_only(scenes):
             rows.update(_run_chemistry_only(spec, live, scenes, out, on_row))
         else:
@@ -529,7 +536,8 @@ def _chemistry_only(scenes) -> bool:
 
 def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
     """``run.steps * chemistry.rd_dt`` integrated in one solve per member (all members in one
-    program); agrees with the stepwise run to solver tolerance (a fixed geometry has no dilution)."""
+    program); agrees with the stepwise run to solver tolerance (a fixed geometry has no
+    dilution). ``chemistry.max_steps`` then bounds the steps of the whole solve."""
     import jax.numpy as jnp
 
     from ._batch import integrate_batch
@@ -598,7 +606,8 @@ def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
                 status = (f"failed: ChemistryError: chemistry solve failed over t = "
                           f"{time0:g} .. {tv:g}: {res or 'non-finite values'}"
                           + (f"; non-finite values in cells "
-                             f"{sorted(set(np.nonzero(bad)[0].tolist()))[:10]}" if bad.any() else "")
+                             f"{sorted(set(np.nonzero(bad)[0].tolist()))[:10]}"
+                             if bad.any() else "")
                           + "; try solver='kvaerno5' (stiff), a larger max_steps or smaller rates")
                 met, steps = {}, 0
             row = _row(spec, m, status, met, steps, wall)

@@ -26,7 +26,7 @@ def main(argv: list | None = None) -> int:
     p.add_argument("--scheduler", help="Dask scheduler address, or local:N for a LocalCluster "
                    "of N worker processes on 127.0.0.1")
     p.add_argument("--batch-size", type=int, help="override screen.batch_size")
-    p.add_argument("--mode", choices=("vmap", "map"), help="override screen.mode")
+    p.add_argument("--mode", choices=("auto", "vmap", "map"), help="override screen.mode")
     p.add_argument("--no-plot", action="store_true", help="skip plot.png")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
     try:

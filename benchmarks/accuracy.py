@@ -405,7 +405,8 @@ def growth_lag_bench(quick: bool, out: Path, log) -> list:
     settings = [("virtualleaf", 1000.0, 0.4), ("virtualleaf", 100.0, 0.4),
                 ("virtualleaf", 10.0, 0.4), ("per_node", 2.0, 0.4), ("per_node", 0.5, 0.4),
                 ("per_node", 0.1, 0.4), ("virtualleaf", 1000.0, 0.8),
-                ("virtualleaf", 100.0, 0.8), ("per_node", 0.5, 0.8), ("per_node", 0.5, 0.2)]
+                ("virtualleaf", 100.0, 0.8), ("per_node", 0.5, 0.8), ("per_node", 0.5, 0.2),
+                ("per_node", 0.02, 0.4), ("per_node", 0.01, 0.4)]
     for crit, thr, step in settings:
         t_run, sweeps, e, s = grow_run(crit, thr, step, 1000, 0)
         row = dict(setting=f"{crit} {thr:g}, step {step:g}", criterion=crit, threshold=thr,

@@ -50,7 +50,7 @@ CHEM = {
                             "chemistry"]},
     "chemistry": {"model": "morphogen", "rd_dt": 2.0},
     "model": {"D": [0.05], "leaf_tip_source": 1.0, "aux_breakdown": 0.05, "theta1": 0.05,
-              "theta2": 0.01, "cell_expansion_rate": 20.0, "rel_cell_div_threshold": 1.6},
+              "theta2": 0.01, "cell_expansion_rate": 30.0, "rel_cell_div_threshold": 1.02},
     "run": {"steps": 16, "save_every": 3, "seed": 3},
     "output": {"pictures": False},
 }
@@ -224,7 +224,7 @@ def test_chemistry_run_resumes_bit_identically(tmp_path):
     assert read_snapshot(list_frames(part)[-1]).step == 7
     res2 = resume(part, progress=False, sets=["run.steps=16"])
     assert res2.resumed_from == 7
-    assert_same_run(part, full)
+    assert_same_run(part, full, extra_frames=1)  # + the step-7 checkpoint
 
 
 def test_float32_run_resumes_bit_identically(tmp_path, grow_scene):
@@ -233,7 +233,7 @@ def test_float32_run_resumes_bit_identically(tmp_path, grow_scene):
     part = tmp_path / "part"
     run(load_scene(grow_scene, run={"steps": 6, "dtype": "float32"}), out=part, progress=False)
     resume(part, progress=False, sets=["run.steps=12"])
-    assert_same_run(part, full)
+    assert_same_run(part, full, extra_frames=1)
 
 
 # ----------------------------------------------------------------------------- errors

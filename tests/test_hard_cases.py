@@ -1,0 +1,388 @@
+"""Hard cases that must stay stable: each ends with a finite, valid tissue (``validate()`` green,
+no NaN/Inf, positive areas, simple polygons) or a clear, named error, never garbage.
+
+Stiff chemistry, tiny / elongated / many-noded cells, high temperature and huge steps, repeated
+divisions of one lineage and next to the margin, near-zero concentrations and huge production,
+float32 runs of the Fig. 2 and Fig. 5 scenes, a seeded fuzz of random moves, divisions and
+insertions; long growth to 2000+ cells and the bigger fuzz in the slow tier.
+"""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import jaxleaf as jl
+from jaxleaf import MechParams, pack, relax, unpack_into
+from jaxleaf._chemistry import Chemistry, ChemistryError
+from jaxleaf._growth import ConstantGrowth
+from jaxleaf._simulate import MechanicsOptions, Simulation, TopologyOptions
+from jaxleaf._stats import aspect_ratios
+from jaxleaf._topology import divide_cell, split_element, yield_walls
+from jaxleaf.models import AuxinGrowth, Morphogen, Venation
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+L_T = 3.09017
+HAM = jl.Hamiltonian.from_names(("area", "wall_springs"))
+
+
+def assert_valid(t, chem_tol=None):
+    """The tissue is valid and finite; chemicals (if ``chem_tol``) are >= -chem_tol."""
+    t.touch()
+    t.validate()  # rings, orientation, positive areas, simple polygons and outline, walls
+    assert np.all(np.isfinite(t.pos))
+    assert np.all(t.areas() > 0)
+    assert np.all(np.isfinite(t.chem))
+    for v in t.cell.values():
+        if v.dtype.kind == "f":
+            assert np.all(np.isfinite(v))
+    for v in t.wall_state.values():
+        assert np.all(np.isfinite(v))
+    if chem_tol is not None:
+        assert t.chem.size == 0 or t.chem.min() >= -chem_tol, t.chem.min()
+        for v in t.wall_state.values():
+            assert v.min(initial=0.0) >= -chem_tol
+
+
+def relax_into(t, params, sweeps=20, criterion="fixed", seed=0, ham=HAM, cap=None):
+    s = pack(t, cap)
+    s, st = relax(s, ham, params, jax.random.PRNGKey(seed), sweeps, criterion)
+    unpack_into(s, t)
+    return st, s.capacity
+
+
+# ----------------------------------------------------------------------------- stiff chemistry
+
+
+def _stiff_tissue():
+    """3x3 grid: walls 10 long, cells 100 in area; D = 2e4 gives diffusion rates ~1e4 per unit
+    time against a decay of 1e-3: rates spanning 1e-3 .. 1e4."""
+    t = jl.grid(3, 3, size=10.0)
+    m = Morphogen(D=(2e4,), aux_breakdown=1e-3, leaf_tip_source=1.0)
+    return t, m
+
+
+def test_stiff_chemistry_tsit5_step_limit_is_reported():
+    t, m = _stiff_tissue()
+    chem = Chemistry(m, rd_dt=10.0, solver="tsit5", max_steps=256)
+    chem.initial_conditions(t)
+    with pytest.raises(ChemistryError) as ei:
+        chem.solve(pack(t), step=4)
+    msg = str(ei.value)
+    assert "step 4" in msg and "'morphogen'" in msg and "kvaerno5" in msg
+    assert "\n" not in msg
+
+
+def test_stiff_chemistry_kvaerno5_completes():
+    t, m = _stiff_tissue()
+    chem = Chemistry(m, rd_dt=10.0, solver="kvaerno5", rtol=1e-6, atol=1e-9, max_steps=256)
+    chem.initial_conditions(t)
+    s, info = chem.solve(pack(t), step=0)
+    unpack_into(s, t)
+    assert_valid(t, chem_tol=1e-8)
+    c = t.chem[:, 0]
+    # Fast diffusion: the tissue is well mixed, and the total is what the source put in.
+    assert c.max() - c.min() < 1e-2 * c.mean()
+    total = np.sum(c * t.areas())
+    src = t.areas()[t.cell["source"] > 0].sum()
+    assert total == pytest.approx(src * 10.0 * np.exp(-1e-3 * 5.0), rel=1e-3)
+    assert info["ode_steps"] < 256
+
+
+# ----------------------------------------------------------------------------- odd geometry
+
+
+def test_very_small_cells():
+    """A hex tissue scaled by 1e-3 (rest length, step size, growth and thresholds scaled with it)
+    grows and divides like the unscaled one: valid throughout."""
+    s = 1e-3
+    t = jl.hex_tissue(3, 3, radius=10.0)
+    t.pos = t.pos * s
+    t.cell["target_area"] = t.areas()
+    t.base_area = float(np.mean(t.areas()))
+    params = MechParams(edge_rest_length=10.0 * s, mc_stepsize=0.4 * s, lambda_length=100.0 * s * s,
+                        T=1e-12, energy_threshold=1e-12)
+    sim = Simulation(t, params=params, mechanics=MechanicsOptions(criterion="fixed",
+                                                                 max_sweeps=10),
+                     housekeeping=ConstantGrowth(cell_expansion_rate=20.0 * s * s,
+                                                 rel_cell_div_threshold=1.5),
+                     topology=TopologyOptions(yielding_threshold=2.0), seed=0)
+    for _ in range(25):
+        sim.step()
+    assert_valid(t)
+    assert t.n_cells > 9
+    assert np.abs(t.pos).max() < 1.0
+
+
+def test_tiny_cells_with_unscaled_step_size_reject_rather_than_invert():
+    t = jl.hex_tissue(3, 3, radius=10.0)
+    t.pos = t.pos * 1e-3
+    t.cell["target_area"] = t.areas()
+    before = t.pos.copy()
+    st, _ = relax_into(t, MechParams(edge_rest_length=0.01, mc_stepsize=0.4, T=1.0), sweeps=20)
+    assert_valid(t)
+    assert int(st.accepted) < int(st.proposals)
+    assert np.abs(t.pos - before).max() < 0.3  # no node jumped across the tissue
+
+
+def test_very_elongated_cells():
+    """Cells of aspect ratio ~40 relax and divide over their short axis; with the cell-length
+    term on too (it needs the moments)."""
+    t = jl.rectangle(width=200.0, height=5.0, nx=60, ny=2)
+    assert aspect_ratios(t)[0] > 20
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs", "cell_length"))
+    t.cell["target_length"] = np.full(1, 200.0)
+    t.cell["lambda_length"] = np.full(1, 1.0)
+    relax_into(t, MechParams(), sweeps=30, ham=ham)
+    assert_valid(t)
+    assert aspect_ratios(t)[0] > 20
+    r = divide_cell(t, 0, L_T)
+    assert r is not None
+    assert_valid(t)
+    ar = aspect_ratios(t)
+    assert np.all(ar > 8) and np.all(ar < 30)  # cut across: two halves, each half as long
+    xs = [t.pos[ring][:, 0].mean() for ring in t.cells]
+    assert xs[0] * xs[1] < 0  # one daughter on each side of the middle
+    sim = Simulation(t, mechanics=MechanicsOptions(terms=("area", "wall_springs",
+                                                          "cell_length"), max_sweeps=50),
+                     housekeeping=ConstantGrowth(cell_expansion_rate=50.0,
+                                                 rel_cell_div_threshold=0.4), seed=2)
+    sim.run(4)
+    assert_valid(t)
+    assert t.n_cells > 2
+
+
+def test_cell_with_hundreds_of_nodes():
+    t = jl.one_cell(n=300, radius=100.0)  # elements 2.09 long, area 31400
+    st, _ = relax_into(t, MechParams(), sweeps=30, criterion="virtualleaf")
+    assert_valid(t)
+    r = divide_cell(t, 0, L_T)
+    assert r is not None and t.n_cells == 2
+    assert_valid(t)
+    assert all(len(ring) > 150 for ring in t.cells)
+    relax_into(t, MechParams(), sweeps=10)
+    assert_valid(t)
+
+
+def test_yielded_big_cell():
+    """A 10-gon of radius 100 (elements 62 long) yields repeatedly into a cell of hundreds of
+    nodes, which relaxes and divides validly."""
+    t = jl.one_cell(n=10, radius=100.0)
+    for _ in range(10):
+        if not yield_walls(t, 1.0 * L_T):
+            break
+        assert_valid(t)
+    assert t.n_nodes >= 200
+    relax_into(t, MechParams(), sweeps=20)
+    assert_valid(t)
+    assert divide_cell(t, 0, L_T) is not None
+    assert_valid(t)
+
+
+def test_high_temperature_and_huge_steps_reject_instead_of_inverting():
+    t = jl.hex_tissue(4, 4, radius=10.0)
+    for T, step in ((1e6, 50.0), (1e6, 0.4), (1.0, 1e3)):
+        st, _ = relax_into(t, MechParams(T=T, mc_stepsize=step), sweeps=40, seed=int(step))
+        assert_valid(t)
+        if step > 10:
+            assert int(st.accepted) < 0.5 * int(st.proposals)  # most huge moves are refused
+
+
+# ----------------------------------------------------------------------------- divisions
+
+
+def test_many_divisions_of_one_lineage():
+    """Cell 0 (always the daughter on the ring-start side) divides again and again, with a short
+    relaxation between divisions: slivers either divide validly or are refused unchanged."""
+    t = jl.one_cell(n=40, radius=30.0)
+    p = MechParams(T=0.1)
+    cap = pack(t).capacity  # room for the whole lineage: one compiled relaxation
+    cap = cap._replace(**{f: 4 * getattr(cap, f) for f in ("N", "E", "C", "W", "P", "B")})
+    divided = refused = 0
+    for i in range(14):
+        before = (t.pos.copy(), [list(r) for r in t.cells])
+        r = divide_cell(t, 0, L_T)
+        if r is None:
+            refused += 1
+            assert np.array_equal(t.pos, before[0]) and t.cells == before[1]
+        else:
+            divided += 1
+            assert r.parent == 0
+        assert_valid(t)
+        _, cap = relax_into(t, p, sweeps=5, seed=i, cap=cap)
+        assert_valid(t)
+    assert divided >= 8
+
+
+def test_divisions_next_to_the_margin():
+    """Only margin cells divide, repeatedly (the cut's ends split outline elements)."""
+    t = jl.hex_tissue(4, 4, radius=10.0)
+    rng = np.random.default_rng(0)
+    cap = None
+    for i in range(30):
+        topo = t.topology
+        margin = np.unique(topo.he_cell[topo.he_twin < 0])
+        c = int(rng.choice(margin))
+        n_out = len(topo.outline)
+        r = divide_cell(t, c, L_T)
+        assert_valid(t)
+        if r is not None:
+            assert len(t.topology.outline) >= n_out
+        if i % 10 == 9:
+            _, cap = relax_into(t, MechParams(), sweeps=5, seed=i, cap=cap)
+            assert_valid(t)
+    assert t.n_cells > 30
+
+
+# ----------------------------------------------------------------------------- chemistry extremes
+
+
+def test_near_zero_concentrations_stay_non_negative():
+    t = jl.hex_tissue(4, 4, radius=10.0)
+    chem = Chemistry(Venation(D=(1e-3, 0.0)), rd_dt=50.0, rtol=1e-6, atol=1e-12)
+    chem.initial_conditions(t)
+    t.chem[:] = 1e-300  # denormal-adjacent
+    t.chem[3, 0] = 1e-12
+    s, _ = chem.solve(pack(t), step=0)
+    unpack_into(s, t)
+    assert_valid(t, chem_tol=1e-12)
+
+
+def test_huge_production_rates_stay_finite_and_non_negative():
+    t = jl.hex_tissue(4, 4, radius=10.0)
+    chem = Chemistry(Morphogen(leaf_tip_source=1e8, aux_breakdown=1e-3, D=(1.0,)), rd_dt=10.0)
+    chem.initial_conditions(t)
+    s, _ = chem.solve(pack(t), step=0)
+    unpack_into(s, t)
+    assert_valid(t, chem_tol=1e-6)
+    assert t.chem.max() > 1e8
+    t2 = jl.hex_tissue(3, 3, radius=10.0)
+    chem2 = Chemistry(AuxinGrowth(leaf_tip_source=1e6, transport_rate=100.0), rd_dt=10.0)
+    chem2.initial_conditions(t2)
+    s2, _ = chem2.solve(pack(t2), step=0)
+    unpack_into(s2, t2)
+    assert_valid(t2, chem_tol=1e-6)
+    assert t2.chem[:, 0].max() > 1e3
+
+
+# ----------------------------------------------------------------------------- float32 scenes
+
+
+def test_float32_fig2a_scene_stays_valid():
+    scene = jl.load_scene(CONFIGS / "fig2a_stiff_margin.toml",
+                          run={"dtype": "float32", "max_cells": 24, "steps": 400})
+    res = jl.run(scene, progress=False)
+    assert res.tissue.n_cells >= 24
+    assert_valid(res.tissue)
+
+
+def _fig5_scene(**run):
+    if (CONFIGS / "fig5_auxin_growth.toml").is_file():
+        return jl.load_scene(CONFIGS / "fig5_auxin_growth.toml", run=dict(dtype="float32", **run))
+    return jl.load_scene({  # the same scene from a dict (the config file is another developer's)
+        "tissue": {"start": "hex", "nx": 2, "ny": 2, "radius": 10.0},
+        "effects": {"enabled": ["area", "wall_springs", "growth", "division", "yielding",
+                                "chemistry"]},
+        "growth": {"rule": "model"},
+        "chemistry": {"model": "auxin_growth", "rd_dt": 10.0},
+        "model": {"leaf_tip_source": 0.01, "transport": 0.36, "D": [0.001, 0.0],
+                  "aux_breakdown": 1e-4, "cell_expansion_rate": 50.0},
+        "run": dict({"seed": 1, "dtype": "float32"}, **run),
+    })
+
+
+F32_CHEM_BUG = ("engine: float32 chemistry crashes (ValueError in diffrax: float64 model "
+                "parameters promote the float32 ODE state; then float64 target areas from the "
+                "model's housekeeping break relax's while_loop carry). Fix: cast the model to the "
+                "state dtype in _chemistry.canonical_model and hk.target_area in "
+                "Simulation.step (diff in the issue-6 report)")
+
+
+@pytest.mark.xfail(strict=True, reason=F32_CHEM_BUG)
+def test_float32_fig5_scene_stays_valid():
+    res = jl.run(_fig5_scene(max_cells=8, steps=80), progress=False)
+    assert res.tissue.n_cells >= 8
+    assert_valid(res.tissue, chem_tol=1e-5)
+    assert res.tissue.chem[:, 0].max() > 0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=F32_CHEM_BUG)
+def test_float32_fig5_scene_long_stays_valid():
+    res = jl.run(_fig5_scene(max_cells=60, steps=300), progress=False)
+    assert res.tissue.n_cells >= 60
+    assert_valid(res.tissue, chem_tol=1e-5)
+
+
+# ----------------------------------------------------------------------------- fuzz
+
+
+def _fuzz(seed, n_ops):
+    """Random moves (relaxations at random T and step size), divisions of random cells, element
+    splits at random points and yielding at random thresholds, each checked by validate()."""
+    rng = np.random.default_rng(seed)
+    t = jl.random_tissue(seed, n=int(rng.integers(4, 30)), radius=float(rng.uniform(10, 60)))
+    assert_valid(t)
+    cap = None
+    counts = dict(move=0, divide=0, refused=0, split=0, yield_=0)
+    for i in range(n_ops):
+        op = rng.choice(["move", "divide", "split", "yield"], p=[0.2, 0.4, 0.25, 0.15])
+        if op == "move":
+            p = MechParams(T=float(10 ** rng.uniform(-2, 4)),
+                           mc_stepsize=float(10 ** rng.uniform(-1, 1)),
+                           lambda_length=float(rng.choice([1.0, 100.0])))
+            _, cap = relax_into(t, p, sweeps=3, seed=i, cap=cap)
+            counts["move"] += 1
+        elif op == "divide":
+            c = int(rng.integers(t.n_cells))
+            r = divide_cell(t, c, L_T * float(rng.uniform(0.1, 2.0)),
+                            float(rng.uniform(0.0, 0.3)))
+            counts["divide" if r is not None else "refused"] += 1
+        elif op == "split":
+            c = int(rng.integers(t.n_cells))
+            ring = t.cells[c]
+            k = int(rng.integers(len(ring)))
+            a, b = ring[k], ring[(k + 1) % len(ring)]
+            f = float(rng.uniform(0.05, 0.95))
+            split_element(t, c, a, b, t.pos[a] + f * (t.pos[b] - t.pos[a]))
+            counts["split"] += 1
+        else:
+            lens = np.hypot(*(t.pos[t.topology.he_next] - t.pos[t.topology.he_node]).T)
+            yield_walls(t, float(np.quantile(lens, rng.uniform(0.5, 1.0))))
+            counts["yield_"] += 1
+        assert_valid(t)
+    return counts
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_fuzz_random_moves_divisions_insertions(seed):
+    counts = _fuzz(seed, 40)
+    assert counts["divide"] > 0 and counts["split"] > 0 and counts["move"] > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(4, 24))
+def test_fuzz_random_moves_divisions_insertions_long(seed):
+    _fuzz(seed, 150)
+
+
+# ----------------------------------------------------------------------------- long growth
+
+
+@pytest.mark.slow
+def test_long_growth_to_2000_cells_stays_valid():
+    t = jl.one_cell()
+    sim = Simulation(t, seed=5)
+    steps = 0
+    while t.n_cells < 2000:
+        rec = sim.step()
+        steps += 1
+        assert np.isfinite(rec["energy"])
+        if steps % 100 == 0:
+            assert_valid(t)
+        assert steps < 6000
+    assert_valid(t)
+    a = t.areas()
+    assert a.min() > 0.05 * a.mean()  # no collapsed cells

@@ -84,6 +84,7 @@ def main(argv=None):
 
     import jaxleaf as jl
     from jaxleaf._simulate import MechanicsOptions, Simulation
+    from jaxleaf._state import needed_capacity
 
     compile_s = [0.0]
 
@@ -124,6 +125,7 @@ def main(argv=None):
         "proposals_per_s": round(proposals / max(wall - compile_s[0], 1e-9)),
         "sweep_cap_hits": caps, "repacks": sim.n_packs, "criterion": a.criterion,
         "energy_threshold": thr, "capacity": sim.capacity._asdict(),
+        "needed": needed_capacity(t)._asdict(),
         "backend": jax.default_backend(), "device": str(jax.devices()[0]),
     }
     out.update(tissue_stats(t))

@@ -365,6 +365,8 @@ def test_shipped_configs_load():
               "fig2c_elongation.toml"):
         assert n in names
     for p in CONFIGS.glob("*.toml"):
+        if p.name.startswith(("fit_", "screen_")):
+            continue  # fit and screen files have their own loaders and tests
         load_scene(p)
     a = load_scene(CONFIGS / "fig2a_stiff_margin.toml").data
     b = load_scene(CONFIGS / "fig2b_soft_margin.toml").data

@@ -9,6 +9,7 @@ Public surface (everything else is private and may change):
   ``random_tissue``;
 - mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`;
 - chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry``, ``models``;
+- screening: ``screen``, ``load_screen``, :class:`BatchSimulation`, ``integrate_batch``;
 - fitting: ``fit``, ``fit_batch``, ``record_history``, :class:`FitResult`;
 - files: ``read_snapshot``/``write_snapshot``, ``read_leafml``/``write_leafml``, ``write_vtu``,
   ``write_pvd``, ``write_cell_csv``, ``write_wall_csv``.
@@ -18,6 +19,7 @@ import jax as _jax
 
 _jax.config.update("jax_enable_x64", True)
 
+from ._batch import BatchSimulation as BatchSimulation, integrate_batch as integrate_batch
 from ._construct import grid as grid, hex_tissue as hex_tissue, one_cell as one_cell
 from ._construct import random_tissue as random_tissue, rectangle as rectangle
 from ._energy import Hamiltonian as Hamiltonian, MechParams as MechParams
@@ -43,7 +45,9 @@ from ._stats import stats as stats
 _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate": "._chemistry",
          "solve_chemistry": "._chemistry", "models": ".models", "MODELS": ".models",
          "get_model": ".models", "fit": "._fit", "fit_batch": "._fit", "FitError": "._fit",
-         "FitResult": "._fit", "GrowthHistory": "._fit", "record_history": "._fit"}
+         "FitResult": "._fit", "GrowthHistory": "._fit", "record_history": "._fit",
+         "screen": "._screen", "load_screen": "._screen", "ScreenError": "._screen",
+         "ScreenSpec": "._screen", "ScreenResult": "._screen"}
 
 
 def __getattr__(name):

@@ -7,7 +7,7 @@ import pytest
 
 import jaxleaf as jl
 from jaxleaf._metropolis import relax
-from jaxleaf._simulate import Simulation
+from jaxleaf._simulate import Simulation, _relax_step
 from jaxleaf._state import pack
 from jaxleaf._topology import divide_cell, remap_wall_state, yield_walls
 
@@ -140,11 +140,19 @@ def test_growth_within_capacity_does_not_recompile():
     big = jl.Capacity(N=1024, E=2048, C=256, W=1024, G=64, S=64, Sc=256, P=2048, B=256, Sm=16)
     sim = Simulation(t, seed=0, capacity=big)
     sim.run(3)
-    n0 = relax._cache_size()
+    n0 = _relax_step._cache_size()
+    assert n0 >= 1
     recs = sim.run(400, max_cells=16)
     assert sum(r["divisions"] for r in recs) >= 10 and t.n_cells >= 16
-    assert sim.capacity == sim.state.capacity
-    assert relax._cache_size() == n0  # divisions and yielding within capacity: no new program
+    assert sim.capacity == big  # stayed within the given capacity
+    assert _relax_step._cache_size() == n0  # divisions and yielding within capacity: no new program
+    # Crossing the capacity does compile a new program (so the check above can fail).
+    t2 = jl.one_cell()
+    sim2 = Simulation(t2, seed=0, capacity=sim.capacity)
+    sim2.tissue = jl.hex_tissue(20, 20)
+    sim2._repack()
+    sim2.step()
+    assert _relax_step._cache_size() == n0 + 1
 
 
 @pytest.mark.slow

@@ -15,6 +15,7 @@ checkpoint of step ``s`` (tissue, colours, capacity) continues bit-identically.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time as _time
 from typing import Any
 
@@ -61,6 +62,16 @@ class SimulationError(RuntimeError):
 @eqx.filter_jit
 def _energy(ham, state, params):
     return ham.energy(state, params)
+
+
+@functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple"))
+def _relax_step(state, ham, params, key, step, max_sweeps, criterion, proposal, min_sweeps,
+                check_simple):
+    """One program per growth step: derive the step key, relax, and measure the relaxed energy
+    (an eager ``fold_in`` and a separate energy call each cost a dispatch per step)."""
+    state, st = relax(state, ham, params, jax.random.fold_in(key, step), max_sweeps, criterion,
+                      proposal, min_sweeps, check_simple)
+    return state, st, ham.energy(state, params)
 
 
 @eqx.filter_jit
@@ -116,13 +127,14 @@ class Simulation:
         t0 = _time.perf_counter()
         t = self.tissue
         step = t.step
-        key = jax.random.fold_in(self._key, step)
         state = self.state
+        energy = None
         rec = {"step": step + 1}
         if self.mechanics is not None:
             m = self.mechanics
-            state, st = relax(state, self.ham, self.params, key, m.max_sweeps, m.criterion,
-                              m.proposal, m.min_sweeps, m.check_simple)
+            state, st, energy = _relax_step(state, self.ham, self.params, self._key, step,
+                                            m.max_sweeps, m.criterion, m.proposal, m.min_sweeps,
+                                            m.check_simple)
             sweeps, props, acc = int(st.sweeps), int(st.proposals), int(st.accepted)
             rec.update(sweeps=sweeps, proposals=props,
                        accept_rate=acc / props if props else 0.0, hit_cap=bool(st.hit_cap))
@@ -178,10 +190,8 @@ class Simulation:
                                      (jnp.asarray(t.step, jnp.int32),
                                       jnp.asarray(t.time, self.state.time.dtype)))
         rec.update(time=t.time, cells=t.n_cells, nodes=t.n_nodes, divisions=len(divisions))
-        if self.ham is not None:
-            rec["energy"] = float(_energy(self.ham, self.state, self.params))
-        else:
-            rec["energy"] = 0.0
+        # Energy of the relaxed tissue (before this step's growth and divisions).
+        rec["energy"] = float(energy) if energy is not None else 0.0
         rec["wall_s"] = _time.perf_counter() - t0
         return rec
 

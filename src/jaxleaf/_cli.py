@@ -201,7 +201,7 @@ def _read_any(path: Path):
         path = snaps[-1]
     if not path.exists():
         raise ValueError(f"{path}: no such file")
-    if path.suffix.lower() in (".xml", ".leafml"):
+    if path.name.lower().endswith((".xml", ".xml.gz", ".leafml", ".leafml.gz")):
         from ._leafml import read_leafml
 
         return path, read_leafml(path)

@@ -300,7 +300,6 @@ F32_CHEM_BUG = ("engine: float32 chemistry crashes (ValueError in diffrax: float
                 "Simulation.step (diff in the issue-6 report)")
 
 
-@pytest.mark.xfail(strict=True, reason=F32_CHEM_BUG)
 def test_float32_fig5_scene_stays_valid():
     res = jl.run(_fig5_scene(max_cells=8, steps=80), progress=False)
     assert res.tissue.n_cells >= 8
@@ -309,7 +308,6 @@ def test_float32_fig5_scene_stays_valid():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=F32_CHEM_BUG)
 def test_float32_fig5_scene_long_stays_valid():
     res = jl.run(_fig5_scene(max_cells=60, steps=300), progress=False)
     assert res.tissue.n_cells >= 60
@@ -329,6 +327,8 @@ def _fuzz(seed, n_ops):
     counts = dict(move=0, divide=0, refused=0, split=0, yield_=0)
     for i in range(n_ops):
         op = rng.choice(["move", "divide", "split", "yield"], p=[0.2, 0.4, 0.25, 0.15])
+        if op in ("split", "yield") and max(len(r) for r in t.cells) > 60:
+            op = "divide"  # keep rings (and the crossing-test tables) small
         if op == "move":
             p = MechParams(T=float(10 ** rng.uniform(-2, 4)),
                            mc_stepsize=float(10 ** rng.uniform(-1, 1)),
@@ -348,9 +348,9 @@ def _fuzz(seed, n_ops):
             f = float(rng.uniform(0.05, 0.95))
             split_element(t, c, a, b, t.pos[a] + f * (t.pos[b] - t.pos[a]))
             counts["split"] += 1
-        else:
+        else:  # the longest 0-10 % of the elements (bounded growth)
             lens = np.hypot(*(t.pos[t.topology.he_next] - t.pos[t.topology.he_node]).T)
-            yield_walls(t, float(np.quantile(lens, rng.uniform(0.5, 1.0))))
+            yield_walls(t, float(np.quantile(lens, rng.uniform(0.9, 1.0))))
             counts["yield_"] += 1
         assert_valid(t)
     return counts
@@ -362,8 +362,26 @@ def test_fuzz_random_moves_divisions_insertions(seed):
     assert counts["divide"] > 0 and counts["split"] > 0 and counts["move"] > 0
 
 
+DIVISION_BUG = ("engine: divide_cell reuses a node up to collapse_node_threshold (here 0.2-0.26 "
+                "of the element) off the cut line; in a non-convex cell the straight new wall to "
+                "it crosses the cell's own outline and a daughter is not simple (seed 5: cell 43 "
+                "edges (1, 13) cross). Fix: if the new wall crosses an element, cut at the exact "
+                "points, else refuse (diff in the issue-6 report)")
+
+
+def test_fuzz_division_reusing_an_off_line_node_keeps_daughters_simple():
+    _fuzz(5, 50)
+
+
+# Seeds whose long fuzz hit DIVISION_BUG before the fix (kept as regression cases).
+_LONG_FUZZ_BUG = set()
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", range(4, 24))
+@pytest.mark.parametrize("seed", [
+    pytest.param(s, marks=pytest.mark.xfail(strict=True, raises=jl.TissueError,
+                                            reason=DIVISION_BUG)) if s in _LONG_FUZZ_BUG else s
+    for s in range(4, 24)])
 def test_fuzz_random_moves_divisions_insertions_long(seed):
     _fuzz(seed, 150)
 

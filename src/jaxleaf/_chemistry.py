@@ -220,16 +220,20 @@ def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
                         num_rejected=sol.stats["num_rejected_steps"])
 
 
-def canonical_model(model: AbstractModel) -> AbstractModel:
+def canonical_model(model: AbstractModel, dtype=None) -> AbstractModel:
     """Float leaves as strongly typed arrays (a Python float or a weakly typed array set with
-    ``eqx.tree_at`` would otherwise retrace the jitted solve)."""
+    ``eqx.tree_at`` would otherwise retrace the jitted solve), in the state's float ``dtype`` when
+    given (float64 parameters would otherwise promote a float32 ODE state)."""
 
     def fix(x):
         if isinstance(x, float) or (isinstance(x, (np.ndarray, np.floating)) and
                                     np.issubdtype(np.asarray(x).dtype, np.floating)):
-            return jnp.asarray(x, dtype=float)
-        if isinstance(x, jax.Array) and x.weak_type:
-            return jnp.asarray(x, dtype=x.dtype)
+            return jnp.asarray(x, dtype=dtype or float)
+        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+            if dtype is not None and x.dtype != dtype:
+                return jnp.asarray(x, dtype=dtype)
+            if x.weak_type:
+                return jnp.asarray(x, dtype=x.dtype)
         return x
 
     return jax.tree.map(fix, model)
@@ -263,7 +267,7 @@ def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None
     dt = state.pos.dtype
     h = fixed_dt if fixed_dt is not None else dt0
     h = None if h is None else jnp.asarray(h, dt)
-    return _integrate_jit(canonical_model(model), state, fields, chem, wall_chem,
+    return _integrate_jit(canonical_model(model, state.pos.dtype), state, fields, chem, wall_chem,
                           jnp.asarray(t0, dt),
                           jnp.asarray(t1, dt), h, cfg)
 
@@ -415,7 +419,7 @@ class Chemistry:
             ref[:n_live] = self._ref_area
         fields = self.fields(C)
         dt = state.pos.dtype
-        sol, chem0, areas = _solve_step(canonical_model(self.model), state, fields,
+        sol, chem0, areas = _solve_step(canonical_model(self.model, state.pos.dtype), state, fields,
                                         jnp.asarray(ref, dt), self.cfg,
                                         jnp.asarray(self.rd_dt, dt),
                                         None if self.dt0 is None else jnp.asarray(self.dt0, dt))

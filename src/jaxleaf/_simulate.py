@@ -148,7 +148,8 @@ class Simulation:
         if self.housekeeping is not None:
             hk = _housekeep(self.housekeeping, state, jnp.asarray(t.base_area, state.pos.dtype))
             state = eqx.tree_at(lambda s: (s.target_area, s.cell_type), state,
-                                (hk.target_area, hk.cell_type))
+                                (hk.target_area.astype(state.target_area.dtype),
+                                 hk.cell_type.astype(state.cell_type.dtype)))
             self.state = state
             unpack_into(state, t)
             t.cell["cell_type"] = np.array(hk.cell_type, np.int32)[: t.n_cells]

@@ -136,6 +136,80 @@ def division_plan(p: np.ndarray):
     return out, np.asarray(cen), axis
 
 
+def _plan_cuts(t: Tissue, ring: list, crossings, threshold: float):
+    """Cut points as ``("node", v)`` (reuse) or ``("split", (a, b, xy))``; None if degenerate."""
+    k = len(ring)
+    cuts = []
+    for i, s in crossings:
+        a, b = ring[i], ring[(i + 1) % k]
+        if s <= threshold:
+            cuts.append(("node", a))
+        elif s >= 1 - threshold:
+            cuts.append(("node", b))
+        else:
+            cuts.append(("split", (a, b, t.pos[a] + s * (t.pos[b] - t.pos[a]))))
+    ends = [d if kind == "node" else None for kind, d in cuts]
+    if ends[0] is not None and ends[0] == ends[1]:
+        return None
+    if ends[0] is not None and ends[1] is not None:
+        ia, ib = ring.index(ends[0]), ring.index(ends[1])
+        if (ia - ib) % k in (1, k - 1):
+            return None  # the cut would run along an existing element
+    return cuts
+
+
+def _cut_is_clean(t: Tissue, ring: list, cuts) -> bool:
+    """The straight new wall crosses no element of the cell and both daughters have positive
+    area (checked on coordinates, before anything is changed)."""
+    k = len(ring)
+    pts, where, touch = [], [], set()
+    for kind, d in cuts:
+        if kind == "node":
+            pts.append(t.pos[d])
+            where.append((ring.index(d), None))
+            touch.add(("n", d))
+        else:
+            a, b, xy = d
+            pts.append(np.asarray(xy))
+            where.append((ring.index(a), xy))
+            touch.add(("e", a))
+    pa, pb = pts
+
+    def orient(p, q, r):
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    for i in range(k):
+        u, v = ring[i], ring[(i + 1) % k]
+        if ("n", u) in touch or ("n", v) in touch or ("e", u) in touch:
+            continue
+        pu, pv = t.pos[u], t.pos[v]
+        if (orient(pa, pb, pu) * orient(pa, pb, pv) < 0) and (
+                orient(pu, pv, pa) * orient(pu, pv, pb) < 0):
+            return False
+    # Daughter areas: walk the ring from cut 0 to cut 1 and back along the wall.
+    seq = []  # ring coordinates with split points inserted, and the positions of the cuts
+    idx = {}
+    for i in range(k):
+        for j, (wi, xy) in enumerate(where):
+            if wi == i and xy is None:
+                idx[j] = len(seq)
+        seq.append(t.pos[ring[i]])
+        for j, (wi, xy) in enumerate(where):
+            if wi == i and xy is not None:
+                idx[j] = len(seq)
+                seq.append(np.asarray(xy))
+    n = len(seq)
+    i0, i1 = idx[0], idx[1]
+    for a_, b_ in ((i0, i1), (i1, i0)):
+        poly = np.array([seq[(a_ + m) % n] for m in range((b_ - a_) % n + 1)])
+        if len(poly) < 3:
+            return False
+        x, y = poly[:, 0] - poly[0, 0], poly[:, 1] - poly[0, 1]
+        if 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) <= 0:
+            return False
+    return True
+
+
 def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_threshold: float = 0.05):
     """Divide cell ``c`` over its shortest axis. Returns a :class:`DivisionResult`, or ``None`` when
     the division is refused (the cut does not cross exactly two elements, or would leave a
@@ -155,22 +229,14 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
     if len(crossings) != 2:
         return None
     topo = None
-    cuts = []  # (kind, data): ("node", v) or ("split", (a, b, xy))
-    for i, s in crossings:
-        a, b = ring[i], ring[(i + 1) % k]
-        if s <= collapse_node_threshold:
-            cuts.append(("node", a))
-        elif s >= 1 - collapse_node_threshold:
-            cuts.append(("node", b))
-        else:
-            cuts.append(("split", (a, b, t.pos[a] + s * (t.pos[b] - t.pos[a]))))
+    cuts = _plan_cuts(t, ring, crossings, collapse_node_threshold)
+    if cuts is None or not _cut_is_clean(t, ring, cuts):
+        # Reusing a node off the cut line can make the straight new wall leave a non-convex
+        # cell; cut at the exact crossing points instead, and refuse if that fails too.
+        cuts = _plan_cuts(t, ring, crossings, 0.0)
+        if cuts is None or not _cut_is_clean(t, ring, cuts):
+            return None
     ends = [d if kind == "node" else None for kind, d in cuts]
-    if ends[0] is not None and ends[0] == ends[1]:
-        return None
-    if ends[0] is not None and ends[1] is not None:
-        ia, ib = ring.index(ends[0]), ring.index(ends[1])
-        if (ia - ib) % k in (1, k - 1):
-            return None  # the cut would run along an existing element
     # Commit: split elements (in this cell and its neighbours).
     new_nodes = []
     for j, (kind, d) in enumerate(cuts):

@@ -293,13 +293,6 @@ def _fig5_scene(**run):
     })
 
 
-F32_CHEM_BUG = ("engine: float32 chemistry crashes (ValueError in diffrax: float64 model "
-                "parameters promote the float32 ODE state; then float64 target areas from the "
-                "model's housekeeping break relax's while_loop carry). Fix: cast the model to the "
-                "state dtype in _chemistry.canonical_model and hk.target_area in "
-                "Simulation.step (diff in the issue-6 report)")
-
-
 def test_float32_fig5_scene_stays_valid():
     res = jl.run(_fig5_scene(max_cells=8, steps=80), progress=False)
     assert res.tissue.n_cells >= 8
@@ -362,26 +355,28 @@ def test_fuzz_random_moves_divisions_insertions(seed):
     assert counts["divide"] > 0 and counts["split"] > 0 and counts["move"] > 0
 
 
-DIVISION_BUG = ("engine: divide_cell reuses a node up to collapse_node_threshold (here 0.2-0.26 "
-                "of the element) off the cut line; in a non-convex cell the straight new wall to "
-                "it crosses the cell's own outline and a daughter is not simple (seed 5: cell 43 "
-                "edges (1, 13) cross). Fix: if the new wall crosses an element, cut at the exact "
-                "points, else refuse (diff in the issue-6 report)")
+#: A 21-node non-convex cell (from a fuzz run) whose cut crosses an element at 0.20 of its length
+#: from a node: with collapse_node_threshold 0.204 the cut reuses that node, off the cut line, and
+#: the straight new wall to it crossed the cell's own outline (daughter not simple) until
+#: divide_cell checked the wall and fell back to the exact cut points.
+DIV_POLY = [
+    [9.360908, 21.31217], [9.213306, 21.343388], [7.613478, 23.385002], [6.145608, 25.548607],
+    [4.415972, 23.690192], [2.389711, 21.534019], [-0.496832, 20.522561],
+    [-3.381439, 19.672405], [-5.014637, 17.784744], [-5.337479, 14.617276],
+    [-5.508364, 11.770925], [-6.750839, 9.02203], [-8.119177, 6.201148], [-5.555607, 7.111303],
+    [-2.937273, 7.791512], [-0.157001, 8.775131], [2.422673, 9.864794], [2.761881, 14.063052],
+    [-0.500613, 15.858114], [3.881548, 17.43759], [7.551527, 20.395055]]
 
 
-def test_fuzz_division_reusing_an_off_line_node_keeps_daughters_simple():
-    _fuzz(5, 50)
-
-
-# Seeds whose long fuzz hit DIVISION_BUG before the fix (kept as regression cases).
-_LONG_FUZZ_BUG = set()
+def test_division_reusing_an_off_line_node_keeps_daughters_simple():
+    t = jl.Tissue(pos=np.array(DIV_POLY), cells=[list(range(len(DIV_POLY)))])
+    assert_valid(t)
+    divide_cell(t, 0, 2.7558423228727444, 0.2041025349138392)
+    assert_valid(t)  # divided validly (or refused, unchanged)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [
-    pytest.param(s, marks=pytest.mark.xfail(strict=True, raises=jl.TissueError,
-                                            reason=DIVISION_BUG)) if s in _LONG_FUZZ_BUG else s
-    for s in range(4, 24)])
+@pytest.mark.parametrize("seed", range(4, 24))
 def test_fuzz_random_moves_divisions_insertions_long(seed):
     _fuzz(seed, 150)
 

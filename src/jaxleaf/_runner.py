@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._atomic import atomic_write
 from ._scene import Scene, SceneError, load_scene
 
 #: First columns of summary.csv (other record keys, e.g. chemistry solver info, follow).
@@ -185,18 +186,7 @@ def _clear_outputs(out: Path) -> None:
 
 def _atomic_write_text(path: Path, text: str, fsync: bool = False) -> None:
     """Write ``text`` to a hidden temporary file beside ``path``, then rename it over ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-            if fsync:
-                f.flush()
-                os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: f.write(text), fsync=fsync)
 
 
 class _Summary:

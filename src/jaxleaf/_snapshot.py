@@ -38,14 +38,13 @@ back to keys. Entries of ``wall_state``/``wall_type`` whose key is no longer a w
 from __future__ import annotations
 
 import dataclasses
-import os
-import tempfile
 import warnings
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from ._atomic import atomic_write
 from ._tissue import Tissue, derive_topology
 
 FORMAT_VERSION = 1
@@ -144,17 +143,7 @@ def write_snapshot(path, tissue: Tissue, extra: dict | None = None) -> Path:
     """
     path = Path(path)
     arrays = _snapshot_arrays(tissue, extra)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: np.savez(f, **arrays), binary=True, fsync=True)
     return path
 
 

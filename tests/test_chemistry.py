@@ -295,3 +295,24 @@ def test_from_params_and_registry():
         Chemistry.from_params(m, {"T": 1.0})
     with pytest.raises(ValueError, match="unknown solver"):
         Chemistry(m, solver="rk4")
+
+
+def test_growth_loop_chunks_equal_one_solve_meinhardt():
+    """The growth loop restarts the solve every ``rd_dt``: 40 chunks of 5 time units must give the
+    same state as one solve over 200 (on a static tissue, Meinhardt's nonlinear model, where the
+    outcome was seen to depend on rd_dt during growth: that dependence is the model's, since the
+    activator drains through the margin sink while the tissue grows, not the chunking's)."""
+    from pathlib import Path
+
+    scene = Path(__file__).resolve().parents[1] / "configs" / "meinhardt.toml"
+    out = []
+    for rd_dt, steps in ((5.0, 40), (200.0, 1)):
+        s = jaxleaf.load_scene(scene, **{"effects.enabled": ["chemistry"], "chemistry.rd_dt": rd_dt,
+                                         "chemistry.rtol": 1e-9, "chemistry.atol": 1e-12,
+                                         "run.steps": steps})
+        out.append(jaxleaf.run(s, progress=False).tissue)
+    a, b = out
+    assert a.time == b.time == 200.0
+    np.testing.assert_allclose(a.chem, b.chem, rtol=1e-6, atol=1e-9)
+    # and something happened: the activator drains through the margin from 1/3
+    assert b.chem[:, 1].max() < 0.2

@@ -10,6 +10,10 @@ Two workloads:
   ``jaxleaf.read_leafml``), the venation model over a log sample of ``transport`` and ``D``
   rates, ``--t1`` time units in one solve per member, as :func:`integrate_batch`.
 
+- end-to-end (``--what end-to-end``): ``jaxleaf screen`` wall clock, compilation included, for
+  the largest ``--sizes`` members: one after another, one batch, and a local Dask cluster of
+  ``--workers`` processes.
+
 Baseline ("sequential"): the same members run one after another with the ordinary engine
 (``Simulation.run`` / ``integrate``), warm (compiled once before timing). Batched numbers are
 first runs: ``compile_s`` (time in tracing and XLA compilation, from JAX's monitoring events) is
@@ -127,7 +131,7 @@ def chemistry(sizes, modes, t1, clock, emit):
     t = jaxleaf.read_leafml(LEAF)
     base = Venation()
     base.initial_conditions(t)
-    state = jaxleaf.pack(t)
+    state = jaxleaf.pack(t, headroom=1.0)  # fixed tissue: as the chemistry-only screen packs it
     rng = np.random.default_rng(0)
 
     def models(n):
@@ -164,6 +168,43 @@ def chemistry(sizes, modes, t1, clock, emit):
                   "speedup": seq * B / warm})
 
 
+def end_to_end(B, cells, workers, emit):
+    """``jaxleaf screen`` as a user runs it, wall clock including compilation: the Fig. 2A screen
+    (4 margin stiffnesses x B/4 seeds, grown to ``cells``) with batch_size 1 (one after another),
+    batch_size B (one batched program) and batch_size B/workers on a Dask LocalCluster of
+    ``workers`` processes (this machine's cores)."""
+    import shutil
+    import tempfile
+
+    from jaxleaf._screen import load_screen, screen
+
+    cfg = os.path.join(os.path.abspath(ROOT), "configs", "fig2a_stiff_margin.toml")
+    tmp = tempfile.mkdtemp(prefix="jaxleaf-bench-")
+    text = (f'[screen]\nscene = "{cfg}"\nseeds = {max(B // 4, 1)}\nmode = "map"\n'
+            f'[set]\n"run.max_cells" = {cells}\n'
+            '[parameters]\n"mechanics.rel_perimeter_stiffness" = [1.0, 1.5, 2.0, 2.5]\n'
+            '[metrics]\nbuiltin = ["cells", "convexity"]\n')
+    path = os.path.join(tmp, "s.toml")
+    with open(path, "w") as f:
+        f.write(text)
+    base = None
+    try:
+        for label, bs, sched in (("one after another", 1, None), ("one batch", B, None),
+                                 (f"{workers} Dask workers", -(-B // workers),
+                                  f"local:{workers}")):
+            spec = load_screen(path, batch_size=bs)
+            t0 = time.perf_counter()
+            res = screen(spec, out=None, scheduler=sched, progress=False)
+            wall = time.perf_counter() - t0
+            ok = sum(r["status"] == "ok" for r in res.rows)
+            base = base or wall
+            emit({"workload": "screen end-to-end", "cells": cells, "mode": label, "batch": bs,
+                  "members": len(res.rows), "ok": ok, "wall_s": wall,
+                  "sims_per_hour": 3600 * len(res.rows) / wall, "speedup": base / wall})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (a minute or two)")
@@ -171,8 +212,11 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", help="batch sizes, e.g. 1,8,32,128")
     p.add_argument("--cells", type=int, help="grow Fig. 2A to this many cells (default 128)")
     p.add_argument("--modes", default="vmap,map", help="batch modes: vmap, map")
-    p.add_argument("--what", default="growth,chemistry", help="workloads")
+    p.add_argument("--what", default="growth,chemistry",
+                   help="workloads: growth, chemistry, end-to-end")
     p.add_argument("--t1", type=float, default=100.0, help="chemistry: time integrated")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
+                   help="end-to-end: Dask worker processes")
     a = p.parse_args(argv)
     sizes = [int(x) for x in (a.sizes or ("1,4" if a.quick else "1,8,32,128")).split(",")]
     cells = a.cells or (16 if a.quick else 128)
@@ -183,6 +227,7 @@ def main(argv=None) -> int:
 
     def emit(r):
         r["machine"] = host
+        r["load_avg_1min"] = round(os.getloadavg()[0], 2)  # shared machine: say how loaded
         rows.append(r)
         if a.json:
             print(json.dumps(r), flush=True)
@@ -196,6 +241,8 @@ def main(argv=None) -> int:
         chemistry(sizes, modes, a.t1 if not a.quick else min(a.t1, 20.0), clock, emit)
     if "growth" in a.what:
         growth(sizes, cells, modes, clock, emit)
+    if "end-to-end" in a.what:
+        end_to_end(max(sizes), cells, a.workers, emit)
     return 0
 
 

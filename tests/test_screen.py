@@ -193,6 +193,23 @@ def test_chemistry_screen_failed_member_reported(files):
     np.testing.assert_allclose(res.rows[0]["auxin_max"], sim.tissue.chem[:, 0].max(), rtol=1e-4)
 
 
+def test_parquet_table_matches_csv(files):
+    """With pyarrow installed (it is in the test extras) the table is also written as Parquet:
+    the same rows and columns as the CSV, typed, a failed member's metrics null."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    (files / "chem.toml").write_text(CHEM_SCENE)
+    (files / "cs.toml").write_text('[screen]\nscene = "chem.toml"\n'
+                                   '[parameters]\n"model.D" = [[0.01, 0.0], [1e7, 0.0]]\n')
+    res = screen(files / "cs.toml", out=files / "po", progress=False)
+    rows = read_csv(files / "po" / "results.csv")
+    tab = pq.read_table(files / "po" / "results.parquet").to_pylist()
+    assert len(tab) == len(rows) == 2 and list(tab[0]) == list(rows[0])
+    assert [r["status"] for r in tab] == [r["status"] for r in res.rows]
+    assert tab[0]["auxin_max"] == pytest.approx(res.rows[0]["auxin_max"], rel=1e-15)
+    assert tab[1]["auxin_max"] is None and tab[1]["status"].startswith("failed")
+    assert not list((files / "po").glob(".*tmp"))  # no temporary left behind
+
+
 def test_notebook_runs_small():
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

@@ -156,3 +156,23 @@ def test_capacity_grows_by_powers_of_two_and_never_shrinks():
     # Within capacity the shapes are unchanged.
     s3 = pack(jl.grid(2, 3), s2.capacity)
     assert s3.capacity == s2.capacity
+
+
+def test_fixed_topology_is_packed_without_headroom():
+    """A tissue that cannot divide or yield gets power-of-two capacities with no 2x headroom
+    (padding is pure cost there); a growing one keeps the headroom."""
+    from jaxleaf._state import MIN_CAPACITY, needed_capacity
+
+    t = jl.grid(12, 12)  # 144 cells
+    need = needed_capacity(t)
+    tight = pack(t, headroom=1.0).capacity
+    loose = pack(t).capacity
+    for n, a, b, lo in zip(need, tight, loose, MIN_CAPACITY):
+        assert a >= n and a & (a - 1) == 0
+        assert a < 2 * max(n, lo)  # the smallest power of two that fits
+        assert b >= a
+    assert tight.C == 256 and loose.C == 512
+    with pytest.raises(ValueError, match="headroom"):
+        pack(t, headroom=0.5)
+    assert jl.Simulation(jl.grid(12, 12), topology=None).capacity == tight
+    assert jl.Simulation(jl.grid(12, 12)).capacity == loose

@@ -14,7 +14,7 @@ nor their seeds. One :meth:`BatchSimulation.step` runs, for all running members 
 4. on the host, per member, only numpy work: the relaxed arrays are copied into the member's
    tissue (``unpack_into``) and divisions, yielding and wall remapping are applied with the
    :mod:`jaxleaf._topology` functions exactly as ``Simulation.step`` applies them
-   (:meth:`BatchSimulation._host_step` mirrors its host half line by line); only members whose
+   (both call :meth:`Simulation.update_topology`); only members whose
    topology changed are repacked, and their rows are scattered into the device batch.
    Driving each member's own ``Simulation.step`` instead was measured to cost ~3-8 ms per member
    and step in jit dispatches and transfers, more than the batched relaxation saves.
@@ -54,7 +54,6 @@ from ._energy import Hamiltonian
 from ._geometry import cell_areas
 from ._metropolis import relax
 from ._state import Capacity, TissueState, pack, unpack_into
-from ._topology import divide_cell, remap_wall_state, yield_walls
 
 RUNNING, OK, FAILED, DIVERGED = "running", "ok", "failed", "diverged"
 
@@ -436,9 +435,10 @@ class BatchSimulation:
         return out
 
     def _host_step(self, m: int, view: _HostView, cell_type, divide):
-        """Member ``m``'s host part of a growth step, as in ``Simulation.step`` (housekeeping
-        applied, divisions, yielding, wall remapping; repack on a topology change). Returns the
-        step record and the repacked state (``None`` if the topology did not change)."""
+        """Member ``m``'s host part of a growth step: the relaxed arrays into its tissue, then
+        :meth:`Simulation.update_topology` (divisions, yielding, wall remapping) and a repack on a
+        topology change. Returns the step record and the repacked state (``None`` if the
+        topology did not change)."""
         s = self.sims[m]
         t = s.tissue
         step = t.step
@@ -446,36 +446,9 @@ class BatchSimulation:
         if self.mechanics is None:
             rec.update(sweeps=0, proposals=0, accept_rate=0.0, hit_cap=False)
         unpack_into(view, t)
-        changed = False
-        divisions = []
         if self.has_housekeeping:
             t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
-            if self.topology is not None and self.topology.division:
-                cells = np.nonzero(np.asarray(divide)[: t.n_cells])[0]
-                if cells.size:
-                    old_topo, old_pos = t.topology, t.pos.copy()
-                    old_state, old_type = dict(t.wall_state), dict(t.wall_type)
-                    parent_of = list(range(t.n_cells))
-                    for c in cells.tolist():
-                        r = divide_cell(t, c, float(s.params.edge_rest_length),
-                                        self.topology.collapse_node_threshold)
-                        if r is not None:
-                            divisions.append(r)
-                            parent_of.append(c)
-                    if divisions:
-                        changed = True
-                        remap_wall_state(t, old_topo, old_pos, old_state, old_type,
-                                         np.asarray(parent_of))
-                        if s.chemistry is not None and hasattr(s.chemistry, "on_divide"):
-                            s.chemistry.on_divide(t, divisions)
-        if self.topology is not None and self.topology.yielding:
-            thr = self.topology.yielding_threshold * float(s.params.edge_rest_length)
-            old_topo, old_pos = t.topology, t.pos.copy()
-            old_state, old_type = dict(t.wall_state), dict(t.wall_type)
-            if yield_walls(t, thr):
-                changed = True
-                remap_wall_state(t, old_topo, old_pos, old_state, old_type,
-                                 np.arange(t.n_cells))
+        changed, divisions = s.update_topology(divide if self.has_housekeeping else None)
         t.step = step + 1
         if s.chemistry is None:
             t.time = float(t.step)

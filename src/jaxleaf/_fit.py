@@ -1064,7 +1064,7 @@ def _source_and_targets(model, tissue_or_history, data, chemistry, fields, t0, c
     times = np.unique(np.asarray(cols["time"], float)[np.isfinite(cols["value"])])
     if times.size and times[0] < t0 - 1e-12 * max(1.0, abs(t0)):
         raise FitError(f"data time {times[0]:g} is before the start time t0 = {t0:g}", "data")
-    state = pack(t) if capacity is None else pack(t, capacity)
+    state = pack(t, headroom=1.0) if capacity is None else pack(t, capacity)
     C = state.cell_mask.shape[0]
     if fields is None:
         chemistry = chemistry or Chemistry(model)
@@ -1573,7 +1573,7 @@ def synthetic_columns(model: AbstractModel, tissue_or_history, times, *, chemica
     else:
         t = tissue_or_history
         cfg = cfg or _solver_cfg(chemistry, None, None, None, None, None)
-        state = pack(t)
+        state = pack(t, headroom=1.0)  # a fixed tissue: no padding headroom
         chemistry = chemistry or Chemistry(model)
         chemistry.bind(t)
         src = FixedTissue(state=state, fields=chemistry.fields(state.cell_mask.shape[0]),

@@ -63,6 +63,8 @@ from typing import Any
 
 import numpy as np
 
+from ._atomic import atomic_write
+
 #: Metrics computed from the final tissue by name (``chem_*`` give one column per chemical).
 BUILTIN_METRICS = ("cells", "tissue_area", "convexity", "isoperimetric_ratio",
                    "mean_aspect_ratio", "chem_mean", "chem_max", "chem_spread")
@@ -548,7 +550,7 @@ def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
     time0 = float(tissues[0].time)
     chems = [sc.chemistry(t) for sc, t in zip(scenes, tissues)]
     dtype = jnp.float32 if scenes[0].data["run"]["dtype"] == "float32" else jnp.float64
-    state = pack(tissues[0], None, dtype)
+    state = pack(tissues[0], None, dtype, headroom=1.0)  # fixed tissue
     C = state.cell_mask.shape[0]
     Wc = state.wall_chem.shape
     chem = np.zeros((len(members),) + state.chem.shape)
@@ -652,9 +654,7 @@ def _write_snapshot(out, m: Member, tissue) -> None:
 
 # ----------------------------------------------------------------------------- the output dir
 def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: f.write(text))
 
 
 class ResultStore:
@@ -725,8 +725,8 @@ def write_table(rows: list, out: Path) -> list:
         import pyarrow.parquet as pq
     except ImportError:
         return paths
-    table = pa.table({k: [r.get(k) for r in rows] for k in cols})
-    pq.write_table(table, out / "results.parquet")
+    table = pa.table({k: [r.get(k) for r in rows] for k in cols})  # missing metrics: null
+    atomic_write(out / "results.parquet", lambda f: pq.write_table(table, f), binary=True)
     paths.append(out / "results.parquet")
     return paths
 

@@ -93,7 +93,9 @@ class Simulation:
         chemistry: an object with ``solve(state, step) -> (state, info)`` and optionally
             ``on_divide(tissue, divisions)``; ``None`` for mechanics only (no ODE is ever built).
         seed: run seed. dtype: float dtype of the device state.
-        capacity: starting capacity (grown as needed, never shrunk).
+        capacity: starting capacity (grown as needed, never shrunk). Without one, a tissue whose
+            topology cannot change (``topology`` None or neither division nor yielding) is packed
+            without headroom: its padded arrays are only rounded up to powers of two.
     """
 
     def __init__(self, tissue: Tissue, params: MechParams | None = None,
@@ -111,7 +113,8 @@ class Simulation:
         self.dtype = dtype
         self.ham = Hamiltonian.from_names(mechanics.terms) if mechanics else None
         self._key = jax.random.PRNGKey(self.seed)
-        self.state = pack(tissue, capacity, dtype)
+        static = topology is None or not (topology.division or topology.yielding)
+        self.state = pack(tissue, capacity, dtype, headroom=1.0 if static else 2.0)
         self.n_packs = 1
 
     @property
@@ -143,44 +146,18 @@ class Simulation:
         if self.chemistry is not None:
             state, info = self.chemistry.solve(state, step)
             rec.update(info or {})
-        changed = False
-        divisions = []
+        divide = None
         if self.housekeeping is not None:
             hk = _housekeep(self.housekeeping, state, jnp.asarray(t.base_area, state.pos.dtype))
             state = eqx.tree_at(lambda s: (s.target_area, s.cell_type), state,
                                 (hk.target_area.astype(state.target_area.dtype),
                                  hk.cell_type.astype(state.cell_type.dtype)))
-            self.state = state
-            unpack_into(state, t)
+            divide = np.asarray(hk.divide)
+        self.state = state
+        unpack_into(state, t)
+        if self.housekeeping is not None:
             t.cell["cell_type"] = np.array(hk.cell_type, np.int32)[: t.n_cells]
-            if self.topology is not None and self.topology.division:
-                divide = np.nonzero(np.asarray(hk.divide)[: t.n_cells])[0]
-                if divide.size:
-                    old_topo, old_pos = t.topology, t.pos.copy()
-                    old_state, old_type = dict(t.wall_state), dict(t.wall_type)
-                    parent_of = list(range(t.n_cells))
-                    for c in divide.tolist():
-                        r = divide_cell(t, c, float(self.params.edge_rest_length),
-                                        self.topology.collapse_node_threshold)
-                        if r is not None:
-                            divisions.append(r)
-                            parent_of.append(c)
-                    if divisions:
-                        changed = True
-                        remap_wall_state(t, old_topo, old_pos, old_state, old_type,
-                                         np.asarray(parent_of))
-                        if self.chemistry is not None and hasattr(self.chemistry, "on_divide"):
-                            self.chemistry.on_divide(t, divisions)
-        else:
-            self.state = state
-            unpack_into(state, t)
-        if self.topology is not None and self.topology.yielding:
-            thr = self.topology.yielding_threshold * float(self.params.edge_rest_length)
-            old_topo, old_pos = t.topology, t.pos.copy()
-            old_state, old_type = dict(t.wall_state), dict(t.wall_type)
-            if yield_walls(t, thr):
-                changed = True
-                remap_wall_state(t, old_topo, old_pos, old_state, old_type, np.arange(t.n_cells))
+        changed, divisions = self.update_topology(divide)
         t.step = step + 1
         if self.chemistry is None:
             t.time = float(t.step)  # mechanics only: time counts growth steps
@@ -195,6 +172,45 @@ class Simulation:
         rec["energy"] = float(energy) if energy is not None else 0.0
         rec["wall_s"] = _time.perf_counter() - t0
         return rec
+
+    def update_topology(self, divide) -> tuple[bool, list]:
+        """The host half of a growth step, after ``unpack_into``: divide the cells flagged in
+        ``divide`` (``(C,)`` bool or ``None``) over their short axes, yield long walls, and remap
+        the wall-side amounts (shared by length) and wall types onto the new walls; the
+        chemistry's ``on_divide`` hook sees the divisions. Shared by :class:`BatchSimulation`.
+
+        Returns ``(changed, divisions)``: whether the topology changed (the caller repacks) and
+        the ``DivisionResult`` list.
+        """
+        t = self.tissue
+        topo_opts = self.topology
+        changed, divisions = False, []
+        if divide is not None and topo_opts is not None and topo_opts.division:
+            cells = np.nonzero(np.asarray(divide)[: t.n_cells])[0]
+            if cells.size:
+                old_topo, old_pos = t.topology, t.pos.copy()
+                old_state, old_type = dict(t.wall_state), dict(t.wall_type)
+                parent_of = list(range(t.n_cells))
+                for c in cells.tolist():
+                    r = divide_cell(t, c, float(self.params.edge_rest_length),
+                                    topo_opts.collapse_node_threshold)
+                    if r is not None:
+                        divisions.append(r)
+                        parent_of.append(c)
+                if divisions:
+                    changed = True
+                    remap_wall_state(t, old_topo, old_pos, old_state, old_type,
+                                     np.asarray(parent_of))
+                    if self.chemistry is not None and hasattr(self.chemistry, "on_divide"):
+                        self.chemistry.on_divide(t, divisions)
+        if topo_opts is not None and topo_opts.yielding:
+            thr = topo_opts.yielding_threshold * float(self.params.edge_rest_length)
+            old_topo, old_pos = t.topology, t.pos.copy()
+            old_state, old_type = dict(t.wall_state), dict(t.wall_type)
+            if yield_walls(t, thr):
+                changed = True
+                remap_wall_state(t, old_topo, old_pos, old_state, old_type, np.arange(t.n_cells))
+        return changed, divisions
 
     def run(self, steps: int, max_cells: int | None = None, callback=None) -> list:
         """Run up to ``steps`` growth steps, stopping once the tissue has ``max_cells`` cells.

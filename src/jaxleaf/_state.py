@@ -142,13 +142,22 @@ def needed_capacity(t: Tissue) -> Capacity:
     )
 
 
-def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64) -> TissueState:
-    """Pack a host Tissue into a :class:`TissueState` of at least capacity ``cap``."""
+def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
+         headroom: float = 2.0) -> TissueState:
+    """Pack a host Tissue into a :class:`TissueState` of at least capacity ``cap``.
+
+    ``headroom``: on a first pack or an overflow, the sizes that grow with the tissue get this
+    factor before rounding up to a power of two (2: a growing tissue; 1: a tissue whose topology
+    never changes, e.g. a chemistry-only scene, where padding is pure cost: on VirtualLeaf's
+    293-cell leaf 1024 cell slots instead of 512, ~1.3x slower solves, benchmarks/README.md).
+    """
+    if headroom < 1.0:
+        raise ValueError(f"headroom must be >= 1, got {headroom}")
     need = needed_capacity(t)
     if cap is None or any(n > c for n, c in zip(need, cap)):
         # Overflow (or first pack): grow every capacity together with 2x headroom, so a growing
         # tissue recompiles about once per doubling instead of once per array that overflows.
-        head = Capacity(*[_pow2(int(np.ceil(h * n)), lo)
+        head = Capacity(*[_pow2(int(np.ceil((headroom if h > 1 else 1.0) * n)), lo)
                           for n, h, lo in zip(need, _HEADROOM, MIN_CAPACITY)])
         cap = head if cap is None else cap.grow(head)
     topo = t.topology

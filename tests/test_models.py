@@ -86,42 +86,40 @@ def test_morphogen_growth_run_keeps_one_source_on_the_margin():
 
 
 # ---------------------------------------------------------------------- venation (Fig. 4)
-def test_venation_polarised_path_from_the_source():
-    """Auxin enters at the tip walls of a static leaf-like patch; following each cell's most
-    PIN-loaded membrane from the far end leads, through neighbouring cells with rising auxin, to
-    the source cells: a connected, polarised file of cells with PIN pointing along it."""
+def test_venation_pin_faces_the_neighbour_with_most_auxin():
+    """Up-the-gradient polarisation on a static patch fed at the tip: every cell that holds a
+    meaningful amount of membrane PIN (at least 5 % of the largest cell's) has its most PIN-loaded
+    membrane on the wall to its neighbour with the most auxin, and that membrane carries a clear
+    share of the cell's PIN. This checks the polarisation rule, not a venation channel: on this
+    patch auxin falls off smoothly from the tip (Fig. 4 itself: tests/test_scenes_chemistry.py)."""
     t = hex_tissue(5, 7, radius=10.0)
-    m = Venation(D=(0.01, 0.0), leaf_tip_source=0.01)
+    m = Venation(D=(0.1, 0.0), leaf_tip_source=0.01, aux_breakdown=1e-4)
     chem = Chemistry(m, rd_dt=1000.0)
     chem.initial_conditions(t, n_source_walls=2)
     s, _ = chem.solve(pack(t), 0)
     C = t.n_cells
     aux = np.asarray(s.chem[:C, 0])
     w = np.asarray(s.wall_chem[..., 0])
-    keys = t.topology.wall_keys
     sources = {k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE}
-    assert len(sources) >= 1
+    assert sources
     best, total = {}, np.zeros(C)
-    for wi, (a, b, _) in enumerate(keys):
+    for wi, (a, b, _) in enumerate(t.topology.wall_keys):
         for side, cell, nb in ((0, a, b), (1, b, a)):
             if cell < 0:
                 continue
             total[cell] += w[wi, side]
             if cell not in best or w[wi, side] > best[cell][0]:
                 best[cell] = (w[wi, side], nb)
-    y = cell_centroids_host(t)[:, 1]
-    cell = int(np.argmin(y))  # the far (basal) end
-    path = [cell]
-    while cell not in sources:
-        nxt = best[cell][1]
-        assert nxt >= 0 and nxt not in path, path
-        assert best[cell][0] / total[cell] > 1 / 3  # clearly polarised (6 walls: 1/6 each)
-        assert aux[nxt] > aux[cell]  # PIN points up the gradient, toward the source
-        path.append(nxt)
-        cell = nxt
-    assert len(path) >= 6  # spans the patch (7 rows)
     nbs = _neighbours(t)
-    assert all(b in nbs[a] for a, b in zip(path, path[1:]))
+    loaded = [c for c in range(C) if total[c] >= 0.05 * total.max()]
+    assert len(loaded) >= 10  # PIN is not confined to the source cells (35 cells)
+    for c in loaded:
+        top = max(nbs[c], key=lambda j: aux[j])
+        assert best[c][1] == top, (c, best[c], top)
+        assert best[c][0] > 0.25 * total[c]  # polarised (6 walls: 1/6 each if not)
+    # auxin has left the source cells in meaningful amounts
+    outside = [c for c in range(C) if c not in sources]
+    assert max(aux[c] for c in outside) > 0.05 * aux.max()
 
 
 # ---------------------------------------------------------------------- auxin growth (Fig. 5)

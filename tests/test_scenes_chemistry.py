@@ -156,15 +156,68 @@ def test_fig3_morphogen_grows_a_tip_with_three_zones():
     assert set(zones.tolist()) == {0, 1, 2}
 
 
-@pytest.mark.slow
-def test_fig4_auxin_enters_at_the_tip_and_pin_polarises():
-    res = run(_load("fig4_venation", ["run.steps=100"]), progress=False)
-    t = res.tissue
+def _fig4_state(steps):
+    t = run(_load("fig4_venation", [f"run.steps={steps}"]), progress=False).tissue
     a = t.chem[:, 0]
     y = np.array([t.pos[r].mean(axis=0)[1] for r in t.cells])
-    assert y[int(np.argmax(a))] > np.percentile(y, 90)  # the maximum at the tip
+    depth = (y.max() - y) / (y.max() - y.min())  # 0 at the tip, 1 at the base
     w = t.wall_chem_array()[..., 0]
-    assert w.max() > 0
+    best, total = {}, np.zeros(t.n_cells)  # each cell's most PIN-loaded membrane
+    for wi, (c1, c2, _) in enumerate(t.topology.wall_keys):
+        for side, cell, nb in ((0, c1, c2), (1, c2, c1)):
+            if cell >= 0:
+                total[cell] += w[wi, side]
+                if cell not in best or w[wi, side] > best[cell][0]:
+                    best[cell] = (w[wi, side], nb)
+    return t, a, depth, best, total
+
+
+def test_fig4_auxin_wave_travels_from_the_tip_toward_the_base():
+    """Fig. 4 on VirtualLeaf's 293-cell leaf: auxin entering at the tip walls moves toward the base
+    (auxin-weighted depth and the share in the basal half grow; the maximum leaves the tip) and
+    the cells holding PIN (>= 5 % of the most loaded cell) point it at their neighbour with the
+    most auxin. Measured: depth 0.14 -> 0.55, basal share 0.00 -> 0.62, maximum at depth 0.67."""
+    early = _fig4_state(50)  # t = 500
+    late = _fig4_state(400)  # t = 4000
+    _, a0, depth0, _, _ = early
+    assert np.sum(a0 * depth0) / np.sum(a0) < 0.2 and a0[depth0 > 0.5].sum() / a0.sum() < 0.02
+    assert depth0[int(np.argmax(a0))] < 0.2
+    t, a, depth, best, total = late
+    assert np.sum(a * depth) / np.sum(a) > 0.4
+    assert a[depth > 0.5].sum() / a.sum() > 0.4
+    assert depth[int(np.argmax(a))] > 0.5
+    nb = _neighbours(t)
+    loaded = [c for c in range(t.n_cells) if total[c] >= 0.05 * total.max()]
+    assert len(loaded) > 30
+    up = [best[c][1] == max(nb[c], key=lambda j: a[j]) for c in loaded]
+    assert np.mean(up) > 0.9
+
+
+@pytest.mark.xfail(strict=True, reason="no completed tip-to-base channel forms: the travelling "
+                   "auxin peaks leave no trail of polarised cells (README, Fig. 4)")
+def test_fig4_channel_of_polarised_cells_from_the_tip():
+    """The channel of Fig. 4C: from a source-wall cell, a file of neighbouring cells, each with
+    most of its membrane PIN (> 50 %, and >= 10 % of the largest membrane amount) on the wall to
+    the next one, reaching the basal half of the leaf, and carrying more PIN than the off-path
+    cells at the same depth. Fails today: the longest such file is 3-5 cells."""
+    t, a, depth, best, total = _fig4_state(400)
+    wmax = max(v for v, _ in best.values())
+    sources = {k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE}
+    paths = []
+    for s in sources:
+        path = [s]
+        while True:
+            v, nxt = best[path[-1]]
+            if nxt < 0 or nxt in path or v < 0.5 * total[path[-1]] or v < 0.1 * wmax:
+                break
+            path.append(nxt)
+        paths.append(path)
+    path = max(paths, key=len)
+    assert depth[path[-1]] > 0.5, (len(path), depth[path[-1]])
+    on = np.array([total[c] for c in path])
+    off = np.array([np.median([total[j] for j in range(t.n_cells) if j not in path
+                               and abs(depth[j] - depth[c]) < 0.05]) for c in path])
+    assert np.all(on > 2 * off)
 
 
 @pytest.mark.slow

@@ -1,5 +1,7 @@
 """The shipped models (jaxleaf.models): each reproduces its figure's mechanism on a small tissue."""
 
+from pathlib import Path
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -123,41 +125,173 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
 
 
 # ---------------------------------------------------------------------- auxin growth (Fig. 5)
-@pytest.mark.slow
-def test_auxin_growth_maxima_and_localised_growth_long():
-    _auxin_growth_run(steps=90)
+FIG5_LEAF = Path(__file__).resolve().parents[1] / "configs" / "leaves" / "auxin_growth.xml.gz"
+#: the Fig. 5 model as in configs/fig5_auxin_growth.toml (VirtualLeaf's AuxinGrowth parameters,
+#: VirtualLeaf convention; leaf_tip_source raised, auxin shared at division)
+FIG5_MODEL = {"leaf_tip_source": 5e-4, "transport": 0.36, "D": [1e-6, 0.0],
+              "aux_breakdown": 1e-4, "cell_expansion_rate": 10.0, "rel_cell_div_threshold": 2.0,
+              "division_reset": 2.0}
 
 
-def test_auxin_growth_maxima_and_localised_growth():
-    _auxin_growth_run(steps=55)
+def _fig5_history(max_cells, seed=1, model=None):
+    """Grow VirtualLeaf's 4-cell auxin_growth.xml with the Fig. 5 model to ``max_cells``.
+
+    Per step: cell count, auxin, margin flags, graph depth from the margin (0 = margin cell), the
+    distance of each centroid from the area-weighted tissue centre over the mean margin-cell
+    distance (``rn``), areas, and each cell's founder (the cell it descends from at the first
+    step with >= 20 cells, -1 before)."""
+    scene = jaxleaf.load_scene({
+        "tissue": {"leafml": str(FIG5_LEAF)},
+        "effects": {"enabled": ["area", "wall_springs", "growth", "division", "yielding",
+                                "chemistry"]},
+        "mechanics": {"lambda_length": 100.0, "T": 1.0, "mc_stepsize": 0.4,
+                      "energy_threshold": 1000.0, "rel_perimeter_stiffness": 2.0},
+        "topology": {"yielding_threshold": 4.0},
+        "growth": {"rule": "model"},
+        "chemistry": {"model": "auxin_growth", "rd_dt": 10.0, "initial_conditions": True,
+                      "convention": "virtualleaf"},
+        "model": dict(FIG5_MODEL, **(model or {})),
+        "run": {"seed": seed},
+    })
+    sim = scene.simulation()
+    founder = []
+    inner = sim.chemistry.on_divide
+
+    def on_divide(t, divisions):
+        for d in divisions:
+            if founder:
+                founder.extend([-1] * (d.daughter + 1 - len(founder)))
+                founder[d.daughter] = founder[d.parent]
+        inner(t, divisions)
+
+    sim.chemistry.on_divide = on_divide
+    hist = []
+
+    def record(s, rec):
+        t = s.tissue
+        if not founder and t.n_cells >= 20:
+            founder.extend(range(t.n_cells))
+        nb = _neighbours(t)
+        margin = margin_cells(t)
+        depth = np.where(margin, 0, -1)
+        front, k = list(np.nonzero(margin)[0]), 0
+        while front:
+            k += 1
+            front = [j for i in front for j in nb[i] if depth[j] < 0]
+            depth[front] = k
+        cen, a = cell_centroids_host(t), t.areas()
+        r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
+        hist.append(dict(n=t.n_cells, c=t.chem[:, 0].copy(), margin=margin, depth=depth,
+                         rn=r / r[margin].mean(), area=a, nb=nb,
+                         founder=np.array(founder if founder else [-1] * t.n_cells)))
+
+    sim.run(3000, max_cells=max_cells, callback=record)
+    return hist, sim.tissue
 
 
-def _auxin_growth_run(steps):
-    t = hex_tissue(4, 4, radius=10.0)
-    m = AuxinGrowth.from_params({"leaf_tip_source": 1e-2, "transport": 0.36, "D": [1e-3, 0.0],
-                                 "cell_expansion_rate": 50.0})
-    chem = Chemistry(m, rd_dt=10.0)
-    chem.initial_conditions(t)
+def _inner_enrichment(h):
+    """Auxin share of the cells within half the tissue radius over their share of the cells."""
+    inner = h["rn"] < 0.5
+    return (h["c"][inner].sum() / h["c"].sum()) / inner.mean() if inner.any() else np.nan
+
+
+def _clone_growth_vs_auxin(hist):
+    """From the first step with >= 20 cells to the end: each founder's area growth (its
+    descendants' total area at the end over its area then) and its time-mean growth signal
+    c / (1 + c) (over its descendants, area-weighted); returns (growth, signal) per founder."""
+    first = next(k for k, h in enumerate(hist) if h["n"] >= 20)
+    n0 = hist[first]["n"]
+    sig = np.zeros(n0)
+    for h in hist[first:]:
+        f, w = h["founder"], h["area"] * h["c"] / (1 + h["c"])
+        sig += np.bincount(f, w, n0) / np.bincount(f, h["area"], n0)
+    sig /= len(hist) - first
+    end = hist[-1]
+    growth = np.bincount(end["founder"], end["area"], n0) / hist[first]["area"]
+    return growth, sig
+
+
+@pytest.mark.parametrize("mode", [0, 1, 2])
+def test_auxin_growth_initial_pin_stock_and_division_modes(mode):
+    """A PIN stock ``pin_initval`` per cell, perimeter source walls; at division (0) daughters
+    keep the parent's concentrations, (1) VirtualLeaf as shipped: auxin 0 and a fresh PIN stock,
+    (2) auxin shared by area (amount conserved) and a fresh PIN stock."""
+    t = hex_tissue(2, 2, radius=10.0)
+    m = AuxinGrowth(division_reset=float(mode), pin_initval=0.7)
+    m.initial_conditions(t)
+    assert np.all(t.chem[:, 0] == 0) and np.all(t.chem[:, 1] == 0.7)
     assert all(t.wall_type[k] == WALL_SOURCE for k in t.topology.wall_keys if k[1] == -1)
-    sim = Simulation(t, params=MechParams(), mechanics=MechanicsOptions(criterion="fixed",
-                                                                       max_sweeps=10),
-                     housekeeping=chem.housekeeping, chemistry=chem, seed=1)
-    ta0 = t.cell["target_area"].copy()
-    sim.run(steps)
-    assert t.n_cells > 16  # it grew and divided
-    c = t.chem[:, 0]
-    nb = _neighbours(t)
-    maxima = [i for i in range(t.n_cells) if all(c[i] > c[j] for j in nb[i])]
-    assert maxima and max(c[maxima]) > 1.3 * np.median(c)
-    assert np.min(c) < 0.2 * np.max(c)  # PIN drained the interior: a real pattern
-    # Growth concentrates at high auxin: the top quarter is bigger than the bottom quarter.
-    a = t.areas()
-    q = np.argsort(c)
-    k = max(2, t.n_cells // 4)
-    assert a[q[-k:]].mean() > 1.1 * a[q[:k]].mean()
-    assert t.cell["target_area"][: len(ta0)].sum() > ta0.sum()
-    # margin walls created by divisions stayed source walls
+    t.chem[:, 0], t.chem[:, 1] = 2.0, 0.3
+    a0 = t.areas()[0]
+    r = divide_cell(t, 0, 3.09017)
+    assert r is not None
+    m.on_divide(t, [r])
+    a = t.areas()[[r.parent, r.daughter]]
+    aux, pin = t.chem[[r.parent, r.daughter], 0], t.chem[[r.parent, r.daughter], 1]
+    expect = {0: ([2.0, 2.0], [0.3, 0.3]), 1: ([0.0, 0.0], [0.7, 0.7]),
+              2: (2.0 * a / a.sum(), [0.7, 0.7])}[mode]
+    np.testing.assert_allclose(aux, expect[0], rtol=1e-12)
+    np.testing.assert_allclose(pin, expect[1], rtol=1e-12)
+    assert a.sum() == pytest.approx(a0, rel=1e-9)
+    assert np.all(t.chem[1:r.daughter, 0] == 2.0)  # the other cells are untouched
+
+
+def test_auxin_growth_early_central_maximum_and_auxin_driven_growth():
+    """Fig. 5, the small cluster: auxin accumulates in its centre (an interior, non-margin cell
+    holds the maximum, the inner cells hold more than their share) and cells grow where auxin is."""
+    hist, t = _fig5_history(40)
+    # every margin wall, also those made by divisions, is a source wall
     assert all(t.wall_type.get(k) == WALL_SOURCE for k in t.topology.wall_keys if k[1] == -1)
+    assert hist[-1]["n"] >= 40 and all(np.isfinite(h["c"]).all() for h in hist)
+    early = [h for h in hist if 8 < h["n"] <= 20 and (~h["margin"]).any()]
+    assert len(early) >= 10
+    interior_max = [not h["margin"][np.argmax(h["c"])] for h in early]
+    assert np.mean(interior_max) >= 0.6, np.mean(interior_max)
+    assert np.nanmean([_inner_enrichment(h) for h in early]) > 1.5
+    growth, sig = _clone_growth_vs_auxin(hist)
+    q = np.argsort(sig)
+    k = len(q) // 4
+    assert growth[q[-k:]].mean() > 1.3 * growth[q[:k]].mean(), (growth[q], sig[q])
+    assert np.corrcoef(sig, growth)[0, 1] > 0.5
+
+
+@pytest.mark.slow
+def test_auxin_growth_later_maxima_at_the_perimeter():
+    """Fig. 5, later: once the tissue is several cells deep the centre is drained, the auxin
+    maxima sit in the outer half of the tissue, growth follows them and the outline bulges."""
+    hist, t = _fig5_history(150)
+    late = [h for h in hist if h["n"] >= 90]
+    assert late and max(h["depth"].max() for h in late) >= 3
+    outer = [h["rn"][np.argmax(h["c"])] > 0.5 for h in late]
+    assert np.mean(outer) >= 0.9, np.mean(outer)
+    assert np.nanmean([_inner_enrichment(h) for h in late]) < 0.7
+    end = hist[-1]
+    c, nb = end["c"], end["nb"]
+    maxima = [i for i in range(end["n"]) if all(c[i] > c[j] for j in nb[i])]
+    big = [i for i in maxima if c[i] > 0.5 * c.max()]
+    assert len(big) >= 2 and all(end["rn"][i] > 0.5 for i in big), end["rn"][big]
+    growth, sig = _clone_growth_vs_auxin(hist)
+    assert np.corrcoef(sig, growth)[0, 1] > 0.5
+    # bulbous: the outline is clearly non-convex (a round tissue has area / hull area ~0.97)
+    assert t.areas().sum() / _hull_area(t.pos[np.unique(np.concatenate(t.cells))]) < 0.95
+
+
+def _hull_area(p):
+    """Area of the convex hull of points ``p`` (Andrew's monotone chain, shoelace)."""
+    p = sorted(map(tuple, np.asarray(p, float)))
+
+    def half(pts):
+        h = []
+        for q in pts:
+            while len(h) >= 2 and ((h[-1][0] - h[-2][0]) * (q[1] - h[-2][1])
+                                   - (h[-1][1] - h[-2][1]) * (q[0] - h[-2][0])) <= 0:
+                h.pop()
+            h.append(q)
+        return h[:-1]
+
+    h = np.array(half(p) + half(p[::-1]))
+    x, y = h[:, 0], h[:, 1]
+    return 0.5 * abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
 # ---------------------------------------------------------------------- Meinhardt

@@ -221,14 +221,31 @@ def test_fig4_channel_of_polarised_cells_from_the_tip():
 
 
 @pytest.mark.slow
-def test_fig5_auxin_growth_maxima_at_the_margin():
-    res = run(_load("fig5_auxin_growth", ["run.max_cells=60"]), progress=False)
-    t = res.tissue
-    assert t.n_cells >= 60
-    c = t.chem[:, 0]
-    nb = _neighbours(t)
-    maxima = [i for i in range(t.n_cells) if all(c[i] > c[j] for j in nb[i])]
-    assert maxima and np.min(c) < 0.5 * np.max(c)
+def test_fig5_auxin_growth_central_then_perimeter_maxima(tmp_path):
+    """The shipped Fig. 5 scene (to 100 cells): auxin first collects in the centre of the small
+    cluster, later the centre is drained and the maxima sit in the outer half of the tissue."""
+    res = run(_load("fig5_auxin_growth", ["run.max_cells=100", "run.save_every=5"]),
+              out=tmp_path / "fig5", progress=False, render=False)
+    assert res.tissue.n_cells >= 100
+
+    def radial(t):
+        cen = np.array([t.pos[r].mean(axis=0) for r in t.cells])
+        a = t.areas()
+        r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
+        return r / r[margin_cells(t)].mean()
+
+    def enrichment(t):  # auxin share of the cells within half the radius over their cell share
+        inner, c = radial(t) < 0.5, t.chem[:, 0]
+        return (c[inner].sum() / c.sum()) / inner.mean() if inner.any() else np.nan
+
+    frames = [read_snapshot(f) for f in res.frames]
+    early = [t for t in frames if 8 < t.n_cells <= 20 and not margin_cells(t).all()]
+    late = [t for t in frames if t.n_cells >= 80]
+    assert len(early) >= 5 and len(late) >= 2
+    assert np.nanmean([enrichment(t) for t in early]) > 1.5
+    assert np.mean([not margin_cells(t)[np.argmax(t.chem[:, 0])] for t in early]) >= 0.5
+    assert np.nanmean([enrichment(t) for t in late]) < 0.7
+    assert all(radial(t)[np.argmax(t.chem[:, 0])] > 0.5 for t in late)
 
 
 @pytest.mark.slow

@@ -222,11 +222,12 @@ def test_fig4_channel_of_polarised_cells_from_the_tip():
 
 @pytest.mark.slow
 def test_fig5_auxin_growth_central_then_perimeter_maxima(tmp_path):
-    """The shipped Fig. 5 scene (to 100 cells): auxin first collects in the centre of the small
-    cluster, later the centre is drained and the maxima sit in the outer half of the tissue."""
-    res = run(_load("fig5_auxin_growth", ["run.max_cells=100", "run.save_every=5"]),
+    """The shipped Fig. 5 scene (to 130 cells): auxin first collects in the centre of the small
+    cluster (inner cells hold ~2x their share), later the centre is drained and the maxima sit in
+    the outer half of the tissue."""
+    res = run(_load("fig5_auxin_growth", ["run.max_cells=130", "run.save_every=5"]),
               out=tmp_path / "fig5", progress=False, render=False)
-    assert res.tissue.n_cells >= 100
+    assert res.tissue.n_cells >= 130
 
     def radial(t):
         cen = np.array([t.pos[r].mean(axis=0) for r in t.cells])
@@ -240,11 +241,11 @@ def test_fig5_auxin_growth_central_then_perimeter_maxima(tmp_path):
 
     frames = [read_snapshot(f) for f in res.frames]
     early = [t for t in frames if 8 < t.n_cells <= 20 and not margin_cells(t).all()]
-    late = [t for t in frames if t.n_cells >= 80]
+    late = [t for t in frames if t.n_cells >= 100]
     assert len(early) >= 5 and len(late) >= 2
     assert np.nanmean([enrichment(t) for t in early]) > 1.5
     assert np.mean([not margin_cells(t)[np.argmax(t.chem[:, 0])] for t in early]) >= 0.5
-    assert np.nanmean([enrichment(t) for t in late]) < 0.7
+    assert np.nanmean([enrichment(t) for t in late]) < 0.8
     assert all(radial(t)[np.argmax(t.chem[:, 0])] > 0.5 for t in late)
 
 

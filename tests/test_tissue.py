@@ -159,7 +159,7 @@ def test_capacity_grows_by_powers_of_two_and_never_shrinks():
 
 
 def test_fixed_topology_is_packed_without_headroom():
-    """A tissue that cannot divide or yield gets power-of-two capacities with no 2x headroom
+    """A tissue that cannot divide or yield gets power-of-two capacities with no headroom
     (padding is pure cost there); a growing one keeps the headroom."""
     from jaxleaf._state import MIN_CAPACITY, needed_capacity
 
@@ -171,7 +171,8 @@ def test_fixed_topology_is_packed_without_headroom():
         assert a >= n and a & (a - 1) == 0
         assert a < 2 * max(n, lo)  # the smallest power of two that fits
         assert b >= a
-    assert tight.C == 256 and loose.C == 512
+    assert tight.C == 256 and loose.C == 256  # 144 cells: 1.5 x 144 still fits 256
+    assert pack(t, headroom=2.0).capacity.C == 512
     with pytest.raises(ValueError, match="headroom"):
         pack(t, headroom=0.5)
     assert jl.Simulation(jl.grid(12, 12), topology=None).capacity == tight

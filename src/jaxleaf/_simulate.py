@@ -28,7 +28,7 @@ from ._energy import Hamiltonian, MechParams
 from ._geometry import cell_areas
 from ._growth import ConstantGrowth
 from ._metropolis import relax
-from ._state import Capacity, TissueState, pack, unpack_into
+from ._state import DEFAULT_HEADROOM, Capacity, TissueState, pack, unpack_into
 from ._tissue import Tissue
 from ._topology import divide_cell, remap_wall_state, yield_walls
 
@@ -114,7 +114,7 @@ class Simulation:
         self.ham = Hamiltonian.from_names(mechanics.terms) if mechanics else None
         self._key = jax.random.PRNGKey(self.seed)
         static = topology is None or not (topology.division or topology.yielding)
-        self.state = pack(tissue, capacity, dtype, headroom=1.0 if static else 2.0)
+        self.state = pack(tissue, capacity, dtype, headroom=1.0 if static else DEFAULT_HEADROOM)
         self.n_packs = 1
 
     @property

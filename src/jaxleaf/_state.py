@@ -142,12 +142,18 @@ def needed_capacity(t: Tissue) -> Capacity:
     )
 
 
+#: Default headroom of a growing tissue. Measured (Fig. 2A from one cell to 1024 cells, 2-core
+#: CPU): 1.5 instead of 2 ran the sweeps 1.27x faster (47.7 s vs 60.4 s; padded slots cost work)
+#: for 6.5 s more compilation (more capacity levels); 1.25 compiled 1.5x longer again at 256 cells.
+DEFAULT_HEADROOM = 1.5
+
+
 def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
-         headroom: float = 2.0) -> TissueState:
+         headroom: float = DEFAULT_HEADROOM) -> TissueState:
     """Pack a host Tissue into a :class:`TissueState` of at least capacity ``cap``.
 
     ``headroom``: on a first pack or an overflow, the sizes that grow with the tissue get this
-    factor before rounding up to a power of two (2: a growing tissue; 1: a tissue whose topology
+    factor before rounding up to a power of two (1.5: a growing tissue; 1: a tissue whose topology
     never changes, e.g. a chemistry-only scene, where padding is pure cost: on VirtualLeaf's
     293-cell leaf 1024 cell slots instead of 512, ~1.3x slower solves, benchmarks/README.md).
     """
@@ -155,8 +161,8 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
         raise ValueError(f"headroom must be >= 1, got {headroom}")
     need = needed_capacity(t)
     if cap is None or any(n > c for n, c in zip(need, cap)):
-        # Overflow (or first pack): grow every capacity together with 2x headroom, so a growing
-        # tissue recompiles about once per doubling instead of once per array that overflows.
+        # Overflow (or first pack): grow every capacity together with headroom, so a growing
+        # tissue recompiles a few times per doubling instead of once per array that overflows.
         head = Capacity(*[_pow2(int(np.ceil((headroom if h > 1 else 1.0) * n)), lo)
                           for n, h, lo in zip(need, _HEADROOM, MIN_CAPACITY)])
         cap = head if cap is None else cap.grow(head)

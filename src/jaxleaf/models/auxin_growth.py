@@ -79,7 +79,8 @@ class AuxinGrowth(AbstractModel):
         AuxinGrowth as shipped: the dividing cell's auxin is set to 0 (CellHouseKeeping) and both
         daughters get a fresh cytosolic PIN stock ``pin_initval`` (OnDivide). 2: AuxinGrowth's
         OnDivide without the reset: auxin shared by area (the amount is conserved in the
-        virtualleaf convention, where cell values are amounts) and a fresh PIN stock."""
+        virtualleaf convention, where cell values are amounts; in the physical convention mode 0
+        already conserves amounts, so 2 would halve them) and a fresh PIN stock."""
         mode = int(round(float(self.division_reset)))
         if mode <= 0 or not divisions:
             return

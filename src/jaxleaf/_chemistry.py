@@ -196,7 +196,12 @@ def _masks(ctx: Context, y):
             jnp.broadcast_to(ctx.side_mask[..., None], w.shape))
 
 
-def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
+def solve_raw(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None, saveat=None, adjoint=None):
+    """The one diffrax call of the package: the tissue ODE from ``t0`` to ``t1`` with the
+    configured solver, a PID controller on the masked RMS norm (or constant steps of ``dt0``),
+    ``throw=False``. ``saveat`` defaults to ``SaveAt(t1=True)``, ``adjoint`` to diffrax's
+    ``RecursiveCheckpointAdjoint`` (the fits pass others). Returns ``(solution, ok)``, ``ok``
+    meaning: the solver succeeded and every live saved value is finite."""
     field = VectorField(cfg.convention)
     solver = SOLVERS[cfg.solver]()
     if cfg.fixed:
@@ -206,16 +211,19 @@ def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
                                            norm=MaskedRMSNorm(_masks(ctx, y0)))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(field), solver, t0, t1, dt0, y0, args=(model, ctx),
-        saveat=diffrax.SaveAt(t1=True), stepsize_controller=controller,
-        max_steps=cfg.max_steps, throw=False,
-        adjoint=diffrax.RecursiveCheckpointAdjoint(),
+        saveat=saveat if saveat is not None else diffrax.SaveAt(t1=True),
+        stepsize_controller=controller, max_steps=cfg.max_steps, throw=False,
+        adjoint=adjoint if adjoint is not None else diffrax.RecursiveCheckpointAdjoint(),
     )
-    c = sol.ys[0][0]
-    w = sol.ys[1][0]
+    c, w = sol.ys  # leading axis: the save times
     finite = (jnp.all(jnp.isfinite(jnp.where(ctx.cell.mask[:, None], c, 0.0)))
               & jnp.all(jnp.isfinite(jnp.where(ctx.side_mask[..., None], w, 0.0))))
-    ok = (sol.result == diffrax.RESULTS.successful) & finite
-    return ChemSolution(chem=c, wall_chem=w, ok=ok, result=sol.result,
+    return sol, (sol.result == diffrax.RESULTS.successful) & finite
+
+
+def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
+    sol, ok = solve_raw(model, ctx, y0, t0, t1, cfg, dt0)
+    return ChemSolution(chem=sol.ys[0][0], wall_chem=sol.ys[1][0], ok=ok, result=sol.result,
                         num_steps=sol.stats["num_accepted_steps"],
                         num_rejected=sol.stats["num_rejected_steps"])
 

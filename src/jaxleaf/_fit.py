@@ -65,8 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._chemistry import (SOLVERS, Chemistry, MaskedRMSNorm, SolverConfig, VectorField,
-                         _masks, canonical_model, make_context)
+from ._chemistry import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
 from ._state import TissueState, pack
 from ._tissue import Tissue, polygon_moments
 from .models._base import AbstractModel
@@ -478,19 +477,11 @@ def build_targets(cols: dict, chem_names, times: np.ndarray, n_cells, capacity: 
 
 # ====================================================================== forward models
 def _solve(model, ctx, y0, t0, ts, cfg: SolverConfig, adjoint: str):
-    """diffrax solve of the tissue ODE saving at ``ts`` (the engine's :func:`integrate` with a
-    selectable adjoint and several save times). Returns ``((chem (T, C, n), wall (T, W, 2, nw)),
-    ok)``."""
-    controller = diffrax.PIDController(rtol=cfg.rtol, atol=cfg.atol,
-                                       norm=MaskedRMSNorm(_masks(ctx, y0)))
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(VectorField(cfg.convention)), SOLVERS[cfg.solver](), t0, ts[-1], None,
-        y0, args=(model, ctx), saveat=diffrax.SaveAt(ts=ts), stepsize_controller=controller,
-        max_steps=cfg.max_steps, throw=False, adjoint=ADJOINTS[adjoint]())
-    c, w = sol.ys
-    fin = (jnp.all(jnp.isfinite(jnp.where(ctx.cell.mask[None, :, None], c, 0.0)))
-           & jnp.all(jnp.isfinite(jnp.where(ctx.side_mask[None, ..., None], w, 0.0))))
-    return (c, w), (sol.result == diffrax.RESULTS.successful) & fin
+    """The engine's solve (:func:`jaxleaf._chemistry.solve_raw`) saving at ``ts`` with a
+    selectable adjoint. Returns ``((chem (T, C, n), wall (T, W, 2, nw)), ok)``."""
+    sol, ok = solve_raw(model, ctx, y0, t0, ts[-1], cfg, saveat=diffrax.SaveAt(ts=ts),
+                        adjoint=ADJOINTS[adjoint]())
+    return sol.ys, ok
 
 
 class FixedTissue(eqx.Module):

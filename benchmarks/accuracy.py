@@ -136,7 +136,9 @@ def chemistry_bench(quick: bool, log) -> list:
         elif case == "venation":
             model = Venation()
         elif case == "auxin_growth":
-            model = AuxinGrowth()
+            # PIN made and broken down (VirtualLeaf's global defaults), as when RESULTS.md was
+            # measured; AuxinGrowth's own defaults now follow its leaf file (no PIN production)
+            model = AuxinGrowth(pin_prod=0.001, pin_prod_in_epidermis=0.1, pin_breakdown=0.001)
         else:  # stiff: fast diffusion (~1e4 per unit time over these walls) and slow decay 1e-3
             model = Morphogen(D=(2e3,), aux_breakdown=1e-3, leaf_tip_source=1.0)
         model.initial_conditions(t)
@@ -524,7 +526,8 @@ def effects_bench(quick: bool, out: Path, log) -> list:
         t.cell["lambda_length"] = np.full(t.n_cells, 50.0)
         chem = None
         if chem_on:
-            chem = Chemistry(AuxinGrowth(), rd_dt=1.0)
+            chem = Chemistry(AuxinGrowth(pin_prod=0.001, pin_prod_in_epidermis=0.1,
+                                         pin_breakdown=0.001), rd_dt=1.0)
             chem.initial_conditions(t)
         mech = MechanicsOptions(terms=terms, criterion="fixed", max_sweeps=20) if terms else None
         sim = Simulation(t, mechanics=mech, topology=None, housekeeping=None, chemistry=chem,

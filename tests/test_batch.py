@@ -130,3 +130,55 @@ def test_incompatible_members_rejected():
     b = scene(GROW, **{"mechanics.criterion": "per_node"}).simulation()
     with pytest.raises(ValueError, match="static configuration"):
         BatchSimulation([a, b])
+
+
+_SHARDED = r"""
+import json, sys
+import numpy as np
+import jax
+import jaxleaf
+from jaxleaf._batch import BatchSimulation
+sys.path.insert(0, sys.argv[1])
+from test_batch import CAP, GROW, scene
+
+assert len(jax.devices()) == 2, jax.devices()
+members = [{"run.seed": s} for s in (1, 2, 3)]
+out = {}
+for name, devs in (("sharded", None), ("one", jax.devices()[:1])):
+    b = BatchSimulation([scene(GROW, **m).simulation() for m in members], capacity=CAP,
+                        devices=devs)
+    b.run(GROW["run"]["steps"])
+    out[name] = {"width": int(b._batch.pos.shape[0]),
+                 "shards": len(b._batch.pos.sharding.device_set),
+                 "status": [st.label for st in b.status],
+                 "pos": [s.tissue.pos.tolist() for s in b.sims],
+                 "cells": [s.tissue.n_cells for s in b.sims]}
+print(json.dumps(out))
+"""
+
+
+def test_batch_sharded_over_two_devices_equals_one_device(tmp_path):
+    """Several local devices: the batch axis is sharded over a 1-D mesh (two forced host
+    devices here, in a subprocess since the device count is fixed at start-up); the members'
+    results are the same as on one device, the width a multiple of the device count."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = tmp_path / "sharded.py"
+    script.write_text(_SHARDED)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+               JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, str(script), str(Path(__file__).parent)], env=env,
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    sh, one = out["sharded"], out["one"]
+    assert sh["shards"] == 2 and one["shards"] == 1
+    assert sh["width"] % 2 == 0 and sh["width"] >= 3
+    assert sh["status"] == one["status"] == ["ok"] * 3
+    assert sh["cells"] == one["cells"] and max(sh["cells"]) > 1
+    for a, b in zip(sh["pos"], one["pos"]):
+        np.testing.assert_allclose(np.array(a), np.array(b), rtol=0, atol=1e-9)

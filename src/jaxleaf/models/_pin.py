@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._base import WallRates, WallView
+from ._base import AbstractModel, WallRates, WallView
 
 
 def receptor(c, r, kr):
@@ -55,3 +55,34 @@ def auxin_boundary(model, c1, wall: WallView):
     src = model.leaf_tip_source * wall.source
     snk = model.sam_efflux * a / (model.ka + a) * wall.sink * wall.inv_length
     return jnp.stack([src - snk, jnp.zeros_like(a)], axis=1)
+
+
+class PinModel(AbstractModel):
+    """Base of the PIN models (:class:`~jaxleaf.models.Venation`, :class:`~jaxleaf.models.
+    AuxinGrowth`): cell chemicals ``(auxin, pin)``, wall chemical ``pin``, and the shared
+    dynamics; subclasses declare the parameters (``D``, ``k1``, ``k2``, ``r``, ``kr``, ``km``,
+    ``ka``, ``transport_rate``, ``pin_prod``, ``pin_prod_in_epidermis``, ``pin_breakdown``,
+    ``leaf_tip_source``, ``sam_efflux``, ``aux_breakdown``) with their own defaults, and their
+    growth, division and initial conditions.
+
+    Cells: ``d auxin/dt = -aux_breakdown * auxin``; ``dP_i/dt = (pin_prod_in_epidermis at the
+    margin, else pin_prod) * auxin - pin_breakdown * P_i`` (plus the membrane exchange of
+    :func:`pin_rates`); walls: :func:`pin_export`, :func:`auxin_boundary`, :func:`pin_rates`.
+    """
+
+    cell_chemicals = ("auxin", "pin")
+    wall_chemicals = ("pin",)
+
+    def cell_dynamics(self, c, cell):
+        aux, pin = c[:, 0], c[:, 1]
+        prod = jnp.where(cell.boundary, self.pin_prod_in_epidermis, self.pin_prod)
+        return jnp.stack([-self.aux_breakdown * aux, prod * aux - self.pin_breakdown * pin], axis=1)
+
+    def transport(self, c1, c2, w, wall):
+        return pin_export(self, c1, c2, w, wall)
+
+    def boundary_flux(self, c1, w, wall):
+        return auxin_boundary(self, c1, wall)
+
+    def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
+        return pin_rates(self, c1, c2, w, wall)

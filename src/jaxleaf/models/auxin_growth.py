@@ -23,14 +23,12 @@ import jax.numpy as jnp
 
 from .._growth import Housekeeping
 from .._tissue import WALL_SOURCE
-from . import _pin
-from ._base import AbstractModel, WallRates, param, set_chemicals
+from ._base import param, set_chemicals
+from ._pin import PinModel
 
 
-class AuxinGrowth(AbstractModel):
+class AuxinGrowth(PinModel):
     name = "auxin_growth"
-    cell_chemicals = ("auxin", "pin")
-    wall_chemicals = ("pin",)
 
     D: jnp.ndarray = param((1e-6, 0.0))
     k1: jnp.ndarray = param(1.0)
@@ -50,20 +48,6 @@ class AuxinGrowth(AbstractModel):
     cell_expansion_rate: jnp.ndarray = param(10.0)
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
     division_reset: jnp.ndarray = param(0.0)
-
-    def cell_dynamics(self, c, cell):
-        aux, pin = c[:, 0], c[:, 1]
-        prod = jnp.where(cell.boundary, self.pin_prod_in_epidermis, self.pin_prod)
-        return jnp.stack([-self.aux_breakdown * aux, prod * aux - self.pin_breakdown * pin], axis=1)
-
-    def transport(self, c1, c2, w, wall):
-        return _pin.pin_export(self, c1, c2, w, wall)
-
-    def boundary_flux(self, c1, w, wall):
-        return _pin.auxin_boundary(self, c1, wall)
-
-    def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
-        return _pin.pin_rates(self, c1, c2, w, wall)
 
     def housekeeping(self, state, areas, base_area):
         aux = state.chem[:, 0]

@@ -19,14 +19,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._tissue import WALL_SINK, WALL_SOURCE
-from . import _pin
-from ._base import AbstractModel, WallRates, param, set_chemicals, set_tip_source_walls
+from ._base import param, set_chemicals, set_tip_source_walls
+from ._pin import PinModel
 
 
-class Venation(AbstractModel):
+class Venation(PinModel):
     name = "venation"
-    cell_chemicals = ("auxin", "pin")
-    wall_chemicals = ("pin",)
 
     D: jnp.ndarray = param((0.0, 0.0))
     k1: jnp.ndarray = param(1.0)
@@ -42,20 +40,6 @@ class Venation(AbstractModel):
     leaf_tip_source: jnp.ndarray = param(0.001)
     sam_efflux: jnp.ndarray = param(0.0)
     aux_breakdown: jnp.ndarray = param(0.005)
-
-    def cell_dynamics(self, c, cell):
-        aux, pin = c[:, 0], c[:, 1]
-        prod = jnp.where(cell.boundary, self.pin_prod_in_epidermis, self.pin_prod)
-        return jnp.stack([-self.aux_breakdown * aux, prod * aux - self.pin_breakdown * pin], axis=1)
-
-    def transport(self, c1, c2, w, wall):
-        return _pin.pin_export(self, c1, c2, w, wall)
-
-    def boundary_flux(self, c1, w, wall):
-        return _pin.auxin_boundary(self, c1, wall)
-
-    def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
-        return _pin.pin_rates(self, c1, c2, w, wall)
 
     def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
                            direction=(0.0, 1.0), sink_walls: int = 0):

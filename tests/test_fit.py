@@ -96,7 +96,7 @@ def test_padded_capacity_gives_finite_equal_gradients(morph):
     t, truth, start, clean, _ = morph
     names = ["D", "aux_breakdown"]
     p1, tg1 = setup(start, t, clean, names)
-    cap = pack(t).capacity
+    cap = pack(t, headroom=1.0).capacity  # what setup packs a fixed tissue at
     p2, tg2 = setup(start, t, clean, names, capacity=cap._replace(C=4 * cap.C, W=4 * cap.W))
     assert tg2.obs.shape[1] == 4 * tg1.obs.shape[1]
     u = jnp.asarray(_starts(p1.specs, get_values(p1.model, p1.specs)))

@@ -26,3 +26,8 @@ def atomic_write(path, write, binary: bool = False, fsync: bool = False) -> Path
             os.unlink(tmp)
         raise
     return path
+
+
+def atomic_write_text(path, text: str, fsync: bool = False) -> Path:
+    """:func:`atomic_write` of a string."""
+    return atomic_write(path, lambda f: f.write(text), fsync=fsync)

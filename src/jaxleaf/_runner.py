@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._atomic import atomic_write
+from ._atomic import atomic_write_text
 from ._scene import Scene, SceneError, load_scene
 
 #: First columns of summary.csv (other record keys, e.g. chemistry solver info, follow).
@@ -184,11 +184,6 @@ def _clear_outputs(out: Path) -> None:
             p.unlink()
 
 
-def _atomic_write_text(path: Path, text: str, fsync: bool = False) -> None:
-    """Write ``text`` to a hidden temporary file beside ``path``, then rename it over ``path``."""
-    atomic_write(path, lambda f: f.write(text), fsync=fsync)
-
-
 class _Summary:
     """summary.csv, rewritten atomically after every step (so a killed run keeps its history and
     never a half-written row). ``rows`` are earlier rows (dicts of strings, from a resumed run)."""
@@ -212,7 +207,7 @@ class _Summary:
     def _write(self, fsync: bool = False) -> None:
         buf = io.StringIO()
         csv.writer(buf).writerow(self.cols)
-        _atomic_write_text(self.path, buf.getvalue() + "".join(self.lines), fsync)
+        atomic_write_text(self.path, buf.getvalue() + "".join(self.lines), fsync)
 
     def add(self, rec: dict) -> None:
         if self.cols is None:
@@ -468,7 +463,7 @@ def run(scene, out=None, progress: bool = True, stream=None, render: bool | None
         out.mkdir(parents=True, exist_ok=True)
         _clear_outputs(out)
         (out / "frames").mkdir()
-        _atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
+        atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
     return _drive(scene, sim, out, start_step=sim.tissue.step, progress=progress, stream=stream,
                   render=render)
 
@@ -551,7 +546,7 @@ def resume(out, progress: bool = True, stream=None, render: bool | None = None,
             rows = [r for r in csv.DictReader(f) if r.get("step", "").isdigit()
                     and int(r["step"]) <= step]
     if sets:
-        _atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
+        atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
     return _drive(scene, sim, out, start_step=int(extra["start_step"]), progress=progress,
                   stream=stream, render=render, summary_rows=rows, frames=frames,
                   resumed_from=step)

@@ -63,7 +63,7 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_write
+from ._atomic import atomic_write, atomic_write_text
 
 #: Metrics computed from the final tissue by name (``chem_*`` give one column per chemical).
 BUILTIN_METRICS = ("cells", "tissue_area", "convexity", "isoperimetric_ratio",
@@ -653,10 +653,6 @@ def _write_snapshot(out, m: Member, tissue) -> None:
 
 
 # ----------------------------------------------------------------------------- the output dir
-def _atomic_write(path: Path, text: str) -> None:
-    atomic_write(path, lambda f: f.write(text))
-
-
 class ResultStore:
     """``DIR/members/NNNNNN.json``: one row per finished member (atomic writes)."""
 
@@ -677,7 +673,7 @@ class ResultStore:
             raise ScreenError(self.spec.path, "--out", f"{out} holds results of a different "
                               "screen file; choose another --out (or delete it)")
         self.dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write(out / "screen.toml", text)
+        atomic_write_text(out / "screen.toml", text)
 
     def done(self, members: list) -> dict:
         """Rows already stored for ``members`` (checked against their parameters and seed)."""
@@ -699,7 +695,7 @@ class ResultStore:
         return rows
 
     def add(self, row: dict) -> None:
-        _atomic_write(self.dir / f"{row['member']:06d}.json", json.dumps(row, default=_num))
+        atomic_write_text(self.dir / f"{row['member']:06d}.json", json.dumps(row, default=_num))
 
 
 def _same(a, b) -> bool:
@@ -711,15 +707,13 @@ def _same(a, b) -> bool:
 def write_table(rows: list, out: Path) -> list:
     """``results.csv`` (+ ``results.parquet`` with pyarrow); returns the paths written."""
     cols = list(dict.fromkeys(k for r in rows for k in r))
-    p = out / "results.csv"
-    tmp = out / ".results.csv.tmp"
-    with open(tmp, "w", newline="") as f:
+    def write_csv(f):
         w = csv.DictWriter(f, cols)
         w.writeheader()
         for r in rows:
             w.writerow({k: r.get(k, "") for k in cols})
-    os.replace(tmp, p)
-    paths = [p]
+
+    paths = [atomic_write(out / "results.csv", write_csv)]
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq

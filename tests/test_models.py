@@ -10,19 +10,11 @@ import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
 from jaxleaf._chemistry import Chemistry, rates
 from jaxleaf._simulate import MechanicsOptions, Simulation, TopologyOptions
+from jaxleaf._stats import cell_neighbours
 from jaxleaf._tissue import WALL_SOURCE
 from jaxleaf._topology import divide_cell
 from jaxleaf.models import AuxinGrowth, Meinhardt, Morphogen, Turing, Venation
 from jaxleaf.models._base import cell_centroids_host, margin_cells
-
-
-def _neighbours(t):
-    nb = {i: set() for i in range(t.n_cells)}
-    for a, b, _ in t.topology.wall_keys:
-        if b >= 0:
-            nb[a].add(b)
-            nb[b].add(a)
-    return nb
 
 
 # ---------------------------------------------------------------------- morphogen (Fig. 3)
@@ -112,7 +104,7 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
             total[cell] += w[wi, side]
             if cell not in best or w[wi, side] > best[cell][0]:
                 best[cell] = (w[wi, side], nb)
-    nbs = _neighbours(t)
+    nbs = cell_neighbours(t)
     loaded = [c for c in range(C) if total[c] >= 0.05 * total.max()]
     assert len(loaded) >= 10  # PIN is not confined to the source cells (35 cells)
     for c in loaded:
@@ -171,7 +163,7 @@ def _fig5_history(max_cells, seed=1, model=None):
         t = s.tissue
         if not founder and t.n_cells >= 20:
             founder.extend(range(t.n_cells))
-        nb = _neighbours(t)
+        nb = cell_neighbours(t)
         margin = margin_cells(t)
         depth = np.where(margin, 0, -1)
         front, k = list(np.nonzero(margin)[0]), 0
@@ -344,7 +336,7 @@ def test_turing_pattern_forms_from_a_small_perturbation():
     s, _ = chem.solve(pack(t), 0)
     A = np.asarray(s.chem[: t.n_cells, 0])
     assert A.std() / A.mean() > 100 * cv0
-    nb = _neighbours(t)
+    nb = cell_neighbours(t)
     peaks = [i for i in range(t.n_cells) if all(A[i] > A[j] for j in nb[i])]
     assert len(peaks) >= 3  # spots, not one blob
     assert np.all(A > 0)

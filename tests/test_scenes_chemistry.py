@@ -14,6 +14,7 @@ import pytest
 
 from jaxleaf import load_scene, read_snapshot, run
 from jaxleaf._cli import main as cli_main
+from jaxleaf._stats import cell_neighbours
 from jaxleaf._tissue import WALL_SOURCE
 from jaxleaf.models._base import margin_cells
 
@@ -134,15 +135,6 @@ def test_cli_subprocess_smoke(tmp_path):
 
 
 # ---------------------------------------------------------------------- slow: the mechanisms
-def _neighbours(t):
-    nb = {i: set() for i in range(t.n_cells)}
-    for a, b, _ in t.topology.wall_keys:
-        if b >= 0:
-            nb[a].add(b)
-            nb[b].add(a)
-    return nb
-
-
 @pytest.mark.slow
 def test_fig3_morphogen_grows_a_tip_with_three_zones():
     res = run(_load("fig3_morphogen", ["run.max_cells=60"]), progress=False)
@@ -186,7 +178,7 @@ def test_fig4_auxin_wave_travels_from_the_tip_toward_the_base():
     assert np.sum(a * depth) / np.sum(a) > 0.4
     assert a[depth > 0.5].sum() / a.sum() > 0.4
     assert depth[int(np.argmax(a))] > 0.5
-    nb = _neighbours(t)
+    nb = cell_neighbours(t)
     loaded = [c for c in range(t.n_cells) if total[c] >= 0.05 * total.max()]
     assert len(loaded) > 30
     up = [best[c][1] == max(nb[c], key=lambda j: a[j]) for c in loaded]
@@ -255,6 +247,6 @@ def test_turing_spots():
               progress=False)
     t = res.tissue
     A = t.chem[:, 0]
-    nb = _neighbours(t)
+    nb = cell_neighbours(t)
     peaks = [i for i in range(t.n_cells) if all(A[i] > A[j] for j in nb[i])]
     assert len(peaks) >= 5 and A.std() / A.mean() > 0.5

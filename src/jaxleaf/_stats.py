@@ -57,6 +57,16 @@ def neighbour_counts(tissue: Tissue) -> np.ndarray:
     return np.bincount(pairs.ravel(), minlength=tissue.n_cells)[: tissue.n_cells]
 
 
+def cell_neighbours(tissue: Tissue) -> list:
+    """``C`` sets: the cells sharing a wall with each cell (the outside not counted)."""
+    nb = [set() for _ in range(tissue.n_cells)]
+    for a, b in tissue.topology.wall_cells.tolist():
+        if a >= 0 and b >= 0:
+            nb[a].add(b)
+            nb[b].add(a)
+    return nb
+
+
 def margin_cells(tissue: Tissue) -> np.ndarray:
     """``(C,)`` bool: the cell has at least one element on the outline."""
     topo = tissue.topology

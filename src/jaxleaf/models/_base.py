@@ -50,6 +50,7 @@ import numpy as np
 
 from .._growth import Housekeeping
 from .._state import TissueState
+from .._stats import margin_cells
 from .._tissue import WALL_NORMAL, WALL_SINK, WALL_SOURCE, Tissue
 
 
@@ -205,14 +206,6 @@ def set_chemicals(tissue: Tissue, cell_chemicals, wall_chemicals, values=None) -
     tissue.wall_chem_names = tuple(wall_chemicals)
     nw = len(wall_chemicals)
     tissue.wall_state = {k: np.zeros((2, nw)) for k in tissue.topology.wall_keys} if nw else {}
-
-
-def margin_cells(tissue: Tissue) -> np.ndarray:
-    """``(C,)`` bool: cells with an element on the outline."""
-    topo = tissue.topology
-    out = np.zeros(tissue.n_cells, bool)
-    out[topo.he_cell[topo.he_twin < 0]] = True
-    return out
 
 
 def cell_centroids_host(tissue: Tissue) -> np.ndarray:

@@ -108,30 +108,25 @@ class _Reader:
     def err(self, msg) -> LeafMLError:
         return LeafMLError(f"{self.name}: {msg}")
 
-    def float(self, el, attr, what, default=None):
+    def _parse(self, el, attr, what, default, parse, kind):
         s = el.get(attr)
         if s is None:
             if default is None:
                 raise self.err(f"{what} has no {attr!r} attribute")
             return default
         try:
-            v = float(s)
+            return parse(s)
         except ValueError:
-            raise self.err(f"{what}: {attr}={s!r} is not a number") from None
+            raise self.err(f"{what}: {attr}={s!r} is not {kind}") from None
+
+    def float(self, el, attr, what, default=None):
+        v = self._parse(el, attr, what, default, float, "a number")
         if not np.isfinite(v):
-            raise self.err(f"{what}: {attr}={s!r} is not finite")
+            raise self.err(f"{what}: {attr}={el.get(attr)!r} is not finite")
         return v
 
     def int(self, el, attr, what, default=None):
-        s = el.get(attr)
-        if s is None:
-            if default is None:
-                raise self.err(f"{what} has no {attr!r} attribute")
-            return default
-        try:
-            return int(s)
-        except ValueError:
-            raise self.err(f"{what}: {attr}={s!r} is not an integer") from None
+        return self._parse(el, attr, what, default, int, "an integer")
 
     def bool(self, el, attr, what, default=False):
         s = el.get(attr)

@@ -152,7 +152,7 @@ class Simulation:
             state = eqx.tree_at(lambda s: (s.target_area, s.cell_type), state,
                                 (hk.target_area.astype(state.target_area.dtype),
                                  hk.cell_type.astype(state.cell_type.dtype)))
-            divide = np.asarray(hk.divide)
+            divide = hk.divide  # fetched to the host only when divisions are on
         self.state = state
         unpack_into(state, t)
         if self.housekeeping is not None:
@@ -175,7 +175,7 @@ class Simulation:
 
     def update_topology(self, divide) -> tuple[bool, list]:
         """The host half of a growth step, after ``unpack_into``: divide the cells flagged in
-        ``divide`` (``(C,)`` bool or ``None``) over their short axes, yield long walls, and remap
+        ``divide`` (``(C,)`` bool, host or device array, or ``None``) over their short axes, yield long walls, and remap
         the wall-side amounts (shared by length) and wall types onto the new walls; the
         chemistry's ``on_divide`` hook sees the divisions. Shared by :class:`BatchSimulation`.
 

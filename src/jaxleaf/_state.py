@@ -118,9 +118,10 @@ class TissueState(eqx.Module):
 
 #: Smallest capacities: small tissues all share one compiled program.
 MIN_CAPACITY = Capacity(N=64, E=128, C=16, W=64, G=16, S=16, Sc=32, P=256, B=32, Sm=8)
-#: Capacities that get headroom when they overflow (sizes that grow with the tissue); the others
-#: (colour count, margin nodes per colour) are structural and only rounded to a power of two.
-_HEADROOM = Capacity(N=2.0, E=2.0, C=2.0, W=2.0, G=1.0, S=2.0, Sc=2.0, P=2.0, B=2.0, Sm=2.0)
+#: Capacities that get headroom when they overflow (sizes that grow with the tissue); the colour
+#: count is structural and only rounded to a power of two.
+_GROWS = Capacity(N=True, E=True, C=True, W=True, G=False, S=True, Sc=True, P=True, B=True,
+                  Sm=True)
 
 
 def needed_capacity(t: Tissue) -> Capacity:
@@ -163,8 +164,8 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
     if cap is None or any(n > c for n, c in zip(need, cap)):
         # Overflow (or first pack): grow every capacity together with headroom, so a growing
         # tissue recompiles a few times per doubling instead of once per array that overflows.
-        head = Capacity(*[_pow2(int(np.ceil((headroom if h > 1 else 1.0) * n)), lo)
-                          for n, h, lo in zip(need, _HEADROOM, MIN_CAPACITY)])
+        head = Capacity(*[_pow2(int(np.ceil((headroom if grows else 1.0) * n)), lo)
+                          for n, grows, lo in zip(need, _GROWS, MIN_CAPACITY)])
         cap = head if cap is None else cap.grow(head)
     topo = t.topology
     N, E, C, W = cap.N, cap.E, cap.C, cap.W

@@ -11,8 +11,11 @@ with the cell count, the run time and the colour range is printed (and written t
 docs/images/figures.txt), so the README can quote what each picture shows. The final tissues are
 kept in runs/figures/NAME.npz (git-ignored), so ``--cached`` redraws without rerunning.
 
-Where one or two source cells would take the whole colour scale (Figs. 3 and 4), the scale is
-capped at a quantile of the cell values (said in the picture's title); cells above it saturate.
+Where one or two source cells would take the whole colour scale (Fig. 3), the scale is capped
+at a quantile of the cell values (said in the picture's title); cells above it saturate. Fig. 4
+also draws its measured PIN channel: the longest polar file from a source-wall cell
+(:func:`jaxleaf._stats.polar_file`, the file the Fig. 4 test checks) as a white line through the
+cell centres.
 """
 
 from __future__ import annotations
@@ -29,7 +32,20 @@ OUT = REPO / "docs" / "images"
 
 CACHE = REPO / "runs" / "figures"
 #: colour-scale cap (quantile of the cell values) for pictures dominated by a source cell
-CAP = {"fig3_morphogen": 0.97, "fig4_venation": 0.98}
+CAP = {"fig3_morphogen": 0.97}
+
+
+def _source_file(t):
+    """The longest polar PIN file from a source-wall cell (Fig. 4's channel)."""
+    from jaxleaf._stats import polar_file
+    from jaxleaf._tissue import WALL_SOURCE
+
+    sources = sorted({k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE})
+    return max((polar_file(t, s) for s in sources), key=len)
+
+
+#: picture name -> cells to draw as a line over it
+FILES = {"fig4_venation": _source_file}
 #: picture name -> (scene, overrides, title)
 FIGURES = {
     "fig2a_stiff_margin": ("fig2a_stiff_margin", ["run.max_cells=200"],
@@ -40,7 +56,7 @@ FIGURES = {
                          "Fig. 2C: cell length constraint"),
     "fig3_morphogen": ("fig3_morphogen", [], "Fig. 3: tip morphogen, three zones"),
     "fig4_venation": ("fig4_venation", [],
-                      "Fig. 4: auxin peaks travel from the tip, PIN (red); no channel"),
+                      "Fig. 4: a travelling auxin peak leaves a PIN channel"),
     "fig5_auxin_growth": ("fig5_auxin_growth", [], "Fig. 5: auxin-driven growth, PIN (red)"),
     "meinhardt": ("meinhardt", [], "Meinhardt: Y (vessel differentiation)"),
     "turing": ("turing", [], "Turing: activator A, 50x50 grid"),
@@ -72,13 +88,20 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
         note = f", colour capped at {vrange[1]:.2g} (max {np.max(v):.2g})"
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"{name}.png"
-    render(t, color_by=o["color_by"], walls_by=o["walls_by"] or None, path=path, vrange=vrange,
-           title=f"{title}\nstep {t.step}, {t.n_cells} cells{note}", figsize=(5.0, 5.0),
-           dpi=dpi)
+    fig = render(t, color_by=o["color_by"], walls_by=o["walls_by"] or None, vrange=vrange,
+                 title=f"{title}\nstep {t.step}, {t.n_cells} cells{note}", figsize=(5.0, 5.0),
+                 dpi=dpi)
+    if name in FILES:
+        f = FILES[name](t)
+        cen = np.array([t.pos[t.cells[c]].mean(axis=0) for c in f])
+        fig.axes[0].plot(cen[:, 0], cen[:, 1], color="white", lw=1.2, alpha=0.9)
+        note += f"; polar PIN file {len(f)} cells"
+    fig.savefig(path, dpi=dpi)
     line = (f"{name}: {t.n_cells} cells after {t.step} steps in {wall:.0f} s; "
             f"{o['color_by']} {np.min(v):.3g}..{np.max(v):.3g}"
             + (f"; max {o['walls_by']} {t.wall_chem_array().max():.3g}" if o["walls_by"] else "")
             + f"; {path.stat().st_size // 1024} KB")
+    line += note[note.index("; polar"):] if "; polar" in note else ""
     print(line, flush=True)
     return line
 

@@ -288,7 +288,8 @@ def test_from_params_and_registry():
         get_model("venation").from_params({"bogus": 1.0})
     with pytest.raises(ValueError, match="unknown model 'nope'.*morphogen"):
         get_model("nope")
-    assert {"morphogen", "venation", "auxin_growth", "meinhardt", "turing"} <= set(MODELS)
+    assert {"morphogen", "venation", "leaf_venation", "auxin_growth", "meinhardt",
+            "turing"} <= set(MODELS)
     c = Chemistry.from_params(m, {"rd_dt": 5, "ode_accuracy": 1e-5, "solver": "dopri5"})
     assert c.rd_dt == 5.0 and c.cfg.rtol == 1e-5 and c.cfg.solver == "dopri5"
     with pytest.raises(ValueError, match="'T'"):

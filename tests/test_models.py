@@ -8,12 +8,12 @@ import pytest
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
-from jaxleaf._chemistry import Chemistry, rates
+from jaxleaf._chemistry import Chemistry, make_context, rates
 from jaxleaf._simulate import MechanicsOptions, Simulation, TopologyOptions
 from jaxleaf._stats import cell_neighbours
-from jaxleaf._tissue import WALL_SOURCE
+from jaxleaf._tissue import WALL_SINK, WALL_SOURCE
 from jaxleaf._topology import divide_cell
-from jaxleaf.models import AuxinGrowth, Meinhardt, Morphogen, Turing, Venation
+from jaxleaf.models import AuxinGrowth, LeafVenation, Meinhardt, Morphogen, Turing, Venation
 from jaxleaf.models._base import cell_centroids_host, margin_cells
 
 
@@ -114,6 +114,106 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
     # auxin has left the source cells in meaningful amounts
     outside = [c for c in range(C) if c not in sources]
     assert max(aux[c] for c in outside) > 0.05 * aux.max()
+
+
+# ---------------------------------------------------------------------- leaf venation (Fig. 4)
+def _closed_leaf_venation(**kw):
+    """A closed hex patch (no source or sink walls) with random auxin, PIN and AUX1."""
+    t = hex_tissue(4, 5, radius=10.0)
+    m = LeafVenation(leaf_tip_source=0.0, pin_prod=0.0, pin_prod_in_epidermis=0.0,
+                     pin_breakdown=0.0, aux1prod=0.0, aux1decay=0.0, **kw)
+    m.initial_conditions(t)
+    for k, v in list(t.wall_type.items()):
+        t.wall_type[k] = 0
+    rng = np.random.default_rng(3)
+    t.chem[:, 0] = rng.uniform(0.5, 2.0, t.n_cells)
+    t.chem[:, 1] = rng.uniform(0.5, 1.5, t.n_cells)
+    t.chem[:, 2] = rng.uniform(0.0, 1.0, t.n_cells)
+    return t, m
+
+
+def test_leaf_venation_conserves_auxin_and_pin_in_a_closed_patch():
+    """No sources, sinks, production or decay: auxin (diffusion, PIN export, AUX1 import all
+    move it between cells) and PIN (membranes + cytosol) are conserved to solver tolerance, in
+    the physical convention (amounts = concentration x area)."""
+    t, m = _closed_leaf_venation(k1=0.05, k2=1e-3, transport_rate=0.5,
+                                   aux1transport=0.3)
+    chem = Chemistry(m, rd_dt=200.0, rtol=1e-10, atol=1e-13)
+    s0 = pack(t)
+    s1, ok = chem.solve(s0, 0)
+    assert bool(ok)
+    C, a = t.n_cells, t.areas()
+
+    def amounts(s):
+        c = np.asarray(s.chem[:C])
+        return (float(np.sum(c[:, 0] * a)),
+                float(np.sum(c[:, 1] * a) + np.sum(np.asarray(s.wall_chem[..., 0]))))
+
+    aux0, pin0 = amounts(s0)
+    aux1, pin1 = amounts(s1)
+    assert float(np.sum(s1.wall_chem)) > 10.0  # PIN did move to the membranes (measured 47)
+    assert np.ptp(np.asarray(s1.chem[:C, 0]) - t.chem[:, 0]) > 1e-2  # auxin did move
+    assert aux1 == pytest.approx(aux0, rel=1e-9) and pin1 == pytest.approx(pin0, rel=1e-9)
+
+
+def test_leaf_venation_aux1_pulls_auxin_into_the_importing_cell():
+    """AUX1 import alone (no PIN, no diffusion): at uniform auxin, the one cell with AUX1 gains
+    exactly what its neighbours lose, at ``aux1transport * X * a / (kaux1 + a)`` per wall."""
+    t = hex_tissue(3, 3, radius=10.0)
+    m = LeafVenation(D=(0.0, 0.0, 0.0, 0.0), k1=0.0, aux1transport=0.2, kaux1=1.0,
+                     leaf_tip_source=0.0)
+    m.initial_conditions(t)
+    t.chem[:, 0] = 1.0
+    t.chem[:, 2] = 0.0
+    t.chem[4, 2] = 2.0  # the middle cell imports
+    r = np.asarray(rates(m, pack(t), convention="virtualleaf")[0])[: t.n_cells, 0]
+    nbs = cell_neighbours(t)[4]
+    assert r[4] == pytest.approx(len(nbs) * 0.2 * 2.0 * 0.5)
+    assert all(r[j] == pytest.approx(-0.2 * 2.0 * 0.5) for j in nbs)
+    assert r.sum() == pytest.approx(0.0, abs=1e-12)
+
+
+def test_leaf_venation_van3_is_a_bistable_switch():
+    """``dV/dt = van3prod a - van3autokat V + V^2 / (1 + van3sat V^2)``: without auxin, 0 and
+    V* = (1 + sqrt(0.6)) / 2 ~ 0.887 are stable (0.113 unstable), so a cell the peak switched on
+    stays on; enough auxin (a = 50) switches any cell on."""
+    m = LeafVenation()
+    t = hex_tissue(1, 1, radius=10.0)
+    m.initial_conditions(t)
+    s = pack(t)
+    cell = make_context(m, s).cell
+
+    def dv(v, a):
+        c = jnp.zeros((s.cell_mask.shape[0], 4)).at[:, 0].set(a).at[:, 3].set(v)
+        return float(m.cell_dynamics(c, cell)[0, 3])
+
+    v_hi, v_lo = (1 + np.sqrt(0.6)) / 2, (1 - np.sqrt(0.6)) / 2
+    assert dv(v_hi, 0.0) == pytest.approx(0.0, abs=1e-12)
+    assert dv(v_lo, 0.0) == pytest.approx(0.0, abs=1e-12)
+    assert dv(0.05, 0.0) < 0 < dv(0.5, 0.0) and dv(1.2, 0.0) < 0
+    assert all(dv(v, 50.0) > 0 for v in np.linspace(0.0, 0.85, 50))
+
+
+def test_leaf_venation_sink_walls_draw_pin_and_drain_auxin():
+    """On an aux_sink wall the outside counts as holding ``sam_auxin``: the cell inserts PIN in
+    that membrane (other margin membranes get none) and loses auxin through it."""
+    t = hex_tissue(3, 3, radius=10.0)
+    m = LeafVenation(k1=0.05, sam_efflux=0.1)
+    m.initial_conditions(t, n_source_walls=0, sink_walls=1)
+    sink = [k for k, v in t.wall_type.items() if v == WALL_SINK]
+    assert len(sink) == 1
+    t.chem[:, 0] = 1.0
+    t.chem[:, 1] = 1.0
+    chem = Chemistry(m, rd_dt=100.0, convention="virtualleaf")
+    s1, ok = chem.solve(pack(t), 0)
+    assert bool(ok)
+    w = np.asarray(s1.wall_chem[..., 0])
+    keys = t.topology.wall_keys
+    margin = [i for i, k in enumerate(keys) if k[1] == -1]
+    i_sink = keys.index(sink[0])
+    assert w[i_sink, 0] > 1e-3 and all(w[i, 0] == 0.0 for i in margin if i != i_sink)
+    c = sink[0][0]
+    assert float(s1.chem[c, 0]) < 1.0
 
 
 # ---------------------------------------------------------------------- auxin growth (Fig. 5)

@@ -14,7 +14,7 @@ import pytest
 
 from jaxleaf import load_scene, read_snapshot, run
 from jaxleaf._cli import main as cli_main
-from jaxleaf._stats import cell_neighbours
+from jaxleaf._stats import cell_neighbours, membrane_polarity, polar_file
 from jaxleaf._tissue import WALL_SOURCE
 from jaxleaf.models._base import margin_cells
 
@@ -23,7 +23,7 @@ CONFIGS = REPO / "configs"
 #: scene -> (model, colour chemical, wall chemical, small overrides for a fast run)
 SCENES = {
     "fig3_morphogen": ("morphogen", "morphogen", "", ["run.steps=3"]),
-    "fig4_venation": ("venation", "auxin", "pin", ["run.steps=3"]),
+    "fig4_venation": ("leaf_venation", "auxin", "pin", ["run.steps=3"]),
     "fig5_auxin_growth": ("auxin_growth", "auxin", "pin", ["run.steps=3"]),
     "meinhardt": ("meinhardt", "Y", "", ["run.steps=3"]),
     "turing": ("turing", "A", "", ["run.steps=2", "tissue.nx=12", "tissue.ny=12"]),
@@ -148,68 +148,70 @@ def test_fig3_morphogen_grows_a_tip_with_three_zones():
     assert set(zones.tolist()) == {0, 1, 2}
 
 
-def _fig4_state(steps):
-    t = run(_load("fig4_venation", [f"run.steps={steps}"]), progress=False).tissue
-    a = t.chem[:, 0]
+@pytest.fixture(scope="module")
+def fig4_frames(tmp_path_factory):
+    """The shipped Fig. 4 scene (1500 steps of rd_dt 100), a snapshot every 100 steps."""
+    out = tmp_path_factory.mktemp("fig4")
+    res = run(_load("fig4_venation", ["run.save_every=100"]), out=out, progress=False,
+              render=False)
+    return [read_snapshot(f) for f in res.frames]
+
+
+def _fig4_channel(t):
+    """The longest polar PIN file from a source-wall cell (:func:`jaxleaf._stats.polar_file`),
+    each cell's depth (0 at the tip, 1 at the base) and membrane PIN total."""
     y = np.array([t.pos[r].mean(axis=0)[1] for r in t.cells])
-    depth = (y.max() - y) / (y.max() - y.min())  # 0 at the tip, 1 at the base
-    w = t.wall_chem_array()[..., 0]
-    best, total = {}, np.zeros(t.n_cells)  # each cell's most PIN-loaded membrane
-    for wi, (c1, c2, _) in enumerate(t.topology.wall_keys):
-        for side, cell, nb in ((0, c1, c2), (1, c2, c1)):
-            if cell >= 0:
-                total[cell] += w[wi, side]
-                if cell not in best or w[wi, side] > best[cell][0]:
-                    best[cell] = (w[wi, side], nb)
-    return t, a, depth, best, total
+    depth = (y.max() - y) / (y.max() - y.min())
+    sources = sorted({k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE})
+    path = max((polar_file(t, s) for s in sources), key=len)
+    return path, depth, membrane_polarity(t)[2]
 
 
-def test_fig4_auxin_wave_travels_from_the_tip_toward_the_base():
-    """Fig. 4 on VirtualLeaf's 293-cell leaf: auxin entering at the tip walls moves toward the base
-    (auxin-weighted depth and the share in the basal half grow; the maximum leaves the tip) and
-    the cells holding PIN (>= 5 % of the most loaded cell) point it at their neighbour with the
-    most auxin. Measured: depth 0.14 -> 0.55, basal share 0.00 -> 0.62, maximum at depth 0.67."""
-    early = _fig4_state(50)  # t = 500
-    late = _fig4_state(400)  # t = 4000
-    _, a0, depth0, _, _ = early
-    assert np.sum(a0 * depth0) / np.sum(a0) < 0.2 and a0[depth0 > 0.5].sum() / a0.sum() < 0.02
-    assert depth0[int(np.argmax(a0))] < 0.2
-    t, a, depth, best, total = late
-    assert np.sum(a * depth) / np.sum(a) > 0.4
-    assert a[depth > 0.5].sum() / a.sum() > 0.4
-    assert depth[int(np.argmax(a))] > 0.5
-    nb = cell_neighbours(t)
-    loaded = [c for c in range(t.n_cells) if total[c] >= 0.05 * total.max()]
-    assert len(loaded) > 30
-    up = [best[c][1] == max(nb[c], key=lambda j: a[j]) for c in loaded]
-    assert np.mean(up) > 0.9
+def test_fig4_auxin_collects_at_the_margin_then_one_peak_enters_the_blade(fig4_frames):
+    """Fig. 4A-B: AUX1 keeps the entering auxin in the epidermis (to step 400 the margin cells
+    hold > 90 % of it and the maximum is a margin cell; measured >= 94 %); then it converges into
+    one peak that leaves the margin (from step 800 the margin holds < 10 %, measured <= 3 %, and
+    the maximum cell alone holds > 20 %, measured 26-64 %)."""
+    m = margin_cells(fig4_frames[0])
+    early = [t for t in fig4_frames if 0 < t.step <= 400]
+    late = [t for t in fig4_frames if t.step >= 800]
+    assert len(early) == 4 and len(late) == 8
+    for t in early:
+        a = t.chem[:, 0]
+        assert a[m].sum() > 0.9 * a.sum() and m[np.argmax(a)], t.step
+    for t in late:
+        a = t.chem[:, 0]
+        assert a[m].sum() < 0.1 * a.sum() and not m[np.argmax(a)], t.step
+        assert a.max() > 0.2 * a.sum(), t.step
 
 
-@pytest.mark.xfail(strict=True, reason="no completed tip-to-base channel forms: the travelling "
-                   "auxin peaks leave no trail of polarised cells (README, Fig. 4)")
-def test_fig4_channel_of_polarised_cells_from_the_tip():
-    """The channel of Fig. 4C: from a source-wall cell, a file of neighbouring cells, each with
-    most of its membrane PIN (> 50 %, and >= 10 % of the largest membrane amount) on the wall to
-    the next one, reaching the basal half of the leaf, and carrying more PIN than the off-path
-    cells at the same depth. Fails today: the longest such file is 3-5 cells."""
-    t, a, depth, best, total = _fig4_state(400)
-    wmax = max(v for v, _ in best.values())
-    sources = {k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE}
-    paths = []
-    for s in sources:
-        path = [s]
-        while True:
-            v, nxt = best[path[-1]]
-            if nxt < 0 or nxt in path or v < 0.5 * total[path[-1]] or v < 0.1 * wmax:
-                break
-            path.append(nxt)
-        paths.append(path)
-    path = max(paths, key=len)
-    assert depth[path[-1]] > 0.5, (len(path), depth[path[-1]])
-    on = np.array([total[c] for c in path])
-    off = np.array([np.median([total[j] for j in range(t.n_cells) if j not in path
-                               and abs(depth[j] - depth[c]) < 0.05]) for c in path])
-    assert np.all(on > 2 * off)
+def test_fig4_channel_of_polarised_cells_from_the_tip(fig4_frames):
+    """Fig. 4C: the travelling peak leaves a trail of polarised cells. From a source-wall cell,
+    following each cell's most PIN-loaded membrane gives a connected file that ends at the auxin
+    peak (or beside it), lengthens as the peak travels, reaches the basal half of the leaf, and
+    whose cells carry far more PIN than the cells at the same depth off the file. Measured: 8
+    cells at step 600, 28 cells reaching depth 0.69 at step 1500, ~100x the PIN."""
+    lengths = []
+    for t in fig4_frames:
+        if t.step < 600:
+            continue
+        path, depth, total = _fig4_channel(t)
+        peak = int(np.argmax(t.chem[:, 0]))
+        assert peak == path[-1] or peak in cell_neighbours(t)[path[-1]], t.step
+        lengths.append(len(path))
+    assert lengths == sorted(lengths) and lengths[-1] >= 20, lengths
+    assert depth[path].max() > 0.5
+    on = np.zeros(t.n_cells, bool)
+    on[path] = True
+    off = np.array([np.median(total[~on & (np.abs(depth - depth[c]) < 0.05)]) for c in path])
+    assert np.all(total[path] > 2 * off)
+    # VAN3 (bistable: once on it stays on) marks where the peak has passed: the cells it has
+    # switched on lie on the file or beside it (measured: 12 of 13 on it, all 13 beside it)
+    near = on.copy()
+    for c in path:
+        near[list(cell_neighbours(t)[c])] = True
+    van3 = t.chem[:, 3] > 0.5
+    assert van3.sum() >= 5 and np.all(near[van3]) and on[van3].mean() > 0.5
 
 
 @pytest.mark.slow

@@ -142,3 +142,30 @@ def test_fig2c_cells_elongate(fig2a):
     long = _grow("fig2c_elongation")
     # Measured (seed 1): mean aspect ratio 3.1 vs 1.4.
     assert long["mean_aspect_ratio"] > 1.5 * fig2a["mean_aspect_ratio"]
+
+
+def test_polar_file_follows_the_most_loaded_membranes():
+    """A hand-set PIN pattern on a 4x1 row: cells 0 -> 1 -> 2 carry most of their PIN on the
+    wall to the next cell, cell 2 on a wall to the outside, where the file stops; cell 3 has no
+    PIN (no polarity)."""
+    from jaxleaf._stats import membrane_polarity, polar_file
+    from jaxleaf.models._base import set_chemicals
+
+    t = grid(4, 1, size=1.0)
+    set_chemicals(t, ("auxin",), ("pin",))
+    keys = t.topology.wall_keys
+
+    def put(cell, other, amount):  # onto cell's membrane of its first wall facing other
+        k = next(k for k in keys if (k[0], k[1]) in ((cell, other), (other, cell)))
+        t.wall_state[k][0 if k[0] == cell else 1, 0] = amount
+
+    put(0, 1, 2.0)
+    put(1, 2, 3.0)
+    put(1, 0, 1.0)
+    put(2, -1, 5.0)
+    put(2, 3, 0.5)
+    towards, amount, total = membrane_polarity(t)
+    assert towards.tolist() == [1, 2, -1, -1]
+    assert amount[1] == 3.0 and total[1] == 4.0 and total[3] == 0.0
+    assert polar_file(t, 0) == [0, 1, 2]
+    assert polar_file(t, 3) == [3]

@@ -7,6 +7,8 @@ Definitions
 - Convexity: tissue area / area of the convex hull of the outline (1 for a convex tissue; the
   paper's Fig. 2B bulging margin lowers it).
 - Isoperimetric ratio: ``4 pi A / P^2`` of the outline polygon (1 for a disk).
+- Polarity of a cell for a transporter (PIN): the neighbour its most loaded membrane faces;
+  a polar file follows those from cell to cell (Fig. 4's channel).
 - Aspect ratio of a cell: ``sqrt(lambda_max / lambda_min)`` of its central second-moment matrix
   (:func:`jaxleaf._tissue.polygon_moments`); 1 for a regular polygon, ``w / h`` for a rectangle.
 """
@@ -65,6 +67,38 @@ def cell_neighbours(tissue: Tissue) -> list:
             nb[a].add(b)
             nb[b].add(a)
     return nb
+
+
+def membrane_polarity(tissue: Tissue, chemical: int = 0):
+    """Each cell's most loaded membrane for wall chemical ``chemical`` (e.g. PIN).
+
+    Returns ``(towards, amount, total)``, all ``(C,)``: the cell on the other side of the cell's
+    most loaded membrane (-1 for the outside, or for a cell with no membrane amount at all), the
+    amount on that membrane, and the cell's total over all its membranes.
+    """
+    C = tissue.n_cells
+    towards, amount, total = np.full(C, -1), np.zeros(C), np.zeros(C)
+    if not tissue.wall_chem_names:
+        return towards, amount, total
+    w = tissue.wall_chem_array()[..., chemical]
+    for wi, (c1, c2, _) in enumerate(tissue.topology.wall_keys):
+        for side, cell, nb in ((0, c1, c2), (1, c2, c1)):
+            if cell >= 0:
+                total[cell] += w[wi, side]
+                if w[wi, side] > amount[cell]:
+                    amount[cell], towards[cell] = w[wi, side], nb
+    return towards, amount, total
+
+
+def polar_file(tissue: Tissue, start: int, chemical: int = 0) -> list:
+    """The file of cells from ``start`` in which each cell's most loaded membrane (see
+    :func:`membrane_polarity`) faces the next: a transporter-polarised channel. Ends at the
+    outside, at a cell with no membrane amount, or before revisiting a cell."""
+    towards = membrane_polarity(tissue, chemical)[0]
+    path = [int(start)]
+    while towards[path[-1]] >= 0 and towards[path[-1]] not in path:
+        path.append(int(towards[path[-1]]))
+    return path
 
 
 def margin_cells(tissue: Tissue) -> np.ndarray:

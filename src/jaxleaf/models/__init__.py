@@ -13,13 +13,15 @@ from ._base import WallView as WallView
 from ._base import param as param
 from .auxin_growth import AuxinGrowth as AuxinGrowth
 from .diffusion import Diffusion as Diffusion
+from .leaf_venation import LeafVenation as LeafVenation
 from .meinhardt import Meinhardt as Meinhardt
 from .morphogen import Morphogen as Morphogen
 from .turing import Turing as Turing
 from .venation import Venation as Venation
 
 MODELS = {
-    m.name: m for m in (Diffusion, Morphogen, Venation, AuxinGrowth, Meinhardt, Turing)
+    m.name: m for m in (Diffusion, Morphogen, Venation, LeafVenation, AuxinGrowth, Meinhardt,
+                        Turing)
 }
 
 

@@ -1,5 +1,7 @@
-"""Fig. 4 of Merks et al. (2011): leaf venation by a travelling auxin wave (Merks et al. 2007),
-VirtualLeaf Tutorials 4-5, on a static tissue.
+"""VirtualLeaf's Tutorial 4-5 PIN model: up-the-gradient PIN polarisation and auxin-induced PIN
+on a static tissue. The chemistry of Fig. 4 without its epidermal AUX1 and with fast membrane
+turnover: auxin peaks travel but leave no polarised trail (Fig. 4 itself is
+:mod:`jaxleaf.models.leaf_venation`).
 
 Chemicals: cell ``auxin`` and cytosolic ``pin`` (``P_i``), wall-side ``pin`` (``P_ij``).
 - Auxin enters through ``aux_source`` walls (``leaf_tip_source`` per unit wall length) and leaves

@@ -12,7 +12,9 @@ Two workloads:
 
 - end-to-end (``--what end-to-end``): ``jaxleaf screen`` wall clock, compilation included, for
   the largest ``--sizes`` members: one after another, one batch, and a local Dask cluster of
-  ``--workers`` processes.
+  ``--workers`` processes; plus the shell loop a user would write without ``jaxleaf screen``:
+  ``--cli-members`` members as separate ``jaxleaf run --no-pictures`` processes, one after
+  another (each starts Python, compiles and runs; throughput is a rate, so a few members give it).
 
 Baseline ("sequential"): the same members run one after another with the ordinary engine
 (``Simulation.run`` / ``integrate``), warm (compiled once before timing). Batched numbers are
@@ -27,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 
@@ -168,7 +171,7 @@ def chemistry(sizes, modes, t1, clock, emit):
                   "speedup": seq * B / warm})
 
 
-def end_to_end(B, cells, workers, emit):
+def end_to_end(B, cells, workers, emit, cli_members=0):
     """``jaxleaf screen`` as a user runs it, wall clock including compilation: the Fig. 2A screen
     (4 margin stiffnesses x B/4 seeds, grown to ``cells``) with batch_size 1 (one after another),
     batch_size B (one batched program) and batch_size B/workers on a Dask LocalCluster of
@@ -201,6 +204,21 @@ def end_to_end(B, cells, workers, emit):
             emit({"workload": "screen end-to-end", "cells": cells, "mode": label, "batch": bs,
                   "members": len(res.rows), "ok": ok, "wall_s": wall,
                   "sims_per_hour": 3600 * len(res.rows) / wall, "speedup": base / wall})
+        if cli_members:
+            exe = os.path.join(os.path.dirname(sys.executable), "jaxleaf")
+            t0 = time.perf_counter()
+            for i in range(cli_members):
+                k, seed = [1.0, 1.5, 2.0, 2.5][i % 4], i // 4
+                subprocess.run([exe, "run", cfg, "--quiet", "--no-pictures", "--out",
+                                os.path.join(tmp, f"cli{i}"), "--seed", str(seed),
+                                "--set", f"run.max_cells={cells}",
+                                "--set", f"mechanics.rel_perimeter_stiffness={k}"],
+                               check=True, stdout=subprocess.DEVNULL)
+            wall = time.perf_counter() - t0
+            emit({"workload": "screen end-to-end", "cells": cells,
+                  "mode": "separate jaxleaf run processes", "batch": 1, "members": cli_members,
+                  "ok": cli_members, "wall_s": wall, "sims_per_hour": 3600 * cli_members / wall,
+                  "speedup": base / (wall * B / cli_members)})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -217,6 +235,9 @@ def main(argv=None) -> int:
     p.add_argument("--t1", type=float, default=100.0, help="chemistry: time integrated")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
                    help="end-to-end: Dask worker processes")
+    p.add_argument("--cli-members", type=int, default=0,
+                   help="end-to-end: also time this many members as separate `jaxleaf run` "
+                        "processes (the shell-loop baseline)")
     a = p.parse_args(argv)
     sizes = [int(x) for x in (a.sizes or ("1,4" if a.quick else "1,8,32,128")).split(",")]
     cells = a.cells or (16 if a.quick else 128)
@@ -242,7 +263,7 @@ def main(argv=None) -> int:
     if "growth" in a.what:
         growth(sizes, cells, modes, clock, emit)
     if "end-to-end" in a.what:
-        end_to_end(max(sizes), cells, a.workers, emit)
+        end_to_end(max(sizes), cells, a.workers, emit, a.cli_members)
     return 0
 
 

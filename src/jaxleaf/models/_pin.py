@@ -17,14 +17,15 @@ def receptor(c, r, kr):
     return r * c / (kr + c)
 
 
-def pin_rates(model, c1, c2, w, wall: WallView) -> WallRates:
+def pin_rates(model, c1, c2, w, wall: WallView, outside_auxin=0.0) -> WallRates:
     """``dP_ij/dt = k1 P_i R(c_j) / (km + P_i) - k2 P_ij`` on both sides of every wall; the
     cytosolic PIN of each side's cell loses exactly what its membrane gains (PIN conserved).
 
-    VirtualLeaf computes the same rates (Tutorial4::WallDynamics and complex_PijAj); the outside
-    has no auxin, so margin membranes only lose PIN.
+    VirtualLeaf computes the same rates (Tutorial4::WallDynamics and complex_PijAj). On margin
+    walls the outside counts as holding ``outside_auxin`` (scalar or ``(W,)``; default none, so
+    margin membranes only lose PIN; VirtualLeaf's aux_sink walls use ``sam_auxin``).
     """
-    a1, a2 = c1[:, 0], c2[:, 0]
+    a1, a2 = c1[:, 0], jnp.where(wall.margin, outside_auxin, c2[:, 0])
     p1, p2 = c1[:, 1], c2[:, 1]
     ins1 = model.k1 * p1 * receptor(a2, model.r, model.kr) / (model.km + p1)
     ins2 = model.k1 * p2 * receptor(a1, model.r, model.kr) / (model.km + p2)
@@ -54,7 +55,7 @@ def auxin_boundary(model, c1, wall: WallView):
     a = c1[:, 0]
     src = model.leaf_tip_source * wall.source
     snk = model.sam_efflux * a / (model.ka + a) * wall.sink * wall.inv_length
-    return jnp.stack([src - snk, jnp.zeros_like(a)], axis=1)
+    return jnp.zeros_like(c1).at[:, 0].set(src - snk)  # auxin only, any number of chemicals
 
 
 class PinModel(AbstractModel):

@@ -42,7 +42,7 @@ import numpy as np
 
 from .._tissue import WALL_SINK, WALL_SOURCE
 from ._base import WallRates, param, set_chemicals, set_tip_source_walls
-from ._pin import PinModel, receptor
+from ._pin import PinModel, pin_rates
 
 
 class LeafVenation(PinModel):
@@ -93,24 +93,10 @@ class LeafVenation(PinModel):
         passive = self.D * (c1 - c2)  # VirtualLeaf diffuses every chemical with its D
         return passive.at[:, 0].add((j12 - j21) * wall.inv_length)
 
-    def boundary_flux(self, c1, w, wall):
-        a = c1[:, 0]
-        src = self.leaf_tip_source * wall.source
-        snk = self.sam_efflux * a / (self.ka + a) * wall.sink * wall.inv_length
-        return jnp.zeros_like(c1).at[:, 0].set(src - snk)
-
     def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
         # On an aux_sink wall the outside counts as holding sam_auxin, so PIN polarises toward
         # the sink; other margin walls face no auxin and only lose PIN.
-        a2 = jnp.where(wall.margin & (wall.sink > 0), self.sam_auxin, c2[:, 0])
-        p1, p2 = c1[:, 1], c2[:, 1]
-        d1 = self.k1 * p1 * receptor(a2, self.r, self.kr) / (self.km + p1) - self.k2 * w[:, 0, 0]
-        d2 = (self.k1 * p2 * receptor(c1[:, 0], self.r, self.kr) / (self.km + p2)
-              - self.k2 * w[:, 1, 0])
-        membrane = jnp.stack([d1, d2], axis=1)[..., None]
-        cyt = jnp.zeros(c1.shape[:1] + (2, c1.shape[1]), c1.dtype).at[:, :, 1].set(
-            -membrane[..., 0])
-        return WallRates(membrane=membrane, cytosol=cyt)
+        return pin_rates(self, c1, c2, w, wall, outside_auxin=self.sam_auxin * wall.sink)
 
     def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
                            direction=(0.0, 1.0), sink_walls: int = 0):

@@ -8,8 +8,10 @@ membrane PIN ``P_ij`` (an amount on cell i's side of the wall facing j).
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
-from ._base import AbstractModel, WallRates, WallView
+from .._tissue import WALL_SINK, WALL_SOURCE
+from ._base import AbstractModel, WallRates, WallView, set_chemicals, set_tip_source_walls
 
 
 def receptor(c, r, kr):
@@ -60,11 +62,12 @@ def auxin_boundary(model, c1, wall: WallView):
 
 class PinModel(AbstractModel):
     """Base of the PIN models (:class:`~jaxleaf.models.Venation`, :class:`~jaxleaf.models.
-    AuxinGrowth`): cell chemicals ``(auxin, pin)``, wall chemical ``pin``, and the shared
+    LeafVenation`, :class:`~jaxleaf.models.AuxinGrowth`): cell chemicals ``(auxin, pin)``, wall chemical ``pin``, and the shared
     dynamics; subclasses declare the parameters (``D``, ``k1``, ``k2``, ``r``, ``kr``, ``km``,
     ``ka``, ``transport_rate``, ``pin_prod``, ``pin_prod_in_epidermis``, ``pin_breakdown``,
     ``leaf_tip_source``, ``sam_efflux``, ``aux_breakdown``) with their own defaults, and their
-    growth, division and initial conditions.
+    growth and division; the default initial conditions are "nothing yet, source walls at the
+    tip" (:meth:`initial_conditions`).
 
     Cells: ``d auxin/dt = -aux_breakdown * auxin``; ``dP_i/dt = (pin_prod_in_epidermis at the
     margin, else pin_prod) * auxin - pin_breakdown * P_i`` (plus the membrane exchange of
@@ -87,3 +90,16 @@ class PinModel(AbstractModel):
 
     def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
         return pin_rates(self, c1, c2, w, wall)
+
+    def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
+                           direction=(0.0, 1.0), sink_walls: int = 0):
+        """No chemicals anywhere. If the tissue has no source walls yet (generated tissues;
+        VirtualLeaf's leaf files may carry them), the ``n_source_walls`` margin walls furthest
+        along ``direction`` (the leaf tip) become aux_source walls and ``sink_walls`` at the
+        opposite end aux_sink walls."""
+        set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals)
+        if not any(v == WALL_SOURCE for v in tissue.wall_type.values()):
+            set_tip_source_walls(tissue, n_source_walls, direction, WALL_SOURCE)
+            if sink_walls:
+                set_tip_source_walls(tissue, sink_walls, -np.asarray(direction, float), WALL_SINK)
+        return tissue

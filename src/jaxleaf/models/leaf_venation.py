@@ -38,10 +38,8 @@ as in the shipped file) and the plugin's growth rule (the Fig. 4 tissue is stati
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
-from .._tissue import WALL_SINK, WALL_SOURCE
-from ._base import WallRates, param, set_chemicals, set_tip_source_walls
+from ._base import WallRates, param
 from ._pin import PinModel, pin_rates
 
 
@@ -97,16 +95,3 @@ class LeafVenation(PinModel):
         # On an aux_sink wall the outside counts as holding sam_auxin, so PIN polarises toward
         # the sink; other margin walls face no auxin and only lose PIN.
         return pin_rates(self, c1, c2, w, wall, outside_auxin=self.sam_auxin * wall.sink)
-
-    def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
-                           direction=(0.0, 1.0), sink_walls: int = 0):
-        """No chemicals anywhere (the leaf file's ``initval``). If the tissue has no source walls
-        (VirtualLeaf's leaf files may carry them), the ``n_source_walls`` margin walls furthest
-        along ``direction`` (the tip) become aux_source walls and ``sink_walls`` at the opposite
-        end aux_sink walls."""
-        set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals)
-        if not any(v == WALL_SOURCE for v in tissue.wall_type.values()):
-            set_tip_source_walls(tissue, n_source_walls, direction, WALL_SOURCE)
-            if sink_walls:
-                set_tip_source_walls(tissue, sink_walls, -np.asarray(direction, float), WALL_SINK)
-        return tissue

@@ -18,10 +18,8 @@ Defaults are VirtualLeaf's (MODEL.md), with Tutorial 5's ``aux_breakdown``.
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
-from .._tissue import WALL_SINK, WALL_SOURCE
-from ._base import param, set_chemicals, set_tip_source_walls
+from ._base import param
 from ._pin import PinModel
 
 
@@ -42,15 +40,3 @@ class Venation(PinModel):
     leaf_tip_source: jnp.ndarray = param(0.001)
     sam_efflux: jnp.ndarray = param(0.0)
     aux_breakdown: jnp.ndarray = param(0.005)
-
-    def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
-                           direction=(0.0, 1.0), sink_walls: int = 0):
-        """No auxin or PIN. If the tissue has no source walls yet (generated tissues; VirtualLeaf's
-        leaf files carry them), the ``n_source_walls`` margin walls furthest along ``direction``
-        (the leaf tip) become aux_source walls and ``sink_walls`` at the opposite end aux_sink."""
-        set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals)
-        if not any(v == WALL_SOURCE for v in tissue.wall_type.values()):
-            set_tip_source_walls(tissue, n_source_walls, direction, WALL_SOURCE)
-            if sink_walls:
-                set_tip_source_walls(tissue, sink_walls, -np.asarray(direction, float), WALL_SINK)
-        return tissue

@@ -61,13 +61,14 @@ def auxin_boundary(model, c1, wall: WallView):
 
 
 class PinModel(AbstractModel):
-    """Base of the PIN models (:class:`~jaxleaf.models.Venation`, :class:`~jaxleaf.models.
-    LeafVenation`, :class:`~jaxleaf.models.AuxinGrowth`): cell chemicals ``(auxin, pin)``, wall chemical ``pin``, and the shared
-    dynamics; subclasses declare the parameters (``D``, ``k1``, ``k2``, ``r``, ``kr``, ``km``,
-    ``ka``, ``transport_rate``, ``pin_prod``, ``pin_prod_in_epidermis``, ``pin_breakdown``,
-    ``leaf_tip_source``, ``sam_efflux``, ``aux_breakdown``) with their own defaults, and their
-    growth and division; the default initial conditions are "nothing yet, source walls at the
-    tip" (:meth:`initial_conditions`).
+    """Base of the PIN models (:class:`~jaxleaf.models.Venation`,
+    :class:`~jaxleaf.models.LeafVenation`, :class:`~jaxleaf.models.AuxinGrowth`): cell chemicals
+    ``(auxin, pin)``, wall chemical ``pin``, and the shared dynamics; subclasses declare the
+    parameters (``D``, ``k1``, ``k2``, ``r``, ``kr``, ``km``, ``ka``, ``transport_rate``,
+    ``pin_prod``, ``pin_prod_in_epidermis``, ``pin_breakdown``, ``leaf_tip_source``,
+    ``sam_efflux``, ``aux_breakdown``) with their own defaults, and their growth and division;
+    the default initial conditions are "nothing yet, source walls at the tip"
+    (:meth:`initial_conditions`).
 
     Cells: ``d auxin/dt = -aux_breakdown * auxin``; ``dP_i/dt = (pin_prod_in_epidermis at the
     margin, else pin_prod) * auxin - pin_breakdown * P_i`` (plus the membrane exchange of

@@ -27,8 +27,8 @@ Defaults are the parameters of VirtualLeaf's ``one_acc_point_van3.xml`` (the lea
 model with a single auxin convergence point): ``k1`` 2e-4, ``k2`` 1e-7, ``r`` 500, ``kr`` 100,
 ``km`` 100, ``transport`` 0.08, ``aux1transport`` 0.003, ``pin_prod`` 1e-5 (1e-4 in the epidermis),
 ``pin_breakdown`` 1e-8, ``aux1prod`` 1e-4, ``aux1decay`` 1e-5, ``kap`` 0.1, ``leaf_tip_source``
-1e-5, ``sam_efflux`` 1, ``sam_auxin`` 10, ``van3prod`` 1e-4, ``D`` 1e-6 (auxin only), run with
-``rd_dt`` 100.
+1e-5, ``sam_efflux`` 1, ``sam_auxin`` 10, ``van3prod`` 1e-4, ``D`` (one value per cell chemical,
+as VirtualLeaf diffuses each) ``(1e-6, 0, 0, 0)``, run with ``rd_dt`` 100.
 
 Left out on purpose: VirtualLeaf's ``k2van3`` (it raises the cytosol's PIN return rate in VAN3
 cells without lowering the membranes' loss, which breaks PIN conservation unless ``k2van3 = k2``,

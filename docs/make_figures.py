@@ -13,9 +13,9 @@ kept in runs/figures/NAME.npz (git-ignored), so ``--cached`` redraws without rer
 
 Where one or two source cells would take the whole colour scale (Fig. 3), the scale is capped
 at a quantile of the cell values (said in the picture's title); cells above it saturate. Fig. 4
-also draws its measured PIN channel: the longest polar file from a source-wall cell
-(:func:`jaxleaf._stats.polar_file`, the file the Fig. 4 test checks) as a white line through the
-cell centres.
+also draws its measured PIN channel, the longest polar file from a source-wall cell
+(:func:`jaxleaf._stats.source_polar_file`, the file the Fig. 4 test checks), as a white line
+through the cell centres.
 """
 
 from __future__ import annotations
@@ -35,17 +35,8 @@ CACHE = REPO / "runs" / "figures"
 CAP = {"fig3_morphogen": 0.97}
 
 
-def _source_file(t):
-    """The longest polar PIN file from a source-wall cell (Fig. 4's channel)."""
-    from jaxleaf._stats import polar_file
-    from jaxleaf._tissue import WALL_SOURCE
-
-    sources = sorted({k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE})
-    return max((polar_file(t, s) for s in sources), key=len)
-
-
-#: picture name -> cells to draw as a line over it
-FILES = {"fig4_venation": _source_file}
+#: picture name -> the jaxleaf._stats function giving the cells to draw as a line over it
+FILES = {"fig4_venation": "source_polar_file"}
 #: picture name -> (scene, overrides, title)
 FIGURES = {
     "fig2a_stiff_margin": ("fig2a_stiff_margin", ["run.max_cells=200"],
@@ -64,7 +55,7 @@ FIGURES = {
 
 
 def make(name: str, dpi: int = 80, cached: bool = False) -> str:
-    from jaxleaf import load_scene, read_snapshot, run, write_snapshot
+    from jaxleaf import _stats, load_scene, read_snapshot, run, write_snapshot
     from jaxleaf._render import cell_values, render
 
     scene_name, sets, title = FIGURES[name]
@@ -91,17 +82,17 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
     fig = render(t, color_by=o["color_by"], walls_by=o["walls_by"] or None, vrange=vrange,
                  title=f"{title}\nstep {t.step}, {t.n_cells} cells{note}", figsize=(5.0, 5.0),
                  dpi=dpi)
+    drawn = ""
     if name in FILES:
-        f = FILES[name](t)
+        f = getattr(_stats, FILES[name])(t)
         cen = np.array([t.pos[t.cells[c]].mean(axis=0) for c in f])
         fig.axes[0].plot(cen[:, 0], cen[:, 1], color="white", lw=1.2, alpha=0.9)
-        note += f"; polar PIN file {len(f)} cells"
+        drawn = f"; polar PIN file {len(f)} cells"
     fig.savefig(path, dpi=dpi)
     line = (f"{name}: {t.n_cells} cells after {t.step} steps in {wall:.0f} s; "
             f"{o['color_by']} {np.min(v):.3g}..{np.max(v):.3g}"
             + (f"; max {o['walls_by']} {t.wall_chem_array().max():.3g}" if o["walls_by"] else "")
-            + f"; {path.stat().st_size // 1024} KB")
-    line += note[note.index("; polar"):] if "; polar" in note else ""
+            + f"; {path.stat().st_size // 1024} KB{drawn}")
     print(line, flush=True)
     return line
 

@@ -14,7 +14,7 @@ import pytest
 
 from jaxleaf import load_scene, read_snapshot, run
 from jaxleaf._cli import main as cli_main
-from jaxleaf._stats import cell_neighbours, membrane_polarity, polar_file
+from jaxleaf._stats import cell_neighbours, membrane_polarity, source_polar_file
 from jaxleaf._tissue import WALL_SOURCE
 from jaxleaf.models._base import margin_cells
 
@@ -158,13 +158,11 @@ def fig4_frames(tmp_path_factory):
 
 
 def _fig4_channel(t):
-    """The longest polar PIN file from a source-wall cell (:func:`jaxleaf._stats.polar_file`),
-    each cell's depth (0 at the tip, 1 at the base) and membrane PIN total."""
+    """The longest polar PIN file from a source-wall cell (:func:`jaxleaf._stats.
+    source_polar_file`), each cell's depth (0 at the tip, 1 at the base) and membrane PIN total."""
     y = np.array([t.pos[r].mean(axis=0)[1] for r in t.cells])
     depth = (y.max() - y) / (y.max() - y.min())
-    sources = sorted({k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE})
-    path = max((polar_file(t, s) for s in sources), key=len)
-    return path, depth, membrane_polarity(t)[2]
+    return source_polar_file(t), depth, membrane_polarity(t)[2]
 
 
 def test_fig4_auxin_collects_at_the_margin_then_one_peak_enters_the_blade(fig4_frames):

@@ -148,7 +148,8 @@ def test_polar_file_follows_the_most_loaded_membranes():
     """A hand-set PIN pattern on a 4x1 row: cells 0 -> 1 -> 2 carry most of their PIN on the
     wall to the next cell, cell 2 on a wall to the outside, where the file stops; cell 3 has no
     PIN (no polarity)."""
-    from jaxleaf._stats import membrane_polarity, polar_file
+    from jaxleaf._stats import membrane_polarity, polar_file, source_polar_file
+    from jaxleaf._tissue import WALL_SOURCE
     from jaxleaf.models._base import set_chemicals
 
     t = grid(4, 1, size=1.0)
@@ -169,3 +170,7 @@ def test_polar_file_follows_the_most_loaded_membranes():
     assert amount[1] == 3.0 and total[1] == 4.0 and total[3] == 0.0
     assert polar_file(t, 0) == [0, 1, 2]
     assert polar_file(t, 3) == [3]
+    assert source_polar_file(t) == []  # no source walls yet
+    t.wall_type[next(k for k in keys if k[0] == 3 and k[1] == -1)] = WALL_SOURCE
+    t.wall_type[next(k for k in keys if k[0] == 0 and k[1] == -1)] = WALL_SOURCE
+    assert source_polar_file(t) == [0, 1, 2]  # the longer of the files from cells 0 and 3

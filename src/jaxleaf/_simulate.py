@@ -175,9 +175,9 @@ class Simulation:
 
     def update_topology(self, divide) -> tuple[bool, list]:
         """The host half of a growth step, after ``unpack_into``: divide the cells flagged in
-        ``divide`` (``(C,)`` bool, host or device array, or ``None``) over their short axes, yield long walls, and remap
-        the wall-side amounts (shared by length) and wall types onto the new walls; the
-        chemistry's ``on_divide`` hook sees the divisions. Shared by :class:`BatchSimulation`.
+        ``divide`` (``(C,)`` bool, host or device array, or ``None``) over their short axes,
+        yield long walls, and remap the wall-side amounts (shared by length) and wall types onto
+        the new walls; the chemistry's ``on_divide`` hook sees the divisions. Shared by :class:`BatchSimulation`.
 
         Returns ``(changed, divisions)``: whether the topology changed (the caller repacks) and
         the ``DivisionResult`` list.

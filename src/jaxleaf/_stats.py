@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._tissue import Tissue, polygon_moments
+from ._tissue import WALL_SOURCE, Tissue, polygon_moments
 
 
 def _polygon_area(p: np.ndarray) -> float:
@@ -90,15 +90,26 @@ def membrane_polarity(tissue: Tissue, chemical: int = 0):
     return towards, amount, total
 
 
-def polar_file(tissue: Tissue, start: int, chemical: int = 0) -> list:
-    """The file of cells from ``start`` in which each cell's most loaded membrane (see
-    :func:`membrane_polarity`) faces the next: a transporter-polarised channel. Ends at the
-    outside, at a cell with no membrane amount, or before revisiting a cell."""
-    towards = membrane_polarity(tissue, chemical)[0]
+def _follow(towards: np.ndarray, start: int) -> list:
     path = [int(start)]
     while towards[path[-1]] >= 0 and towards[path[-1]] not in path:
         path.append(int(towards[path[-1]]))
     return path
+
+
+def polar_file(tissue: Tissue, start: int, chemical: int = 0) -> list:
+    """The file of cells from ``start`` in which each cell's most loaded membrane (see
+    :func:`membrane_polarity`) faces the next: a transporter-polarised channel. Ends at the
+    outside, at a cell with no membrane amount, or before revisiting a cell."""
+    return _follow(membrane_polarity(tissue, chemical)[0], start)
+
+
+def source_polar_file(tissue: Tissue, chemical: int = 0) -> list:
+    """The longest :func:`polar_file` starting at a cell with an aux_source wall (Fig. 4's
+    channel from the leaf tip); ``[]`` if the tissue has no source walls."""
+    towards = membrane_polarity(tissue, chemical)[0]
+    starts = sorted({k[0] for k, v in tissue.wall_type.items() if v == WALL_SOURCE})
+    return max((_follow(towards, s) for s in starts), key=len, default=[])
 
 
 def margin_cells(tissue: Tissue) -> np.ndarray:

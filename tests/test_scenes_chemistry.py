@@ -188,7 +188,9 @@ def test_fig4_channel_of_polarised_cells_from_the_tip(fig4_frames):
     following each cell's most PIN-loaded membrane gives a connected file that ends at the auxin
     peak (or beside it), lengthens as the peak travels, reaches the basal half of the leaf, and
     whose cells carry far more PIN than the cells at the same depth off the file. Measured: 8
-    cells at step 600, 28 cells reaching depth 0.69 at step 1500, >= 37x (median 146x) the PIN."""
+    cells at step 600, 28 cells reaching depth 0.69 at step 1500, >= 37x (median 146x) the PIN.
+    (The earlier, stricter rule, more than half of each cell's PIN on the next wall, gives 12 cells
+    from the source, all in the margin: it is not what this test checks.)"""
     lengths = []
     for t in fig4_frames:
         if t.step < 600:

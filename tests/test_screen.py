@@ -2,7 +2,6 @@
 resume, the Dask path (same table), a failing member, the notebook."""
 
 import csv
-import json
 import os
 from pathlib import Path
 
@@ -123,6 +122,30 @@ def test_cli_bad_screen_exit_2(files, capsys):
     assert not (files / "o").exists()
 
 
+def test_local_workers_parsing():
+    from jaxleaf._screen import local_workers
+
+    assert local_workers("local:3") == 3
+    assert local_workers("local") == local_workers("local:") >= 1
+    assert local_workers("localhost:8786") is None  # an address, not a local cluster
+    assert local_workers("tcp://10.0.0.1:8786") is None
+    for bad in ("local:0", "local:two", "local:-1"):
+        with pytest.raises(ValueError, match="allowed: local, local:N"):
+            local_workers(bad)
+
+
+@pytest.mark.parametrize("sched", ["local:0", "local:two"])
+def test_cli_bad_scheduler_exit_2(files, capsys, sched):
+    from jaxleaf._cli import main
+
+    assert main(["screen", str(files / "screen.toml"), "--out", str(files / "o"),
+                 "--scheduler", sched]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"jaxleaf: error: --scheduler: {sched!r}: ")
+    assert "local:N" in err[0]
+    assert not (files / "o").exists()
+
+
 def test_screen_resume_and_dask_same_table(files):
     out = files / "out"
     res = screen(files / "screen.toml", out=out, progress=False)
@@ -222,3 +245,31 @@ def test_notebook_runs_small():
         os.environ.pop("JAXLEAF_NOTEBOOK_SMALL", None)
     outs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert any("image/png" in o.get("data", {}) for o in outs)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux and two cores")
+@pytest.mark.parametrize("pin", [True, False])
+def test_local_workers_pinned_to_distinct_cores(pin, tmp_path):
+    """``local:2`` starts two worker processes; pinned, each may run on one core, a different one
+    (benchmarks/README.md: measured faster); unpinned, each keeps this process's cores. Both use
+    the given persistent compilation cache."""
+    from jaxleaf._screen import _client_for
+    from jaxleaf._workers import affinity, cache_setting
+
+    mine = sorted(os.sched_getaffinity(0))
+    client, cluster = _client_for("local:2", pin=pin, cache_dir=str(tmp_path))
+    try:
+        got = client.run(affinity)
+        caches = client.run(cache_setting)
+    finally:
+        client.close()
+        cluster.close()
+    assert sorted(caches.values()) == [str(tmp_path)] * 2
+    cores = sorted(got.values())
+    assert len(cores) == 2
+    if pin:
+        assert all(len(c) == 1 and set(c) <= set(mine) for c in cores)
+        assert cores[0] != cores[1]
+    else:
+        assert cores == [mine, mine]

@@ -858,23 +858,57 @@ class ScreenResult:
     spec: ScreenSpec
 
 
-def _client_for(scheduler):
+def _usable_cores() -> list:
+    return (sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+            else list(range(os.cpu_count() or 1)))
+
+
+def local_workers(scheduler: str) -> int | None:
+    """Worker processes asked for by ``"local"`` (one per usable core) or ``"local:N"``;
+    ``None`` for anything else (a scheduler address such as ``"localhost:8786"``). A bad N
+    raises ``ValueError`` (one line)."""
+    if scheduler != "local" and not scheduler.startswith("local:"):
+        return None
+    n = scheduler.partition(":")[2]
+    if not n:
+        return len(_usable_cores())
+    if not (n.isdigit() and int(n) >= 1):
+        raise ValueError(f"--scheduler: {scheduler!r}: allowed: local, local:N (N >= 1 worker "
+                         "processes on this machine) or a Dask scheduler address tcp://HOST:PORT")
+    return int(n)
+
+
+def _client_for(scheduler, pin: bool = True, cache_dir: str | None = None):
+    """``(client, cluster)`` for ``scheduler`` (``cluster`` only when started here, to close).
+    Local workers are pinned (``pin``) and use ``cache_dir`` (default: this process's JAX
+    persistent cache, which the CLI switches on) for compiled programs."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler is None:
         return None, None
     if not isinstance(scheduler, str):
         return scheduler, None  # a Client
-    if scheduler.startswith("local"):
-        n = int(scheduler.partition(":")[2] or os.cpu_count() or 1)
+    n = local_workers(scheduler)
+    if n is not None:
+        cores = _usable_cores()
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                host="127.0.0.1", dashboard_address=None)
-        return Client(cluster), cluster
+        client = Client(cluster)
+        import jax
+
+        from ._workers import WorkerSetup
+
+        # one worker per core: more workers than cores would share cores anyway
+        pinned = pin and n <= len(cores) and hasattr(os, "sched_setaffinity")
+        cache = cache_dir or jax.config.jax_compilation_cache_dir  # the CLI's cache, if on
+        if pinned or cache:
+            client.register_plugin(WorkerSetup(cores if pinned else None, cache or None))
+        return client, cluster
     return Client(scheduler), None
 
 
 def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
-           plot: bool = True) -> ScreenResult:
+           plot: bool = True, pin: bool = True) -> ScreenResult:
     """Run a screen (a :class:`ScreenSpec` or a screen file path).
 
     Args:
@@ -885,6 +919,9 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
             127.0.0.1). Dask workers need jaxleaf (and user metric modules) importable and, for
             snapshots, the output directory on a shared file system; rows come back to this
             process, which stores them.
+        pin: with ``"local:N"`` and N at most the cores this process may use, pin worker ``k``
+            to the ``k``-th of them (:func:`jaxleaf._workers.pin_process`; measured faster on
+            a CPU).
     """
     if not isinstance(spec, ScreenSpec):
         spec = load_screen(spec)
@@ -907,7 +944,12 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
         bar.update(row)
 
     batches = spec.batches(todo)
-    client, cluster = _client_for(scheduler)
+    client, cluster = _client_for(scheduler, pin)
+    if cluster is not None and progress and 0 < len(batches) < len(cluster.workers):
+        nw = len(cluster.workers)
+        (stream or sys.stderr).write(
+            f"jaxleaf screen: {len(batches)} batch(es) for {nw} workers, so some workers idle: "
+            f"a batch_size of at most {-(-len(todo) // nw)} uses them all\n")
     try:
         if client is None:
             for b in batches:
@@ -937,4 +979,5 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
 
 
 __all__ = ["ScreenError", "ScreenSpec", "ScreenResult", "load_screen", "screen", "run_batch",
+           "local_workers",
            "tissue_metrics", "plot_results", "BUILTIN_METRICS"]

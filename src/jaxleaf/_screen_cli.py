@@ -23,8 +23,8 @@ def main(argv: list | None = None) -> int:
                                 description="Run a scene over a sample of parameters and seeds.")
     p.add_argument("screen", help="screen file (configs/screen_*.toml)")
     p.add_argument("--out", help="output directory (default runs/<screen name>); resumable")
-    p.add_argument("--scheduler", help="Dask scheduler address, or local:N for a LocalCluster "
-                   "of N worker processes on 127.0.0.1")
+    p.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:PORT), or local:N "
+                   "for N worker processes on 127.0.0.1, pinned one per core")
     p.add_argument("--batch-size", type=int, help="override screen.batch_size")
     p.add_argument("--mode", choices=("auto", "vmap", "map"), help="override screen.mode")
     p.add_argument("--no-plot", action="store_true", help="skip plot.png")
@@ -33,13 +33,18 @@ def main(argv: list | None = None) -> int:
         a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:
         return int(e.code or 0)
-    from ._screen import ScreenError, load_screen, screen
-
     ov = {}
     if a.batch_size is not None:
         ov["batch_size"] = a.batch_size
     if a.mode is not None:
         ov["mode"] = a.mode
+    from ._screen import ScreenError, load_screen, local_workers, screen
+
+    if a.scheduler is not None:
+        try:
+            local_workers(a.scheduler)
+        except ValueError as e:
+            return _err(str(e))
     out = Path(a.out) if a.out else Path("runs") / Path(a.screen).stem
     try:
         spec = load_screen(a.screen, **ov)

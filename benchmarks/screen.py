@@ -12,9 +12,11 @@ Two workloads:
 
 - end-to-end (``--what end-to-end``): ``jaxleaf screen`` wall clock, compilation included, for
   the largest ``--sizes`` members: one after another, one batch, and a local Dask cluster of
-  ``--workers`` processes; plus the shell loop a user would write without ``jaxleaf screen``:
-  ``--cli-members`` members as separate ``jaxleaf run --no-pictures`` processes, one after
-  another (each starts Python, compiles and runs; throughput is a rate, so a few members give it).
+  ``--workers`` processes (unpinned, and pinned one per core); plus the shell loop a user would
+  write without ``jaxleaf screen``: ``--cli-members`` members as separate ``jaxleaf run
+  --no-pictures`` processes, one after another (each starts Python, compiles and runs;
+  throughput is a rate, so a few members give it). ``--cache DIR`` switches the persistent
+  compilation cache on and runs each configuration twice (first run, rerun).
 
 Baseline ("sequential"): the same members run one after another with the ordinary engine
 (``Simulation.run`` / ``integrate``), warm (compiled once before timing). Batched numbers are
@@ -171,11 +173,17 @@ def chemistry(sizes, modes, t1, clock, emit):
                   "speedup": seq * B / warm})
 
 
-def end_to_end(B, cells, workers, emit, cli_members=0):
+def end_to_end(B, cells, workers, emit, cli_members=0, cache=None):
     """``jaxleaf screen`` as a user runs it, wall clock including compilation: the Fig. 2A screen
     (4 margin stiffnesses x B/4 seeds, grown to ``cells``) with batch_size 1 (one after another),
     batch_size B (one batched program) and batch_size B/workers on a Dask LocalCluster of
-    ``workers`` processes (this machine's cores)."""
+    ``workers`` processes (this machine's cores), unpinned and pinned one per core (the default
+    of ``--scheduler local:N``).
+
+    ``cache``: a persistent compilation cache directory, switched on here as ``jaxleaf screen``
+    does (Dask workers get it too); every configuration then runs twice, "cold" (compiling into
+    the empty cache) and "warm" (the rerun a user makes after changing the screen file), and the
+    shell loop's ``jaxleaf run`` processes use the same cache (one untimed warm-up round)."""
     import shutil
     import tempfile
 
@@ -190,35 +198,55 @@ def end_to_end(B, cells, workers, emit, cli_members=0):
     path = os.path.join(tmp, "s.toml")
     with open(path, "w") as f:
         f.write(text)
-    base = None
+    base = {}
     try:
-        for label, bs, sched in (("one after another", 1, None), ("one batch", B, None),
-                                 (f"{workers} Dask workers", -(-B // workers),
-                                  f"local:{workers}")):
-            spec = load_screen(path, batch_size=bs)
-            t0 = time.perf_counter()
-            res = screen(spec, out=None, scheduler=sched, progress=False)
-            wall = time.perf_counter() - t0
-            ok = sum(r["status"] == "ok" for r in res.rows)
-            base = base or wall
-            emit({"workload": "screen end-to-end", "cells": cells, "mode": label, "batch": bs,
-                  "members": len(res.rows), "ok": ok, "wall_s": wall,
-                  "sims_per_hour": 3600 * len(res.rows) / wall, "speedup": base / wall})
+        per = -(-B // workers)
+        configs = [("one after another", 1, None, False), ("one batch", B, None, False),
+                   (f"{workers} Dask workers, unpinned", per, f"local:{workers}", False),
+                   (f"{workers} Dask workers, pinned", per, f"local:{workers}", True)]
+        if cache:
+            os.environ["JAXLEAF_CACHE_DIR"] = cache
+            from jaxleaf._cli import enable_compilation_cache
+
+            enable_compilation_cache()
+            configs = [c for c in configs if "unpinned" not in c[0]]  # measured cold already
+        rounds = ("cold", "warm") if cache else ("no cache",)
+        for label, bs, sched, pin in configs:
+            for rnd in rounds:
+                spec = load_screen(path, batch_size=bs)
+                t0 = time.perf_counter()
+                res = screen(spec, out=None, scheduler=sched, progress=False, pin=pin)
+                wall = time.perf_counter() - t0
+                ok = sum(r["status"] == "ok" for r in res.rows)
+                base.setdefault(rnd, wall)  # "one after another" in the same cache state
+                emit({"workload": "screen end-to-end", "cells": cells, "mode": label,
+                      "cache": rnd, "batch": bs, "members": len(res.rows), "ok": ok,
+                      "wall_s": wall, "sims_per_hour": 3600 * len(res.rows) / wall,
+                      "speedup": base[rnd] / wall})
         if cli_members:
             exe = os.path.join(os.path.dirname(sys.executable), "jaxleaf")
-            t0 = time.perf_counter()
-            for i in range(cli_members):
-                k, seed = [1.0, 1.5, 2.0, 2.5][i % 4], i // 4
-                subprocess.run([exe, "run", cfg, "--quiet", "--no-pictures", "--out",
-                                os.path.join(tmp, f"cli{i}"), "--seed", str(seed),
-                                "--set", f"run.max_cells={cells}",
-                                "--set", f"mechanics.rel_perimeter_stiffness={k}"],
-                               check=True, stdout=subprocess.DEVNULL)
-            wall = time.perf_counter() - t0
+
+            def loop(tag):
+                t0 = time.perf_counter()
+                for i in range(cli_members):
+                    k, seed = [1.0, 1.5, 2.0, 2.5][i % 4], i // 4
+                    subprocess.run([exe, "run", cfg, "--quiet", "--no-pictures", "--out",
+                                    os.path.join(tmp, f"cli{tag}{i}"), "--seed", str(seed),
+                                    "--set", f"run.max_cells={cells}",
+                                    "--set", f"mechanics.rel_perimeter_stiffness={k}"],
+                                   check=True, stdout=subprocess.DEVNULL, env=env)
+                return time.perf_counter() - t0
+
+            env = dict(os.environ, JAXLEAF_CACHE_DIR=cache or "")  # "": no cache, as labelled
+
+            if cache:
+                loop("warmup")  # the processes' programs into the cache
+            wall = loop("")
             emit({"workload": "screen end-to-end", "cells": cells,
-                  "mode": "separate jaxleaf run processes", "batch": 1, "members": cli_members,
-                  "ok": cli_members, "wall_s": wall, "sims_per_hour": 3600 * cli_members / wall,
-                  "speedup": base / (wall * B / cli_members)})
+                  "mode": "separate jaxleaf run processes", "cache": rounds[-1], "batch": 1,
+                  "members": cli_members, "ok": cli_members, "wall_s": wall,
+                  "sims_per_hour": 3600 * cli_members / wall,
+                  "speedup": base[rounds[-1]] / (wall * B / cli_members)})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -235,6 +263,8 @@ def main(argv=None) -> int:
     p.add_argument("--t1", type=float, default=100.0, help="chemistry: time integrated")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
                    help="end-to-end: Dask worker processes")
+    p.add_argument("--cache", help="end-to-end: persistent compilation cache directory (empty "
+                   "or new); runs every configuration cold, then warm")
     p.add_argument("--cli-members", type=int, default=0,
                    help="end-to-end: also time this many members as separate `jaxleaf run` "
                         "processes (the shell-loop baseline)")
@@ -263,7 +293,7 @@ def main(argv=None) -> int:
     if "growth" in a.what:
         growth(sizes, cells, modes, clock, emit)
     if "end-to-end" in a.what:
-        end_to_end(max(sizes), cells, a.workers, emit, a.cli_members)
+        end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache)
     return 0
 
 

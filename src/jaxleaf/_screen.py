@@ -944,7 +944,7 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
         bar.update(row)
 
     batches = spec.batches(todo)
-    client, cluster = _client_for(scheduler, pin)
+    client, cluster = _client_for(scheduler, pin) if batches else (None, None)  # all done
     if cluster is not None and progress and 0 < len(batches) < len(cluster.workers):
         nw = len(cluster.workers)
         (stream or sys.stderr).write(

@@ -273,3 +273,60 @@ def test_local_workers_pinned_to_distinct_cores(pin, tmp_path):
         assert cores[0] != cores[1]
     else:
         assert cores == [mine, mine]
+
+
+# ------------------------------------------------------------------ Turing onset (analytic)
+def _turing_sigma_max(DH, n, DA=0.2, size=10.0, c=0.2, mu=0.1, nu=0.1, rho0=0.01, c0=0.1):
+    """Largest growth rate of a non-uniform perturbation of the homogeneous steady state of the
+    Turing model (jaxleaf.models.Turing) on an n x n grid of square cells of side ``size`` with a
+    no-flux outside. Physical convention: cell i gains D (c_j - c_i) L / area_i from each
+    neighbour, i.e. D / size times the graph Laplacian, whose eigenvalues on the grid are
+    4 sin^2(p pi / 2n) + 4 sin^2(q pi / 2n). Returns (sigma_max, steady state)."""
+    A = (c * nu / c0 + rho0) / mu
+    H = c0 * A * A / nu
+    J = np.array([[2 * c * A / H - mu, -c * A * A / H**2], [2 * c0 * A, -nu]])
+    p = np.arange(n)
+    lam = (4 * np.sin(p[:, None] * np.pi / (2 * n)) ** 2
+           + 4 * np.sin(p[None, :] * np.pi / (2 * n)) ** 2).ravel()[1:]  # drop the uniform mode
+    sig = max(np.linalg.eigvals(J - (lv / size) * np.diag([DA, DH])).real.max() for lv in lam)
+    return sig, (A, H)
+
+
+def test_chemistry_screen_finds_the_analytic_turing_onset(tmp_path):
+    """A chemistry-only screen over the inhibitor's diffusion (a vector parameter, two end times
+    in one screen) against linear stability: just below the onset the perturbation decays, just
+    above it grows, at the analytic rates (the max - min spread of a mix of modes approaches the
+    fastest rate slowly: within 9 % measured, 20 % allowed)."""
+    n = 16
+    lo, hi = 1.0, 2.0  # bisection for the onset D_H (sigma_max = 0)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _turing_sigma_max(mid, n)[0] < 0 else (lo, mid)
+    crit = 0.5 * (lo + hi)
+    assert 6.8 < crit / 0.2 < 7.0  # the continuum threshold d_c = 6.92 on a fine enough grid
+    below, above = 0.85 * crit, 1.15 * crit
+    (A, H) = _turing_sigma_max(below, n)[1]
+    (tmp_path / "screen.toml").write_text(f"""
+[screen]
+scene = "{REPO / 'configs' / 'turing.toml'}"
+seeds = [1]
+[set]
+"tissue.nx" = {n}
+"tissue.ny" = {n}
+"model.initval" = [{A!r}, {H!r}]
+"chemistry.rd_dt" = 100.0
+[parameters]
+"model.D" = [[0.2, {below!r}], [0.2, {above!r}]]
+"run.steps" = [3, 5]
+[metrics]
+builtin = ["chem_spread"]
+""")
+    res = screen(tmp_path / "screen.toml", out=None, progress=False, plot=False)
+    assert [r["status"] for r in res.rows] == ["ok"] * 4
+    assert len(load_screen(REPO / "configs" / "screen_turing.toml").members()) == 11  # shipped
+    spread = {(r["model.D"][1], r["run.steps"]): r["A_spread"] for r in res.rows}
+    for DH in (below, above):
+        rate = np.log(spread[DH, 5] / spread[DH, 3]) / 200.0
+        sigma = _turing_sigma_max(DH, n)[0]
+        assert np.sign(rate) == np.sign(sigma), (DH, rate, sigma)
+        assert abs(rate - sigma) < 0.2 * abs(sigma), (DH, rate, sigma)

@@ -1,12 +1,12 @@
 """Local Dask workers pinned to CPU cores (``jaxleaf screen --scheduler local:N``).
 
 Why pin: on the 2-core CPU of benchmarks/README.md a map batch of 8 Fig. 2A members grown to
-128 cells ran in 29.4 s pinned to one core (``taskset``) against 38.5 s free to use both, and two
+128 cells ran in 29.4 s pinned to one core (``taskset``) against 38.6 s free to use both, and two
 processes of 4 members each, pinned to different cores, finished in 20.4 s against 28.9 s
-unpinned. JAX's dispatch thread and XLA's worker threads hand work to each other on every small
-kernel; on one core that hand-off is cheap, across cores it is not, and two unpinned processes
-also contend for both cores. (XLA's ``--xla_cpu_multi_thread_eigen=false`` flags made no
-difference: 38.4 s.) Large single tissues are the exception: a 1024-cell run was slower pinned,
+unpinned. Our reading (not profiled): JAX's dispatch thread and XLA's worker threads hand work
+to each other on every small kernel, cheaply on one core and not across cores, and two unpinned
+processes also contend for both cores. (XLA's ``--xla_cpu_multi_thread_eigen=false`` flags made
+no difference: 38.4 s.) Large single tissues are the exception: a 1024-cell run was slower pinned,
 so ``jaxleaf run`` is never pinned.
 """
 

@@ -207,7 +207,8 @@ def chemistry_bench(quick: bool, log) -> list:
                            compile_s=compile_s)
                 rows.append(row)
                 log(f"  {case:12s} {size:5s} {solver:8s} {dtn} rtol {rtol:.0e}: "
-                    f"{'ok ' if ok else 'FAIL'} err {err:.2e} steps {int(ns):6d} {sec * 1e3:8.2f} ms")
+                    f"{'ok ' if ok else 'FAIL'} err {err:.2e} steps {int(ns):6d} "
+                    f"{sec * 1e3:8.2f} ms")
     return rows
 
 
@@ -356,7 +357,6 @@ def growth_lag_bench(quick: bool, out: Path, log) -> list:
     target-area history (the lag accumulates, unlike in a single relaxation)."""
     import equinox as eqx
     import jax
-    import jax.numpy as jnp
 
     import jaxleaf as jl
     from jaxleaf._energy import Hamiltonian, MechParams
@@ -502,9 +502,7 @@ def plot_mechanics(rows, meta, out: Path):
 
 # ----------------------------------------------------------------------------- effects
 def effects_bench(quick: bool, out: Path, log) -> list:
-    import jax
 
-    import jaxleaf as jl
     from jaxleaf._chemistry import Chemistry
     from jaxleaf._simulate import MechanicsOptions, Simulation
     from jaxleaf.models import AuxinGrowth
@@ -585,7 +583,7 @@ def recommend(chem_rows, lag_rows):
 
 
 def report(res: dict) -> str:
-    md = [f"## Accuracy and cost (benchmarks/accuracy.py)\n",
+    md = ["## Accuracy and cost (benchmarks/accuracy.py)\n",
           f"Machine: {res['machine']}; jax {res['jax']}, diffrax {res['diffrax']}. Timings are "
           "medians after warm-up on a shared 2-core CPU (other jobs running): noise +-20 % or "
           "more.\n"]
@@ -606,7 +604,7 @@ def report(res: dict) -> str:
             md.append("")
     if "mechanics" in res:
         meta = res["mechanics_meta"]
-        md.append(f"### Mechanics: relaxation criterion, threshold and step size\n")
+        md.append("### Mechanics: relaxation criterion, threshold and step size\n")
         md.append(f"{meta['cells']} cells / {meta['nodes']} nodes (Tutorial 1B, grown from one "
                   f"cell), one growth increment (A_T += 5), relaxed at T = 1; reference: "
                   f"{meta['ref_sweeps']} fixed sweeps (E_ref = {meta['e_ref']:.1f}). Medians "

@@ -73,7 +73,8 @@ def main(argv=None):
     ap.add_argument("--validate", action="store_true", help="validate() after every step")
     ap.add_argument("--out", default=None)
     ap.add_argument("--cache", default=None,
-                    help="JAX persistent compilation cache dir (a second run then compiles ~nothing)")
+                    help="JAX persistent compilation cache dir (a second run then compiles "
+                         "~nothing)")
     a = ap.parse_args(argv)
 
     import jax
@@ -106,7 +107,6 @@ def main(argv=None):
                      seed=a.seed)
     t0 = time.perf_counter()
     sweeps = proposals = steps = caps = 0
-    device_s = 0.0
     while t.n_cells < a.cells:
         r = sim.step()
         steps += 1

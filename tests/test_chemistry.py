@@ -14,8 +14,7 @@ from jaxleaf import MechParams, grid, hex_tissue, pack
 from jaxleaf._chemistry import TRACE_COUNT, Chemistry, ChemistryError, integrate, solve_chemistry
 from jaxleaf._growth import ConstantGrowth
 from jaxleaf._simulate import MechanicsOptions, Simulation, SimulationError, TopologyOptions
-from jaxleaf.models import AbstractModel, Diffusion, Morphogen, Venation, get_model, param
-from jaxleaf.models import MODELS
+from jaxleaf.models import MODELS, AbstractModel, Diffusion, Morphogen, Venation, get_model, param
 
 
 def _chain_system(t, D, k, s, physical=True):

@@ -16,9 +16,23 @@ import pytest
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, Simulation, TopologyOptions, grid, hex_tissue, pack
 from jaxleaf._chemistry import Chemistry
-from jaxleaf._fit import (FitError, build_targets, centroids, fit, fit_batch, read_data,
-                          record_history, replay, setup, synthetic_columns, write_data_csv)
-from jaxleaf._fit import _device_targets, _starts, _value_and_grad, get_values
+from jaxleaf._fit import (
+    FitError,
+    _device_targets,
+    _starts,
+    _value_and_grad,
+    build_targets,
+    centroids,
+    fit,
+    fit_batch,
+    get_values,
+    read_data,
+    record_history,
+    replay,
+    setup,
+    synthetic_columns,
+    write_data_csv,
+)
 from jaxleaf._fit_cli import main as fit_main
 from jaxleaf._growth import ConstantGrowth
 from jaxleaf.models import AuxinGrowth, Morphogen

@@ -89,7 +89,8 @@ def _analytic_regular_polygon_area(n, target, lam_a, lam_m, L, w):
     kl = 2 * np.sin(np.pi / n)  # l = kl R
 
     def dH(R):
-        return lam_a * 2 * (ka * R * R - target) * 2 * ka * R + lam_m * n * w * 2 * (kl * R - L) * kl
+        return (lam_a * 2 * (ka * R * R - target) * 2 * ka * R
+                + lam_m * n * w * 2 * (kl * R - L) * kl)
 
     lo, hi = 1e-3, 1e3
     for _ in range(200):

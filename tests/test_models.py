@@ -9,7 +9,7 @@ import pytest
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
 from jaxleaf._chemistry import Chemistry, make_context, rates
-from jaxleaf._simulate import MechanicsOptions, Simulation, TopologyOptions
+from jaxleaf._simulate import MechanicsOptions, Simulation
 from jaxleaf._stats import cell_neighbours
 from jaxleaf._tissue import WALL_SINK, WALL_SOURCE
 from jaxleaf._topology import divide_cell

@@ -41,7 +41,8 @@ from ._runner import Result as Result, run as run
 from ._scene import Scene as Scene, SceneError as SceneError, load_scene as load_scene
 from ._stats import stats as stats
 
-# Chemistry and fitting (and so diffrax) are imported on first use: a mechanics-only scene never loads it.
+# Chemistry and fitting (and so diffrax) are imported on first use: a mechanics-only scene never
+# loads it.
 _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate": "._chemistry",
          "solve_chemistry": "._chemistry", "models": ".models", "MODELS": ".models",
          "get_model": ".models", "fit": "._fit", "fit_batch": "._fit", "FitError": "._fit",

@@ -43,7 +43,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import time as _time
-from typing import Callable
+from collections.abc import Callable
 
 import equinox as eqx
 import jax

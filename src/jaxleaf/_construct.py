@@ -37,7 +37,8 @@ def rectangle(width: float = 2.0, height: float = 1.0, nx: int = 1, ny: int = 1,
 
 
 def grid(nx: int = 3, ny: int = 3, size: float = 10.0, sub: int = 1, **kw) -> Tissue:
-    """An ``nx x ny`` grid of square cells of side ``size``; each side split into ``sub`` elements."""
+    """An ``nx x ny`` grid of square cells of side ``size``; each side split into ``sub``
+    elements."""
     n1x, n1y = nx * sub + 1, ny * sub + 1
     gx, gy = np.meshgrid(np.arange(n1x) * size / sub, np.arange(n1y) * size / sub, indexing="xy")
     pos_all = np.stack([gx.ravel(), gy.ravel()], axis=1)

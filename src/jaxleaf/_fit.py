@@ -55,8 +55,9 @@ import math
 import re
 import sys
 import time as _time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, NamedTuple
+from typing import NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -1508,7 +1509,7 @@ def _plots(res: FitResult, out: Path) -> dict:
     fin = np.isfinite(res.losses) & (res.losses > 0)
     ax.semilogy(steps[fin], res.losses[fin], lw=1.2)
     ax.set_xlabel("optimiser step")
-    ax.set_ylabel(f"loss")
+    ax.set_ylabel("loss")
     ax.set_title("fit loss")
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()

@@ -62,8 +62,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ._fit import (LOSSES, SCHEDULES, FitError, FitResult, GrowthHistory, fit, fit_batch,
-                   record_history, synthetic_columns, write_data_csv)
+from ._fit import (
+    LOSSES,
+    SCHEDULES,
+    FitError,
+    FitResult,
+    GrowthHistory,
+    fit,
+    fit_batch,
+    record_history,
+    synthetic_columns,
+    write_data_csv,
+)
 
 FIT_KEYS = {
     "params": list, "setting": str, "loss": str, "optimizer": str, "learning_rate": float,

@@ -1,4 +1,4 @@
-"""Housekeeping rules: how target areas grow and which cells divide (VirtualLeaf's CellHouseKeeping).
+"""Housekeeping rules (VirtualLeaf's CellHouseKeeping): how target areas grow, which cells divide.
 
 A rule is called once per growth step, after relaxation (and chemistry), on the padded state. It
 returns a :class:`Housekeeping`; the simulation applies it on the host (division and yielding are

@@ -21,9 +21,8 @@ colour ``g`` ``fold_in(sweep_key, g)``, so one seed gives bit-identical runs.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import functools
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -170,7 +169,8 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
 
 def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
           proposal: str = "square", check_simple: bool = True):
-    """One Monte Carlo step over all colours in a random order. Returns (pos, dH, accepted, proposals)."""
+    """One Monte Carlo step over all colours in a random order. Returns
+    ``(pos, dH, accepted, proposals)``."""
     G = state.colour_nodes.shape[0]
     ko, kc = jax.random.split(key)
     # Random permutation of the colours in use (unused colour slots sort last).

@@ -28,7 +28,7 @@ from ._energy import Hamiltonian, MechParams
 from ._geometry import cell_areas
 from ._growth import ConstantGrowth
 from ._metropolis import relax
-from ._state import DEFAULT_HEADROOM, Capacity, TissueState, pack, unpack_into
+from ._state import DEFAULT_HEADROOM, Capacity, pack, unpack_into
 from ._tissue import Tissue
 from ._topology import divide_cell, remap_wall_state, yield_walls
 
@@ -177,7 +177,8 @@ class Simulation:
         """The host half of a growth step, after ``unpack_into``: divide the cells flagged in
         ``divide`` (``(C,)`` bool, host or device array, or ``None``) over their short axes,
         yield long walls, and remap the wall-side amounts (shared by length) and wall types onto
-        the new walls; the chemistry's ``on_divide`` hook sees the divisions. Shared by :class:`BatchSimulation`.
+        the new walls; the chemistry's ``on_divide`` hook sees the divisions. Shared by
+        :class:`BatchSimulation`.
 
         Returns ``(changed, divisions)``: whether the topology changed (the caller repacks) and
         the ``DivisionResult`` list.

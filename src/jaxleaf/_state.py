@@ -82,7 +82,7 @@ class TissueState(eqx.Module):
     # Per-colour corner tables (a corner = one cell's view of a moving node), precomputed on the
     # host so the kernel does no index-of-index gathers:
     col_corners: jnp.ndarray  # (G, Sc) int32 half-edge of the corner, sentinel E
-    col_corner_rank: jnp.ndarray  # (G, Sc) int32 slot of the corner's node in colour_nodes, sentinel S
+    col_corner_rank: jnp.ndarray  # (G, Sc) int32 corner node's slot in colour_nodes, sentinel S
     col_corner_cell: jnp.ndarray  # (G, Sc) int32 cell, sentinel C
     col_corner_prev: jnp.ndarray  # (G, Sc) int32 previous node in the ring
     col_corner_next: jnp.ndarray  # (G, Sc) int32 next node in the ring
@@ -97,7 +97,8 @@ class TissueState(eqx.Module):
     col_pair_v: jnp.ndarray  # (G, P) int32 element end node
     col_pair_free1: jnp.ndarray  # (G, P) bool: element not incident to a1 (test a1 -> x')
     col_pair_free2: jnp.ndarray  # (G, P) bool: element not incident to a2 (test x' -> a2)
-    colour_margin: jnp.ndarray  # (G, Sm) int32 margin nodes of each colour as ranks into colour_nodes, sentinel S
+    # (G, Sm) int32 margin nodes of each colour as ranks into colour_nodes, sentinel S
+    colour_margin: jnp.ndarray
     n_colours: jnp.ndarray  # () int32 colours in use
     margin_hes: jnp.ndarray  # (B,) int32 margin half-edges, sentinel E
     out_prev: jnp.ndarray  # (N,) int32 previous outline node (margin nodes), else N
@@ -243,7 +244,8 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
     pe = topo.offsets[topo.he_cell[hs[pc]]] + within
     pv_, pu_ = topo.he_node[hs[pc]], topo.he_node[pe]
     pw_ = topo.he_next[pe]
-    keep = (pu_ != pv_) & (pw_ != pv_)  # elements incident to the moving node never cross its new ones
+    # elements incident to the moving node never cross its new ones
+    keep = (pu_ != pv_) & (pw_ != pv_)
     pc, pe, pu_, pw_ = pc[keep], pe[keep], pu_[keep], pw_[keep]
     a1, a2 = topo.he_prev[hs[pc]], topo.he_next[hs[pc]]
     pg = hcol[pc]

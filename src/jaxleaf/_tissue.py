@@ -128,7 +128,8 @@ class Tissue:
         if self.chem is None:
             self.chem = np.zeros((c, len(self.chem_names)))
         self.chem = np.asarray(self.chem, np.float64).reshape(c, -1)
-        self.chem_names = tuple(self.chem_names) or tuple(f"c{i}" for i in range(self.chem.shape[1]))
+        self.chem_names = (tuple(self.chem_names)
+                           or tuple(f"c{i}" for i in range(self.chem.shape[1])))
         self.wall_chem_names = tuple(self.wall_chem_names)
         self.wall_state = dict(self.wall_state or {})
         self.wall_type = dict(self.wall_type or {})
@@ -258,7 +259,8 @@ def derive_topology(cells: list, n_nodes: int) -> Topology:
         h = order[dup[0]]
         raise TissueError(
             f"element {he_node[h]}->{he_next[h]} is used in the same direction by cells "
-            f"{he_cell[order[dup[0]]]} and {he_cell[order[dup[0] + 1]]} (overlap or wrong orientation)"
+            f"{he_cell[order[dup[0]]]} and {he_cell[order[dup[0] + 1]]} "
+            "(overlap or wrong orientation)"
         )
     rkey = he_next * N + he_node
     pos = np.searchsorted(skey, rkey)
@@ -299,7 +301,8 @@ def derive_topology(cells: list, n_nodes: int) -> Topology:
         k = seen.get(pair, 0)
         seen[pair] = k + 1
         keys.append((pair[0], pair[1], k))
-    wall_cells = np.stack([run_cell[s0], run_nb[s0]], axis=1) if len(s0) else np.zeros((0, 2), np.int64)
+    wall_cells = (np.stack([run_cell[s0], run_nb[s0]], axis=1) if len(s0)
+                  else np.zeros((0, 2), np.int64))
     wall_nodes = (
         np.stack([he_node[run_first_he[s0]], he_next[run_last_he[s0]]], axis=1)
         if len(s0)

@@ -223,7 +223,6 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
     "ring start" side keeps index ``c``, the other gets index ``C`` (appended).
     """
     ring = list(t.cells[c])
-    k = len(ring)
     p = t.pos[ring]
     crossings, cen, axis = division_plan(p)
     if len(crossings) != 2:

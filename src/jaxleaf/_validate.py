@@ -83,7 +83,8 @@ def validate(t: Tissue) -> None:
     areas = t.areas()
     if np.any(areas <= 0):
         c = int(np.argmin(areas))
-        raise TissueError(f"cell {c} has non-positive area {areas[c]:.6g} (clockwise or degenerate)")
+        raise TissueError(f"cell {c} has non-positive area {areas[c]:.6g} "
+                          "(clockwise or degenerate)")
     # Simple polygons: all-pairs crossing test, vectorised over cells of equal ring length.
     lens = np.array([len(r) for r in t.cells])
     for k in np.unique(lens):
@@ -131,7 +132,8 @@ def validate(t: Tissue) -> None:
                 f"outline area {oa:.6g} differs from the sum of cell areas {areas.sum():.6g} "
                 "(cells overlap or leave gaps)"
             )
-    # Walls: each element's wall has the element's cell on the recorded side, its neighbour on the other.
+    # Walls: each element's wall has the element's cell on the recorded side, its neighbour on
+    # the other.
     wc = topo.wall_cells
     w = topo.he_wall
     if np.any(w < 0):
@@ -140,7 +142,8 @@ def validate(t: Tissue) -> None:
     other = wc[w, 1 - topo.he_side]
     if np.any(side_cell != topo.he_cell) or np.any(other != topo.he_nb):
         h = int(np.nonzero((side_cell != topo.he_cell) | (other != topo.he_nb))[0][0])
-        raise TissueError(f"wall table inconsistent at element {topo.he_node[h]}->{topo.he_next[h]}")
+        raise TissueError("wall table inconsistent at element "
+                          f"{topo.he_node[h]}->{topo.he_next[h]}")
     for k, v in t.wall_state.items():
         if np.shape(v) != (2, t.n_wall_chem):
             raise TissueError(f"wall {k}: transporter array has shape {np.shape(v)}")

@@ -502,7 +502,6 @@ def plot_mechanics(rows, meta, out: Path):
 
 # ----------------------------------------------------------------------------- effects
 def effects_bench(quick: bool, out: Path, log) -> list:
-
     from jaxleaf._chemistry import Chemistry
     from jaxleaf._simulate import MechanicsOptions, Simulation
     from jaxleaf.models import AuxinGrowth

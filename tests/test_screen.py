@@ -254,13 +254,13 @@ def test_local_workers_pinned_to_distinct_cores(pin, tmp_path):
     """``local:2`` starts two worker processes; pinned, each may run on one core, a different one
     (benchmarks/README.md: measured faster); unpinned, each keeps this process's cores. Both use
     the given persistent compilation cache."""
-    from jaxleaf._screen import _client_for
-    from jaxleaf._workers import affinity, cache_setting
+    from jaxleaf._screen import _client_for, _usable_cores
+    from jaxleaf._workers import cache_setting
 
     mine = sorted(os.sched_getaffinity(0))
     client, cluster = _client_for("local:2", pin=pin, cache_dir=str(tmp_path))
     try:
-        got = client.run(affinity)
+        got = client.run(_usable_cores)
         caches = client.run(cache_setting)
     finally:
         client.close()

@@ -38,11 +38,6 @@ def pin_process(cores) -> set | None:
     return set(os.sched_getaffinity(0))
 
 
-def affinity() -> list | None:
-    """The cores this process may run on (``None`` where the OS does not say)."""
-    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-
-
 def cache_setting() -> str | None:
     """This process's JAX persistent compilation cache directory (``None``: off)."""
     import jax

@@ -50,7 +50,7 @@ import numpy as np
 
 from .._growth import Housekeeping
 from .._state import TissueState
-from .._stats import margin_cells
+from .._stats import cell_neighbours, margin_cells
 from .._tissue import WALL_NORMAL, WALL_SINK, WALL_SOURCE, Tissue
 
 
@@ -234,14 +234,9 @@ def set_tip_source_walls(tissue: Tissue, n_walls: int = 1, direction=(0.0, 1.0),
 
 
 def wall_neighbours(tissue: Tissue, c: int) -> list:
-    """Indices of the cells sharing a wall with cell ``c``."""
-    out = []
-    for a, b, _ in tissue.topology.wall_keys:
-        if a == c and b >= 0:
-            out.append(b)
-        elif b == c:
-            out.append(a)
-    return out
+    """Indices of the cells sharing a wall with cell ``c``, increasing
+    (:func:`jaxleaf._stats.cell_neighbours` gives them for every cell at once)."""
+    return sorted(cell_neighbours(tissue)[c])
 
 
 __all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "param", "set_chemicals",

@@ -2,6 +2,9 @@
 
     python benchmarks/screen.py [--quick] [--json] [--sizes 1,8,32,128] [--cells 128]
                                 [--modes vmap,map] [--what growth,chemistry]
+    python benchmarks/screen.py --what end-to-end|end-to-end-chem --sizes 32 [--cache DIR]
+                                [--cli-members 4]
+    python benchmarks/screen.py --what chem-designs --sizes 1,2,4,8,32,128
 
 Two workloads:
 - growth: the Fig. 2A scene (configs/fig2a_stiff_margin.toml) grown from one cell to ``--cells``
@@ -17,6 +20,10 @@ Two workloads:
   --no-pictures`` processes, one after another (each starts Python, compiles and runs;
   throughput is a rate, so a few members give it). ``--cache DIR`` switches the persistent
   compilation cache on and runs each configuration twice (first run, rerun).
+  ``--what end-to-end-chem``: the same for a chemistry-only screen of the Fig. 4 scene.
+- chem-designs: per-member cost of the chemistry right-hand side and of whole solves for each
+  way of batching them (:func:`chem_designs`), the measurement behind "batches do not share
+  work on this CPU".
 
 Baseline ("sequential"): the same members run one after another with the ordinary engine
 (``Simulation.run`` / ``integrate``), warm (compiled once before timing). Batched numbers are
@@ -43,6 +50,8 @@ for cand in (os.path.join(ROOT, "..", "shared", "virtualleaf-leaves", "tutorial3
              os.path.join(ROOT, "shared", "virtualleaf-leaves", "tutorial3_init.xml")):
     if os.path.isfile(cand):
         LEAF = cand
+if LEAF is None:  # the copy shipped with the Fig. 4 scene
+    LEAF = os.path.join(ROOT, "configs", "leaves", "tutorial3_init.xml.gz")
 
 
 class CompileClock:
@@ -173,12 +182,155 @@ def chemistry(sizes, modes, t1, clock, emit):
                   "speedup": seq * B / warm})
 
 
-def end_to_end(B, cells, workers, emit, cli_members=0, cache=None):
-    """``jaxleaf screen`` as a user runs it, wall clock including compilation: the Fig. 2A screen
-    (4 margin stiffnesses x B/4 seeds, grown to ``cells``) with batch_size 1 (one after another),
-    batch_size B (one batched program) and batch_size B/workers on a Dask LocalCluster of
-    ``workers`` processes (this machine's cores), unpinned and pinned one per core (the default
-    of ``--scheduler local:N``).
+def chem_designs(sizes, t1, emit):
+    """Why chemistry batches do not share work on this CPU: the per-member cost of the venation
+    right-hand side and of whole solves (``t1``, Tsit5, rtol 1e-6) on VirtualLeaf's 293-cell leaf
+    (512 cell slots, 1024 walls), for each way of batching, warm (compiled beforehand, best of 5):
+
+    - ``rhs single``: the right-hand side of one member, 200 evaluations in one ``fori_loop``;
+    - ``rhs vmap``: ``jax.vmap`` of it over members (batch axis first);
+    - ``rhs batch-inner``: the gathers and segment sums written by hand on ``(cells, B, n)``
+      arrays (each gathered row holds all members: contiguous), the model's rate functions
+      vmapped over the inner axis;
+    - ``solve single``: ``integrate`` of one member from Python (includes the call's dispatch);
+    - ``solve vmap`` / ``solve map``: :func:`integrate_batch` (what a screen runs);
+    - ``solve shared-step``: one diffrax solve of the stacked members' ODE (one step size for
+      all, error norm = the largest member's masked RMS): a rejected design, kept here because
+      it is the way a batch could share the solver's per-step work; its results differ from the
+      members' own solves within tolerance.
+    """
+    import diffrax
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxleaf
+    from jaxleaf._batch import integrate_batch, stack_trees
+    from jaxleaf._chemistry import (
+        MaskedRMSNorm,
+        VectorField,
+        _masks,
+        canonical_model,
+        integrate,
+        make_context,
+    )
+    from jaxleaf.models import Venation
+
+    t = jaxleaf.read_leafml(LEAF)
+    Venation().initial_conditions(t)
+    state = jaxleaf.pack(t, headroom=1.0)
+    rng = np.random.default_rng(0)
+    B_max = max(sizes)
+    tr = np.exp(rng.uniform(np.log(0.01), np.log(0.1), B_max))
+    D = np.exp(rng.uniform(np.log(1e-3), np.log(1e-1), B_max))
+    ms = [canonical_model(Venation.from_params({"transport": a, "D": [d, 0.0]}))
+          for a, d in zip(tr, D)]
+    vf = VectorField("physical")
+    K = 200
+
+    def best(fn, *a):
+        jax.block_until_ready(fn(*a))
+        ts = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*a))
+            ts.append(time.perf_counter() - t0)
+        return min(ts)
+
+    def row(design, B, seconds, **kw):
+        emit({"workload": "chem-designs", "mode": design, "batch": B, "cells": t.n_cells,
+              "us_per_member": seconds / B * 1e6, **kw})
+
+    def loop(model, y):
+        ctx = make_context(model, state, None)
+        return jax.lax.fori_loop(0, K, lambda i, y: jax.tree.map(
+            lambda a, d: a + 1e-6 * d, y, vf(0.0, y, (model, ctx))), y)
+
+    def rhs_inner(models, ctx, c, w):  # c (C, B, n), w (W, B, 2, nw)
+        C, B, n = c.shape
+        ext = jnp.concatenate([c, jnp.zeros((1, B, n), c.dtype)], axis=0)
+        i1, i2 = ctx.wall_cells[:, 0], ctx.wall_cells[:, 1]
+        c1, c2 = ext[i1], ext[i2]
+        wall = ctx.wall
+        L = wall.length[:, None, None]
+        inner = dict(in_axes=(0, 1, 1, 1), out_axes=1)
+        dc = jax.vmap(lambda m, c: m.cell_dynamics(c, ctx.cell), in_axes=(0, 1),
+                      out_axes=1)(models, c)
+        flux = jnp.where(wall.internal[:, None, None], jax.vmap(
+            lambda m, a, b, w: m.transport(a, b, w, wall), **inner)(models, c1, c2, w) * L, 0.0)
+        bflux = jnp.where(wall.margin[:, None, None], jax.vmap(
+            lambda m, a, w: m.boundary_flux(a, w, wall), in_axes=(0, 1, 1), out_axes=1)(
+            models, c1, w) * L, 0.0)
+        rates = jax.vmap(lambda m, a, b, w: m.wall_dynamics(a, b, w, wall), **inner)(
+            models, c1, c2, w)
+        sm = ctx.side_mask[:, None, :, None]
+        cyt = jnp.where(sm, rates.cytosol, 0.0)
+        into1, into2 = bflux - flux + cyt[:, :, 0], flux + cyt[:, :, 1]
+        amount = (jax.ops.segment_sum(into1, i1, num_segments=C)
+                  + jax.ops.segment_sum(into2, i2, num_segments=C)) * ctx.inv_area[:, None, None]
+        return jnp.where(ctx.cell.mask[:, None, None], dc + amount, 0.0), jnp.where(
+            sm, rates.membrane, 0.0)
+
+    def loop_inner(models, y):
+        ctx = make_context(ms[0], state, None)
+        return jax.lax.fori_loop(0, K, lambda i, y: jax.tree.map(
+            lambda a, d: a + 1e-6 * d, y, rhs_inner(models, ctx, *y)), y)
+
+    class MaxNorm(eqx.Module):
+        inner: MaskedRMSNorm
+
+        def __call__(self, err):
+            return jnp.max(jax.vmap(self.inner)(err))
+
+    @jax.jit
+    def shared_step(mb, c, w):
+        ctx = make_context(ms[0], state, None)
+
+        def rhs(t, y, args):
+            return jax.vmap(lambda m, c, w: vf(t, (c, w), (m, ctx)))(mb, *y)
+
+        norm = MaxNorm(MaskedRMSNorm(_masks(ctx, (c[0], w[0]))))
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(rhs), diffrax.Tsit5(), 0.0, t1, None, (c, w),
+            stepsize_controller=diffrax.PIDController(rtol=1e-6, atol=1e-8, norm=norm),
+            max_steps=4096, throw=False)
+        return sol.ys[0][0], sol.stats["num_accepted_steps"]
+
+    y0 = (state.chem, state.wall_chem)
+    row("rhs single", 1, best(jax.jit(loop), ms[0], y0) / K)
+    one = integrate(ms[0], state, t1)
+    row("solve single", 1, best(lambda m: integrate(m, state, t1).chem, ms[0]),
+        solver_steps=int(one.num_steps))
+    for B in sizes:
+        mb = stack_trees(ms[:B])
+        yb = jax.tree.map(lambda x: jnp.stack([x] * B), y0)
+        row("rhs vmap", B, best(jax.jit(jax.vmap(loop)), mb, yb) / K)
+        yi = jax.tree.map(lambda x: jnp.stack([x] * B, 1), y0)
+        row("rhs batch-inner", B, best(jax.jit(loop_inner), mb, yi) / K)
+        ref = None
+        for mode in ("vmap", "map"):
+            sol = integrate_batch(ms[:B], state, t1, mode=mode)
+            ref = sol.chem if ref is None else ref
+            row(f"solve {mode}", B, best(lambda: integrate_batch(ms[:B], state, t1,
+                                                                 mode=mode).chem),
+                solver_steps=int(np.max(np.asarray(sol.num_steps))))
+        out, ns = shared_step(mb, yb[0], yb[1])
+        rel = float(jnp.max(jnp.abs(out - ref)) / jnp.max(jnp.abs(ref)))
+        row("solve shared-step", B, best(lambda: shared_step(mb, yb[0], yb[1])[0]),
+            solver_steps=int(ns), max_rel_diff_vs_own_solves=rel)
+
+
+def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="growth"):
+    """``jaxleaf screen`` as a user runs it, wall clock including compilation, with batch_size 1
+    (one after another), batch_size B (one batched program) and batch_size B/workers on a Dask
+    LocalCluster of ``workers`` processes (this machine's cores), unpinned and pinned one per
+    core (the default of ``--scheduler local:N``).
+
+    ``workload``: ``"growth"``, the Fig. 2A screen (4 margin stiffnesses x B/4 seeds, grown to
+    ``cells``); ``"chemistry"``, a chemistry-only screen of the Fig. 4 scene
+    (configs/fig4_venation.toml: VirtualLeaf's 293-cell leaf, shipped) over ``transport`` x
+    ``D[0]`` (log-spaced, B members), ``run.steps`` 300 (t = 3e4, one solve per member).
 
     ``cache``: a persistent compilation cache directory, switched on here as ``jaxleaf screen``
     does (Dask workers get it too); every configuration then runs twice, "cold" (compiling into
@@ -187,14 +339,39 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None):
     import shutil
     import tempfile
 
+    import numpy as np
+
     from jaxleaf._screen import load_screen, screen
 
-    cfg = os.path.join(os.path.abspath(ROOT), "configs", "fig2a_stiff_margin.toml")
     tmp = tempfile.mkdtemp(prefix="jaxleaf-bench-")
-    text = (f'[screen]\nscene = "{cfg}"\nseeds = {max(B // 4, 1)}\nmode = "map"\n'
-            f'[set]\n"run.max_cells" = {cells}\n'
-            '[parameters]\n"mechanics.rel_perimeter_stiffness" = [1.0, 1.5, 2.0, 2.5]\n'
-            '[metrics]\nbuiltin = ["cells", "convexity"]\n')
+    if workload == "growth":
+        cfg = os.path.join(os.path.abspath(ROOT), "configs", "fig2a_stiff_margin.toml")
+        text = (f'[screen]\nscene = "{cfg}"\nseeds = {max(B // 4, 1)}\nmode = "map"\n'
+                f'[set]\n"run.max_cells" = {cells}\n'
+                '[parameters]\n"mechanics.rel_perimeter_stiffness" = [1.0, 1.5, 2.0, 2.5]\n'
+                '[metrics]\nbuiltin = ["cells", "convexity"]\n')
+
+        def cli_args(i):  # member i of the screen above, as `jaxleaf run` options
+            k, seed = [1.0, 1.5, 2.0, 2.5][i % 4], i // 4
+            return ["--seed", str(seed), "--set", f"run.max_cells={cells}",
+                    "--set", f"mechanics.rel_perimeter_stiffness={k}"]
+    else:
+        cfg = os.path.join(os.path.abspath(ROOT), "configs", "fig4_venation.toml")
+        nt = max(k for k in range(1, int(B ** 0.5) + 1) if B % k == 0)  # nt x nd = B
+        nd = B // nt
+        trs = [float(f"{v:.4g}") for v in np.geomspace(0.02, 0.32, nt)]
+        ds = [float(f"{v:.4g}") for v in np.geomspace(1e-7, 1e-4, nd)]
+        text = (f'[screen]\nscene = "{cfg}"\nseeds = [1]\nmode = "map"\n'
+                '[set]\n"run.steps" = 300\n'
+                f'[parameters]\n"model.transport" = {trs}\n'
+                f'"model.D" = {[[d, 0.0, 0.0, 0.0] for d in ds]}\n'
+                '[metrics]\nbuiltin = ["chem_max", "chem_spread"]\n')
+        B = nt * nd
+
+        def cli_args(i):
+            tr, d = trs[i // nd], ds[i % nd]
+            return ["--set", "run.steps=300", "--set", f"model.transport={tr}",
+                    "--set", f"model.D=[{d}, 0.0, 0.0, 0.0]"]
     path = os.path.join(tmp, "s.toml")
     with open(path, "w") as f:
         f.write(text)
@@ -219,7 +396,9 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None):
                 wall = time.perf_counter() - t0
                 ok = sum(r["status"] == "ok" for r in res.rows)
                 base.setdefault(rnd, wall)  # "one after another" in the same cache state
-                emit({"workload": "screen end-to-end", "cells": cells, "mode": label,
+                emit({"workload": f"screen end-to-end ({workload})",
+                      "cells": cells if workload == "growth" else None,
+                      "mode": label,
                       "cache": rnd, "batch": bs, "members": len(res.rows), "ok": ok,
                       "wall_s": wall, "sims_per_hour": 3600 * len(res.rows) / wall,
                       "speedup": base[rnd] / wall})
@@ -229,11 +408,8 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None):
             def loop(tag):
                 t0 = time.perf_counter()
                 for i in range(cli_members):
-                    k, seed = [1.0, 1.5, 2.0, 2.5][i % 4], i // 4
                     subprocess.run([exe, "run", cfg, "--quiet", "--no-pictures", "--out",
-                                    os.path.join(tmp, f"cli{tag}{i}"), "--seed", str(seed),
-                                    "--set", f"run.max_cells={cells}",
-                                    "--set", f"mechanics.rel_perimeter_stiffness={k}"],
+                                    os.path.join(tmp, f"cli{tag}{i}")] + cli_args(i),
                                    check=True, stdout=subprocess.DEVNULL, env=env)
                 return time.perf_counter() - t0
 
@@ -242,7 +418,8 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None):
             if cache:
                 loop("warmup")  # the processes' programs into the cache
             wall = loop("")
-            emit({"workload": "screen end-to-end", "cells": cells,
+            emit({"workload": f"screen end-to-end ({workload})",
+                  "cells": cells if workload == "growth" else None,
                   "mode": "separate jaxleaf run processes", "cache": rounds[-1], "batch": 1,
                   "members": cli_members, "ok": cli_members, "wall_s": wall,
                   "sims_per_hour": 3600 * cli_members / wall,
@@ -259,7 +436,8 @@ def main(argv=None) -> int:
     p.add_argument("--cells", type=int, help="grow Fig. 2A to this many cells (default 128)")
     p.add_argument("--modes", default="vmap,map", help="batch modes: vmap, map")
     p.add_argument("--what", default="growth,chemistry",
-                   help="workloads: growth, chemistry, end-to-end")
+                   help="workloads: growth, chemistry, end-to-end (growth screen), "
+                        "end-to-end-chem (chemistry-only screen), chem-designs")
     p.add_argument("--t1", type=float, default=100.0, help="chemistry: time integrated")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
                    help="end-to-end: Dask worker processes")
@@ -284,16 +462,21 @@ def main(argv=None) -> int:
             print(json.dumps(r), flush=True)
         else:
             keys = ("workload", "mode", "batch", "members", "cells", "compile_s", "run_s",
-                    "sims_per_hour", "speedup")
+                    "sims_per_hour", "speedup", "us_per_member", "solver_steps")
             print("  ".join(f"{k}={r[k]:.4g}" if isinstance(r.get(k), float) else f"{k}={r.get(k)}"
                             for k in keys if k in r), flush=True)
 
-    if "chemistry" in a.what:
+    if "chemistry" in a.what.split(","):
         chemistry(sizes, modes, a.t1 if not a.quick else min(a.t1, 20.0), clock, emit)
-    if "growth" in a.what:
+    if "growth" in a.what.split(","):
         growth(sizes, cells, modes, clock, emit)
-    if "end-to-end" in a.what:
+    whats = a.what.split(",")
+    if "end-to-end" in whats:
         end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache)
+    if "chem-designs" in whats:
+        chem_designs(sizes, a.t1, emit)
+    if "end-to-end-chem" in whats:
+        end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache, "chemistry")
     return 0
 
 

@@ -402,8 +402,26 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
                       "cache": rnd, "batch": bs, "members": len(res.rows), "ok": ok,
                       "wall_s": wall, "sims_per_hour": 3600 * len(res.rows) / wall,
                       "speedup": base[rnd] / wall})
+        exe = os.path.join(os.path.dirname(sys.executable), "jaxleaf")
+        # `jaxleaf screen` itself, one batch: the CLI asks XLA for one CPU device per core and
+        # shards the batch over them (this process keeps one device for the rows above).
+        from jaxleaf._screen import _usable_cores
+
+        ncores = len(_usable_cores())
+        for rnd in rounds:
+            env = dict(os.environ, JAXLEAF_CACHE_DIR=cache or "")
+            env.pop("XLA_FLAGS", None)
+            t0 = time.perf_counter()
+            subprocess.run([exe, "screen", path, "--out", os.path.join(tmp, f"clis{rnd}"),
+                            "--quiet", "--no-plot", "--batch-size", str(B)], check=True,
+                           stdout=subprocess.DEVNULL, env=env)
+            wall = time.perf_counter() - t0
+            emit({"workload": f"screen end-to-end ({workload})",
+                  "cells": cells if workload == "growth" else None,
+                  "mode": f"jaxleaf screen process, one batch over {ncores} host devices",
+                  "cache": rnd, "batch": B, "members": B, "wall_s": wall,
+                  "sims_per_hour": 3600 * B / wall, "speedup": base[rnd] / wall})
         if cli_members:
-            exe = os.path.join(os.path.dirname(sys.executable), "jaxleaf")
 
             def loop(tag):
                 t0 = time.perf_counter()

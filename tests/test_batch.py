@@ -137,30 +137,51 @@ import json, sys
 import numpy as np
 import jax
 import jaxleaf
-from jaxleaf._batch import BatchSimulation
+from jaxleaf._batch import BatchSimulation, integrate_batch
 sys.path.insert(0, sys.argv[1])
-from test_batch import CAP, GROW, scene
+from test_batch import CAP, CHEM, GROW, scene
 
 assert len(jax.devices()) == 2, jax.devices()
 members = [{"run.seed": s} for s in (1, 2, 3)]
 out = {}
-for name, devs in (("sharded", None), ("one", jax.devices()[:1])):
-    b = BatchSimulation([scene(GROW, **m).simulation() for m in members], capacity=CAP,
-                        devices=devs)
-    b.run(GROW["run"]["steps"])
-    out[name] = {"width": int(b._batch.pos.shape[0]),
-                 "shards": len(b._batch.pos.sharding.device_set),
-                 "status": [st.label for st in b.status],
-                 "pos": [s.tissue.pos.tolist() for s in b.sims],
-                 "cells": [s.tissue.n_cells for s in b.sims]}
+for mode in ("vmap", "map"):
+    for name, devs in (("sharded", None), ("one", jax.devices()[:1])):
+        b = BatchSimulation([scene(GROW, **m).simulation() for m in members], capacity=CAP,
+                            devices=devs, mode=mode)
+        b.run(GROW["run"]["steps"])
+        out[mode + " " + name] = {
+            "width": int(b._batch.pos.shape[0]),
+            "shards": len(b._batch.pos.sharding.device_set),
+            "status": [st.label for st in b.status],
+            "pos": [s.tissue.pos.tolist() for s in b.sims],
+            "cells": [s.tissue.n_cells for s in b.sims]}
+# a batch of one member uses one device (no spare slot repeating it)
+b = BatchSimulation([scene(GROW).simulation()], capacity=CAP)
+out["single width"] = int(b._mesh.n)
+# chemistry-only: three members (padded to four over two devices), a failing one included
+sc = scene(CHEM)
+t = sc.initial_tissue()
+chem = sc.chemistry(t)
+state = jaxleaf.pack(t)
+models = [chem.model.from_params({"D": [d, 0.0], "leaf_tip_source": 0.1})
+          for d in (0.01, 0.05, 1e7)]
+for mode in ("vmap", "map"):
+    for name, devs in (("sharded", None), ("one", jax.devices()[:1])):
+        sol = integrate_batch(models, state, 20.0, mode=mode, max_steps=64, devices=devs)
+        out["chem " + mode + " " + name] = {
+            "chem": np.asarray(sol.chem).tolist(), "ok": np.asarray(sol.ok).tolist(),
+            "steps": np.asarray(sol.num_steps).tolist(),
+            "shards": len(sol.chem.sharding.device_set)}
 print(json.dumps(out))
 """
 
 
 def test_batch_sharded_over_two_devices_equals_one_device(tmp_path):
     """Several local devices: the batch axis is sharded over a 1-D mesh (two forced host
-    devices here, in a subprocess since the device count is fixed at start-up); the members'
-    results are the same as on one device, the width a multiple of the device count."""
+    devices here, in a subprocess since the device count is fixed at start-up), in both modes
+    (``map``: one ``lax.map`` per device) and for chemistry-only batches (three members padded
+    to four); the members' results are the same as on one device, the width a multiple of the
+    device count, and a batch of one member stays on one device."""
     import json
     import os
     import subprocess
@@ -175,10 +196,18 @@ def test_batch_sharded_over_two_devices_equals_one_device(tmp_path):
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    sh, one = out["sharded"], out["one"]
-    assert sh["shards"] == 2 and one["shards"] == 1
-    assert sh["width"] % 2 == 0 and sh["width"] >= 3
-    assert sh["status"] == one["status"] == ["ok"] * 3
-    assert sh["cells"] == one["cells"] and max(sh["cells"]) > 1
-    for a, b in zip(sh["pos"], one["pos"]):
-        np.testing.assert_allclose(np.array(a), np.array(b), rtol=0, atol=1e-9)
+    for mode in ("vmap", "map"):  # map: one lax.map per device (shard_map)
+        sh, one = out[f"{mode} sharded"], out[f"{mode} one"]
+        assert sh["shards"] == 2 and one["shards"] == 1
+        assert sh["width"] % 2 == 0 and sh["width"] >= 3
+        assert sh["status"] == one["status"] == ["ok"] * 3
+        assert sh["cells"] == one["cells"] and max(sh["cells"]) > 1
+        for a, b in zip(sh["pos"], one["pos"]):
+            np.testing.assert_allclose(np.array(a), np.array(b), rtol=0, atol=1e-9)
+    assert out["single width"] == 1
+    for mode in ("vmap", "map"):
+        sh, one = out[f"chem {mode} sharded"], out[f"chem {mode} one"]
+        assert sh["shards"] == 2 and one["shards"] == 1
+        assert sh["ok"] == one["ok"] == [True, True, False]  # padding dropped, failure kept
+        assert sh["steps"] == one["steps"]
+        np.testing.assert_array_equal(np.array(sh["chem"])[:2], np.array(one["chem"])[:2])

@@ -122,6 +122,54 @@ def test_cli_bad_screen_exit_2(files, capsys):
     assert not (files / "o").exists()
 
 
+_HOST_DEVICES = r"""
+import json, os
+import jaxleaf, jaxleaf._cli, jaxleaf._screen_cli
+from jax._src import xla_bridge
+started_at_import = bool(xla_bridge._backends)
+from jaxleaf._screen import use_host_devices
+n = use_host_devices(2)
+import jax
+print(json.dumps({"import": started_at_import, "n": n, "devices": len(jax.devices()),
+                  "again": use_host_devices(2), "flags": os.environ.get("XLA_FLAGS", "")}))
+"""
+
+
+@pytest.mark.parametrize("preset", [None, "--xla_force_host_platform_device_count=3"])
+def test_use_host_devices(preset, tmp_path, monkeypatch):
+    """Importing jaxleaf (and its CLI) starts no JAX backend, so ``jaxleaf screen`` can still ask
+    XLA for one CPU device per core; a device count the user set is left alone, and once the
+    backend runs nothing changes (returns 0). In a subprocess: the device count is fixed at
+    start-up."""
+    import json
+    import subprocess
+    import sys
+
+    import jax
+
+    from jaxleaf._screen import use_host_devices
+
+    jax.devices()  # this process's backend runs: too late to change anything
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert use_host_devices(2) == 0 and "XLA_FLAGS" not in os.environ
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    if preset:
+        env["XLA_FLAGS"] = preset
+    script = tmp_path / "hd.py"
+    script.write_text(_HOST_DEVICES)
+    r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["import"] is False
+    assert out["again"] == 0
+    if preset:
+        assert out["n"] == 0 and out["devices"] == 3 and out["flags"] == preset
+    else:
+        assert out["n"] == 2 and out["devices"] == 2
+
+
 def test_local_workers_parsing():
     from jaxleaf._screen import local_workers
 

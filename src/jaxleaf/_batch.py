@@ -32,7 +32,11 @@ program shrinks to the next power of two of running members when that is narrowe
 few compiles).
 
 Several local devices: the batch axis is sharded over a 1-D mesh of ``jax.devices()``
-(``jax.sharding.NamedSharding``); the batch width is then a multiple of the device count.
+(``jax.sharding.NamedSharding``); the batch width is then a multiple of the device count. In
+``"map"`` mode each device maps over its own members (``jax.shard_map``; the compiler's automatic
+partitioning of a ``lax.map`` over a sharded axis ran no faster than one device). On a CPU,
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` makes N host devices, so one process uses
+N cores this way (``jaxleaf screen`` sets it; benchmarks/README.md).
 
 Chemistry-only screens on a fixed tissue skip all of this: :func:`integrate_batch` is one
 :func:`jaxleaf._chemistry.integrate`-style solve vmapped (or mapped in chunks) over parameter sets.
@@ -87,16 +91,34 @@ def _member(tree, j):
 class _Mesh:
     """A 1-D device mesh over ``jax.devices()`` sharding the batch axis (one device: a no-op)."""
 
-    def __init__(self, devices=None):
-        self.devices = list(devices if devices is not None else jax.devices())
+    def __init__(self, devices=None, members: int | None = None):
+        # By default no more devices than members (a spare slot per device would repeat work).
+        self.devices = list(devices if devices is not None
+                            else jax.devices()[: max(members or len(jax.devices()), 1)])
         self.n = len(self.devices)
         if self.n > 1:
             from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-            mesh = Mesh(np.array(self.devices), ("batch",))
-            self.sharding = NamedSharding(mesh, PartitionSpec("batch"))
+            self.mesh = Mesh(np.array(self.devices), ("batch",))
+            self.sharding = NamedSharding(self.mesh, PartitionSpec("batch"))
         else:
-            self.sharding = None
+            self.mesh = self.sharding = None
+
+    def put(self, tree):
+        """Every batched array leaf of ``tree`` sharded over the mesh (one device: unchanged).
+        The kernels' outputs may come back with other shardings than their inputs; without
+        this, each new combination of input shardings recompiles the kernel."""
+        if self.sharding is None:
+            return tree
+        sh = self.sharding
+
+        def one(x):
+            if not isinstance(x, jax.Array) or not x.ndim or x.sharding.is_equivalent_to(
+                    sh, x.ndim):
+                return x
+            return jax.device_put(x, sh)
+
+        return jax.tree.map(one, tree)
 
     def width(self, n_active: int, current: int = 0) -> int:
         """Batch width for ``n_active`` running members: all of them at first (``current`` 0),
@@ -111,40 +133,59 @@ class _Mesh:
 MODES = ("vmap", "map")
 
 
-def _over_members(f, xs, mode):
+def _shard_map(g, mesh):
+    from jax.sharding import PartitionSpec
+
+    spec = PartitionSpec("batch")
+    sm = getattr(jax, "shard_map", None)
+    if sm is not None:
+        # check_vma off: diffrax's and our while loops start from unvarying (replicated)
+        # constants and carry varying values; every leaf in and out is split by members.
+        return sm(g, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    from jax.experimental.shard_map import shard_map  # jax < 0.7
+
+    return shard_map(g, mesh=mesh, in_specs=spec, out_specs=spec, check_rep=False)
+
+
+def _over_members(f, xs, mode, mesh=None):
     """``f`` over the leading axis of ``xs``: ``"vmap"`` (lock-step, the accelerator choice) or
     ``"map"`` (one member after another inside one compiled program: no lock-step waste and no
-    batched gathers; on a CPU the two cost about the same per member, see benchmarks/screen.py)."""
+    batched gathers; on a CPU the two cost about the same per member, see benchmarks/screen.py).
+    ``mesh``: a 1-D ``("batch",)`` device mesh (static) over which the leading axis is sharded;
+    ``"map"`` then runs one ``lax.map`` per device over that device's members, in parallel."""
     if mode == "vmap":
         return jax.vmap(f)(*xs)
     if mode == "map":
-        return jax.lax.map(lambda a: f(*a), xs)
+        def mapped(*xs):
+            return jax.lax.map(lambda a: f(*a), xs)
+
+        return mapped(*xs) if mesh is None else _shard_map(mapped, mesh)(*xs)
     raise ValueError(f"unknown batch mode {mode!r}; choose one of {', '.join(MODES)}")
 
 
 @functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple",
-                                             "mode"))
+                                             "mode", "mesh"))
 def _relax_batch(states, ham, params, base_keys, steps, max_sweeps, min_sweeps, criterion,
-                 proposal, check_simple, mode="vmap"):
+                 proposal, check_simple, mode="vmap", mesh=None):
     def one(state, p, k, s):
         key = jax.random.fold_in(k, s)
         return relax(state, ham, p, key, max_sweeps, criterion, proposal, min_sweeps,
                      check_simple)
 
-    out, st = _over_members(one, (states, params, base_keys, steps), mode)
+    out, st = _over_members(one, (states, params, base_keys, steps), mode, mesh)
     live = out.node_mask[:, :, None]
     finite = jnp.all(jnp.where(live, jnp.isfinite(out.pos), True), axis=(1, 2))
     return out, st, finite
 
 
 @eqx.filter_jit
-def _solve_batch(models, states, fields, refs, cfg, rd_dt, dt0, mode="vmap"):
+def _solve_batch(models, states, fields, refs, cfg, rd_dt, dt0, mode="vmap", mesh=None):
     from ._chemistry import _solve_step
 
     def one(m, s, f, r, rd):
         return _solve_step(m, s, f, r, cfg, rd, dt0)
 
-    return _over_members(one, (models, states, fields, refs, rd_dt), mode)
+    return _over_members(one, (models, states, fields, refs, rd_dt), mode, mesh)
 
 
 @eqx.filter_jit
@@ -227,7 +268,8 @@ class BatchSimulation:
             chemistry, topology options and seed are used; their tissues are advanced in place;
             their ``state`` is not (use :meth:`state`). Do not step them yourself meanwhile.
         capacity: the shared starting capacity (grown to the members' needs, never shrunk).
-        devices: devices to shard the batch axis over (default ``jax.devices()``).
+        devices: devices to shard the batch axis over (default ``jax.devices()``, at most one
+            per member).
         mode: ``"vmap"`` (members in lock-step) or ``"map"`` (one after another in one program).
 
     Attributes:
@@ -259,7 +301,7 @@ class BatchSimulation:
         self._base_keys = [jax.random.PRNGKey(s.seed) for s in sims]
         self.status = [MemberStatus(steps=int(s.tissue.step)) for s in sims]
         self.records: list[list] = [[] for _ in sims]
-        self._mesh = _Mesh(devices)
+        self._mesh = _Mesh(devices, len(sims))
         cap = capacity
         for s in sims:
             cap = s.capacity if cap is None else cap.grow(s.capacity)
@@ -293,7 +335,7 @@ class BatchSimulation:
         if key not in self._cache:
             if len(self._cache) > 32:
                 self._cache.clear()
-            self._cache[key] = build()
+            self._cache[key] = self._mesh.put(build())
         return self._cache[key]
 
     def _rebuild(self) -> None:
@@ -360,10 +402,12 @@ class BatchSimulation:
             params = self._stacked("params", lambda: stack_trees([s.params for s in sims]))
             keys = self._stacked("keys", lambda: jnp.stack([self._base_keys[m] for m in slots]))
             with jax.named_scope("relax"):
-                batch, st, finite = _relax_batch(batch, self.ham, params, keys,
-                                                 jnp.asarray(steps), mo.max_sweeps,
+                put = self._mesh.put
+                batch, st, finite = _relax_batch(put(batch), self.ham, put(params), put(keys),
+                                                 put(jnp.asarray(steps)), mo.max_sweeps,
                                                  mo.min_sweeps, mo.criterion, mo.proposal,
-                                                 mo.check_simple, self.mode)
+                                                 mo.check_simple, self.mode,
+                                                 self._mesh.mesh)
             stats = jax.device_get(st)
             finite = np.asarray(finite)
             for m in run:
@@ -378,7 +422,8 @@ class BatchSimulation:
         if self.has_housekeeping:
             rules = self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
             bases = jnp.asarray(np.array([s.tissue.base_area for s in sims], self.dtype))
-            batch, divide = _housekeep_batch(rules, batch, bases)
+            put = self._mesh.put
+            batch, divide = _housekeep_batch(put(rules), put(batch), put(bases))
             divide = np.asarray(divide)
         self._batch = batch
         fetch = [batch.pos, batch.chem, batch.target_area, batch.time, batch.cell_type]
@@ -477,8 +522,10 @@ class BatchSimulation:
         rd = jnp.asarray(np.array([c.rd_dt for c in chems], dt))
         dt0 = None if c0.dt0 is None else jnp.asarray(c0.dt0, dt)
         with jax.named_scope("chemistry"):
-            sol, chem0, areas = _solve_batch(models, batch, fields, jnp.asarray(np.stack(refs)),
-                                             c0.cfg, rd, dt0, self.mode)
+            put = self._mesh.put
+            sol, chem0, areas = _solve_batch(put(models), put(batch), put(fields),
+                                             put(jnp.asarray(np.stack(refs))), c0.cfg, put(rd),
+                                             dt0, self.mode, self._mesh.mesh)
         ok = np.asarray(sol.ok)
         nsteps, nrej = np.asarray(sol.num_steps), np.asarray(sol.num_rejected)
         areas_h = np.asarray(areas)
@@ -565,7 +612,8 @@ class BatchSimulation:
 
 # ----------------------------------------------------------------------------- chemistry only
 @eqx.filter_jit
-def _integrate_many(models, state, fields, chem, wall_chem, t0, t1, dt0, cfg, mode, shared):
+def _integrate_many(models, state, fields, chem, wall_chem, t0, t1, dt0, cfg, mode, shared,
+                    mesh=None):
     from ._chemistry import _diffeqsolve, make_context
 
     def one(model, f, c, w):
@@ -573,13 +621,13 @@ def _integrate_many(models, state, fields, chem, wall_chem, t0, t1, dt0, cfg, mo
         return _diffeqsolve(model, ctx, (c, w), t0, t1, cfg, dt0)
 
     dummy = jnp.zeros(chem.shape[0])
-    return _over_members(one, (models, dummy if shared else fields, chem, wall_chem), mode)
+    return _over_members(one, (models, dummy if shared else fields, chem, wall_chem), mode, mesh)
 
 
 def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
                     fields: dict | None = None, mode: str = "vmap", solver: str = "tsit5",
                     rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
-                    convention: str = "physical", dt0=None):
+                    convention: str = "physical", dt0=None, devices=None):
     """:func:`jaxleaf._chemistry.integrate` over many parameter sets of one model on one fixed
     tissue, as a single compiled program.
 
@@ -592,6 +640,8 @@ def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_c
         fields: the model's per-cell fields, ``(C,)`` shared or ``(B, C)`` per member.
         mode: ``"vmap"`` (lock-step; the accelerator choice) or ``"map"`` (one solve after
             another inside the program; on a CPU with spread rates often faster).
+        devices: devices to shard the members over (default ``jax.devices()``, at most one per
+            member); the batch is padded to a multiple of their number by repeating member 0.
     Returns:
         a :class:`ChemSolution` with a leading batch axis (``ok`` per member).
     """
@@ -616,9 +666,21 @@ def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_c
     if not shared:
         fields = {k: (jnp.broadcast_to(v, (B,) + v.shape) if v.ndim == 1 else v)
                   for k, v in fields.items()}
-    return _integrate_many(models, state, fields, chem, wall_chem, jnp.asarray(t0, dt),
-                           jnp.asarray(t1, dt), None if dt0 is None else jnp.asarray(dt0, dt),
-                           cfg, mode, shared)
+    mesh = _Mesh(devices, B)
+    pad = -B % mesh.n
+    if pad:  # spare slots repeat member 0; their results are dropped
+        def grow(x):
+            return jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])])
+
+        models, chem, wall_chem = jax.tree.map(grow, (models, chem, wall_chem))
+        if not shared:
+            fields = jax.tree.map(grow, fields)
+    put = mesh.put
+    sol = _integrate_many(put(models), state, put(fields) if not shared else fields, put(chem),
+                          put(wall_chem), jnp.asarray(t0, dt), jnp.asarray(t1, dt),
+                          None if dt0 is None else jnp.asarray(dt0, dt), cfg, mode, shared,
+                          mesh.mesh)
+    return jax.tree.map(lambda x: x[:B], sol) if pad else sol
 
 
 __all__ = ["BatchSimulation", "MemberStatus", "integrate_batch", "stack_trees"]

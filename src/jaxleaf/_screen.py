@@ -863,6 +863,31 @@ def _usable_cores() -> list:
             else list(range(os.cpu_count() or 1)))
 
 
+HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+
+
+def use_host_devices(n: int | None = None) -> int:
+    """Ask XLA for ``n`` CPU devices (default: one per usable core), so that a batch on a CPU is
+    sharded over the cores in this one process (:class:`jaxleaf.BatchSimulation`,
+    :func:`jaxleaf.integrate_batch`: each device maps over its own members). Only possible before
+    JAX starts its backends; leaves a device count the user set in ``XLA_FLAGS`` alone. Returns
+    the count asked for, or 0 where nothing was changed. ``jaxleaf screen`` calls it when it runs
+    the batches itself (no ``--scheduler``): measured in benchmarks/README.md."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    n = len(_usable_cores()) if n is None else int(n)
+    if n < 2 or HOST_DEVICES_FLAG in flags:
+        return 0
+    try:
+        from jax._src import xla_bridge
+
+        if getattr(xla_bridge, "_backends", None):  # started already: the flag would be ignored
+            return 0
+    except ImportError:
+        return 0
+    os.environ["XLA_FLAGS"] = f"{flags} {HOST_DEVICES_FLAG}={n}".strip()
+    return n
+
+
 def local_workers(scheduler: str) -> int | None:
     """Worker processes asked for by ``"local"`` (one per usable core) or ``"local:N"``;
     ``None`` for anything else (a scheduler address such as ``"localhost:8786"``). A bad N

@@ -33,6 +33,12 @@ def main(argv: list | None = None) -> int:
         a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:
         return int(e.code or 0)
+    if a.scheduler is None:
+        # Batches run here: one XLA CPU device per core, each mapping over its share of the
+        # members (before anything starts JAX's backends; Dask workers are not given this).
+        from ._screen import use_host_devices
+
+        use_host_devices()
     ov = {}
     if a.batch_size is not None:
         ov["batch_size"] = a.batch_size

@@ -89,7 +89,7 @@ class Simulation:
         mechanics: :class:`MechanicsOptions`, or ``None`` to skip relaxation entirely.
         topology: :class:`TopologyOptions`, or ``None`` for a fixed topology.
         housekeeping: a rule ``(state, areas, base_area) -> Housekeeping``, or ``None`` (no growth
-            and no division decisions).
+            and no division decisions); default ``"constant"``, :class:`ConstantGrowth` ``()``.
         chemistry: an object with ``solve(state, step) -> (state, info)`` and optionally
             ``on_divide(tissue, divisions)``; ``None`` for mechanics only (no ODE is ever built).
         seed: run seed. dtype: float dtype of the device state.
@@ -101,13 +101,16 @@ class Simulation:
     def __init__(self, tissue: Tissue, params: MechParams | None = None,
                  mechanics: MechanicsOptions | None = MechanicsOptions(),
                  topology: TopologyOptions | None = TopologyOptions(),
-                 housekeeping: Any = ConstantGrowth(), chemistry: Any = None, seed: int = 0,
+                 housekeeping: Any = "constant", chemistry: Any = None, seed: int = 0,
                  dtype=jnp.float64, capacity: Capacity | None = None):
         self.tissue = tissue
         self.params = params if params is not None else MechParams()
         self.mechanics = mechanics
         self.topology = topology
-        self.housekeeping = housekeeping
+        # (the default is built here, not in the signature: building it at import would start
+        # JAX's backends before a caller could set XLA flags, see _screen.use_host_devices)
+        constant = isinstance(housekeeping, str) and housekeeping == "constant"
+        self.housekeeping = ConstantGrowth() if constant else housekeeping
         self.chemistry = chemistry
         self.seed = int(seed)
         self.dtype = dtype

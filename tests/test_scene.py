@@ -446,3 +446,30 @@ def test_mechanics_only_never_imports_chemistry(tmp_path):
     assert "NEW []" in r.stdout
     traces = r.stdout.split("TRACES ")[1].strip()
     assert traces == "None" or all(v == 0 for v in eval(traces).values()), traces
+
+
+def test_leafml_parsed_once_per_file_version(tmp_path):
+    """A screen loads its scene once per member: the LeafML file is parsed once per version
+    (path, size, mtime) and every scene gets its own copy of the tissue."""
+    import gzip
+
+    from jaxleaf import _scene
+
+    root = Path(__file__).parent.parent / "configs" / "leaves" / "tutorial3_init.xml.gz"
+    leaf = tmp_path / "leaf.xml"
+    leaf.write_bytes(gzip.decompress(root.read_bytes()))
+    (tmp_path / "s.toml").write_text('[tissue]\nleafml = "leaf.xml"\n'
+                                     '[effects]\nenabled = []\n')
+    _scene._LEAFML_CACHE.clear()
+    a = load_scene(tmp_path / "s.toml").initial_tissue()
+    b = load_scene(tmp_path / "s.toml").initial_tissue()
+    assert len(_scene._LEAFML_CACHE) == 1
+    np.testing.assert_array_equal(a.pos, b.pos)
+    a.pos[0] += 1.0  # independent copies
+    assert not np.array_equal(a.pos[0], b.pos[0])
+    # a new version of the file (one more byte) is read again
+    text = leaf.read_text().replace("<leaf ", "<leaf  ", 1)
+    assert text != leaf.read_text()
+    leaf.write_text(text)
+    load_scene(tmp_path / "s.toml")
+    assert len(_scene._LEAFML_CACHE) == 2

@@ -9,7 +9,8 @@ Public surface (everything else is private and may change):
   ``random_tissue``;
 - mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`;
 - chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry``, ``models``;
-- screening: ``screen``, ``load_screen``, :class:`BatchSimulation`, ``integrate_batch``;
+- screening: ``screen``, ``load_screen``, :class:`BatchSimulation`, ``integrate_batch``,
+  ``use_host_devices``;
 - fitting: ``fit``, ``fit_batch``, ``record_history``, :class:`FitResult`;
 - files: ``read_snapshot``/``write_snapshot``, ``read_leafml``/``write_leafml``, ``write_vtu``,
   ``write_pvd``, ``write_cell_csv``, ``write_wall_csv``.
@@ -48,7 +49,8 @@ _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate
          "get_model": ".models", "fit": "._fit", "fit_batch": "._fit", "FitError": "._fit",
          "FitResult": "._fit", "GrowthHistory": "._fit", "record_history": "._fit",
          "screen": "._screen", "load_screen": "._screen", "ScreenError": "._screen",
-         "ScreenSpec": "._screen", "ScreenResult": "._screen"}
+         "ScreenSpec": "._screen", "ScreenResult": "._screen",
+         "use_host_devices": "._screen"}
 
 
 def __getattr__(name):

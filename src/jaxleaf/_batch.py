@@ -120,6 +120,14 @@ class _Mesh:
 
         return jax.tree.map(one, tree)
 
+    def deal(self, items: list) -> list:
+        """``items`` (a multiple of the device count) reordered so that device k, which holds
+        the k-th contiguous block, gets items k, k + n, k + 2n, ...: neighbouring members of a
+        screen (a grid's neighbouring parameters, similar costs) go to different devices, whose
+        ``lax.map``s then take about equally long. One device: unchanged."""
+        n = self.n
+        return items if n == 1 else [items[j] for k in range(n) for j in range(k, len(items), n)]
+
     def width(self, n_active: int, current: int = 0) -> int:
         """Batch width for ``n_active`` running members: all of them at first (``current`` 0),
         later the next power of two once that is narrower than ``current``; a multiple of the
@@ -352,7 +360,7 @@ class BatchSimulation:
             if states[m].capacity != self.capacity:
                 states[m] = pack(self.sims[m].tissue, self.capacity, self.dtype)
         w = self._mesh.width(len(run))
-        self._slots = tuple(run + [run[0]] * (w - len(run)))
+        self._slots = tuple(self._mesh.deal(run + [run[0]] * (w - len(run))))
         self._batch = _stack_states([states[m] for m in self._slots], self._mesh.sharding)
         self.n_rebuilds += 1
 
@@ -667,20 +675,21 @@ def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_c
         fields = {k: (jnp.broadcast_to(v, (B,) + v.shape) if v.ndim == 1 else v)
                   for k, v in fields.items()}
     mesh = _Mesh(devices, B)
-    pad = -B % mesh.n
-    if pad:  # spare slots repeat member 0; their results are dropped
-        def grow(x):
-            return jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])])
+    if mesh.n > 1:
+        # Spare slots repeat member 0 (results dropped); members are dealt round the devices.
+        order = jnp.asarray(mesh.deal(list(range(B)) + [0] * (-B % mesh.n)))
+        back = jnp.asarray(np.argsort(np.asarray(mesh.deal(list(range(len(order)))))))[:B]
 
-        models, chem, wall_chem = jax.tree.map(grow, (models, chem, wall_chem))
+        def take(x):
+            return mesh.put(jnp.take(x, order, axis=0))
+
+        models, chem, wall_chem = jax.tree.map(take, (models, chem, wall_chem))
         if not shared:
-            fields = jax.tree.map(grow, fields)
-    put = mesh.put
-    sol = _integrate_many(put(models), state, put(fields) if not shared else fields, put(chem),
-                          put(wall_chem), jnp.asarray(t0, dt), jnp.asarray(t1, dt),
-                          None if dt0 is None else jnp.asarray(dt0, dt), cfg, mode, shared,
-                          mesh.mesh)
-    return jax.tree.map(lambda x: x[:B], sol) if pad else sol
+            fields = jax.tree.map(take, fields)
+    sol = _integrate_many(models, state, fields, chem, wall_chem, jnp.asarray(t0, dt),
+                          jnp.asarray(t1, dt), None if dt0 is None else jnp.asarray(dt0, dt),
+                          cfg, mode, shared, mesh.mesh)
+    return jax.tree.map(lambda x: jnp.take(x, back, axis=0), sol) if mesh.n > 1 else sol
 
 
 __all__ = ["BatchSimulation", "MemberStatus", "integrate_batch", "stack_trees"]

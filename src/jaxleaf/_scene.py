@@ -75,6 +75,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import os
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -745,6 +746,26 @@ def _resolve_tissue(t: dict, file, base: Path) -> dict:
     return {src: str(p.resolve())}
 
 
+_LEAFML_CACHE: dict = {}
+
+
+def _read_leafml_cached(read, path) -> Tissue:
+    """``read(path)``, parsed once per file version: a screen loads its scene once per member,
+    and parsing VirtualLeaf's 293-cell leaf took ~0.1 s of each chemistry-only member's ~0.4 s
+    (benchmarks/README.md). Keyed by the file's path, size and modification time; every caller
+    gets its own copy."""
+    try:
+        st = os.stat(path)
+        key = (os.path.abspath(path), st.st_size, st.st_mtime_ns)
+    except OSError:
+        return read(path)  # let the reader report it
+    if key not in _LEAFML_CACHE:
+        if len(_LEAFML_CACHE) >= 8:
+            _LEAFML_CACHE.clear()
+        _LEAFML_CACHE[key] = read(path)
+    return _LEAFML_CACHE[key].copy()
+
+
 def build_tissue(data: dict, file, base: Path | None = None) -> Tissue:
     """Build the initial tissue of resolved scene settings; per-cell settings applied."""
     from . import _construct
@@ -766,7 +787,7 @@ def build_tissue(data: dict, file, base: Path | None = None) -> Tissue:
         except ImportError as e:
             raise SceneError(file, "tissue.leafml", f"LeafML is not available ({e})") from None
         try:
-            tissue = read_leafml(t["leafml"])
+            tissue = _read_leafml_cached(read_leafml, t["leafml"])
         except ValueError as e:  # LeafMLError
             raise SceneError(file, "tissue.leafml", str(e).splitlines()[0]) from None
     else:

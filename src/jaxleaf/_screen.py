@@ -486,19 +486,29 @@ def run_batch(spec: ScreenSpec, members: list, out: str | None = None, on_row=No
 
         mode = "map" if jax.default_backend() == "cpu" else "vmap"
         spec = dataclasses.replace(spec, mode=mode)
-    sims, scenes, rows = [], [], {}
-    for m in members:
-        try:
-            sc = load_scene(spec.scene, **spec.scene_overrides(m))
-            scenes.append(sc)
-            sims.append(sc.simulation())
-        except Exception as e:  # noqa: BLE001  (validated up front; report, don't crash)
-            rows[m.index] = _row(spec, m, f"failed: {type(e).__name__}: {e}", {}, 0, 0.0)
-    live = [m for m in members if m.index not in rows]
-    if live:
-        if _chemistry_only(scenes):
-            rows.update(_run_chemistry_only(spec, live, scenes, out, on_row))
-        else:
+    rows = {}
+
+    def build(make, items):
+        """``make(item)`` for each (member, item); a member whose build raises gets its row."""
+        done = []
+        for m, x in items:
+            try:
+                done.append((m, make(x)))
+            except Exception as e:  # noqa: BLE001  (validated up front; report, don't crash)
+                rows[m.index] = _row(spec, m, f"failed: {type(e).__name__}: {e}", {}, 0, 0.0)
+        return done
+
+    loaded = build(lambda m: load_scene(spec.scene, **spec.scene_overrides(m)),
+                   [(m, m) for m in members])
+    scenes = [sc for _, sc in loaded]
+    if loaded and _chemistry_only(scenes):  # one solve per member: no Simulation needed
+        rows.update(_run_chemistry_only(spec, [m for m, _ in loaded], scenes, out, on_row))
+    elif loaded:
+        built = build(lambda sc: (sc, sc.simulation()), loaded)
+        live = [m for m, _ in built]
+        scenes = [sc for _, (sc, _) in built]
+        sims = [sim for _, (_, sim) in built]
+        if sims:
             batch = BatchSimulation(sims, mode=spec.mode)
 
             def finish(b, j):

@@ -5,6 +5,7 @@
     python benchmarks/screen.py --what end-to-end|end-to-end-chem --sizes 32 [--cache DIR]
                                 [--cli-members 4]
     python benchmarks/screen.py --what chem-designs --sizes 1,2,4,8,32,128
+    python benchmarks/screen.py --what host-devices --sizes 32 --cells 128 [--t1 100]
 
 Two workloads:
 - growth: the Fig. 2A scene (configs/fig2a_stiff_margin.toml) grown from one cell to ``--cells``
@@ -21,6 +22,9 @@ Two workloads:
   throughput is a rate, so a few members give it). ``--cache DIR`` switches the persistent
   compilation cache on and runs each configuration twice (first run, rerun).
   ``--what end-to-end-chem``: the same for a chemistry-only screen of the Fig. 4 scene.
+- host-devices: one process with one XLA CPU device per core against one device
+  (:func:`host_devices`), growth and chemistry-only ``map`` batches. Run it on its own: it gives
+  this whole process one device per core.
 - chem-designs: per-member cost of the chemistry right-hand side and of whole solves for each
   way of batching them (:func:`chem_designs`), the measurement behind "batches do not share
   work on this CPU".
@@ -321,6 +325,59 @@ def chem_designs(sizes, t1, emit):
             solver_steps=int(ns), max_rel_diff_vs_own_solves=rel)
 
 
+def host_devices(sizes, cells, t1, emit):
+    """One process, one XLA CPU device per core (``use_host_devices``, as ``jaxleaf screen``
+    runs) against one device, side by side, warm (each timed on its second run, compilation
+    apart): a ``map`` batch of Fig. 2A members grown to ``cells`` (``min(8, max(sizes))``
+    members), and a ``map`` chemistry-only batch of ``max(sizes)`` venation members on
+    VirtualLeaf's 293-cell leaf (``t1``)."""
+    import jax
+    import numpy as np
+
+    import jaxleaf
+    from jaxleaf._batch import BatchSimulation, integrate_batch
+    from jaxleaf.models import Venation
+
+    devs = jax.devices()
+    cfg = os.path.join(ROOT, "configs", "fig2a_stiff_margin.toml")
+    B = min(8, max(sizes))
+    for name, use in (("one device", devs[:1]), (f"{len(devs)} host devices", devs)):
+        times = []
+        for _ in range(2):
+            scenes = [jaxleaf.load_scene(cfg, **{"run.max_cells": cells, "run.seed": 1 + i,
+                                                 "mechanics.rel_perimeter_stiffness":
+                                                     (1.0, 1.5, 2.0, 2.5)[i % 4]})
+                      for i in range(B)]
+            t0 = time.perf_counter()
+            b = BatchSimulation([sc.simulation() for sc in scenes], mode="map", devices=use)
+            b.run([sc.steps for sc in scenes], [cells] * B)
+            times.append(time.perf_counter() - t0)
+        emit({"workload": "host devices (growth)", "mode": name, "batch": B, "cells": cells,
+              "members": B, "wall_s": times[1], "first_run_s": times[0],
+              "sims_per_hour": 3600 * B / times[1]})
+    t = jaxleaf.read_leafml(LEAF)
+    Venation().initial_conditions(t)
+    state = jaxleaf.pack(t, headroom=1.0)
+    rng = np.random.default_rng(0)
+    B = max(sizes)
+    tr = np.exp(rng.uniform(np.log(0.01), np.log(0.1), B))
+    D = np.exp(rng.uniform(np.log(1e-3), np.log(1e-1), B))
+    ms = [Venation.from_params({"transport": a, "D": [d, 0.0]}) for a, d in zip(tr, D)]
+    for name, use in (("one device", devs[:1]), (f"{len(devs)} host devices", devs)):
+        def solve():
+            return jax.block_until_ready(
+                integrate_batch(ms, state, t1, mode="map", devices=use).chem)
+
+        t0 = time.perf_counter()
+        solve()
+        first = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        solve()
+        emit({"workload": "host devices (chemistry)", "mode": name, "batch": B,
+              "cells": t.n_cells, "members": B, "wall_s": time.perf_counter() - t0,
+              "first_run_s": first})
+
+
 def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="growth"):
     """``jaxleaf screen`` as a user runs it, wall clock including compilation, with batch_size 1
     (one after another), batch_size B (one batched program) and batch_size B/workers on a Dask
@@ -455,7 +512,7 @@ def main(argv=None) -> int:
     p.add_argument("--modes", default="vmap,map", help="batch modes: vmap, map")
     p.add_argument("--what", default="growth,chemistry",
                    help="workloads: growth, chemistry, end-to-end (growth screen), "
-                        "end-to-end-chem (chemistry-only screen), chem-designs")
+                        "end-to-end-chem (chemistry-only screen), chem-designs, host-devices")
     p.add_argument("--t1", type=float, default=100.0, help="chemistry: time integrated")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 2,
                    help="end-to-end: Dask worker processes")
@@ -468,6 +525,11 @@ def main(argv=None) -> int:
     sizes = [int(x) for x in (a.sizes or ("1,4" if a.quick else "1,8,32,128")).split(",")]
     cells = a.cells or (16 if a.quick else 128)
     modes = a.modes.split(",")
+    whats = a.what.split(",")
+    if "host-devices" in whats:
+        from jaxleaf._screen import use_host_devices
+
+        use_host_devices()  # before anything starts JAX's backends (machine() below does)
     clock = CompileClock()
     host = machine()
     rows = []
@@ -480,7 +542,8 @@ def main(argv=None) -> int:
             print(json.dumps(r), flush=True)
         else:
             keys = ("workload", "mode", "batch", "members", "cells", "compile_s", "run_s",
-                    "sims_per_hour", "speedup", "us_per_member", "solver_steps")
+                    "sims_per_hour", "speedup", "us_per_member", "solver_steps", "wall_s",
+                    "first_run_s")
             print("  ".join(f"{k}={r[k]:.4g}" if isinstance(r.get(k), float) else f"{k}={r.get(k)}"
                             for k in keys if k in r), flush=True)
 
@@ -488,7 +551,8 @@ def main(argv=None) -> int:
         chemistry(sizes, modes, a.t1 if not a.quick else min(a.t1, 20.0), clock, emit)
     if "growth" in a.what.split(","):
         growth(sizes, cells, modes, clock, emit)
-    whats = a.what.split(",")
+    if "host-devices" in whats:
+        host_devices(sizes, cells, a.t1, emit)
     if "end-to-end" in whats:
         end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache)
     if "chem-designs" in whats:

@@ -134,30 +134,36 @@ def growth(sizes, cells, modes, clock, emit):
                   "rebuilds": b.n_rebuilds, "capacity_C": b.capacity.C})
 
 
+def leaf_members(n: int):
+    """VirtualLeaf's 293-cell leaf with the venation model's initial conditions, packed as a
+    chemistry-only screen packs it (no headroom), and ``n`` venation models with ``transport``
+    and ``D[0]`` sampled log-uniformly (seed 0). Returns ``(tissue, state, models)``."""
+    import numpy as np
+
+    import jaxleaf
+    from jaxleaf.models import Venation
+
+    t = jaxleaf.read_leafml(LEAF)
+    Venation().initial_conditions(t)
+    state = jaxleaf.pack(t, headroom=1.0)
+    rng = np.random.default_rng(0)
+    tr = np.exp(rng.uniform(np.log(0.01), np.log(0.1), n))
+    D = np.exp(rng.uniform(np.log(1e-3), np.log(1e-1), n))
+    return t, state, [Venation.from_params({"transport": a, "D": [d, 0.0]})
+                      for a, d in zip(tr, D)]
+
+
 def chemistry(sizes, modes, t1, clock, emit):
     import jax
     import numpy as np
 
-    import jaxleaf
     from jaxleaf._batch import integrate_batch
     from jaxleaf._chemistry import integrate
-    from jaxleaf.models import Venation
 
     if LEAF is None:
         emit({"workload": "chemistry", "skipped": "tutorial3_init.xml not found"})
         return
-    t = jaxleaf.read_leafml(LEAF)
-    base = Venation()
-    base.initial_conditions(t)
-    state = jaxleaf.pack(t, headroom=1.0)  # fixed tissue: as the chemistry-only screen packs it
-    rng = np.random.default_rng(0)
-
-    def models(n):
-        tr = np.exp(rng.uniform(np.log(0.01), np.log(0.1), n))
-        D = np.exp(rng.uniform(np.log(1e-3), np.log(1e-1), n))
-        return [Venation.from_params({"transport": a, "D": [d, 0.0]}) for a, d in zip(tr, D)]
-
-    ms = models(max(sizes))
+    t, state, ms = leaf_members(max(sizes))
     clock.reset()
     jax.block_until_ready(integrate(ms[0], state, t1).chem)
     seq_compile = clock.t
@@ -209,7 +215,6 @@ def chem_designs(sizes, t1, emit):
     import jax.numpy as jnp
     import numpy as np
 
-    import jaxleaf
     from jaxleaf._batch import integrate_batch, stack_trees
     from jaxleaf._chemistry import (
         MaskedRMSNorm,
@@ -219,17 +224,9 @@ def chem_designs(sizes, t1, emit):
         integrate,
         make_context,
     )
-    from jaxleaf.models import Venation
 
-    t = jaxleaf.read_leafml(LEAF)
-    Venation().initial_conditions(t)
-    state = jaxleaf.pack(t, headroom=1.0)
-    rng = np.random.default_rng(0)
-    B_max = max(sizes)
-    tr = np.exp(rng.uniform(np.log(0.01), np.log(0.1), B_max))
-    D = np.exp(rng.uniform(np.log(1e-3), np.log(1e-1), B_max))
-    ms = [canonical_model(Venation.from_params({"transport": a, "D": [d, 0.0]}))
-          for a, d in zip(tr, D)]
+    t, state, ms = leaf_members(max(sizes))
+    ms = [canonical_model(m) for m in ms]
     vf = VectorField("physical")
     K = 200
 
@@ -332,11 +329,9 @@ def host_devices(sizes, cells, t1, emit):
     members), and a ``map`` chemistry-only batch of ``max(sizes)`` venation members on
     VirtualLeaf's 293-cell leaf (``t1``)."""
     import jax
-    import numpy as np
 
     import jaxleaf
     from jaxleaf._batch import BatchSimulation, integrate_batch
-    from jaxleaf.models import Venation
 
     devs = jax.devices()
     cfg = os.path.join(ROOT, "configs", "fig2a_stiff_margin.toml")
@@ -355,14 +350,8 @@ def host_devices(sizes, cells, t1, emit):
         emit({"workload": "host devices (growth)", "mode": name, "batch": B, "cells": cells,
               "members": B, "wall_s": times[1], "first_run_s": times[0],
               "sims_per_hour": 3600 * B / times[1]})
-    t = jaxleaf.read_leafml(LEAF)
-    Venation().initial_conditions(t)
-    state = jaxleaf.pack(t, headroom=1.0)
-    rng = np.random.default_rng(0)
     B = max(sizes)
-    tr = np.exp(rng.uniform(np.log(0.01), np.log(0.1), B))
-    D = np.exp(rng.uniform(np.log(1e-3), np.log(1e-1), B))
-    ms = [Venation.from_params({"transport": a, "D": [d, 0.0]}) for a, d in zip(tr, D)]
+    t, state, ms = leaf_members(B)
     for name, use in (("one device", devs[:1]), (f"{len(devs)} host devices", devs)):
         def solve():
             return jax.block_until_ready(

@@ -37,6 +37,16 @@ def scene(base, **ov):
     return jaxleaf.load_scene(base, **ov)
 
 
+def chem_members():
+    """The CHEM tissue packed, and three venation models, the last too stiff for 64 steps."""
+    sc = scene(CHEM)
+    t = sc.initial_tissue()
+    chem = sc.chemistry(t)
+    models = [chem.model.from_params({"D": [d, 0.0], "leaf_tip_source": 0.1})
+              for d in (0.01, 0.05, 1e7)]
+    return jaxleaf.pack(t), models
+
+
 def alone(sc, capacity):
     """The member run as a plain Simulation at the batch capacity."""
     t = sc.initial_tissue()
@@ -108,12 +118,7 @@ def test_failed_chemistry_member_reported_others_equal_alone():
 def test_integrate_batch_equals_integrate(mode):
     from jaxleaf._chemistry import integrate
 
-    sc = scene(CHEM)
-    t = sc.initial_tissue()
-    chem = sc.chemistry(t)
-    state = jaxleaf.pack(t)
-    models = [chem.model.from_params({"D": [d, 0.0], "leaf_tip_source": 0.1})
-              for d in (0.01, 0.05, 1e7)]
+    state, models = chem_members()
     sol = integrate_batch(models, state, 20.0, mode=mode, max_steps=64)
     assert np.asarray(sol.ok).tolist() == [True, True, False]
     for k in range(2):
@@ -139,7 +144,7 @@ import jax
 import jaxleaf
 from jaxleaf._batch import BatchSimulation, integrate_batch
 sys.path.insert(0, sys.argv[1])
-from test_batch import CAP, CHEM, GROW, scene
+from test_batch import CAP, GROW, chem_members, scene
 
 assert len(jax.devices()) == 2, jax.devices()
 members = [{"run.seed": s} for s in (1, 2, 3)]
@@ -159,12 +164,7 @@ for mode in ("vmap", "map"):
 b = BatchSimulation([scene(GROW).simulation()], capacity=CAP)
 out["single width"] = int(b._mesh.n)
 # chemistry-only: three members (padded to four over two devices), a failing one included
-sc = scene(CHEM)
-t = sc.initial_tissue()
-chem = sc.chemistry(t)
-state = jaxleaf.pack(t)
-models = [chem.model.from_params({"D": [d, 0.0], "leaf_tip_source": 0.1})
-          for d in (0.01, 0.05, 1e7)]
+state, models = chem_members()
 for mode in ("vmap", "map"):
     for name, devs in (("sharded", None), ("one", jax.devices()[:1])):
         sol = integrate_batch(models, state, 20.0, mode=mode, max_steps=64, devices=devs)

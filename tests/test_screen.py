@@ -194,6 +194,57 @@ def test_cli_bad_scheduler_exit_2(files, capsys, sched):
     assert not (files / "o").exists()
 
 
+_CLI_DEVICES = (
+    "import sys\n"
+    "from jaxleaf._cli import main\n"
+    "rc = main(sys.argv[1:])\n"
+    "import jax\n"
+    "print('DEVICES', len(jax.devices()))\n"
+    "sys.exit(rc)\n")
+
+
+def test_cli_process_over_host_devices_same_table(files):
+    """``jaxleaf screen`` as its own process asks XLA for one CPU device per core and shards each
+    batch over them (``map``: one ``lax.map`` per device): the table equals the one this
+    process (one device) writes, growth screen and chemistry-only screen alike."""
+    import subprocess
+    import sys
+
+    from jaxleaf._screen import _usable_cores
+
+    chem_scene = ('[tissue]\nstart = "grid"\nnx = 3\nny = 3\n[effects]\nenabled = '
+                  '["chemistry"]\n[chemistry]\nmodel = "venation"\nrd_dt = 10.0\n'
+                  '[model]\nleaf_tip_source = 0.1\n[run]\nsteps = 3\n')
+    (files / "chem.toml").write_text(chem_scene)
+    (files / "chem_screen.toml").write_text(
+        '[screen]\nscene = "chem.toml"\nseeds = [1]\n[parameters]\n'
+        '"model.transport" = [0.01, 0.02, 0.04]\n[metrics]\nbuiltin = ["chem_max"]\n')
+    script = files / "cli.py"
+    script.write_text(_CLI_DEVICES)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env.update(JAX_PLATFORMS="cpu", JAXLEAF_CACHE_DIR="")
+    for name in ("screen.toml", "chem_screen.toml"):
+        r = subprocess.run([sys.executable, str(script), "screen", str(files / name), "--out",
+                            str(files / f"cli_{name}"), "--quiet", "--no-plot"],
+                           env=env, capture_output=True, text=True, timeout=600, cwd=files)
+        assert r.returncode == 0, r.stderr[-2000:]
+        n_dev = int(r.stdout.split("DEVICES")[-1])
+        assert n_dev == max(len(_usable_cores()), 1) or len(_usable_cores()) < 2
+        screen(files / name, out=files / f"here_{name}", progress=False, plot=False)
+        a = read_csv(files / f"cli_{name}" / "results.csv")
+        b = read_csv(files / f"here_{name}" / "results.csv")
+        assert len(a) == len(b) > 0 and [r["status"] for r in a] == ["ok"] * len(a)
+        for ra, rb in zip(a, b):
+            assert ra.keys() == rb.keys()
+            for k in ra:
+                if k == "wall_s":
+                    continue
+                try:
+                    assert float(ra[k]) == pytest.approx(float(rb[k]), rel=1e-9, abs=1e-12), k
+                except ValueError:
+                    assert ra[k] == rb[k], k
+
+
 def test_screen_resume_and_dask_same_table(files):
     out = files / "out"
     res = screen(files / "screen.toml", out=out, progress=False)

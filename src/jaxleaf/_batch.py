@@ -120,13 +120,15 @@ class _Mesh:
 
         return jax.tree.map(one, tree)
 
-    def deal(self, items: list) -> list:
-        """``items`` (a multiple of the device count) reordered so that device k, which holds
-        the k-th contiguous block, gets items k, k + n, k + 2n, ...: neighbouring members of a
-        screen (a grid's neighbouring parameters, similar costs) go to different devices, whose
-        ``lax.map``s then take about equally long. One device: unchanged."""
+    def layout(self, items: list, width: int) -> list:
+        """``items`` padded to ``width`` (a multiple of the device count) by repeating the first
+        (spare slots), then dealt round the devices: device k, which holds the k-th contiguous
+        block, gets items k, k + n, k + 2n, ..., so neighbouring members of a screen (a grid's
+        neighbouring parameters, similar costs) go to different devices, whose ``lax.map``s then
+        take about equally long. One device: only padded."""
+        items = list(items) + [items[0]] * (width - len(items))
         n = self.n
-        return items if n == 1 else [items[j] for k in range(n) for j in range(k, len(items), n)]
+        return items if n == 1 else [items[j] for k in range(n) for j in range(k, width, n)]
 
     def width(self, n_active: int, current: int = 0) -> int:
         """Batch width for ``n_active`` running members: all of them at first (``current`` 0),
@@ -360,7 +362,7 @@ class BatchSimulation:
             if states[m].capacity != self.capacity:
                 states[m] = pack(self.sims[m].tissue, self.capacity, self.dtype)
         w = self._mesh.width(len(run))
-        self._slots = tuple(self._mesh.deal(run + [run[0]] * (w - len(run))))
+        self._slots = tuple(self._mesh.layout(run, w))
         self._batch = _stack_states([states[m] for m in self._slots], self._mesh.sharding)
         self.n_rebuilds += 1
 
@@ -405,12 +407,12 @@ class BatchSimulation:
         batch = self._batch
         steps = np.array([s.tissue.step for s in sims], np.int32)
         stats, bad = None, set()
+        put = self._mesh.put  # inputs sharded as the kernels were compiled for
         if self.mechanics is not None:
             mo = self.mechanics
             params = self._stacked("params", lambda: stack_trees([s.params for s in sims]))
             keys = self._stacked("keys", lambda: jnp.stack([self._base_keys[m] for m in slots]))
             with jax.named_scope("relax"):
-                put = self._mesh.put
                 batch, st, finite = _relax_batch(put(batch), self.ham, put(params), put(keys),
                                                  put(jnp.asarray(steps)), mo.max_sweeps,
                                                  mo.min_sweeps, mo.criterion, mo.proposal,
@@ -430,7 +432,6 @@ class BatchSimulation:
         if self.has_housekeeping:
             rules = self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
             bases = jnp.asarray(np.array([s.tissue.base_area for s in sims], self.dtype))
-            put = self._mesh.put
             batch, divide = _housekeep_batch(put(rules), put(batch), put(bases))
             divide = np.asarray(divide)
         self._batch = batch
@@ -676,9 +677,11 @@ def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_c
                   for k, v in fields.items()}
     mesh = _Mesh(devices, B)
     if mesh.n > 1:
-        # Spare slots repeat member 0 (results dropped); members are dealt round the devices.
-        order = jnp.asarray(mesh.deal(list(range(B)) + [0] * (-B % mesh.n)))
-        back = jnp.asarray(np.argsort(np.asarray(mesh.deal(list(range(len(order)))))))[:B]
+        # Slot j runs member order[j]; spare slots repeat member 0 (results dropped); back[m]:
+        # member m's (first) slot.
+        order = np.asarray(mesh.layout(range(B), mesh.width(B)))
+        back = jnp.asarray(np.unique(order, return_index=True)[1])
+        order = jnp.asarray(order)
 
         def take(x):
             return mesh.put(jnp.take(x, order, axis=0))

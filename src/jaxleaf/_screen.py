@@ -506,8 +506,7 @@ def run_batch(spec: ScreenSpec, members: list, out: str | None = None, on_row=No
     elif loaded:
         built = build(lambda sc: (sc, sc.simulation()), loaded)
         live = [m for m, _ in built]
-        scenes = [sc for _, (sc, _) in built]
-        sims = [sim for _, (_, sim) in built]
+        scenes, sims = [sc for _, (sc, _) in built], [sim for _, (_, sim) in built]
         if sims:
             batch = BatchSimulation(sims, mode=spec.mode)
 
@@ -929,13 +928,11 @@ def _client_for(scheduler, pin: bool = True, cache_dir: str | None = None):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                host="127.0.0.1", dashboard_address=None)
         client = Client(cluster)
-        import jax
-
-        from ._workers import WorkerSetup
+        from ._workers import WorkerSetup, cache_setting
 
         # one worker per core: more workers than cores would share cores anyway
         pinned = pin and n <= len(cores) and hasattr(os, "sched_setaffinity")
-        cache = cache_dir or jax.config.jax_compilation_cache_dir  # the CLI's cache, if on
+        cache = cache_dir or cache_setting()  # the CLI's cache, if on
         if pinned or cache:
             client.register_plugin(WorkerSetup(cores if pinned else None, cache or None))
         return client, cluster

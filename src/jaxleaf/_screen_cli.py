@@ -33,24 +33,22 @@ def main(argv: list | None = None) -> int:
         a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:
         return int(e.code or 0)
+    from ._screen import ScreenError, load_screen, local_workers, screen, use_host_devices
+
     if a.scheduler is None:
         # Batches run here: one XLA CPU device per core, each mapping over its share of the
         # members (before anything starts JAX's backends; Dask workers are not given this).
-        from ._screen import use_host_devices
-
         use_host_devices()
+    else:
+        try:
+            local_workers(a.scheduler)
+        except ValueError as e:
+            return _err(str(e))
     ov = {}
     if a.batch_size is not None:
         ov["batch_size"] = a.batch_size
     if a.mode is not None:
         ov["mode"] = a.mode
-    from ._screen import ScreenError, load_screen, local_workers, screen
-
-    if a.scheduler is not None:
-        try:
-            local_workers(a.scheduler)
-        except ValueError as e:
-            return _err(str(e))
     out = Path(a.out) if a.out else Path("runs") / Path(a.screen).stem
     try:
         spec = load_screen(a.screen, **ov)

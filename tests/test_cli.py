@@ -12,7 +12,7 @@ import pytest
 
 from jaxleaf import _cli
 from jaxleaf._runner import Progress, run
-from jaxleaf._scene import load_scene
+from jaxleaf._scene import SceneError, load_scene
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "configs" / "demo.toml"
@@ -168,14 +168,77 @@ def test_info_bad_file(tmp_path, capsys):
     assert _cli.main(["info", str(tmp_path / "missing.npz")]) == 2
 
 
-def test_rerun_into_same_directory_replaces_outputs(tiny, tmp_path, capsys):
+def test_rerun_into_same_directory_replaces_outputs_with_overwrite(tiny, tmp_path, capsys):
     out = tmp_path / "out"
     assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures"]) == 0
     assert len(list((out / "frames").glob("*.npz"))) == 4
-    assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures",
+    assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures", "--overwrite",
                       "--set", "run.steps=2"]) == 0
     assert sorted(p.name for p in (out / "frames").glob("*.npz")) == ["000000.npz", "000002.npz"]
     assert not (out / "pictures").exists()
+
+
+def test_rerun_refused_without_overwrite_subprocess(tiny, tmp_path, cache_env):
+    """A finished run is never deleted silently: a second run into its directory (explicit --out
+    or the default runs/<scene>) is refused with one line naming the directory and --overwrite."""
+    args = ["run", tiny, "-q", "--no-pictures", "--set", "run.steps=2"]
+    r = jaxleaf_cmd(args, cache_env, cwd=tmp_path)  # default --out: runs/tiny
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "runs" / "tiny"
+    before = {p.name: p.stat().st_mtime_ns for p in out.rglob("*")}
+    assert "frames" in before and "000002.npz" in before
+    r = jaxleaf_cmd(args[:-1] + ["run.steps=4"], cache_env, cwd=tmp_path)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"jaxleaf: error: {tiny}: --out: runs/tiny already holds a "
+                               "jaxleaf run; pass --overwrite")
+    assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*")} == before  # untouched
+    # the Python API refuses the same way, and overwrite=True replaces it
+    with pytest.raises(SceneError, match="already holds a jaxleaf run"):
+        run(load_scene(tiny, run__steps=1), out=out, progress=False)
+    res = run(load_scene(tiny, run__steps=1), out=out, progress=False, render=False,
+              overwrite=True)
+    assert [p.name for p in res.frames] == ["000000.npz", "000001.npz"]
+    assert sorted(p.name for p in (out / "frames").iterdir()) == ["000000.npz", "000001.npz"]
+
+
+def _modes(out: Path) -> dict:
+    return {str(p.relative_to(out)): (p.is_dir(), p.stat().st_mode & 0o777)
+            for p in [out, *out.rglob("*")]}
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o027])
+def test_outputs_get_the_umask_subprocess(tiny, tmp_path, cache_env, umask):
+    """Every file of a run (scene.toml, summary.csv, frames, versions.json, pictures, movie) is
+    0o666 & ~umask and every directory 0o777 & ~umask, as any file the user writes: not the
+    private 0600 of a temporary file."""
+    out = tmp_path / "out"
+    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    r = subprocess.run(["sh", "-c", f"umask {umask:03o}; exec \"$@\"", "sh", sys.executable,
+                        "-c", code, "run", str(tiny), "--out", str(out), "-q",
+                        "--set", "run.steps=2", "--set", "output.movie=true"],
+                       capture_output=True, text=True, env=cache_env, cwd=tmp_path, timeout=300)
+    assert r.returncode == 0, r.stderr
+    modes = _modes(out)
+    for name in ("scene.toml", "summary.csv", "versions.json", "frames/000000.npz",
+                 "frames/000002.npz", "pictures", "pictures/000002.png", "movie.gif"):
+        assert name in modes, sorted(modes)
+    want = {True: 0o777 & ~umask, False: 0o666 & ~umask}
+    assert {k: m for k, (d, m) in modes.items() if m != want[d]} == {}
+
+
+@pytest.mark.parametrize("where", ["file", "proc"])
+def test_out_that_cannot_be_created_one_line_subprocess(tiny, tmp_path, cache_env, where):
+    if where == "file":
+        (tmp_path / "x_file").write_text("")
+        out = tmp_path / "x_file" / "sub"
+    else:
+        out = Path("/proc/nope")
+    r = jaxleaf_cmd(["run", tiny, "--out", out, "-q"], cache_env, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.startswith(f"jaxleaf: error: {tiny}: --out: cannot create {out}")
+    assert not out.exists()
 
 
 # ----------------------------------------------------------------------------- errors
@@ -276,3 +339,89 @@ def test_python_api_run(tiny):
 def test_max_cells_stops_run(tiny):
     res = run(load_scene(tiny, run={"steps": 50, "max_cells": 5}), progress=False)
     assert res.tissue.n_cells >= 5 and res.tissue.step < 50
+
+
+# ----------------------------------------------------------------------------- Ctrl-C, pipes
+
+
+def _popen(args, env, cwd):
+    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    return subprocess.Popen([sys.executable, "-c", code, *map(str, args)], cwd=cwd, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for_line(proc, fragment, timeout=120.0):
+    """Read proc's stderr until a line contains ``fragment``; return the lines read."""
+    import selectors
+    import time
+
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stderr, selectors.EVENT_READ)
+    lines, end = [], time.monotonic() + timeout
+    while time.monotonic() < end:
+        if sel.select(timeout=1.0):
+            line = proc.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if fragment in line:
+                return lines
+    proc.kill()
+    raise AssertionError(f"{fragment!r} not seen in {lines}")
+
+
+def test_ctrl_c_anywhere_one_line_exit_130_subprocess(tmp_path, cache_env):
+    """A KeyboardInterrupt in any subcommand (here: info blocked reading a FIFO) ends with one
+    line and status 130, no traceback: main() handles it for every command."""
+    import signal
+    import time
+
+    fifo = tmp_path / "slow.npz"
+    os.mkfifo(fifo)
+    p = _popen(["info", fifo], cache_env, tmp_path)
+    end = time.monotonic() + 120
+    while True:  # a non-blocking writer can open the FIFO once the reader has it open
+        try:
+            w = os.open(fifo, os.O_WRONLY | os.O_NONBLOCK)
+            break
+        except OSError:
+            assert p.poll() is None and time.monotonic() < end, p.communicate()
+            time.sleep(0.05)
+    time.sleep(0.3)  # now blocked reading the first bytes
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    os.close(w)
+    assert p.returncode == 130, err
+    assert err == "jaxleaf: interrupted\n" and out == ""
+
+
+def test_closed_stdout_no_traceback_subprocess(tiny_run, cache_env):
+    """``jaxleaf info DIR | head -1``: the reader goes away; no BrokenPipeError traceback."""
+    p = _popen(["info", tiny_run], cache_env, tiny_run.parent)
+    p.stdout.close()  # the reader is gone before anything is written
+    err = p.stderr.read()
+    p.wait(timeout=60)
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert p.returncode == 141 and err == ""
+
+
+def test_ctrl_c_while_rendering_says_the_run_is_complete_subprocess(tiny, tmp_path, cache_env):
+    """Ctrl-C after the simulation finished (while the pictures are drawn): the run is complete,
+    so no 'resume' advice; how to draw the pictures instead."""
+    import signal
+
+    out = tmp_path / "out"
+    p = _popen(["run", tiny, "--out", out, "--set", "run.steps=8", "--set", "run.save_every=1",
+                "--set", "output.dpi=60"], cache_env, tmp_path)
+    lines = _wait_for_line(p, "done:")
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    err = "".join(lines) + err
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "resume" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last == (f"jaxleaf: error: {out}: interrupted while rendering pictures; the "
+                    f"simulation is complete (step 8, frames in {out / 'frames'}); draw them "
+                    f"with: jaxleaf render {out}")
+    assert len(list((out / "frames").glob("*.npz"))) == 9
+    assert not list(out.glob(".render-*"))  # the staging directory is cleaned up

@@ -429,3 +429,38 @@ builtin = ["chem_spread"]
         sigma = _turing_sigma_max(DH, n)[0]
         assert np.sign(rate) == np.sign(sigma), (DH, rate, sigma)
         assert abs(rate - sigma) < 0.2 * abs(sigma), (DH, rate, sigma)
+
+
+def test_cli_ctrl_c_one_line_exit_130_members_kept(files):
+    """Ctrl-C in ``jaxleaf screen`` (after the first member finished): one line saying what is
+    kept, status 130, no KeyboardInterrupt traceback."""
+    import selectors
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (files / "slow.toml").write_text(SCREEN.replace("batch_size = 2", "batch_size = 1")
+                                     .replace("[1.0, 2.0]", "[1.0, 1.5, 2.0]"))
+    out = files / "out"
+    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    env = dict(os.environ, JAXLEAF_CACHE_DIR="", PYTHONUNBUFFERED="1")
+    p = subprocess.Popen([sys.executable, "-c", code, "screen", str(files / "slow.toml"),
+                          "--out", str(out), "--no-plot"], cwd=files, env=env, text=True,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    sel = selectors.DefaultSelector()
+    sel.register(p.stderr, selectors.EVENT_READ)
+    seen, end = "", time.monotonic() + 300
+    while "members" not in seen and time.monotonic() < end and p.poll() is None:
+        if sel.select(timeout=1.0):
+            seen += p.stderr.readline()
+    assert "1/6 members" in seen, seen
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    kept = len(list((out / "members").glob("*.json")))
+    assert 1 <= kept < 6
+    assert err.strip().splitlines()[-1] == (
+        f"jaxleaf: interrupted; {kept} finished member(s) kept in {out / 'members'}; rerun the "
+        "same command to continue")

@@ -1,14 +1,20 @@
 """The ``jaxleaf`` command line.
 
-    jaxleaf run SCENE [--out DIR] [--set section.key=value ...] [--seed N] [--quiet]
+    jaxleaf run SCENE [--out DIR] [--overwrite] [--set section.key=value ...] [--seed N] [--quiet]
     jaxleaf run --resume DIR [--set run.steps=N ...] [--quiet]
     jaxleaf render DIR [--color-by QUANTITY] [--walls-by CHEMICAL] [--fps N] [--dpi N]
     jaxleaf info SNAPSHOT|RUN_DIR|LEAFML
 
 Bad input prints one line ``jaxleaf: error: <file>: <key>: <message>`` to stderr and exits with
 status 2 (nothing written); so does an unreadable (corrupt, truncated) snapshot or a run directory
-that cannot be resumed. A failed run exits with 1, an interrupted one (Ctrl-C) with 130 after
+that cannot be resumed. An output directory that already holds a run is refused (exit 2) unless
+``--overwrite`` is given. A failed run exits with 1, an interrupted one (Ctrl-C) with 130 after
 writing a checkpoint; ``jaxleaf run --resume DIR`` continues it bit-identically.
+
+:func:`main` handles, for every subcommand (those of :data:`EXTERNAL` included): Ctrl-C
+(KeyboardInterrupt: one line ``jaxleaf: interrupted``, exit 130, no traceback) and a closed
+standard output (``jaxleaf info ... | head``: BrokenPipeError; the rest of the output is dropped
+quietly, exit 141 as for SIGPIPE).
 
 More subcommands are plugged in by :data:`EXTERNAL`: ``name -> "module:function"``, imported only
 when used; the function gets the remaining arguments (``list[str]``) and returns an exit status.
@@ -75,11 +81,24 @@ def enable_compilation_cache() -> Path | None:
     return d
 
 
+def version() -> str:
+    """jaxleaf's version (the installed distribution's, else the package's)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("jaxleaf")
+    except metadata.PackageNotFoundError:
+        from . import __version__
+
+        return __version__
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="jaxleaf", description="jaxleaf: VirtualLeaf plant-tissue simulations in JAX.",
-        epilog="other subcommands: " + ", ".join(f"{k} ({v})" for k, v in EXTERNAL_HELP.items()),
+        epilog="jaxleaf COMMAND --help shows the options of a command.",
     )
+    p.add_argument("--version", action="version", version=f"jaxleaf {version()}")
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND")
     r = sub.add_parser("run", help="run a scene file (or resume a run)",
                        description="Run a scene (TOML) file, or resume an interrupted run.")
@@ -88,7 +107,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="continue the run in DIR from its last checkpoint (bit-identical to an "
                         "uninterrupted run); --set may change run.steps, run.max_cells, "
                         "run.save_every and output.*")
-    r.add_argument("--out", help="output directory (default runs/<scene name>)")
+    r.add_argument("--out", help="output directory (default runs/<scene name>); one that "
+                   "already holds a run is refused unless --overwrite")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace the run the output directory already holds")
     r.add_argument("--set", dest="sets", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="override a scene key (value parsed as TOML, else a string); repeatable")
     r.add_argument("--seed", type=int, help="shorthand for --set run.seed=N")
@@ -103,6 +125,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--no-movie", action="store_true")
     i = sub.add_parser("info", help="counts and statistics of a snapshot")
     i.add_argument("path", help="snapshot .npz, run directory (its last frame) or LeafML .xml")
+    for name, text in EXTERNAL_HELP.items():  # listed here, parsed by their own modules
+        sub.add_parser(name, help=text, add_help=False)
     return p
 
 
@@ -117,11 +141,12 @@ def _print_result(res) -> None:
 
 
 def _cmd_resume(a) -> int:
-    from ._runner import ResumeError, resume
+    from ._runner import RenderInterrupted, ResumeError, resume
     from ._scene import SceneError
 
-    if a.scene or a.out or a.seed is not None:
-        what = "SCENE" if a.scene else ("--out" if a.out else "--seed")
+    if a.scene or a.out or a.seed is not None or a.overwrite:
+        what = "SCENE" if a.scene else ("--out" if a.out else (
+            "--seed" if a.seed is not None else "--overwrite"))
         return _err(f"--resume {a.resume}: {what} cannot be given with --resume (the run "
                     "directory has its scene)")
     enable_compilation_cache()
@@ -130,8 +155,10 @@ def _cmd_resume(a) -> int:
                      render=False if a.no_pictures else None)
     except (ResumeError, SceneError) as e:
         return _err(str(e))
+    except RenderInterrupted as e:
+        return _render_interrupted(e)
     except KeyboardInterrupt:
-        return _err(f"{a.resume}: interrupted", 130)
+        return _err(f"{a.resume}: interrupted; {_saved(Path(a.resume))}", 130)
     except (RuntimeError, ValueError) as e:  # SimulationError, TissueError: a failed run
         return _err(f"{a.resume}: run failed: {e}", 1)
     print(f"resumed:  from step {res.resumed_from} to step {res.tissue.step}")
@@ -139,8 +166,25 @@ def _cmd_resume(a) -> int:
     return 130 if res.interrupted else 0
 
 
+def _saved(out: Path) -> str:
+    """What an interrupted run left in ``out``, and how to go on."""
+    from ._runner import holds_run, list_frames
+
+    frames = list_frames(out) if holds_run(out) else []
+    if not frames:
+        return "nothing saved"
+    return (f"checkpoint at step {int(frames[-1].stem)} in {out}; resume with: "
+            f"jaxleaf run --resume {out}")
+
+
+def _render_interrupted(e) -> int:
+    what = "the run stopped with a checkpoint" if e.stopped else "the simulation is complete"
+    return _err(f"{e.out}: interrupted while rendering pictures; {what} (step {e.step}, frames "
+                f"in {e.out / 'frames'}); draw them with: jaxleaf render {e.out}", 130)
+
+
 def _cmd_run(a) -> int:
-    from ._runner import run
+    from ._runner import RenderInterrupted, run
     from ._scene import SceneError
 
     if a.resume:
@@ -155,17 +199,19 @@ def _cmd_run(a) -> int:
         out = Path(a.out) if a.out else Path("runs") / Path(a.scene).stem
         from ._runner import prepare_out
 
-        prepare_out(out, scene.path)
+        prepare_out(out, scene.path, overwrite=a.overwrite)
     except SceneError as e:
         return _err(str(e))
     enable_compilation_cache()
     try:
         res = run(scene, out=out, progress=not a.quiet,
-                  render=False if a.no_pictures else None)
+                  render=False if a.no_pictures else None, overwrite=a.overwrite)
     except SceneError as e:
         return _err(str(e))
+    except RenderInterrupted as e:
+        return _render_interrupted(e)
     except KeyboardInterrupt:  # a second Ctrl-C: the last complete checkpoint stays
-        return _err(f"{a.scene}: interrupted; resume with: jaxleaf run --resume {out}", 130)
+        return _err(f"{a.scene}: interrupted; {_saved(out)}", 130)
     except (RuntimeError, ValueError) as e:  # SimulationError, TissueError: a failed run
         return _err(f"{a.scene}: run failed: {e}", 1)
     _print_result(res)
@@ -236,20 +282,51 @@ def _external(name: str, argv: list) -> int:
     return int(getattr(m, fn)(argv) or 0)
 
 
-def main(argv: list | None = None) -> int:
-    """Entry point of the ``jaxleaf`` script; returns the exit status."""
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _dispatch(argv: list) -> int:
     if argv and argv[0] in EXTERNAL:
         return _external(argv[0], argv[1:])
     p = _parser()
     try:
         a = p.parse_args(argv)
-    except SystemExit as e:  # argparse already printed the usage line
+    except SystemExit as e:  # argparse already printed the usage line (or --help, --version)
         return int(e.code or 0)
     if a.cmd is None:
         p.print_help()
         return 2
     return {"run": _cmd_run, "render": _cmd_render, "info": _cmd_info}[a.cmd](a)
+
+
+def _stdout_closed() -> int:
+    """stdout's reader went away (``| head``): drop the rest quietly, exit as SIGPIPE would."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so the final flush at exit cannot fail again
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+    return 141
+
+
+def main(argv: list | None = None) -> int:
+    """Entry point of the ``jaxleaf`` script; returns the exit status.
+
+    Ctrl-C anywhere (also inside the subcommands of :data:`EXTERNAL`, which may say what they
+    saved themselves) ends with one line and status 130; a closed stdout with status 141."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        code = _dispatch(argv)
+        sys.stdout.flush()  # a broken pipe shows here, not as a traceback at exit
+        return code
+    except BrokenPipeError:
+        return _stdout_closed()
+    except KeyboardInterrupt:
+        try:
+            sys.stdout.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            _stdout_closed()
+        sys.stderr.write("jaxleaf: interrupted\n")
+        sys.stderr.flush()
+        return 130
 
 
 if __name__ == "__main__":

@@ -38,13 +38,9 @@ SNAPSHOT_SUFFIXES = (".npz",)
 VTU_SUFFIXES = (".vtu",)
 
 
-def _umask() -> int:
-    m = os.umask(0)
-    os.umask(m)
-    return m
+from ._atomic import file_mode
 
-
-_MODE = 0o666 & ~_umask()  # what open() would give a new file (mkstemp makes 0600)
+_MODE = file_mode()  # what open() would give a new file (mkstemp makes 0600)
 
 
 class ConvertError(ValueError):

@@ -2,7 +2,12 @@
 
 Output directory layout (``run(scene, out=DIR)``)::
 
-    DIR/scene.toml          the resolved scene (every default written out; re-runnable)
+    DIR/scene.toml          the resolved scene (every default written out; re-runnable); a
+                            tissue file it starts from is copied to DIR/input/ and named
+                            relative to DIR, so the folder can be moved and still resumed
+    DIR/versions.json       jaxleaf, JAX, jaxlib, diffrax, equinox, optax, NumPy and Python
+                            versions, platform, JAX backend and device, command line, start
+                            time (a resumed run appends its own record under "resumed")
     DIR/summary.csv         one row per growth step (step, time, cells, nodes, energy, sweeps, ...)
     DIR/frames/NNNNNN.npz   snapshots (jaxleaf._snapshot), step 0 and every run.save_every steps
                             and the last step; every one is a checkpoint (see below)
@@ -10,8 +15,9 @@ Output directory layout (``run(scene, out=DIR)``)::
     DIR/movie.gif           the pictures as a movie (output.movie); movie.mp4 too if ffmpeg exists
 
 Everything is validated (the scene is loaded and its tissue built) before DIR is created, so a bad
-scene never leaves a half-written directory. DIR may already hold an earlier jaxleaf run (it has
-a ``scene.toml``): its outputs are replaced. A non-empty directory that is not a run is refused.
+scene never leaves a half-written directory. A DIR that already holds a jaxleaf run (it has a
+``scene.toml``) is refused unless ``overwrite=True`` (the CLI's ``--overwrite``): then its outputs
+are replaced. A non-empty directory that is not a run is always refused.
 
 Runs that lose nothing:
 
@@ -50,12 +56,13 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_write_text
-from ._scene import Scene, SceneError, load_scene
+from ._scene import Scene, SceneError, dumps_toml, load_scene
 
 #: First columns of summary.csv (other record keys, e.g. chemistry solver info, follow).
 SUMMARY_COLUMNS = ("step", "time", "cells", "nodes", "energy", "sweeps", "proposals",
                    "accept_rate", "hit_cap", "divisions", "wall_s")
-RUN_OUTPUTS = ("scene.toml", "summary.csv", "frames", "pictures", "movie.gif", "movie.mp4")
+RUN_OUTPUTS = ("scene.toml", "versions.json", "input", "summary.csv", "frames", "pictures",
+               "movie.gif", "movie.mp4")
 
 
 @dataclasses.dataclass
@@ -147,15 +154,50 @@ class Progress:
         self.stream.flush()
 
 
-def prepare_out(out, file="<out>") -> Path:
-    """Check an output directory can be used (call before creating anything)."""
+def holds_run(out) -> bool:
+    """Whether directory ``out`` holds a jaxleaf run (its ``scene.toml``)."""
+    return (Path(out) / "scene.toml").is_file()
+
+
+def prepare_out(out, file="<out>", overwrite: bool = False) -> Path:
+    """Check an output directory can be used (call before creating anything).
+
+    Refused (:class:`SceneError`, one line): a file, a path under a file, a directory that cannot
+    be created or written, a non-empty directory that is not a jaxleaf run, and a directory that
+    holds a run unless ``overwrite`` (the CLI's ``--overwrite``): a finished run is never
+    replaced silently."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise SceneError(file, "--out", f"{out} exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()) and not (out / "scene.toml").is_file():
-        raise SceneError(file, "--out", f"{out} is a non-empty directory that is not a jaxleaf "
-                         "run; choose another --out")
+    if out.is_dir():
+        if holds_run(out):
+            if not overwrite:
+                raise SceneError(file, "--out", f"{out} already holds a jaxleaf run; pass "
+                                 "--overwrite to replace it, or choose another --out")
+        elif any(out.iterdir()):
+            raise SceneError(file, "--out", f"{out} is a non-empty directory that is not a "
+                             "jaxleaf run; choose another --out")
+        if not os.access(out, os.W_OK | os.X_OK):
+            raise SceneError(file, "--out", f"{out}: permission denied (cannot write there)")
+        return out
+    # Not there yet: the nearest existing ancestor must be a directory we can create in.
+    parent = out.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise SceneError(file, "--out", f"cannot create {out}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise SceneError(file, "--out", f"cannot create {out}: permission denied in {parent}")
     return out
+
+
+def make_out(out, file="<out>") -> None:
+    """``out.mkdir(parents=True)``, an OSError turned into a one-line :class:`SceneError`
+    (e.g. ``/proc/x``: a directory the kernel does not let anyone create)."""
+    try:
+        Path(out).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise SceneError(file, "--out", f"cannot create {out}: {e.strerror or e}") from None
 
 
 #: Hidden temporaries a killed run can leave behind (removed by the next run, resume or render).
@@ -182,6 +224,77 @@ def _clear_outputs(out: Path) -> None:
             shutil.rmtree(p)
         elif p.exists():
             p.unlink()
+
+
+def write_scene_toml(out: Path, scene: Scene) -> None:
+    """``out/scene.toml``, the resolved scene, with a tissue file (``tissue.snapshot`` /
+    ``tissue.leafml``) copied into ``out/input/`` and named relative to ``out``: the run folder
+    is self-contained, so it can be moved or copied and still be resumed or rerun."""
+    import copy
+
+    data = copy.deepcopy(scene.data)
+    t = data.get("tissue", {})
+    for k in ("snapshot", "leafml"):
+        if k not in t:
+            continue
+        src = Path(t[k])
+        try:
+            rel = src.resolve().relative_to(out.resolve())
+        except ValueError:  # outside the run folder: copy it in
+            (out / "input").mkdir(exist_ok=True)
+            dst = out / "input" / src.name
+            shutil.copyfile(src, dst)
+            rel = dst.relative_to(out)
+        t[k] = rel.as_posix()
+    atomic_write_text(out / "scene.toml", dumps_toml(data), fsync=True)
+
+
+def versions() -> dict:
+    """The software a run used: jaxleaf, JAX, jaxlib, diffrax, equinox, NumPy, Python, the OS."""
+    import platform
+    from importlib import metadata
+
+    out = {}
+    for name in ("jaxleaf", "jax", "jaxlib", "diffrax", "equinox", "optax", "numpy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    out["python"] = platform.python_version()
+    out["platform"] = platform.platform()
+    return out
+
+
+def write_versions(out: Path, sim=None, resumed_from: int | None = None) -> None:
+    """``out/versions.json``: :func:`versions`, the JAX backend and device, the command line and
+    the start time of the run; a resumed run appends the same record to ``"resumed"``."""
+    import json
+
+    rec = versions()
+    try:
+        import jax
+
+        dev = jax.devices()[0]
+        rec["backend"] = jax.default_backend()
+        rec["device"] = getattr(dev, "device_kind", "") or dev.platform
+        rec["device_count"] = jax.device_count()
+        rec["x64"] = bool(jax.config.jax_enable_x64)
+    except Exception:  # noqa: BLE001 - the record is informative only
+        pass
+    if sim is not None:
+        rec["dtype"] = str(np.dtype(sim.dtype))
+    rec["command"] = list(sys.argv)
+    rec["started"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    path = out / "versions.json"
+    if resumed_from is not None:
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            old = {}
+        rec["from_step"] = int(resumed_from)
+        old.setdefault("resumed", []).append(rec)
+        rec = old
+    atomic_write_text(path, json.dumps(rec, indent=1) + "\n")
 
 
 class _Summary:
@@ -230,6 +343,15 @@ class _Summary:
 # ----------------------------------------------------------------------------- checkpoints
 #: Version of the resume information stored in every snapshot's ``extra``.
 CHECKPOINT_VERSION = 1
+
+
+class RenderInterrupted(KeyboardInterrupt):
+    """Ctrl-C while the pictures were rendered: the simulation itself was complete (or stopped
+    with a checkpoint, ``stopped``) and every frame is saved; ``jaxleaf render DIR`` redraws."""
+
+    def __init__(self, out, step: int, stopped: bool = False):
+        super().__init__(str(out))
+        self.out, self.step, self.stopped = Path(out), int(step), stopped
 
 
 class ResumeError(ValueError):
@@ -392,7 +514,8 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
                 if rec["step"] % every == 0:
                     save(sim.tissue)
                     last_saved = sim.tissue.step
-                bar.update(rec)
+                for r in recs:
+                    bar.update(r)
                 if sigint.requested:
                     interrupted = True
                     break
@@ -421,16 +544,22 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
     what = "interrupted" if interrupted else "done"
     if resumed_from is not None:
         what += f" (resumed from step {resumed_from})"
-    bar.close(f"{what}: {sim.tissue.n_cells} cells, {sim.tissue.n_nodes} nodes after "
-              f"{sim.tissue.step} steps in {wall:.1f} s")
     render = ocfg["pictures"] if render is None else render
     pictures, movies = [], []
-    if out is not None and render and frames:
-        try:
-            pictures, movies = render_outputs(out, movie=ocfg["movie"])
-        except ValueError as e:  # e.g. colour quantity a model did not provide
-            if progress:
-                (stream or sys.stderr).write(f"jaxleaf: warning: pictures not written: {e}\n")
+    try:  # from here on the simulation is complete (or checkpointed): Ctrl-C says so
+        bar.close(f"{what}: {sim.tissue.n_cells} cells, {sim.tissue.n_nodes} nodes after "
+                  f"{sim.tissue.step} steps in {wall:.1f} s")
+        if out is not None and render and frames:
+            try:
+                pictures, movies = render_outputs(out, movie=ocfg["movie"])
+            except ValueError as e:  # e.g. colour quantity a model did not provide
+                if progress:
+                    (stream or sys.stderr).write(
+                        f"jaxleaf: warning: pictures not written: {e}\n")
+    except KeyboardInterrupt:
+        if out is None:
+            raise
+        raise RenderInterrupted(out, sim.tissue.step, interrupted) from None
     # A resumed run's history: the earlier rows (read back from summary.csv), then this run's.
     rows = [{k: _parse_cell(v) for k, v in r.items()} for r in summary_rows or []] + records
     return Result(tissue=sim.tissue, history=history_arrays(rows),
@@ -439,7 +568,7 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
 
 
 def run(scene, out=None, progress: bool = True, stream=None, render: bool | None = None,
-        **overrides) -> Result:
+        overwrite: bool = False, **overrides) -> Result:
     """Run a scene.
 
     Args:
@@ -448,6 +577,8 @@ def run(scene, out=None, progress: bool = True, stream=None, render: bool | None
         progress: show a progress bar (terminal) or log lines (otherwise) on ``stream``
             (default stderr).
         render: write pictures and the movie (default: the scene's ``output.pictures``).
+        overwrite: replace the run that ``out`` already holds (without it, such an ``out`` is
+            refused: a finished run is never deleted silently).
     Returns:
         :class:`Result`.
     Raises:
@@ -457,13 +588,15 @@ def run(scene, out=None, progress: bool = True, stream=None, render: bool | None
         scene = load_scene(scene, **overrides)
     elif overrides:
         raise TypeError("overrides apply to a scene path; pass them to load_scene instead")
+    if out is not None:
+        out = prepare_out(out, scene.path, overwrite=overwrite)
     sim = scene.simulation()  # builds every engine object before anything is written
     if out is not None:
-        out = prepare_out(out, scene.path)
-        out.mkdir(parents=True, exist_ok=True)
+        make_out(out, scene.path)
         _clear_outputs(out)
         (out / "frames").mkdir()
-        atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
+        write_scene_toml(out, scene)
+        write_versions(out, sim)
     return _drive(scene, sim, out, start_step=sim.tissue.step, progress=progress, stream=stream,
                   render=render)
 
@@ -546,7 +679,8 @@ def resume(out, progress: bool = True, stream=None, render: bool | None = None,
             rows = [r for r in csv.DictReader(f) if r.get("step", "").isdigit()
                     and int(r["step"]) <= step]
     if sets:
-        atomic_write_text(out / "scene.toml", scene.to_toml(), fsync=True)
+        write_scene_toml(out, scene)
+    write_versions(out, sim, resumed_from=step)
     return _drive(scene, sim, out, start_step=int(extra["start_step"]), progress=progress,
                   stream=stream, render=render, summary_rows=rows, frames=frames,
                   resumed_from=step)

@@ -2,7 +2,8 @@
 
 Runs a parameter screen (:mod:`jaxleaf._screen`); rerunning into the same ``--out`` resumes.
 Bad input prints ``jaxleaf: error: FILE: KEY: message`` and exits 2; a screen whose members all
-fail exits 1.
+fail exits 1; Ctrl-C exits 130 with one line saying how many members are kept (a rerun of the
+same command continues).
 """
 
 from __future__ import annotations
@@ -62,6 +63,11 @@ def main(argv: list | None = None) -> int:
                      plot=not a.no_plot)
     except ScreenError as e:
         return _err(str(e))
+    except KeyboardInterrupt:
+        n = len(list((out / "members").glob("*.json"))) if (out / "members").is_dir() else 0
+        sys.stderr.write(f"jaxleaf: interrupted; {n} finished member(s) kept in {out / 'members'}"
+                         f"; rerun the same command to continue\n")
+        return 130
     except (OSError, ValueError) as e:  # e.g. an unreachable scheduler
         return _err(f"{a.screen}: screen failed: {e}", 1)
     n_ok = sum(r["status"] == "ok" for r in res.rows)

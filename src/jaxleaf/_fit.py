@@ -67,6 +67,7 @@ import numpy as np
 import optax
 
 from ._chemistry import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
+from ._fit_solve import GTOL, XTOL, Convergence
 from ._state import TissueState, pack
 from ._tissue import Tissue, polygon_moments
 from .models._base import AbstractModel
@@ -386,6 +387,7 @@ class Targets(NamedTuple):
     weight: np.ndarray
     rows: np.ndarray  # (n_obs, 3) int
     times: np.ndarray  # (T,) the prediction times
+    sigma_given: bool = False  # the data had a sigma column (weights are 1 / sigma)
 
 
 def _chem_index(chem_names, v, row, p) -> int:
@@ -473,7 +475,17 @@ def build_targets(cols: dict, chem_names, times: np.ndarray, n_cells, capacity: 
     # for equal s_i; weight = 1 / (its standard deviation).
     weight = np.where(mask, np.sqrt(ivar), 0.0)
     rows = np.argwhere(mask)
-    return Targets(obs=obs, mask=mask, weight=weight, rows=rows, times=times)
+    return Targets(obs=obs, mask=mask, weight=weight, rows=rows, times=times,
+                   sigma_given="sigma" in cols)
+
+
+def loss_weights(tg: Targets, loss: str) -> Targets:
+    """Targets with the weights the loss needs: ``1 / sigma`` on concentrations; for
+    ``log_mse`` with a sigma column ``value / sigma`` (the standard deviation of a log
+    concentration is ``sigma / value``)."""
+    if loss == "log_mse" and tg.sigma_given:
+        return tg._replace(weight=tg.weight * np.abs(tg.obs))
+    return tg
 
 
 # ====================================================================== forward models
@@ -799,15 +811,19 @@ class Problem(eqx.Module):
 
     def residuals(self, u, targets):
         """Weighted residuals ``(T, C, n)`` (zero where masked) and ``ok``."""
-        obs, mask, weight = targets
         pred, ok = self.predict(u)
+        return self.residuals_of(pred, targets), ok
+
+    def residuals_of(self, pred, targets):
+        """Weighted residuals ``(T, C, n)`` of predictions ``pred``."""
+        obs, mask, weight = targets
         if self.loss == "log_mse":
             e = self.log_eps
             safe = jnp.where(mask & (pred > -e), pred, 1.0)
             r = jnp.where(mask, jnp.log(safe + e) - jnp.log(jnp.where(mask, obs, 1.0) + e), 0.0)
         else:
             r = jnp.where(mask, pred - obs, 0.0)
-        return r * weight, ok
+        return r * weight
 
     def value(self, u, targets):
         r, ok = self.residuals(u, targets)
@@ -906,9 +922,13 @@ class Uncertainty:
 
     ``stderr``: parameter standard errors (delta method); ``stderr_u``: in the transformed space
     (for log-fitted rates a relative error: ``value * exp(+-stderr_u)``); ``covariance`` and
-    ``correlation`` ``(P, P)`` of the parameters; ``residual_variance`` ``s^2``; ``dof``;
+    ``correlation`` ``(P, P)`` of the parameters; ``residual_variance`` ``s^2`` (SSR / dof of the
+    weighted residuals: chi-square per degree of freedom when the data give ``sigma``); ``dof``;
     ``jtj_eigenvalues`` and ``condition`` (of the correlation-scaled ``J^T J``); ``identifiable``
-    per parameter (finite, relative error below 50 %, no correlation above 0.99 in magnitude)."""
+    per parameter (finite, relative error below 50 %, no correlation above 0.99 in magnitude);
+    ``sigma_given``: the data's ``sigma`` is taken as the noise (covariance ``(J^T J)^-1``),
+    otherwise the noise is assumed equal for every observation and estimated (``s^2 (J^T J)^-1``);
+    ``reliable``: computed at a converged optimum."""
 
     stderr: np.ndarray
     stderr_u: np.ndarray
@@ -919,6 +939,26 @@ class Uncertainty:
     jtj_eigenvalues: np.ndarray
     condition: float
     identifiable: np.ndarray
+    sigma_given: bool = False
+    chi2: float = math.nan
+    reliable: bool = True
+
+    @property
+    def chi2_per_dof(self) -> float:
+        return self.chi2 / self.dof if self.sigma_given else math.nan
+
+    def chi2_check(self) -> str:
+        """"" when chi-square per dof is plausible for ``dof`` (within 3.3 standard deviations
+        of 1, normal approximation), else what it suggests."""
+        if not self.sigma_given:
+            return ""
+        z = (self.chi2 - self.dof) / math.sqrt(2 * self.dof)
+        if z > 3.3:
+            return ("larger than the noise explains: sigma is too small or the model does not fit "
+                    "the data; the standard errors are too small")
+        if z < -3.3:
+            return "smaller than expected: sigma is too large; the standard errors are too large"
+        return ""
 
 
 @dataclasses.dataclass
@@ -928,12 +968,17 @@ class FitResult:
     Attributes:
         names: fitted parameter names; values / start: ``(P,)`` fitted and starting values;
         params: ``{name: value}``; model: the model with the fitted values;
-        loss: the best loss; losses: ``(steps,)`` loss per optimiser step; lrs: learning rates;
-        steps: steps run; stopped: "tol", "loss_tol" or "steps"; skipped: updates skipped
-        (non-finite loss); ok: the final solve succeeded; u: transformed values;
+        loss: the loss at ``values``; losses: ``(iterations,)`` loss after each iteration;
+        lrs: learning rates (optax solvers; NaN otherwise); steps: iterations run;
+        stopped: "converged" | "max_steps" | "stalled" (:class:`Convergence`); convergence: the
+        test's numbers and thresholds; solver: "lm" | "bfgs" | optax's name;
+        skipped: updates skipped (non-finite loss, optax); ok: converged and the final solve
+        succeeded; u: transformed values;
         observed / predicted: ``(n_obs,)`` at the data points, rows ``(n_obs, 3)`` (time index,
-        cell, chemical) with times and chem_names; uncertainty: :class:`Uncertainty` or None;
-        wall_s: seconds.
+        cell, chemical) with times and chem_names; loss_name: the loss;
+        uncertainty: :class:`Uncertainty` or None; profiles: :func:`profile` results or None;
+        wall_s: seconds; members / n_at_best: all members of a multi-start and how many reached
+        the best optimum (:func:`best_of`).
     """
 
     names: tuple
@@ -957,6 +1002,13 @@ class FitResult:
     uncertainty: Uncertainty | None = None
     wall_s: float = 0.0
     members: list | None = None  # all members of a multi-start run (fit_batch via the CLI)
+    convergence: Convergence | None = None
+    solver: str = "lm"
+    loss_name: str = "mse"
+    n_at_best: int | None = None
+    profiles: dict | None = None
+    problem: object = dataclasses.field(default=None, repr=False)  # for profile()
+    targets: object = dataclasses.field(default=None, repr=False)  # (device, host) targets
 
     @property
     def params(self) -> dict:
@@ -968,9 +1020,59 @@ class FitResult:
             return {}
         return dict(zip(self.names, map(float, self.uncertainty.stderr)))
 
+    @property
+    def converged(self) -> bool:
+        return self.stopped == "converged"
+
+    def warnings(self) -> list:
+        """One line per thing a reader must know: not converged, unreliable errors, a chi-square
+        that does not match sigma, a failed final solve."""
+        out = []
+        if not self.converged:
+            c = self.convergence
+            out.append(f"WARNING: the fit did not converge (stopped: {self.stopped}"
+                       + (f"; {c.describe()}" if c is not None else "") +
+                       "): the values are not an optimum; raise fit.steps, try other starts, "
+                       "or optimizer = \"lm\"")
+        elif not self.ok:
+            out.append("WARNING: the chemistry solve failed at the result")
+        unc = self.uncertainty
+        if unc is not None and not unc.reliable:
+            out.append("WARNING: standard errors are UNRELIABLE (computed at a point that is not "
+                       "a converged optimum)")
+        if unc is not None and unc.chi2_check():
+            out.append(f"WARNING: chi-square per degree of freedom {unc.chi2_per_dof:.3g} is "
+                       f"{unc.chi2_check()}")
+        return out
+
+    def noise_line(self) -> str:
+        unc = self.uncertainty
+        if unc is None:
+            return ""
+        if unc.sigma_given:
+            return (f"  noise: sigma from the data; chi-square {unc.chi2:.4g} for {unc.dof} "
+                    f"degrees of freedom (chi2/dof {unc.chi2_per_dof:.3g}; ~1 when sigma is "
+                    "right)")
+        if self.loss_name == "log_mse":
+            return (f"  noise: no sigma column; assumed equal in log (relative noise) for every "
+                    f"observation, estimated from the residuals: s = {math.sqrt(unc.residual_variance):.3g}"
+                    " in log")
+        return (f"  noise: no sigma column; assumed equal (absolute) for every observation, "
+                f"estimated from the residuals: s = {math.sqrt(unc.residual_variance):.3g}. "
+                "For multiplicative (relative) noise use loss = \"log_mse\"")
+
     def summary(self) -> str:
-        lines = [f"fit: loss {self.loss:.6g} after {self.steps} steps (stopped: {self.stopped}"
+        c = self.convergence
+        lines = [f"fit: loss {self.loss:.6g} ({self.loss_name}) after {self.steps} iterations of "
+                 f"{self.solver} (stopped: {self.stopped}"
                  f"{f', {self.skipped} skipped' if self.skipped else ''})"]
+        if c is not None:
+            lines.append(f"  convergence: {c.describe()}")
+        if self.members and len(self.members) > 1:
+            nc = sum(m.converged for m in self.members)
+            lines.append(f"  multi-start: {len(self.members)} starts, {nc} converged, "
+                         f"{self.n_at_best} reached the best optimum (loss within "
+                         f"{BEST_RTOL:g} relative)")
         unc = self.uncertainty
         for i, n in enumerate(self.names):
             s = f"  {n:24s} {self.values[i]:.6g}  (start {self.start[i]:.4g})"
@@ -978,8 +1080,13 @@ class FitResult:
                 se = unc.stderr[i]
                 rel = se / abs(self.values[i]) if self.values[i] else math.inf
                 s += f"  +- {se:.3g} ({100 * rel:.2g} %)"
-                if not unc.identifiable[i]:
+                if not unc.reliable:
+                    s += "  UNRELIABLE (not converged)"
+                elif not unc.identifiable[i]:
                     s += "  NOT IDENTIFIABLE from these data"
+            if self.profiles and n in self.profiles:
+                lo, hi = self.profiles[n]["interval"]
+                s += f"  profile 95 %: [{lo:.4g}, {hi:.4g}]"
             lines.append(s)
         if unc is not None and len(self.names) > 1:
             P = len(self.names)
@@ -988,13 +1095,34 @@ class FitResult:
             lines.append(f"  largest correlation {self.names[worst[1]]} ~ "
                          f"{self.names[worst[2]]}: {unc.correlation[worst[1], worst[2]]:+.3f}; "
                          f"condition of J^T J {unc.condition:.3g}")
+        if unc is not None:
+            lines.append(self.noise_line())
+        lines += self.warnings()
         return "\n".join(lines)
 
     def write(self, out) -> dict:
         """Write ``params.csv``, ``correlation.csv``, ``loss.csv``, ``predictions.csv``,
-        ``loss.png``, ``predicted_vs_observed.png`` and ``summary.txt`` to ``out``; returns
-        ``{name: path}``."""
+        ``loss.png``, ``predicted_vs_observed.png``, ``summary.txt`` (and ``profile.csv``,
+        ``profile.png`` with profiles) to ``out``; returns ``{name: path}``."""
         return write_outputs(self, out)
+
+
+BEST_RTOL = 1e-6  # members within this relative loss of the best reached the best optimum
+
+
+def best_of(results: list) -> FitResult:
+    """The best member of a multi-start (converged first, then the lowest loss), with
+    ``members`` and ``n_at_best`` (converged members whose loss is within ``BEST_RTOL`` relative
+    of the best) set."""
+    def key(r):
+        return (not r.converged, r.loss if math.isfinite(r.loss) else math.inf)
+
+    best = min(results, key=key)
+    tol = BEST_RTOL * abs(best.loss) + 1e-300
+    best.n_at_best = sum(1 for r in results if r.converged and math.isfinite(r.loss)
+                         and abs(r.loss - best.loss) <= tol)
+    best.members = results
+    return best
 
 
 class _Bar:
@@ -1100,17 +1228,66 @@ def setup(model: AbstractModel, tissue_or_history, data, params, bounds=None, *,
                                           capacity)
     problem = Problem(model=model, source=source, specs=specs, cfg=cfg, loss=loss,
                       adjoint=adjoint, huber_delta=float(huber_delta))
-    return problem, targets
+    return problem, loss_weights(targets, loss)
 
 
 def _device_targets(tg: Targets):
     return (jnp.asarray(tg.obs), jnp.asarray(tg.mask), jnp.asarray(tg.weight))
 
 
-def _optimise(problem, u0, targets, batched, opt, steps, tol, patience, loss_tol, progress,
-              stream, label="fit"):
-    """Run the (vmapped) optimiser from ``u0 (S, P)``; returns best u (S, P), best loss (S,),
-    losses (steps, S), stopped reasons, skipped counts."""
+OPTAX_OPTIMIZERS = {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd,
+                    "rmsprop": optax.rmsprop, "adabelief": optax.adabelief}
+SOLVERS = ("auto", "lm", "bfgs") + tuple(OPTAX_OPTIMIZERS)
+LSQ_LOSSES = ("mse", "sse", "log_mse")
+LM_MAX_PARAMS = 12  # "few parameters": forward-mode Jacobians cost one tangent per parameter
+
+
+def resolve_solver(optimizer, loss: str, n_params: int):
+    """``(name, optax factory or transformation or None)`` for ``optimizer``: None / "auto"
+    (Levenberg-Marquardt for least-squares losses with at most ``LM_MAX_PARAMS`` parameters,
+    else BFGS), "lm", "bfgs", an optax name ("adam" ...), an optax factory or a
+    ``GradientTransformation``."""
+    if optimizer is None or optimizer == "auto":
+        return ("lm" if loss in LSQ_LOSSES and n_params <= LM_MAX_PARAMS else "bfgs"), None
+    if isinstance(optimizer, str):
+        if optimizer == "lm" and loss not in LSQ_LOSSES:
+            raise FitError(f"optimizer 'lm' needs a least-squares loss ({', '.join(LSQ_LOSSES)}"
+                           f"), not {loss!r}; use 'bfgs'", "fit.optimizer")
+        if optimizer in ("lm", "bfgs"):
+            return optimizer, None
+        if optimizer in OPTAX_OPTIMIZERS:
+            return optimizer, OPTAX_OPTIMIZERS[optimizer]
+        raise FitError(f"unknown optimizer {optimizer!r}; allowed: {', '.join(SOLVERS)}",
+                       "fit.optimizer")
+    if isinstance(optimizer, optax.GradientTransformation):
+        return "optax", optimizer
+    if callable(optimizer):
+        return getattr(optimizer, "__name__", "optax"), optimizer
+    raise FitError(f"optimizer must be a name ({', '.join(SOLVERS)}) or an optax optimiser",
+                   "fit.optimizer")
+
+
+def _loss_from_ssr(problem, ssr, n_obs):
+    """The fit's loss from ``gn_eval``'s sum of squares (Huber: twice its sum)."""
+    ssr = np.asarray(ssr, float)
+    if problem.loss == "sse":
+        return ssr
+    if problem.loss == "huber":
+        return ssr / (2 * np.maximum(n_obs, 1))
+    return ssr / np.maximum(n_obs, 1)
+
+
+def _start_failed():
+    raise FitError("the chemistry solve fails (or gives non-finite values) at the starting "
+                   "parameters: try other start values, a larger chemistry.max_steps or "
+                   "solver = 'kvaerno5'", "fit.start")
+
+
+def _optimise(problem, u0, targets, batched, opt, steps, tol, patience, loss_tol, bar):
+    """Run the (vmapped) optax optimiser from ``u0 (S, P)``; returns best u (S, P), best loss
+    (S,), losses (steps, S), why each member stopped ("max_steps" or "stalled": no relative
+    improvement of ``tol`` over ``patience`` steps, or the loss below ``loss_tol``), skipped
+    counts, steps run and the update taken from each best point (S,)."""
     S = u0.shape[0]
     patience = max(50, int(steps) // 5) if patience is None else max(int(patience), 1)
     u = jnp.asarray(u0)
@@ -1118,43 +1295,93 @@ def _optimise(problem, u0, targets, batched, opt, steps, tol, patience, loss_tol
     step = _STEPS[batched]
     best = np.full(S, np.inf)
     best_u = np.asarray(u0, float).copy()
+    best_step = np.full(S, np.inf)
     hist, bests = [], []
-    stopped = ["steps"] * S
+    stopped = ["max_steps"] * S
     done = np.zeros(S, bool)
     skipped = np.zeros(S, int)
-    bar = _Bar(steps, stream, progress, label=label)
     k = 0
+    for k in range(1, int(steps) + 1):
+        u_prev = np.asarray(u)
+        u, opt_state, val, _ = step(u, opt_state, targets, problem, opt)
+        val = np.asarray(val, float)
+        if k == 1 and not np.isfinite(val[0]):
+            _start_failed()
+        hist.append(val)
+        fin = np.isfinite(val)
+        skipped += (~fin) & ~done
+        better = fin & (val < best) & ~done
+        best_u[better] = u_prev[better]
+        best[better] = val[better]
+        best_step[better] = np.abs(np.asarray(u) - u_prev).max(axis=1)[better]
+        bests.append(best.copy())
+        shown = val[0] if S == 1 else np.nanmin(val)
+        bar.update(k, float(shown), float(np.min(best)))
+        for i in range(S):
+            if done[i]:
+                continue
+            if loss_tol and best[i] <= loss_tol:
+                done[i], stopped[i] = True, "stalled"
+            elif tol and k > patience and np.isfinite(bests[-1 - patience][i]) and \
+                    bests[-1 - patience][i] - best[i] <= tol * abs(best[i]):
+                done[i], stopped[i] = True, "stalled"
+        if done.all():
+            break
+    return best_u, best, np.asarray(hist).reshape(-1, S), stopped, skipped, k, best_step
+
+
+def _run(problem, tgs, dev, batched, u0, thetas, *, optimizer, steps, gtol, xtol, opt_args,
+         clip, tol, patience, loss_tol, with_uncertainty, progress, stream, t_start, label):
+    """Fit members ``u0 (S, P)`` with the resolved solver, test convergence at each result and
+    build one :class:`FitResult` per member."""
+    from ._fit_solve import Convergence, bfgs, gn_eval, lm, scaled_gradient
+
+    name, factory = resolve_solver(optimizer, problem.loss, len(problem.specs))
+    S = u0.shape[0]
+    n_obs = np.asarray([int(np.sum(t.mask)) for t in tgs])
+    lrs = None
+    skipped = np.zeros(S, int)
+    bar = _Bar(steps, stream, progress, label=label)
     try:
-        for k in range(1, int(steps) + 1):
-            u_prev = np.asarray(u)
-            u, opt_state, val, _ = step(u, opt_state, targets, problem, opt)
-            val = np.asarray(val, float)
-            if k == 1 and not np.isfinite(val[0]):
-                raise FitError("the chemistry solve fails (or gives non-finite values) at the "
-                               "starting parameters: try other start values, a larger "
-                               "chemistry.max_steps or solver = 'kvaerno5'", "fit.start")
-            hist.append(val)
-            fin = np.isfinite(val)
-            skipped += (~fin) & ~done
-            better = fin & (val < best) & ~done
-            best_u[better] = u_prev[better]
-            best[better] = val[better]
-            bests.append(best.copy())
-            shown = val[0] if S == 1 else np.nanmin(val)
-            bar.update(k, float(shown), float(np.min(best)))
-            for i in range(S):
-                if done[i]:
-                    continue
-                if loss_tol and best[i] <= loss_tol:
-                    done[i], stopped[i] = True, "loss_tol"
-                elif tol and k > patience and np.isfinite(bests[-1 - patience][i]) and \
-                        bests[-1 - patience][i] - best[i] <= tol * abs(best[i]):
-                    done[i], stopped[i] = True, "tol"
-            if done.all():
-                break
+        if name == "lm":
+            res = lm(problem, u0, dev, batched, steps, gtol=gtol, xtol=xtol, bar=bar,
+                     on_start_failure=lambda ok: None if ok[0] else _start_failed())
+            u_best, conv = res.u, res.conv
+            ssr, g, H, ok, pred = res.ssr, res.g, res.H, res.ok, res.pred
+            hist = _loss_from_ssr(problem, res.history, n_obs[None])
+        else:
+            if name == "bfgs":
+                u_best, hist, conv = bfgs(problem, u0, dev, batched, steps, gtol=gtol,
+                                          xtol=xtol, bar=bar)
+            else:
+                opt = make_optimizer(optimizer=factory, clip=clip, **opt_args)
+                u_best, _, hist, why, skipped, k, bstep = _optimise(
+                    problem, u0, dev, batched, opt, steps, tol, patience, loss_tol, bar)
+                lrs = _lr_values(dict(opt_args, optimizer=factory), k)
+                conv = [Convergence(grad=math.nan, step=float(bstep[i]), gtol=gtol, xtol=xtol,
+                                    stopped=why[i], iterations=k, solver=name)
+                        for i in range(S)]
+            ssr, g, H, ok, pred = (np.array(x) for x in gn_eval(jnp.asarray(u_best), dev,
+                                                                problem, batched))
+            sg = scaled_gradient(g, H)
+            for i, c in enumerate(conv):
+                c.grad = float(sg[i])
+                if c.grad <= gtol and c.step <= xtol and ok[i]:
+                    c.stopped = "converged"
+                elif c.stopped == "converged":  # BFGS stopped moving short of the optimum
+                    c.stopped = "stalled"
     finally:
         bar.close()
-    return best_u, best, np.asarray(hist).reshape(-1, S), stopped, skipped, k
+    if lrs is None:
+        lrs = np.full(hist.shape[0], np.nan)
+    wall = _time.perf_counter() - t_start
+    out = []
+    for i in range(S):
+        d = tuple(x[i] for x in dev) if batched else dev
+        out.append(_finish(problem, tgs[i], d, u_best[i], thetas[i], hist[:, i], lrs, conv[i],
+                           int(skipped[i]), float(ssr[i]), H[i], bool(ok[i]), pred[i],
+                           with_uncertainty, wall, name))
+    return out
 
 
 def _lr_values(opt_args, steps):
@@ -1179,34 +1406,27 @@ def _lr_values(opt_args, steps):
     return np.asarray([float(f(i)) for i in range(steps)])
 
 
-def _finish(problem, targets_np, dev_targets, u_best, start, losses, lrs, steps, stopped,
-            skipped, with_uncertainty, wall_s):
+def _finish(problem, tg, dev_targets, u_best, start, losses, lrs, conv, skipped, ssr, H, ok,
+            pred, with_uncertainty, wall_s, solver):
+    n_obs = int(np.sum(tg.mask))
+    unc = None
     if with_uncertainty:
-        J, r, pred, ok = _jacobian(jnp.asarray(u_best), dev_targets, problem)
-        unc = _gauss_newton(problem, u_best, np.asarray(J), np.asarray(r),
-                            int(np.sum(np.asarray(dev_targets[1]))))
-    else:
-        pred, ok = _predict_u(jnp.asarray(u_best), problem)
-        unc = None
-    pred = np.asarray(pred)
-    rows = targets_np.rows
-    obs = targets_np.obs[rows[:, 0], rows[:, 1], rows[:, 2]]
-    prd = pred[rows[:, 0], rows[:, 1], rows[:, 2]]
+        unc = _gauss_newton(problem, u_best, H, ssr, n_obs, tg.sigma_given,
+                            reliable=conv.converged and ok)
+    rows = tg.rows
+    obs = tg.obs[rows[:, 0], rows[:, 1], rows[:, 2]]
+    prd = np.asarray(pred)[rows[:, 0], rows[:, 1], rows[:, 2]]
     theta = np.asarray(_theta(problem.specs, jnp.asarray(u_best)))
-    best = float(np.nanmin(losses)) if np.isfinite(losses).any() else math.nan
+    loss = float(_loss_from_ssr(problem, ssr, n_obs)) if ok else math.nan
     return FitResult(names=tuple(s.name for s in problem.specs), values=theta,
-                     start=np.asarray(start, float), model=set_values(problem.model,
-                                                                      problem.specs, theta),
-                     loss=best, losses=np.asarray(losses), lrs=np.asarray(lrs), steps=steps,
-                     stopped=stopped, skipped=int(skipped), ok=bool(ok), u=np.asarray(u_best),
-                     specs=problem.specs, observed=obs, predicted=prd, rows=rows,
-                     times=targets_np.times, chem_names=tuple(problem.model.cell_chemicals),
-                     uncertainty=unc, wall_s=wall_s)
-
-
-@eqx.filter_jit
-def _predict_u(u, problem):
-    return problem.predict(u)
+                     start=np.asarray(start, float),
+                     model=set_values(problem.model, problem.specs, theta), loss=loss,
+                     losses=np.asarray(losses), lrs=np.asarray(lrs), steps=conv.iterations,
+                     stopped=conv.stopped, skipped=int(skipped), ok=bool(ok) and conv.converged,
+                     u=np.asarray(u_best), specs=problem.specs, observed=obs, predicted=prd,
+                     rows=rows, times=tg.times, chem_names=tuple(problem.model.cell_chemicals),
+                     uncertainty=unc, wall_s=wall_s, convergence=conv, solver=solver,
+                     loss_name=problem.loss, problem=problem, targets=(dev_targets, tg))
 
 
 def _starts(specs, start_values):
@@ -1218,18 +1438,25 @@ def _starts(specs, start_values):
     return np.asarray([s.to_u(v) for s, v in zip(specs, theta)])
 
 
+_RUN_KEYS = ("optimizer", "learning_rate", "schedule", "steps", "warmup_steps", "end_fraction",
+             "clip", "tol", "patience", "loss_tol", "gtol", "xtol", "uncertainty", "progress",
+             "stream", "profile", "profile_points")
+_SETUP_KEYS = ("loss", "adjoint", "chemistry", "fields", "t0", "solver", "rtol", "atol",
+               "max_steps", "convention", "huber_delta", "capacity")
+
+
 def fit(model: AbstractModel, tissue_or_history, data, params, bounds: dict | None = None, *,
-        start: dict | None = None, loss: str = "mse", optimizer=None,
-        learning_rate: float | Callable = 0.05, schedule: str | None = "warmup_cosine",
-        steps: int = 300, warmup_steps: int | None = None, end_fraction: float = 0.01,
-        clip: float | None = 1.0, tol: float | None = 1e-8, patience: int | None = None,
-        loss_tol: float | None = None, adjoint: str = "recursive",
+        start: dict | None = None, loss: str = "mse", optimizer=None, steps: int = 300,
+        gtol: float = GTOL, xtol: float = XTOL, learning_rate: float | Callable = 0.05,
+        schedule: str | None = "warmup_cosine", warmup_steps: int | None = None,
+        end_fraction: float = 0.01, clip: float | None = 1.0, tol: float | None = 1e-8,
+        patience: int | None = None, loss_tol: float | None = None, adjoint: str = "recursive",
         chemistry: Chemistry | None = None, fields: dict | None = None, t0: float | None = None,
         solver: str | None = None, rtol: float | None = None, atol: float | None = None,
         max_steps: int | None = None, convention: str | None = None, huber_delta: float = 1.0,
-        uncertainty: bool = True, progress: bool = False, stream=None,
-        capacity=None) -> FitResult:
-    """Fit ``params`` of ``model`` to ``data`` by gradient descent through the chemistry solve.
+        uncertainty: bool = True, profile=(), profile_points: int = 13,
+        progress: bool = False, stream=None, capacity=None) -> FitResult:
+    """Fit ``params`` of ``model`` to ``data`` through the chemistry solve.
 
     Args:
         model: a model (:mod:`jaxleaf.models`); its values are the fixed parameters and (unless
@@ -1237,40 +1464,50 @@ def fit(model: AbstractModel, tissue_or_history, data, params, bounds: dict | No
         tissue_or_history: a host :class:`Tissue` carrying the model's chemicals and fields
             (setting 1, fixed tissue, initial chemicals at ``t0`` = ``tissue.time``), or a
             :class:`GrowthHistory` from :func:`record_history` (setting 2).
-        data: a CSV/.npz path or a dict of columns (:func:`read_data`).
+        data: a CSV/.npz path or a dict of columns (:func:`read_data`); a ``sigma`` column
+            weights the residuals (``1 / sigma``) and gives a chi-square.
         params: names to fit (``"D[0]"``, ``"aux_breakdown"``, VirtualLeaf's ``"transport"``...).
         bounds: ``{name: "positive" | "free" | [lo, hi] | {"lo", "hi", "scale"}}``; default
             "positive" (log space).
         start: ``{name: value}`` starting values overriding the model's.
-        loss: "mse" (mean squared, default), "sse", "log_mse" (on log concentrations) or "huber".
-        optimizer, learning_rate, schedule, steps, warmup_steps, end_fraction, clip: see
-            :func:`make_optimizer` (Adam, warm-up cosine, clipping at global norm 1).
-        tol, patience: stop when the best loss improved by less than ``tol`` (relative) over the
-            last ``patience`` steps (default ``max(50, steps // 5)``: Adam's loss oscillates for
-            a while after overshooting); ``loss_tol``: stop once the loss is below it.
-        adjoint: "recursive" (diffrax RecursiveCheckpointAdjoint, default) or "direct".
+        loss: "mse" (mean squared, default: equal absolute noise), "sse", "log_mse" (on log
+            concentrations: multiplicative noise) or "huber".
+        optimizer: "auto" / None (Levenberg-Marquardt for mse, sse and log_mse with at most
+            ``LM_MAX_PARAMS`` parameters, else BFGS), "lm", "bfgs" (optimistix), an optax name
+            ("adam", "adamw", "sgd", "rmsprop", "adabelief"), an optax factory or
+            ``GradientTransformation`` (see :func:`make_optimizer`).
+        steps: at most this many iterations (LM: residual + Jacobian evaluations; BFGS and
+            optax: gradient evaluations).
+        gtol, xtol: the convergence test (:class:`jaxleaf._fit_solve.Convergence`): scaled
+            gradient and step, in the transformed (log) space.
+        learning_rate, schedule, warmup_steps, end_fraction, clip: optax solvers only (Adam,
+            warm-up cosine, clipping at global norm 1). tol, patience: optax solvers stop as
+            "stalled" when the best loss improved by less than ``tol`` (relative) over
+            ``patience`` steps (default ``max(50, steps // 5)``); ``loss_tol``: stop once the
+            loss is below it. Neither counts as converged: the convergence test decides.
+        adjoint: "recursive" (diffrax RecursiveCheckpointAdjoint, default) or "direct", for the
+            reverse-mode gradients of BFGS and optax (LM and the uncertainty use forward mode).
         chemistry: a :class:`Chemistry` for solver options and fields (else solver, rtol, atol,
             max_steps, convention or the defaults); fields: padded ``cell_fields`` instead.
-        uncertainty: compute the Gauss-Newton standard errors and correlations.
+        uncertainty: compute the Gauss-Newton standard errors and correlations (flagged
+            unreliable unless converged).
+        profile: names of fitted parameters to profile (:func:`jaxleaf._fit_profile.profile`,
+            ``profile_points`` points each) after a converged fit.
         progress: print a progress bar with the loss to ``stream`` (stderr).
 
-    Returns: :class:`FitResult`. Raises :class:`FitError` for a bad setup (one line).
+    Returns: :class:`FitResult` (``ok`` only when converged). Raises :class:`FitError` for a bad
+    setup (one line).
     """
-    t_start = _time.perf_counter()
-    problem, tg = setup(model, tissue_or_history, data, params, bounds, loss=loss,
-                        adjoint=adjoint, chemistry=chemistry, fields=fields, t0=t0,
-                        solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
-                        convention=convention, capacity=capacity, huber_delta=huber_delta)
-    theta0 = _start_values(problem, start)
-    u0 = _starts(problem.specs, theta0)
-    dev = _device_targets(tg)
-    opt_args = dict(optimizer=optimizer, learning_rate=learning_rate, schedule=schedule,
-                    steps=steps, warmup_steps=warmup_steps, end_fraction=end_fraction)
-    opt = make_optimizer(clip=clip, **opt_args)
-    best_u, best, hist, stopped, skipped, k = _optimise(
-        problem, u0[None], dev, False, opt, steps, tol, patience, loss_tol, progress, stream)
-    return _finish(problem, tg, dev, best_u[0], theta0, hist[:, 0], _lr_values(opt_args, k), k,
-                   stopped[0], skipped[0], uncertainty, _time.perf_counter() - t_start)
+    return fit_batch(model, tissue_or_history, data, params, bounds, starts=None, n_starts=1,
+                     start=start, loss=loss, optimizer=optimizer, steps=steps, gtol=gtol,
+                     xtol=xtol, learning_rate=learning_rate, schedule=schedule,
+                     warmup_steps=warmup_steps, end_fraction=end_fraction, clip=clip, tol=tol,
+                     patience=patience, loss_tol=loss_tol, adjoint=adjoint,
+                     chemistry=chemistry, fields=fields, t0=t0, solver=solver, rtol=rtol,
+                     atol=atol, max_steps=max_steps, convention=convention,
+                     huber_delta=huber_delta, uncertainty=uncertainty, profile=profile,
+                     profile_points=profile_points, progress=progress, stream=stream,
+                     capacity=capacity)[0]
 
 
 def _start_values(problem, start):
@@ -1293,28 +1530,29 @@ def _start_values(problem, start):
 def fit_batch(model: AbstractModel, tissue_or_history, data, params, bounds=None, *,
               starts=None, n_starts: int = 4, spread: float = 5.0, seed: int = 0,
               datasets: list | None = None, **kw) -> list:
-    """Several fits at once, the optimiser step ``jax.vmap`` ped over the members.
+    """Several fits at once, each solver iteration ``jax.vmap`` ped over the members.
 
     Either several starting points (``starts`` ``(S, P)`` parameter values, or ``n_starts``
     log-uniform within a factor ``spread`` of the model's values; the first is the model's) for
     one data set, or several ``datasets`` (paths or column dicts over the same tissue; all
     prediction times pooled) from one start. Returns one :class:`FitResult` per member (sorted as
-    given; ``min(results, key=lambda r: r.loss)`` is the best). Keyword arguments as :func:`fit`.
-    (Under vmap members step in lock-step: every solve runs as long as the slowest member's;
-    see shared/JAX-NOTES.md on CPU vs GPU.)
+    given; :func:`best_of` picks the best and counts the members that reached it). Keyword
+    arguments as :func:`fit`. (Under vmap members step in lock-step: every solve runs as long as
+    the slowest member's; see shared/JAX-NOTES.md on CPU vs GPU.)
     """
     t_start = _time.perf_counter()
-    fit_kw = {k: kw.pop(k) for k in list(kw) if k in (
-        "loss", "adjoint", "chemistry", "fields", "t0", "solver", "rtol", "atol", "max_steps",
-        "convention", "huber_delta", "capacity")}
+    fit_kw = {k: kw.pop(k) for k in list(kw) if k in _SETUP_KEYS}
     start = kw.pop("start", None)
     unc = kw.pop("uncertainty", True)
     progress, stream = kw.pop("progress", False), kw.pop("stream", None)
     tol, patience = kw.pop("tol", 1e-8), kw.pop("patience", None)
     loss_tol = kw.pop("loss_tol", None)
     clip = kw.pop("clip", 1.0)
-    opt_args = dict(optimizer=kw.pop("optimizer", None),
-                    learning_rate=kw.pop("learning_rate", 0.05),
+    optimizer = kw.pop("optimizer", None)
+    gtol, xtol = float(kw.pop("gtol", GTOL)), float(kw.pop("xtol", XTOL))
+    prof = kw.pop("profile", ()) or ()
+    prof_points = int(kw.pop("profile_points", 13))
+    opt_args = dict(learning_rate=kw.pop("learning_rate", 0.05),
                     schedule=kw.pop("schedule", "warmup_cosine"), steps=kw.pop("steps", 300),
                     warmup_steps=kw.pop("warmup_steps", None),
                     end_fraction=kw.pop("end_fraction", 0.01))
@@ -1329,14 +1567,17 @@ def fit_batch(model: AbstractModel, tissue_or_history, data, params, bounds=None
         for c in cols:
             if ("cell" in c) != (key is not None):
                 raise FitError("data sets mix cell indices and positions", "data")
-        for col in (["cell"] if key else ["x", "y"]):
+            if ("sigma" in c) != ("sigma" in cols[0]):
+                raise FitError("data sets mix rows with and without sigma", "data")
+        for col in (["cell"] if key else ["x", "y"]) + (["sigma"] if "sigma" in cols[0] else []):
             pooled[col] = np.concatenate([c[col] for c in cols])
         problem, tg0 = setup(model, tissue_or_history, pooled, params, bounds, **fit_kw)
         tgs = []
         for c in cols:
-            c = dict(c)
-            tgs.append(build_targets(c, problem.model.cell_chemicals, tg0.times,
-                                     *(_grid_info(tissue_or_history, tg0))))
+            tgs.append(loss_weights(build_targets(dict(c), problem.model.cell_chemicals,
+                                                  tg0.times,
+                                                  *(_grid_info(tissue_or_history, tg0))),
+                                    problem.loss))
         theta0 = _start_values(problem, start)
         u0 = np.tile(_starts(problem.specs, theta0), (len(tgs), 1))
         thetas = [theta0] * len(tgs)
@@ -1362,17 +1603,26 @@ def fit_batch(model: AbstractModel, tissue_or_history, data, params, bounds=None
         tgs = [tg] * len(starts)
         dev = _device_targets(tg)
         batched = False
-    opt = make_optimizer(clip=clip, **opt_args)
-    best_u, best, hist, stopped, skipped, k = _optimise(
-        problem, u0, dev, batched, opt, opt_args["steps"], tol, patience, loss_tol, progress,
-        stream, label=f"fit x{u0.shape[0]}")
-    lrs = _lr_values(opt_args, k)
-    wall = _time.perf_counter() - t_start
-    out = []
-    for i in range(u0.shape[0]):
-        d = tuple(x[i] for x in dev) if batched else dev
-        out.append(_finish(problem, tgs[i], d, best_u[i], thetas[i], hist[:, i], lrs, k,
-                           stopped[i], skipped[i], unc, wall))
+    names = [s.name for s in problem.specs]
+    for n in prof:
+        if n not in names:
+            raise FitError(f"cannot profile {n!r}: it is not fitted (fitted: "
+                           f"{', '.join(names)})", "fit.profile")
+    if len(prof) > 2:
+        raise FitError("profile one or two parameters", "fit.profile")
+    S = u0.shape[0]
+    out = _run(problem, tgs, dev, batched, u0, thetas, optimizer=optimizer,
+               steps=int(opt_args["steps"]), gtol=gtol, xtol=xtol, opt_args=opt_args, clip=clip,
+               tol=tol, patience=patience, loss_tol=loss_tol, with_uncertainty=unc,
+               progress=progress, stream=stream, t_start=t_start,
+               label="fit" if S == 1 else f"fit x{S}")
+    if prof:
+        from ._fit_profile import profile as _profile
+
+        for r in out if S == 1 else [best_of(out)]:
+            if r.converged and r.uncertainty is not None:
+                r.profiles = _profile(r, list(prof), points=prof_points, gtol=gtol, xtol=xtol,
+                                      progress=progress, stream=stream)
     return out
 
 
@@ -1386,42 +1636,31 @@ def _grid_info(tissue_or_history, tg0):
 
 
 # ====================================================================== uncertainty
-@eqx.filter_jit
-def _jacobian(u, targets, problem):
-    """``(J (n, P), r (n,), pred, ok)``: residual Jacobian by forward mode (diffrax
-    ``ForwardMode``), residuals and predictions at ``u``."""
-    fwd = dataclasses.replace(problem, adjoint="forward")
-
-    def res(uu):
-        r, ok = fwd.residuals(uu, targets)
-        return r.reshape(-1), ok
-
-    J = jax.jacfwd(lambda uu: res(uu)[0])(u)
-    r, _ = res(u)
-    pred, ok = fwd.predict(u)
-    return J, r, pred, ok
-
-
-def uncertainty(problem: Problem, u, targets) -> Uncertainty:
+def uncertainty(problem: Problem, u, targets, sigma_given: bool = False) -> Uncertainty:
     """Gauss-Newton standard errors and correlations at transformed parameters ``u`` (see the
-    module docstring for the assumptions). ``targets``: the device ``(obs, mask, weight)``."""
-    J, r, _, _ = _jacobian(jnp.asarray(u), targets, problem)
-    return _gauss_newton(problem, u, np.asarray(J), np.asarray(r),
-                         int(np.sum(np.asarray(targets[1]))))
+    module docstring for the assumptions). ``targets``: the device ``(obs, mask, weight)``;
+    ``sigma_given``: the weights are ``1 / sigma`` of the noise (else it is estimated)."""
+    from ._fit_solve import gn_eval
+
+    ssr, _, H, _, _ = gn_eval(jnp.asarray(u)[None], targets, problem, False)
+    return _gauss_newton(problem, u, np.asarray(H[0]), float(ssr[0]),
+                         int(np.sum(np.asarray(targets[1]))), sigma_given)
 
 
-def _gauss_newton(problem, u, J, r, n_obs) -> Uncertainty:
+def _gauss_newton(problem, u, jtj, ssr, n_obs, sigma_given=False, reliable=True) -> Uncertainty:
     u = jnp.asarray(u)
-    P = J.shape[1]
+    jtj = np.asarray(jtj, float)
+    P = jtj.shape[1]
     dof = max(n_obs - P, 1)
-    s2 = float(r @ r) / dof
-    jtj = J.T @ J
+    s2 = float(ssr) / dof
     d = np.sqrt(np.maximum(np.diag(jtj), 0))
     dn = np.where(d > 0, d, 1.0)
     scaled = jtj / np.outer(dn, dn)
     eig = np.linalg.eigvalsh(scaled)
     cond = float(eig[-1] / eig[0]) if eig[0] > 0 else math.inf
-    cov_u = s2 * np.linalg.pinv(jtj, rcond=1e-14, hermitian=True)
+    # sigma given: the weights are the noise, covariance (J^T J)^-1 and a chi-square test;
+    # otherwise equal noise of unknown size, estimated by s^2 = SSR / dof
+    cov_u = (1.0 if sigma_given else s2) * np.linalg.pinv(jtj, rcond=1e-14, hermitian=True)
     dtheta = np.asarray(jax.jacfwd(lambda uu: _theta(problem.specs, uu))(u)).diagonal()
     cov = cov_u * np.outer(dtheta, dtheta)
     se_u = np.sqrt(np.maximum(np.diag(cov_u), 0))
@@ -1440,7 +1679,8 @@ def _gauss_newton(problem, u, J, r, n_obs) -> Uncertainty:
     ident = np.isfinite(se) & (rel < 0.5) & (off.max(axis=1, initial=0.0) < 0.99)
     return Uncertainty(stderr=se, stderr_u=se_u, covariance=cov, correlation=corr,
                        residual_variance=s2, dof=dof, jtj_eigenvalues=eig, condition=cond,
-                       identifiable=ident)
+                       identifiable=ident, sigma_given=bool(sigma_given),
+                       chi2=float(ssr) if sigma_given else math.nan, reliable=bool(reliable))
 
 
 # ====================================================================== outputs
@@ -1454,13 +1694,16 @@ def write_outputs(res: FitResult, out) -> dict:
     with open(p, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["name", "start", "value", "stderr", "rel_stderr", "identifiable",
-                    "transform", "lo", "hi"])
+                    "reliable", "transform", "lo", "hi", "profile_lo", "profile_hi"])
         for i, s in enumerate(res.specs):
             se = float(unc.stderr[i]) if unc is not None else math.nan
             rel = se / abs(res.values[i]) if res.values[i] else math.nan
+            pr = (res.profiles or {}).get(s.name)
+            plo, phi = pr["interval"] if pr else (math.nan, math.nan)
             w.writerow([s.name, f"{res.start[i]:.10g}", f"{res.values[i]:.10g}", f"{se:.6g}",
                         f"{rel:.6g}", "" if unc is None else bool(unc.identifiable[i]),
-                        s.transform, s.lo, s.hi])
+                        "" if unc is None else bool(unc.reliable), s.transform, s.lo, s.hi,
+                        f"{plo:.10g}", f"{phi:.10g}"])
     paths["params"] = p
     if unc is not None:
         p = out / "correlation.csv"
@@ -1473,10 +1716,10 @@ def write_outputs(res: FitResult, out) -> dict:
     p = out / "loss.csv"
     with open(p, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["step", "loss", "learning_rate"])
+        w.writerow(["iteration", "loss", "learning_rate"])
         for i, v in enumerate(res.losses):
             lr = res.lrs[i] if i < len(res.lrs) else math.nan
-            w.writerow([i + 1, f"{v:.10g}", f"{lr:.6g}"])
+            w.writerow([i, f"{v:.10g}", f"{lr:.6g}"])
     paths["loss_csv"] = p
     p = out / "predictions.csv"
     with open(p, "w", newline="") as f:
@@ -1488,12 +1731,17 @@ def write_outputs(res: FitResult, out) -> dict:
     paths["predictions"] = p
     p = out / "summary.txt"
     caveat = ("Standard errors: Gauss-Newton curvature of the loss at the optimum (local, "
-              "linearised; assumes independent Gaussian noise of equal variance or the given "
+              "linearised; assumes independent Gaussian noise of equal variance, or the given "
               "sigma, a model that fits, and identifiable parameters; correlated parameters give "
-              "large errors, see correlation.csv).")
+              "large errors, see correlation.csv). They are reliable only for a converged fit. "
+              "Profile intervals (profile.png) do not assume the loss is quadratic.")
     p.write_text(res.summary() + "\n\n" + caveat + "\n")
     paths["summary"] = p
     paths.update(_plots(res, out))
+    if res.profiles:
+        from ._fit_profile import write_profiles
+
+        paths.update(write_profiles(res.profiles, out))
     return paths
 
 
@@ -1505,10 +1753,10 @@ def _plots(res: FitResult, out: Path) -> dict:
 
     paths = {}
     fig, ax = plt.subplots(figsize=(5, 3.5), dpi=100)
-    steps = np.arange(1, len(res.losses) + 1)
+    steps = np.arange(len(res.losses))
     fin = np.isfinite(res.losses) & (res.losses > 0)
     ax.semilogy(steps[fin], res.losses[fin], lw=1.2)
-    ax.set_xlabel("optimiser step")
+    ax.set_xlabel(f"iteration ({res.solver})")
     ax.set_ylabel("loss")
     ax.set_title("fit loss")
     ax.grid(True, which="both", alpha=0.3)
@@ -1541,13 +1789,14 @@ def _plots(res: FitResult, out: Path) -> dict:
 def synthetic_columns(model: AbstractModel, tissue_or_history, times, *, chemicals=None,
                       cells=None, noise: float = 0.0, seed: int = 0, by_position: bool = False,
                       missing: float = 0.0, chemistry: Chemistry | None = None, t0=None,
-                      cfg: SolverConfig | None = None) -> dict:
+                      cfg: SolverConfig | None = None, sigma: bool = False) -> dict:
     """Data columns generated from ``model`` (its values are the truth) on a tissue or history.
 
     ``times``: observation times (for a history: a subset of its step ends); ``chemicals``: names
     (default all); ``cells``: indices (default all live cells at each time); ``noise``: relative
     Gaussian noise (``value * (1 + noise * N(0, 1))``); ``by_position``: write cell centroids
-    ``x, y`` instead of indices; ``missing``: fraction of rows given as NaN.
+    ``x, y`` instead of indices; ``missing``: fraction of rows given as NaN; ``sigma``: add a
+    ``sigma`` column, ``noise`` x the true value (the noise's standard deviation).
     """
     model = canonical_model(model)
     rng = np.random.default_rng(seed)
@@ -1578,12 +1827,13 @@ def synthetic_columns(model: AbstractModel, tissue_or_history, times, *, chemica
         cen = [centroids(t)] * len(times)
     if not bool(ok):
         raise FitError("the chemistry solve failed for the synthetic truth", "synthetic")
-    cols = {"time": [], "cell": [], "x": [], "y": [], "chemical": [], "value": []}
+    cols = {"time": [], "cell": [], "x": [], "y": [], "chemical": [], "value": [], "sigma": []}
     for i, tm in enumerate(times):
         cs = range(ncell[i]) if cells is None else [c for c in cells if c < ncell[i]]
         for c in cs:
             for name in chemicals:
                 v = float(pred[i, c, names.index(name)])
+                cols["sigma"].append(abs(v) * noise)
                 if noise:
                     v *= 1.0 + noise * rng.standard_normal()
                 if missing and rng.uniform() < missing:
@@ -1595,6 +1845,8 @@ def synthetic_columns(model: AbstractModel, tissue_or_history, times, *, chemica
                 cols["chemical"].append(name)
                 cols["value"].append(v)
     out = {k: np.asarray(v, object if k == "chemical" else float) for k, v in cols.items()}
+    if not (sigma and noise):
+        del out["sigma"]
     if by_position:
         del out["cell"]
     else:

@@ -7,18 +7,27 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
     params = ["D", "aux_breakdown"]      # required: parameters to fit ("D[0]", VirtualLeaf names)
     setting = "auto"                     # "fixed" tissue | "growth" (replay a recorded growth run)
                                          # | "auto": growth when any mechanics/growth effect is on
-    loss = "mse"                         # "mse" | "sse" | "log_mse" | "huber" (huber_delta)
-    optimizer = "adam"                   # "adam" | "adamw" | "sgd" | "rmsprop" | "adabelief"
-    learning_rate = 0.05                 # peak learning rate
-    schedule = "warmup_cosine"           # "constant" | "warmup_cosine" | "cosine" | "exponential"
-    warmup_steps = 15                    # default 5 % of steps
-    end_fraction = 0.01                  # final learning rate / peak
-    steps = 300
-    clip = 1.0                           # global-norm gradient clipping (0: off)
-    tol = 1e-8                           # early stop: relative improvement over `patience` steps
-    patience = 60                        # default max(50, steps // 5)
-    loss_tol = 0.0                       # early stop once the loss is below this (0: off)
-    adjoint = "recursive"                # "recursive" (RecursiveCheckpointAdjoint) | "direct"
+    loss = "mse"                         # "mse" | "sse" | "log_mse" | "huber" (huber_delta);
+                                         # log_mse for multiplicative (relative) noise
+    optimizer = "auto"                   # "auto": "lm" (Levenberg-Marquardt) for mse/sse/log_mse
+                                         # with <= 12 parameters, else "bfgs" (optimistix) |
+                                         # optax: "adam" | "adamw" | "sgd" | "rmsprop" | "adabelief"
+    steps = 300                          # at most this many iterations
+    gtol = 1e-6                          # converged: scaled gradient |g_i| / H_ii <= gtol and
+    xtol = 1e-6                          #   last step <= xtol, in the fitted (log) space
+    profile = ["D"]                      # profile-likelihood intervals of 1 or 2 parameters
+    profile_points = 13                  #   (profile.png, profile.csv)
+    learning_rate = 0.05                 # optax only: peak learning rate
+    schedule = "warmup_cosine"           # optax only: "constant" | "warmup_cosine" | "cosine" |
+                                         #   "exponential"
+    warmup_steps = 15                    # optax only: default 5 % of steps
+    end_fraction = 0.01                  # optax only: final learning rate / peak
+    clip = 1.0                           # optax only: global-norm gradient clipping (0: off)
+    tol = 1e-8                           # optax only: "stalled" when the relative improvement
+    patience = 60                        #   over `patience` steps is below tol (max(50, steps//5))
+    loss_tol = 0.0                       # optax only: stop once the loss is below this (0: off)
+    adjoint = "recursive"                # reverse-mode gradients (BFGS, optax): "recursive"
+                                         # (RecursiveCheckpointAdjoint) | "direct"
     starts = 1                           # > 1: multi-start (vmapped), within a factor `spread`
     spread = 5.0
     seed = 0
@@ -38,6 +47,7 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
     times = [10.0, 25.0, 50.0]
     chemicals = ["morphogen"]            # default: all
     noise = 0.0                          # relative Gaussian noise
+    sigma = false                        # write a sigma column (noise x the true value)
     missing = 0.0                        # fraction of values left out (NaN)
     by_position = false                  # x, y columns instead of cell indices
     seed = 0
@@ -45,8 +55,11 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
 Paths are relative to the fit file. The growth setting runs the scene's simulation for
 ``run.steps`` steps (with the ``[model]`` values) once, records it and replays the chemistry.
 Outputs in DIR: ``params.csv``, ``correlation.csv``, ``loss.csv``, ``loss.png``,
-``predictions.csv``, ``predicted_vs_observed.png``, ``summary.txt``, ``fit.toml`` (the input).
-Errors print ``jaxleaf: error: FILE: KEY: message`` and return 2; a failed fit returns 1.
+``predictions.csv``, ``predicted_vs_observed.png``, ``summary.txt``, ``fit.toml`` (the input),
+``profile.csv`` and ``profile.png`` (with ``profile``).
+Errors print ``jaxleaf: error: FILE: KEY: message`` and return 2; a fit that did not converge
+(stopped "max_steps" or "stalled": the summary says so in a WARNING line) or whose solve failed
+returns 1, its outputs written.
 """
 
 from __future__ import annotations
@@ -65,9 +78,11 @@ import numpy as np
 from ._fit import (
     LOSSES,
     SCHEDULES,
+    SOLVERS,
     FitError,
     FitResult,
     GrowthHistory,
+    best_of,
     fit,
     fit_batch,
     record_history,
@@ -80,17 +95,19 @@ FIT_KEYS = {
     "schedule": str, "warmup_steps": int, "end_fraction": float, "steps": int, "clip": float,
     "tol": float, "patience": int, "loss_tol": float, "adjoint": str, "starts": int,
     "spread": float, "seed": int, "uncertainty": bool, "huber_delta": float, "start": dict,
-    "bounds": dict, "initial": dict,
+    "bounds": dict, "initial": dict, "gtol": float, "xtol": float, "profile": list,
+    "profile_points": int,
 }
 DATA_KEYS = {"file": str}
 SYNTHETIC_KEYS = {"truth": dict, "times": list, "chemicals": list, "cells": list, "noise": float,
-                  "missing": float, "by_position": bool, "seed": int}
-OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
+                  "missing": float, "by_position": bool, "seed": int, "sigma": bool}
+OPTIMIZERS = SOLVERS
 SETTINGS = ("auto", "fixed", "growth")
-FIT_DEFAULTS = dict(setting="auto", loss="mse", optimizer="adam", learning_rate=0.05,
+FIT_DEFAULTS = dict(setting="auto", loss="mse", optimizer="auto", learning_rate=0.05,
                     schedule="warmup_cosine", warmup_steps=None, end_fraction=0.01, steps=300,
                     clip=1.0, tol=1e-8, patience=None, loss_tol=0.0, adjoint="recursive",
-                    starts=1, spread=5.0, seed=0, uncertainty=True, huber_delta=1.0)
+                    starts=1, spread=5.0, seed=0, uncertainty=True, huber_delta=1.0,
+                    gtol=1e-6, xtol=1e-6, profile=[], profile_points=13)
 
 
 @dataclasses.dataclass
@@ -184,10 +201,20 @@ def load_fit(path, sets=()) -> FitConfig:
     for key, allowed in (("setting", SETTINGS), ("loss", LOSSES), ("optimizer", OPTIMIZERS),
                          ("schedule", SCHEDULES), ("adjoint", ("recursive", "direct"))):
         _choice(p, f"fit.{key}", fopt[key], allowed)
-    for key, lo in (("steps", 1), ("patience", 1), ("starts", 1)):
+    for key, lo in (("steps", 1), ("patience", 1), ("starts", 1), ("profile_points", 5)):
         if fopt[key] is not None and fopt[key] < lo:
             raise FitError(f"must be >= {lo}", f"fit.{key}", p)
-    for key in ("learning_rate", "spread"):
+    if not all(isinstance(x, str) for x in fopt["profile"]) or len(fopt["profile"]) > 2:
+        raise FitError("expected a list of one or two fitted parameter names",
+                       "fit.profile", p)
+    for n in fopt["profile"]:
+        if n not in fopt["params"]:
+            raise FitError(f"{n!r} is not fitted; allowed: {', '.join(fopt['params'])}",
+                           "fit.profile", p)
+    if fopt["loss"] == "huber" and fopt["optimizer"] == "lm":
+        raise FitError("'lm' needs a least-squares loss (mse, sse, log_mse); use 'bfgs' or "
+                       "'auto' with loss = 'huber'", "fit.optimizer", p)
+    for key in ("learning_rate", "spread", "gtol", "xtol"):
         if fopt[key] <= 0:
             raise FitError("must be > 0", f"fit.{key}", p)
     if "file" not in data:
@@ -255,20 +282,15 @@ def prepare(cfg: FitConfig, progress: bool = False):
     return sim.chemistry.model, history, sim.chemistry
 
 
-def _optimizer(name):
-    import optax
-
-    return {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd,
-            "rmsprop": optax.rmsprop, "adabelief": optax.adabelief}[name]
-
-
 def run_fit(cfg: FitConfig, progress: bool = True, stream=None) -> FitResult | list:
     """Run the fit of a loaded fit file; returns the :class:`FitResult` (the best of a
     multi-start, the others in ``result.members``)."""
     f = cfg.fit
     model, source, chem = prepare(cfg, progress)
     kw = dict(bounds=f.get("bounds"), start=f.get("start"), loss=f["loss"],
-              optimizer=_optimizer(f["optimizer"]), learning_rate=f["learning_rate"],
+              optimizer=f["optimizer"], gtol=f["gtol"], xtol=f["xtol"],
+              profile=f["profile"], profile_points=f["profile_points"],
+              learning_rate=f["learning_rate"],
               schedule=f["schedule"], steps=f["steps"], warmup_steps=f["warmup_steps"],
               end_fraction=f["end_fraction"], clip=f["clip"] or None, tol=f["tol"],
               patience=f["patience"], loss_tol=f["loss_tol"] or None, adjoint=f["adjoint"],
@@ -278,9 +300,7 @@ def run_fit(cfg: FitConfig, progress: bool = True, stream=None) -> FitResult | l
         if f["starts"] > 1:
             res = fit_batch(model, source, cfg.data_file, f["params"], n_starts=f["starts"],
                             spread=f["spread"], seed=f["seed"], **kw)
-            best = min(res, key=lambda r: r.loss if math.isfinite(r.loss) else math.inf)
-            best.members = res
-            return best
+            return best_of(res)
         return fit(model, source, cfg.data_file, f["params"], **kw)
     except FitError as e:
         raise e.located(cfg.path) from None
@@ -319,7 +339,8 @@ def make_synthetic(path, out=None) -> Path:
                                  cells=syn.get("cells"), noise=syn.get("noise", 0.0),
                                  seed=syn.get("seed", 0), by_position=syn.get("by_position",
                                                                               False),
-                                 missing=syn.get("missing", 0.0), chemistry=chem, cfg=chem.cfg)
+                                 missing=syn.get("missing", 0.0), chemistry=chem, cfg=chem.cfg,
+                                 sigma=syn.get("sigma", False))
     except FitError as e:
         raise e.located(p) from None
     return write_data_csv(cols, out or cfg.data_file)
@@ -365,7 +386,9 @@ def main(argv=None) -> int:
     shutil.copyfile(cfg.path, out / "fit.toml")
     print(res.summary())
     print(f"output:   {out}")
-    for k in ("params", "loss_png", "predicted_png"):
+    for k in ("params", "loss_png", "predicted_png", "profile_png"):
+        if k not in paths:
+            continue
         print(f"{k + ':':10s}{paths[k]}")
     return 0 if res.ok else 1
 

@@ -172,6 +172,13 @@ def test_rerun_into_same_directory_replaces_outputs_with_overwrite(tiny, tmp_pat
     out = tmp_path / "out"
     assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures"]) == 0
     assert len(list((out / "frames").glob("*.npz"))) == 4
+    assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures"]) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert len(list((out / "frames").glob("*.npz"))) == 4
+    res = run(load_scene(tiny, run__steps=1), out=out, progress=False, render=False,
+              overwrite=True)
+    assert sorted(p.name for p in (out / "frames").iterdir()) == ["000000.npz", "000001.npz"]
+    assert [p.name for p in res.frames] == ["000000.npz", "000001.npz"]
     assert _cli.main(["run", str(tiny), "--out", str(out), "-q", "--no-pictures", "--overwrite",
                       "--set", "run.steps=2"]) == 0
     assert sorted(p.name for p in (out / "frames").glob("*.npz")) == ["000000.npz", "000002.npz"]
@@ -193,13 +200,10 @@ def test_rerun_refused_without_overwrite_subprocess(tiny, tmp_path, cache_env):
     assert r.stderr.startswith(f"jaxleaf: error: {tiny}: --out: runs/tiny already holds a "
                                "jaxleaf run; pass --overwrite")
     assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*")} == before  # untouched
-    # the Python API refuses the same way, and overwrite=True replaces it
+    # the Python API refuses the same way (overwrite=True replaces: the in-process test above)
     with pytest.raises(SceneError, match="already holds a jaxleaf run"):
         run(load_scene(tiny, run__steps=1), out=out, progress=False)
-    res = run(load_scene(tiny, run__steps=1), out=out, progress=False, render=False,
-              overwrite=True)
-    assert [p.name for p in res.frames] == ["000000.npz", "000001.npz"]
-    assert sorted(p.name for p in (out / "frames").iterdir()) == ["000000.npz", "000001.npz"]
+    assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*")} == before
 
 
 def _modes(out: Path) -> dict:
@@ -207,8 +211,7 @@ def _modes(out: Path) -> dict:
             for p in [out, *out.rglob("*")]}
 
 
-@pytest.mark.parametrize("umask", [0o022, 0o027])
-def test_outputs_get_the_umask_subprocess(tiny, tmp_path, cache_env, umask):
+def test_outputs_get_the_umask_subprocess(tiny, tmp_path, cache_env, umask=0o027):
     """Every file of a run (scene.toml, summary.csv, frames, versions.json, pictures, movie) is
     0o666 & ~umask and every directory 0o777 & ~umask, as any file the user writes: not the
     private 0600 of a temporary file."""

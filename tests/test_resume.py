@@ -345,6 +345,7 @@ def test_run_writes_no_partial_files_and_cleans_stale_temporaries(tmp_path, grow
     resume(out, progress=False, sets=["run.steps=6"])
     assert not [p for p in out.rglob(".*")]
     assert_only_complete_files(out)
-    run(load_scene(grow_scene, run__steps=2), out=out, progress=False, render=True)
+    run(load_scene(grow_scene, run__steps=2), out=out, progress=False, render=True,
+        overwrite=True)
     assert not [p for p in out.rglob(".*")]
     assert sorted(p.name for p in (out / "pictures").iterdir()) == ["000000.png", "000002.png"]

@@ -60,14 +60,17 @@ def test_steady_state_source_decay_chain(convention):
 
 def test_conservation_over_growth_and_divisions():
     """Diffusion only, no sources/sinks, closed (no-flux) outside: the total amount sum(c * area)
-    is conserved through relaxation (dilution), 50+ divisions (daughters share by area) and the
-    solves themselves (Runge-Kutta preserves linear invariants)."""
+    of the *initial* tissue (step 0) is conserved through the first relaxation, every later one
+    (dilution), 50+ divisions (daughters share by area) and the solves themselves (Runge-Kutta
+    preserves linear invariants). Before the dilution reference was taken at bind time, the first
+    step lost 6.5 % of the amount here."""
     t = hex_tissue(3, 3, radius=10.0)
     rng = np.random.default_rng(0)
     model = Diffusion(D=(0.05,))
     chem = Chemistry(model, rd_dt=5.0)
     chem.initial_conditions(t)
     t.chem = rng.uniform(0.5, 2.0, (t.n_cells, 1))
+    total0 = float(np.sum(t.chem[:, 0] * t.areas()))
     sim = Simulation(t, params=MechParams(mc_stepsize=1.0),
                      mechanics=MechanicsOptions(criterion="fixed", max_sweeps=20),
                      topology=TopologyOptions(), housekeeping=ConstantGrowth(
@@ -81,8 +84,77 @@ def test_conservation_over_growth_and_divisions():
             break
     assert divisions >= 50, divisions
     totals = np.asarray(totals)
-    np.testing.assert_allclose(totals, totals[0], rtol=1e-9)
+    np.testing.assert_allclose(totals, total0, rtol=1e-9)
     assert np.ptp(t.chem[:, 0]) > 0  # not trivially uniform
+
+
+def test_conservation_from_a_leafml_file():
+    """A tissue read from VirtualLeaf's LeafML file (auxin_growth.xml: 4 cells, its stored auxin
+    concentrations as the one chemical of a closed diffusion model) grown through divisions:
+    the amount of the file's state, at the file's geometry, is conserved from step 0."""
+    from pathlib import Path
+
+    from jaxleaf import read_leafml
+
+    t = read_leafml(Path(__file__).parents[1] / "configs" / "leaves" / "auxin_growth.xml.gz")
+    c0 = t.chem[:, :1].copy()
+    chem = Chemistry(Diffusion(D=(0.05,)), rd_dt=5.0)
+    chem.initial_conditions(t)  # names the chemical "c", walls empty
+    t.chem = c0
+    total0 = float(np.sum(c0[:, 0] * t.areas()))
+    sim = Simulation(t, params=MechParams(mc_stepsize=1.0),
+                     mechanics=MechanicsOptions(criterion="fixed", max_sweeps=20),
+                     topology=TopologyOptions(), housekeeping=ConstantGrowth(
+                         cell_expansion_rate=100.0), chemistry=chem, seed=1)
+    a_start = t.areas().sum()
+    for _ in range(12):
+        sim.step()
+        assert float(np.sum(t.chem[:, 0] * t.areas())) == pytest.approx(total0, rel=1e-9)
+    assert t.n_cells > 4 and t.areas().sum() > 1.2 * a_start  # it grew and divided
+
+
+def test_unbound_chemistry_with_dilution_is_an_error():
+    """Without bind, the amounts of the initial tissue are unknown: the first solve refuses
+    (it used to take its reference after the first relaxation, losing that area change)."""
+    t = hex_tissue(2, 2, radius=10.0)
+    m = Diffusion(D=(0.05,))
+    m.initial_conditions(t)
+    chem = Chemistry(m, rd_dt=1.0)
+    with pytest.raises(ChemistryError, match="step 3.*bind"):
+        chem.solve(pack(t), step=3)
+    Chemistry(m, rd_dt=1.0, dilution=False).solve(pack(t), step=3)  # no reference needed
+
+
+def test_degenerate_cell_or_wall_is_an_error_naming_it():
+    """A live cell of non-positive area or a live wall of zero length has undefined fluxes: the
+    solve fails naming the cell or wall and the step (instead of giving it zero flux)."""
+    t = grid(3, 1, size=10.0)
+    chem = Chemistry(Diffusion(D=(0.05,)), rd_dt=1.0)
+    chem.initial_conditions(t)
+    t.chem[:, 0] = [1.0, 2.0, 3.0]
+    # collapse the right-hand cell 2 onto a segment: area 0, its top and bottom walls length 0
+    ring = np.asarray(t.cells[2])
+    xs = t.pos[ring, 0]
+    right = ring[xs > xs.min() + 1e-9]
+    t.pos[right, 0] = xs.min()
+    t.touch()
+    with pytest.raises(ChemistryError) as ei:
+        chem.solve(pack(t), step=7)
+    msg = str(ei.value)
+    assert "step 7" in msg and "cells [2]" in msg and "non-positive area" in msg
+    assert "\n" not in msg
+    assert not bool(integrate(chem.model, pack(t), 1.0).ok)  # the pure API flags it too
+    # the wall between cells 0 and 1 shrunk to a point (both cells stay triangles of area 50)
+    t = grid(2, 1, size=10.0)
+    chem.initial_conditions(t)
+    shared = sorted(set(t.cells[0]) & set(t.cells[1]))
+    t.pos[shared] = t.pos[shared].mean(axis=0)
+    assert np.all(t.areas() > 0)
+    with pytest.raises(ChemistryError) as ei:
+        chem.solve(pack(t), step=2)
+    msg = str(ei.value)
+    assert "step 2" in msg and "(between cells [(0, 1)])" in msg and "zero length" in msg
+    assert not bool(integrate(chem.model, pack(t), 1.0).ok)
 
 
 def test_pin_conserved_between_membranes_and_cytosol():

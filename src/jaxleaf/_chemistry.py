@@ -17,8 +17,13 @@ VirtualLeaf (Merks et al. 2011), which adds wall fluxes to the cell values witho
 area (cell values are then per-cell amounts and a big cell changes as fast as a small one).
 
 Growth dilutes: with ``dilution=True`` (the default in the physical convention) the concentrations
-are rescaled at the start of each solve by ``area_at_last_solve / area_now``, so amounts are
-carried through relaxation and divisions (daughters share the parent's amount by area).
+are rescaled at the start of each solve by ``reference_area / area_now``, so amounts are carried
+through relaxation and divisions (daughters share the parent's amount by area). The reference is
+each cell's area when its concentrations were last set: the bound tissue's areas at
+:meth:`Chemistry.bind` (the initial state, e.g. a LeafML file's geometry with its stored
+concentrations), then the areas of each solve, split between daughters at divisions. So the
+amounts ``sum(c * area)`` of the initial tissue are what the first solve starts from: the first
+relaxation's area change is diluted like every later one.
 
 Geometry (areas, wall lengths) is taken from the relaxed state and held constant over a solve.
 Solver: diffrax, Tsit5 (default) / Dopri5 / Dopri8 / Kvaerno5 (stiff) with a PID controller whose
@@ -218,7 +223,17 @@ def solve_raw(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None, saveat=None, 
     c, w = sol.ys  # leading axis: the save times
     finite = (jnp.all(jnp.isfinite(jnp.where(ctx.cell.mask[:, None], c, 0.0)))
               & jnp.all(jnp.isfinite(jnp.where(ctx.side_mask[..., None], w, 0.0))))
-    return sol, (sol.result == diffrax.RESULTS.successful) & finite
+    return sol, (sol.result == diffrax.RESULTS.successful) & finite & geometry_ok(ctx)
+
+
+def geometry_ok(ctx: Context) -> jnp.ndarray:
+    """``()`` bool: every live cell has a positive area and every live wall a positive length.
+
+    The vector field guards ``1 / area`` and ``1 / length`` with a double ``where`` (so padding
+    never makes NaN gradients), which would give a degenerate live cell or wall zero flux; this
+    check makes such a solve fail instead (``ok`` False; :meth:`Chemistry.solve` names them)."""
+    return (jnp.all(jnp.where(ctx.cell.mask, ctx.cell.area > 0, True))
+            & jnp.all(jnp.where(ctx.wall.mask, ctx.wall.length > 0, True)))
 
 
 def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
@@ -315,6 +330,26 @@ def _solve_step(model, state, fields, ref_area, cfg, rd_dt, dt0):
     return sol, chem, ctx.cell.area
 
 
+def _degenerate_geometry(state: TissueState) -> str:
+    """'' or a description of the live cells with area <= 0 and live walls of length <= 0."""
+    cm = np.asarray(state.cell_mask)
+    a = np.asarray(cell_areas(state))
+    wm = np.asarray(state.wall_mask)
+    ln = np.asarray(wall_lengths(state))
+    C = cm.shape[0]
+    out = []
+    cells = np.nonzero(cm & ~(a > 0))[0]
+    if cells.size:
+        out.append(f"cells {cells[:10].tolist()} have non-positive area "
+                   f"{[float(f'{x:.3g}') for x in a[cells[:10]]]}")
+    walls = np.nonzero(wm & ~(ln > 0))[0]
+    if walls.size:
+        wc = np.asarray(state.wall_cells)
+        pairs = [(int(wc[w, 0]), int(wc[w, 1]) if wc[w, 1] < C else -1) for w in walls[:10]]
+        out.append(f"walls {walls[:10].tolist()} (between cells {pairs}) have zero length")
+    return "; ".join(out)
+
+
 class Chemistry:
     """The chemistry stage of a :class:`jaxleaf._simulate.Simulation`.
 
@@ -373,9 +408,12 @@ class Chemistry:
 
     def bind(self, tissue: Tissue) -> None:
         """Remember the host tissue (modified in place by the Simulation) for the model's
-        per-cell fields, and forget the dilution reference."""
+        per-cell fields, and take its cell areas as the dilution reference: the tissue's
+        concentrations are read as amounts ``c * area`` at *this* geometry, so bind the tissue
+        in the state its chemicals describe (a Simulation is then built on it, as
+        :meth:`jaxleaf.Scene.simulation` does)."""
         self._tissue = tissue
-        self._ref_area = None
+        self._ref_area = (np.asarray(tissue.areas(), float).copy() if self.dilution else None)
 
     def initial_conditions(self, tissue: Tissue, seed: int = 0, **kw) -> Tissue:
         """``model.initial_conditions(tissue, seed, **kw)``, then :meth:`bind`."""
@@ -400,7 +438,11 @@ class Chemistry:
         """After host divisions: split the dilution reference areas of parents between daughters
         (by their current areas), then let the model distribute chemicals/fields."""
         self._tissue = tissue
-        if self._ref_area is not None and len(self._ref_area) + len(divisions) == tissue.n_cells:
+        if self._ref_area is not None and len(self._ref_area) + len(divisions) != tissue.n_cells:
+            raise ChemistryError(f"on_divide: {len(divisions)} divisions of "
+                                 f"{len(self._ref_area)} cells do not give the tissue's "
+                                 f"{tissue.n_cells} cells (dilution reference areas lost)")
+        if self._ref_area is not None:
             ref = list(self._ref_area)
             areas = tissue.areas()
             for d in divisions:
@@ -410,8 +452,6 @@ class Chemistry:
                 ref[p] = r * areas[p] / tot
                 ref.append(r * areas[q] / tot)
             self._ref_area = np.asarray(ref)
-        else:
-            self._ref_area = None
         self.model.on_divide(tissue, divisions)
 
     # ------------------------------------------------------------------ device side
@@ -423,7 +463,17 @@ class Chemistry:
         C = state.cell_mask.shape[0]
         n_live = int(np.sum(np.asarray(state.cell_mask)))
         ref = np.zeros(C)
-        if self.dilution and self._ref_area is not None and len(self._ref_area) == n_live:
+        if self.dilution:
+            # No silent fallback to "no dilution": without the reference the amounts of the
+            # first relaxation (or of cells added behind on_divide's back) would be lost.
+            if self._ref_area is None:
+                raise ChemistryError(f"chemistry solve at step {step}: no dilution reference "
+                                     "areas; call Chemistry.bind(tissue) (or "
+                                     "initial_conditions) on the initial tissue before the run")
+            if len(self._ref_area) != n_live:
+                raise ChemistryError(f"chemistry solve at step {step}: {n_live} live cells but "
+                                     f"{len(self._ref_area)} dilution reference areas (cells "
+                                     "were added without Chemistry.on_divide)")
             ref[:n_live] = self._ref_area
         fields = self.fields(C)
         dt = state.pos.dtype
@@ -445,6 +495,10 @@ class Chemistry:
                  and len(self._tissue.chem_names) == state.chem.shape[1]
                  else self.model.cell_chemicals)
         n_live = int(np.sum(np.asarray(state.cell_mask)))
+        geo = _degenerate_geometry(state)
+        if geo:
+            return (f"chemistry solve failed at step {step} (t = {float(state.time):g}): {geo}; "
+                    "the fluxes of such a cell or wall are undefined (1 / area, 1 / length)")
         reason = diffrax.RESULTS[sol.result] if not bool(sol.result == diffrax.RESULTS.successful) \
             else "non-finite values"
         reason = reason or "non-finite values"

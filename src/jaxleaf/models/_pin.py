@@ -1,5 +1,9 @@
 """Shared PIN machinery (Tutorials 4-5, AuxinGrowth; Jonsson et al. 2006, Smith et al. 2006,
 Merks et al. 2007): up-the-gradient PIN polarisation and PIN-driven active auxin export.
+:func:`pin_rates` is Tutorial 4/5's ``PINflux``; the auxin-induced PIN production and breakdown of
+:class:`PinModel`'s cell dynamics are *not* in the tutorials (AuxinGrowth's and the leaf plugin's
+parameters ``pin_prod``, ``pin_prod_in_epidermis``, ``pin_breakdown``), so
+:class:`~jaxleaf.models.Venation` (the tutorials) does not use them.
 
 Conventions: cell chemical 0 is auxin, cell chemical 1 cytosolic PIN ``P_i``; wall chemical 0 is
 membrane PIN ``P_ij`` (an amount on cell i's side of the wall facing j).
@@ -61,7 +65,8 @@ def auxin_boundary(model, c1, wall: WallView):
 
 
 class PinModel(AbstractModel):
-    """Base of the PIN models (:class:`~jaxleaf.models.Venation`,
+    """Base of the PIN models (:class:`~jaxleaf.models.Venation`, which overrides the cell
+    dynamics, transport and boundary fluxes with Tutorial 5's exactly,
     :class:`~jaxleaf.models.LeafVenation`, :class:`~jaxleaf.models.AuxinGrowth`): cell chemicals
     ``(auxin, pin)``, wall chemical ``pin``, and the shared dynamics; subclasses declare the
     parameters (``D``, ``k1``, ``k2``, ``r``, ``kr``, ``km``, ``ka``, ``transport_rate``,

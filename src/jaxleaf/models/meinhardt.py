@@ -13,6 +13,9 @@ with diffusion ``D = (0, 0.002, 0.018, 0.02)`` per unit wall length. The margin 
 cells with ``Y < 0.5`` grow by ``max(0, (1 - vessel_inh_level * S) * cell_expansion_rate)`` and
 "vessel" cells (``Y >= 0.5``, given cell type 1) by ``vessel_expansion_rate``. Division at
 ``rel_cell_div_threshold * base_area``. Parameters: VirtualLeaf's defaults (MODEL.md).
+
+``A^2 S / H`` is divided as written: a live cell with ``H = 0`` is an error of the solve
+(:class:`jaxleaf._chemistry.ChemistryError` naming the step and the cell), never a zero rate.
 """
 
 from __future__ import annotations
@@ -51,8 +54,12 @@ class Meinhardt(AbstractModel):
 
     def cell_dynamics(self, x, cell):
         Y, A, H, S = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
-        Hs = jnp.where(H > 0, H, 1.0)
-        act = jnp.where(H > 0, self.c * A * A * S / Hs, 0.0)
+        # As VirtualLeaf (MeinhardtPlugin::CellDynamics): a plain A^2 S / H. The dynamics keep
+        # H > 0 (dH/dt >= 0 at H = 0); a live cell with H = 0 makes this rate non-finite and the
+        # solve fails naming the cell (no repair). Padded cells (H = 0) are masked here only so
+        # that gradients through the caller's mask stay finite.
+        Hs = jnp.where(cell.mask, H, 1.0)
+        act = self.c * A * A * S / Hs
         dY = self.d * A - self.e * Y + Y * Y / (1 + self.f * Y * Y)
         dA = act - self.mu * A + self.rho0 * Y
         dH = self.c * A * A * S - self.nu * H + self.rho1 * Y

@@ -369,10 +369,115 @@ DIV_POLY = [
 
 
 def test_division_reusing_an_off_line_node_keeps_daughters_simple():
-    t = jl.Tissue(pos=np.array(DIV_POLY), cells=[list(range(len(DIV_POLY)))])
+    """The cut of DIV_POLY would reuse a node off the cut line (collapse threshold 0.204) and
+    leave a non-simple daughter: divide_cell falls back to the exact crossing points, so the
+    cell *is* divided, exactly as with threshold 0, both daughters simple, area conserved."""
+    def fresh():
+        return jl.Tissue(pos=np.array(DIV_POLY), cells=[list(range(len(DIV_POLY)))])
+
+    t = fresh()
     assert_valid(t)
-    divide_cell(t, 0, 2.7558423228727444, 0.2041025349138392)
-    assert_valid(t)  # divided validly (or refused, unchanged)
+    a0 = t.areas().sum()
+    r = divide_cell(t, 0, 2.7558423228727444, 0.2041025349138392)
+    assert r is not None and t.n_cells == 2
+    assert_valid(t)
+    assert t.areas().sum() == pytest.approx(a0, rel=1e-12)
+    exact = fresh()
+    assert divide_cell(exact, 0, 2.7558423228727444, 0.0) is not None
+    np.testing.assert_array_equal(t.pos, exact.pos)
+    assert t.cells == exact.cells
+    # the cut's two end nodes are new nodes on the cut line (no node was reused)
+    from jaxleaf._topology import division_plan
+    _, cen, axis = division_plan(np.array(DIV_POLY))
+    assert len(r.new_nodes) >= 2
+    for v in r.new_nodes[:2]:
+        assert abs((t.pos[v] - cen) @ axis) < 1e-9
+
+
+#: A C-shaped cell, open to the right: its cut (through the centroid x = 28.1, perpendicular to
+#: the long x axis) crosses both arms, four elements
+C_POLY = [(0, 0), (60, 0), (60, 10), (10, 10), (10, 20), (60, 20), (60, 30), (0, 30)]
+
+
+def test_refused_division_changes_nothing():
+    """A division that cannot be made (the C cell's cut crosses four elements) is refused and
+    leaves every array of the tissue as it was (VirtualLeaf would still halve the target
+    area); the same call on the C's convex hull does divide, so the check can fail."""
+    from jaxleaf._topology import division_plan
+
+    def tissue(poly):
+        t = jl.Tissue(pos=np.array(poly, float), cells=[list(range(len(poly)))])
+        t.cell["target_area"] = np.array([900.0])
+        t.cell["target_length"] = np.array([60.0])
+        t.cell["lambda_length"] = np.array([2.0])
+        assert_valid(t)
+        return t
+
+    t = tissue(C_POLY)
+    assert len(division_plan(t.pos[t.cells[0]])[0]) == 4
+    before = t.copy()
+    assert divide_cell(t, 0, L_T) is None
+    np.testing.assert_array_equal(t.pos, before.pos)
+    assert t.cells == before.cells
+    for k, v in before.cell.items():
+        np.testing.assert_array_equal(t.cell[k], v, err_msg=k)
+    assert t.n_nodes == before.n_nodes and t.base_area == before.base_area
+    u = tissue([(0, 0), (60, 0), (60, 30), (0, 30)])  # the C's convex hull
+    r = divide_cell(u, 0, L_T)
+    assert r is not None and u.n_cells == 2
+    assert u.cell["target_area"].tolist() == [450.0, 450.0]
+    assert_valid(u)
+
+
+@pytest.mark.parametrize("threshold,reused", [(0.05, True), (0.04, False)])
+def test_collapse_threshold_off_a_node(threshold, reused):
+    """The cut of a 20 x 10 rectangle (x = 10) crosses its bottom element (9.5, 0) -> (20, 0) at
+    0.5 / 10.5 = 0.048 of its length from the node at 9.5, and the top one half way: with
+    collapse_node_threshold 0.05 the cut reuses that node (the wall ends at (9.5, 0)), with
+    0.04 it splits the element at (10, 0); the top element is split either way."""
+    pos = np.array([(0, 0), (9.5, 0), (20, 0), (20, 10), (0, 10)], float)
+    t = jl.Tissue(pos=pos, cells=[[0, 1, 2, 3, 4]])
+    r = divide_cell(t, 0, L_T, threshold)
+    assert r is not None
+    assert_valid(t)
+    shared = set(t.cells[0]) & set(t.cells[1])
+    bottom = [v for v in shared if abs(t.pos[v, 1]) < 1e-12]
+    top = [v for v in shared if abs(t.pos[v, 1] - 10) < 1e-12]
+    assert len(bottom) == 1 and len(top) == 1
+    np.testing.assert_allclose(t.pos[top[0]], (10.0, 10.0))
+    if reused:
+        assert bottom[0] == 1 and bottom[0] not in r.new_nodes
+    else:
+        assert bottom[0] >= 5 and bottom[0] in r.new_nodes
+        np.testing.assert_allclose(t.pos[bottom[0]], (10.0, 0.0))
+
+
+def test_yielding_skips_elements_touching_fixed_nodes():
+    """VirtualLeaf (Mesh::DisplaceNodes queues for InsertNodes only elements whose two nodes
+    are free): a long element touching a fixed node never yields, the others do, round after
+    round; with no fixed node every element yields."""
+    t = jl.one_cell(n=10, radius=100.0)  # elements 62 long
+    t.node_fixed[[0, 5]] = True
+    fixed_elements = {(9, 0), (0, 1), (4, 5), (5, 6)}
+    ring0 = list(t.cells[0])
+    assert all((ring0[i], ring0[(i + 1) % 10]) in fixed_elements or
+               not ({ring0[i], ring0[(i + 1) % 10]} & {0, 5}) for i in range(10))
+    new = yield_walls(t, 4 * L_T)
+    assert len(new) == 6  # 10 elements, 4 touch a fixed node
+    for _ in range(3):
+        yield_walls(t, 4 * L_T)
+    assert_valid(t)
+    ring = t.cells[0]
+    k = len(ring)
+    for i in range(k):
+        a, b = ring[i], ring[(i + 1) % k]
+        if (a, b) in fixed_elements:  # still the original, unsplit element
+            assert np.hypot(*(t.pos[b] - t.pos[a])) > 60
+        else:
+            assert not ({a, b} & {0, 5})
+    assert k == 4 + 6 * 8  # each free element split three times over (8 pieces)
+    free = jl.one_cell(n=10, radius=100.0)
+    assert len(yield_walls(free, 4 * L_T)) == 10
 
 
 @pytest.mark.slow

@@ -186,17 +186,157 @@ def test_same_seed_bit_identical_different_seed_differs():
     assert not (a.n_nodes == c.n_nodes and np.array_equal(a.pos, c.pos))
 
 
+def _uses_cell_length_inputs(fn, s):
+    """Which of the state's ``target_length`` / ``lambda_length`` the traced program of
+    ``fn(state)`` actually reads (dead-code elimination of its jaxpr, nested jits included)."""
+    import equinox as eqx
+    from jax._src.interpreters import partial_eval as pe
+
+    def f(tl, ll):
+        return fn(eqx.tree_at(lambda q: (q.target_length, q.lambda_length), s, (tl, ll)))
+
+    cj = jax.make_jaxpr(f)(s.target_length, s.lambda_length)
+    _, used = pe.dce_jaxpr(cj.jaxpr, [True] * len(cj.jaxpr.outvars))
+    return used, str(cj).count("sqrt")
+
+
 def test_term_not_enabled_is_not_in_program():
-    """A Hamiltonian without cell_length never computes moments (no moment sums traced)."""
+    """A Hamiltonian without cell_length never computes the length term: neither its energy nor
+    a relaxation reads the cells' target length or length weight (dead inputs of the traced
+    program), while with cell_length both do; the length term adds square roots (the cell
+    length and the closed-form eigenvalue) to the energy's program."""
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
-    assert not ham.needs_moments
-    s = pack(jl.grid(2, 2))
-    jaxpr = str(jax.make_jaxpr(lambda st: ham.energy(st, _params()))(s))
     ham2 = jl.Hamiltonian.from_names(ALL)
-    jaxpr2 = str(jax.make_jaxpr(lambda st: ham2.energy(st, _params()))(s))
-    assert len(jaxpr2) > len(jaxpr) and "sqrt" in jaxpr2
+    assert not ham.needs_moments and ham2.needs_moments
+    t = jl.grid(2, 2)
+    t.cell["target_length"] = np.full(4, 12.0)
+    t.cell["lambda_length"] = np.full(4, 2.0)
+    s = pack(t)
+    p = _params()
+    used, n_sqrt = _uses_cell_length_inputs(lambda st: ham.energy(st, p), s)
+    used2, n_sqrt2 = _uses_cell_length_inputs(lambda st: ham2.energy(st, p), s)
+    assert used == [False, False] and used2 == [True, True]
+    assert n_sqrt2 > n_sqrt
+    key = jax.random.PRNGKey(0)
+    used, _ = _uses_cell_length_inputs(lambda st: relax(st, ham, p, key, 2, "fixed")[0].pos, s)
+    used2, _ = _uses_cell_length_inputs(lambda st: relax(st, ham2, p, key, 2, "fixed")[0].pos, s)
+    assert used == [False, False] and used2 == [True, True]
     with pytest.raises(ValueError, match="unknown energy term"):
         jl.Hamiltonian.from_names(("area", "bending"))
+
+
+def test_per_node_criterion_scales_with_the_number_of_movable_nodes():
+    """``per_node`` stops at the first sweep whose accepted dH / (movable nodes) is above
+    -threshold: it takes exactly as many sweeps as ``virtualleaf`` with the threshold times the
+    number of movable nodes, and (on this tissue) a different number than ``virtualleaf`` with
+    the unscaled threshold, so the scaling is what is tested."""
+    t = jl.random_tissue(3, 30)
+    t.cell["target_area"] *= 1.6
+    t.node_fixed[:5] = True
+    s = pack(t)
+    n_mov = int(np.sum(~t.node_fixed))
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    key = jax.random.PRNGKey(7)
+    K = 40
+    # per-sweep accepted dH of the same trajectory (relax folds the sweep index into the key)
+    d = [float(relax(s, ham, _params(), key, k, "fixed")[1].last_dH) for k in range(1, K + 1)]
+    assert d[0] < -n_mov
+    thr = 0.9 * abs(d[8]) / n_mov  # per node: converged after ~10 sweeps (measured 10)
+
+    def first(lim):  # sweeps the criterion "dH > -lim" takes (K: hits the cap)
+        return next((k + 1 for k, x in enumerate(d) if x > -lim), K)
+
+    want_pn, want_vl = first(thr * n_mov), first(thr)
+    assert 3 < want_pn < want_vl
+    _, st = relax(s, ham, _params(energy_threshold=thr), key, K, "per_node")
+    assert int(st.sweeps) == want_pn and not bool(st.hit_cap)
+    _, st = relax(s, ham, _params(energy_threshold=thr * n_mov), key, K, "virtualleaf")
+    assert int(st.sweeps) == want_pn
+    _, st = relax(s, ham, _params(energy_threshold=thr), key, K, "virtualleaf")
+    assert int(st.sweeps) == want_vl
+
+
+def test_margin_weight_only_on_outline_elements():
+    """``rel_perimeter_stiffness`` weighs the elements on the outline, not an interior element
+    joining two margin nodes (the wall between two cells of a 2 x 1 grid: one element, both of
+    its nodes on the margin; VirtualLeaf's "both nodes on the boundary" test would weigh it too,
+    README "Where jaxleaf differs"). Energy by hand, and the exact local dH of moving that
+    wall's bottom node, which changes both kinds of element."""
+    t = jl.grid(2, 1, size=10.0)
+    shared = sorted(set(t.cells[0]) & set(t.cells[1]))
+    assert len(shared) == 2 and np.asarray(pack(t).node_boundary)[shared].all()
+    L = 3.09017
+    ham = jl.Hamiltonian.from_names(("wall_springs",))
+    for w in (1.0, 2.0, 3.5):
+        p = _params(rel_perimeter_stiffness=w, lambda_length=7.0)
+        e = float(ham.energy(pack(t), p))
+        # 6 outline elements of length 10, the interior one counted once per cell
+        assert e == pytest.approx(7.0 * (6 * w + 2) * (10 - L) ** 2, rel=1e-12)
+    bottom = min(shared, key=lambda v: t.pos[v, 1])
+    t2 = t.copy()
+    t2.node_fixed[:] = True
+    t2.node_fixed[bottom] = False
+    s = pack(t2)
+    p = _params(rel_perimeter_stiffness=3.5, lambda_length=7.0, T=1e12, mc_stepsize=2.0)
+    ref = reference_points(s)
+    sums = cell_sums(s, s.pos, ref, moments=False)
+    pos, _, dh, nacc, nprop = colour_batch(s, ham, p, s.pos, ref, sums, int(t2.colour[bottom]),
+                                           jax.random.PRNGKey(1))
+    assert int(nprop) == 1 and int(nacc) == 1
+    x = np.asarray(pos)[bottom]
+    nbrs = set()
+    for r in t.cells:
+        if bottom in r:
+            i = r.index(bottom)
+            nbrs.update((r[i - 1], r[(i + 1) % len(r)]))
+    assert len(nbrs) == 3  # two along the bottom outline, one up the interior wall
+
+    def springs(xb):
+        tot = 0.0
+        for v in nbrs:
+            interior = v in shared
+            ln = np.hypot(*(xb - t.pos[v]))
+            tot += (2 * 1.0 if interior else 3.5) * (ln - L) ** 2
+        return 7.0 * tot
+
+    assert float(dh) == pytest.approx(springs(x) - springs(t.pos[bottom]), rel=1e-9)
+
+
+@pytest.mark.parametrize("proposal", ["disk", "square"])
+def test_proposal_distributions(proposal):
+    """A single free node at T = 1e12 accepts every small move, so the accepted displacements are
+    the proposals: "disk" is uniform in the disk of radius ``mc_stepsize`` (|d| <= r, reaching
+    r; E|d|^2 = r^2 / 2; a quarter inside r / 2), "square" uniform in the square of side
+    ``mc_stepsize`` (VirtualLeaf's; |dx|, |dy| <= r / 2, E|d|^2 = r^2 / 6)."""
+    t = jl.one_cell(n=10, radius=20.0)
+    t.node_fixed[1:] = True
+    s = pack(t)
+    r = 0.8
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    p = _params(T=1e12, mc_stepsize=r)
+    ref = reference_points(s)
+    sums = cell_sums(s, s.pos, ref, moments=False)
+    g = int(t.colour[0])
+
+    def move(key):
+        pos, _, _, nacc, _ = colour_batch(s, ham, p, s.pos, ref, sums, g, key, proposal)
+        return pos[0] - s.pos[0], nacc
+
+    n = 4000
+    d, acc = jax.jit(jax.vmap(move))(jax.random.split(jax.random.PRNGKey(2), n))
+    d = np.asarray(d)
+    assert int(np.sum(acc)) == n
+    rad = np.hypot(d[:, 0], d[:, 1])
+    msq = np.mean(rad ** 2) / r ** 2
+    se = np.std(rad ** 2) / r ** 2 / np.sqrt(n)
+    if proposal == "disk":
+        assert rad.max() <= r * (1 + 1e-12) and rad.max() > 0.98 * r
+        assert abs(msq - 0.5) < 4 * se
+        assert abs(np.mean(rad < r / 2) - 0.25) < 4 * np.sqrt(0.25 * 0.75 / n)
+    else:
+        assert np.abs(d).max() <= r / 2 * (1 + 1e-12) and rad.max() > 0.6 * r
+        assert abs(msq - 1 / 6) < 4 * se
+    assert np.all(np.abs(d.mean(axis=0)) < 4 * d.std(axis=0) / np.sqrt(n))  # no drift
 
 
 def test_float32_relaxation_stays_valid():

@@ -8,7 +8,7 @@ import pytest
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
-from jaxleaf._chemistry import Chemistry, make_context, rates
+from jaxleaf._chemistry import Chemistry, ChemistryError, make_context, rates
 from jaxleaf._simulate import MechanicsOptions, Simulation
 from jaxleaf._stats import cell_neighbours
 from jaxleaf._tissue import WALL_SINK, WALL_SOURCE
@@ -79,12 +79,174 @@ def test_morphogen_growth_run_keeps_one_source_on_the_margin():
     assert int(np.argmax(c)) == int(np.argmax(src))  # the maximum sits at the source
 
 
-# ---------------------------------------------------------------------- venation (Fig. 4)
+# ---------------------------------------------------------------------- venation (Tutorials 4-5)
+#: tutorial5_init.xml (VirtualLeaf2021 data/leaves, shared/virtualleaf-leaves/): the parameters
+#: Tutorial 5 runs with, which Venation's defaults are
+TUTORIAL5 = {"D": 1e-6, "k1": 1.0, "k2": 0.3, "r": 1.0, "kr": 1.0, "km": 1.0, "ka": 1.0,
+             "transport": 0.36, "leaf_tip_source": 0.001, "aux_breakdown": 0.005,
+             "initval": (0.0, 1.0), "cell_expansion_rate": 10.0, "rel_cell_div_threshold": 2.0}
+
+
+def _wall_lengths(t):
+    topo = t.topology
+    d = t.pos[topo.he_next] - t.pos[topo.he_node]
+    ln = np.hypot(d[:, 0], d[:, 1]) * (topo.he_side == 0)
+    return np.bincount(topo.he_wall, ln, minlength=len(topo.wall_keys))
+
+
+def _tutorial5_by_hand(t, p, sink=False):
+    """Tutorial5::CellDynamics, WallDynamics, PINflux and CelltoCellTransport written out wall
+    by wall as in tutorial5.cpp (VirtualLeaf's Mesh::Derivatives; the outside is the boundary
+    polygon, auxin 0 and PIN 0). Returns (cell reactions, transport amounts per cell, membrane
+    rates per wall): VirtualLeaf adds both cell parts without dividing by area. ``sink``: keep
+    VirtualLeaf's transport terms of margin walls (the outside as a zero-auxin cell)."""
+    L = _wall_lengths(t)
+    C = t.n_cells
+    react = np.zeros((C, 2))
+    react[:, 0] = -p["aux_breakdown"] * t.chem[:, 0]
+    amount = np.zeros((C, 2))
+    dw = np.zeros((len(L), 2))
+
+    def chem(i):
+        return (0.0, 0.0) if i < 0 else tuple(t.chem[i])
+
+    def pinflux(this, adj, p_atwall):
+        adj_auxin = chem(adj)[0]
+        receptor = adj_auxin * p["r"] / (p["kr"] + adj_auxin)
+        pi = chem(this)[1]
+        return p["k1"] * pi * receptor / (p["km"] + pi) - p["k2"] * p_atwall
+
+    for w, k in enumerate(t.topology.wall_keys):
+        c1, c2 = k[0], k[1]
+        t1, t2 = t.wall_state[k][:, 0]
+        dw[w] = pinflux(c1, c2, t1), (pinflux(c2, c1, t2) if c2 >= 0 else 0.0)
+        for cell, rate in ((c1, dw[w, 0]), (c2, dw[w, 1])):
+            if cell >= 0:  # dchem[1] = -SumFluxFromWalls(c, PINflux)
+                amount[cell, 1] -= rate
+        a1, a2 = chem(c1)[0], chem(c2)[0]
+        phi = L[w] * p["D"] * (a2 - a1)
+        trans12 = p["transport"] * t1 * a1 / (p["ka"] + a1)
+        trans21 = p["transport"] * t2 * a2 / (p["ka"] + a2)
+        d1, d2 = phi + trans21 - trans12, -phi + trans12 - trans21
+        if c2 < 0 and not sink:
+            d1 = 0.0  # jaxleaf's no-flux outside (the one documented difference)
+        if t.wall_type.get(k) == WALL_SOURCE:
+            d1 += p["leaf_tip_source"] * L[w]
+            d2 += p["leaf_tip_source"] * L[w]
+        amount[c1, 0] += d1
+        if c2 >= 0:
+            amount[c2, 0] += d2
+    return react, amount, dw
+
+
+def _tutorial_tissue(seed=0):
+    """VirtualLeaf-sized 4-cell tissue (2x2 cells of 20 x 20) with two tip source walls and
+    random auxin, cytosolic PIN and membrane PIN on every internal wall side."""
+    t = grid(2, 2, size=20.0)
+    m = Venation()
+    m.initial_conditions(t)
+    rng = np.random.default_rng(seed)
+    t.chem[:] = rng.uniform(0.1, 3.0, (4, 2))
+    for k in t.wall_state:
+        t.wall_state[k][:] = rng.uniform(0.0, 2.0, (2, 1))
+        if k[1] < 0:  # the boundary polygon's side holds nothing
+            t.wall_state[k][1] = 0.0
+    assert sum(v == WALL_SOURCE for v in t.wall_type.values()) == 2
+    return t
+
+
+@pytest.mark.parametrize("tutorial", [5, 4])
+def test_venation_rhs_is_tutorial5_by_hand_on_four_cells(tutorial):
+    """The right-hand side of ``venation`` equals Tutorial 5's equations evaluated by hand on a
+    4-cell tissue (VirtualLeaf's convention: no division by area; and the physical one: the
+    transport amounts divided by area), membranes included; Tutorial 4 is the same with
+    ``aux_breakdown = 0``. Parameters are tutorial5_init.xml's (the model's defaults), with a
+    faster D so that diffusion is visible next to active transport."""
+    p = dict(TUTORIAL5, D=0.05)
+    if tutorial == 4:
+        p["aux_breakdown"] = 0.0
+    m = Venation(D=(p["D"], 0.0), aux_breakdown=p["aux_breakdown"])
+    t = _tutorial_tissue()
+    s = pack(t)
+    keys = t.topology.wall_keys
+    wc = np.asarray(s.wall_cells)[: len(keys)]
+    C = s.cell_mask.shape[0]
+    assert [(int(a), int(b) if b < C else -1) for a, b in wc] == [k[:2] for k in keys]
+    react, amount, dw = _tutorial5_by_hand(t, p)
+    assert np.all(np.abs(amount) > 1e-6)  # every term is exercised
+    dc, dwj = rates(m, s, convention="virtualleaf")
+    np.testing.assert_allclose(np.asarray(dc)[:4], react + amount, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(dwj)[: len(keys), :, 0], dw, rtol=1e-12, atol=1e-15)
+    dc, _ = rates(m, s, convention="physical")
+    np.testing.assert_allclose(np.asarray(dc)[:4], react + amount / t.areas()[:, None],
+                               rtol=1e-12, atol=1e-15)
+    # VirtualLeaf's zero-auxin outside, opt-in
+    react, amount, _ = _tutorial5_by_hand(t, p, sink=True)
+    dc, _ = rates(Venation(D=(p["D"], 0.0), aux_breakdown=p["aux_breakdown"],
+                           outside_sink=1.0), s, convention="virtualleaf")
+    np.testing.assert_allclose(np.asarray(dc)[:4], react + amount, rtol=1e-12, atol=1e-15)
+
+
+def test_venation_defaults_are_tutorial5_and_make_no_pin():
+    """Defaults are tutorial5_init.xml's (read from the file where it is available); no PIN is
+    produced or broken down: a closed tissue conserves cytosolic + membrane PIN exactly."""
+    m = Venation()
+    for k, v in TUTORIAL5.items():
+        got = getattr(m, Venation.param_aliases.get(k, k))
+        got = got[0] if k == "D" else got
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(v), err_msg=k)
+    f = Path(__file__).parents[2] / "shared" / "virtualleaf-leaves" / "tutorial5_init.xml"
+    if f.is_file():
+        _, par = jaxleaf.read_leafml(f, with_params=True)
+        for k, v in TUTORIAL5.items():
+            want = np.ravel(par[k])[: np.size(v)]
+            np.testing.assert_allclose(np.ravel(v), want, err_msg=k)
+    for extension in ("pin_prod", "pin_prod_in_epidermis", "pin_breakdown", "sam_efflux"):
+        assert not hasattr(m, extension), extension
+    t = _tutorial_tissue(1)
+    for k in t.wall_type:
+        t.wall_type[k] = 0  # closed: no source
+    s = pack(t)
+    dc, dw = rates(m, s, convention="virtualleaf")
+    assert abs(float(np.sum(np.asarray(dc)[:4, 1]) + np.sum(np.asarray(dw)))) < 1e-14
+    assert np.abs(np.asarray(dc)[:4, 1]).max() > 1e-3  # PIN does move
+
+
+def test_venation_growth_and_division_are_tutorial5():
+    """CellHouseKeeping: A_T += c / (1 + c) * cell_expansion_rate for every cell, divide past
+    rel_cell_div_threshold * base_area; OnDivide: both daughters get initval[1] cytosolic PIN
+    and an empty membrane on every wall (Tutorial 5), or keep it (Tutorial 4)."""
+    t = _tutorial_tissue(2)
+    m = Venation()
+    s = pack(t)
+    areas = jnp.asarray(np.r_[t.areas(), np.zeros(s.cell_mask.shape[0] - 4)])
+    areas = areas.at[1].set(2.01 * t.base_area)
+    hk = m.housekeeping(s, areas, jnp.asarray(t.base_area))
+    a = t.chem[:, 0]
+    np.testing.assert_allclose(np.asarray(hk.target_area)[:4],
+                               t.cell["target_area"] + a / (1 + a) * 10.0, rtol=1e-14)
+    assert np.asarray(hk.divide)[:4].tolist() == [False, True, False, False]
+    for reset in (1.0, 0.0):
+        u = t.copy()
+        r = divide_cell(u, 1, 3.09017, 0.05)
+        assert r is not None
+        before = {k: v.copy() for k, v in u.wall_state.items()}
+        Venation(reset_membrane_pin=reset).on_divide(u, [r])
+        assert u.chem[r.parent, 1] == u.chem[r.daughter, 1] == 1.0
+        for k, v in u.wall_state.items():
+            for side in (0, 1):
+                mine = k[side] in (r.parent, r.daughter)
+                want = 0.0 if (mine and reset) else before[k][side, 0]
+                assert v[side, 0] == want, (k, side, reset)
+        assert any(before[k][side, 0] > 0 for k in before for side in (0, 1)
+                   if k[side] in (r.parent, r.daughter))
+
+
 def test_venation_pin_faces_the_neighbour_with_most_auxin():
     """Up-the-gradient polarisation on a static patch fed at the tip: every cell that holds a
     meaningful amount of membrane PIN (at least 5 % of the largest cell's) has its most PIN-loaded
-    membrane on the wall to its neighbour with the most auxin, and that membrane carries a clear
-    share of the cell's PIN. This checks the polarisation rule, not a venation channel: on this
+    membrane on the wall to its neighbour with the most auxin, and every membrane holds the
+    quasi-steady amount of Tutorial 5's PINflux for its neighbour's auxin. This checks the polarisation rule, not a venation channel: on this
     patch auxin falls off smoothly from the tip (Fig. 4 itself: tests/test_scenes_chemistry.py)."""
     t = hex_tissue(5, 7, radius=10.0)
     m = Venation(D=(0.1, 0.0), leaf_tip_source=0.01, aux_breakdown=1e-4)
@@ -110,7 +272,23 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
     for c in loaded:
         top = max(nbs[c], key=lambda j: aux[j])
         assert best[c][1] == top, (c, best[c], top)
-        assert best[c][0] > 0.25 * total[c]  # polarised (6 walls: 1/6 each if not)
+    # Membrane turnover (k2 = 0.3) is fast against the auxin changes, so each membrane sits at
+    # its quasi-steady state P_ij = k1 P_i R(c_j) / ((km + P_i) k2): within a cell P_ij / R(c_j)
+    # is one number for all its walls (and margin membranes, R(0) = 0, are empty).
+    pin = np.asarray(s.chem[:C, 1])
+    ratio = {}
+    for wi, (a, b, _) in enumerate(t.topology.wall_keys):
+        for side, cell, nb in ((0, a, b), (1, b, a)):
+            if cell < 0:
+                continue
+            if nb < 0:
+                assert w[wi, side] < 1e-9 * total.max()
+                continue
+            r_nb = aux[nb] / (1.0 + aux[nb])
+            ratio.setdefault(cell, []).append(w[wi, side] / r_nb)
+    for c, rs in ratio.items():
+        want = pin[c] / ((1.0 + pin[c]) * 0.3)
+        np.testing.assert_allclose(rs, want, rtol=2e-2, err_msg=str(c))
     # auxin has left the source cells in meaningful amounts
     outside = [c for c in range(C) if c not in sources]
     assert max(aux[c] for c in outside) > 0.05 * aux.max()
@@ -139,9 +317,10 @@ def test_leaf_venation_conserves_auxin_and_pin_in_a_closed_patch():
     t, m = _closed_leaf_venation(k1=0.05, k2=1e-3, transport_rate=0.5,
                                    aux1transport=0.3)
     chem = Chemistry(m, rd_dt=200.0, rtol=1e-10, atol=1e-13)
+    chem.bind(t)
     s0 = pack(t)
-    s1, ok = chem.solve(s0, 0)
-    assert bool(ok)
+    s1, info = chem.solve(s0, 0)
+    assert info["ode_steps"] > 0
     C, a = t.n_cells, t.areas()
 
     def amounts(s):
@@ -422,6 +601,30 @@ def test_meinhardt_grows_with_finite_non_negative_chemistry():
     assert sum(r["divisions"] for r in recs) > 0
     assert np.all(np.isfinite(t.chem)) and np.min(t.chem) >= 0
     assert t.chem_names == ("Y", "A", "H", "S")
+
+
+def test_meinhardt_reaction_rates_are_virtualleafs_and_H_zero_is_an_error():
+    """MeinhardtPlugin::CellDynamics by hand on a closed (D = 0) 4-cell tissue, and a live cell
+    with H = 0 makes the solve fail naming the step and the cell (no zero rate)."""
+    t = grid(2, 2, size=10.0)
+    m = Meinhardt(D=(0.0, 0.0, 0.0, 0.0))
+    m.initial_conditions(t)
+    rng = np.random.default_rng(4)
+    t.chem[:] = rng.uniform(0.1, 2.0, (4, 4))
+    dc, _ = rates(m, pack(t))
+    Y, A, H, S = t.chem.T
+    want = np.stack([0.002 * A - 0.1 * Y + Y**2 / (1 + 10 * Y**2),
+                     0.004 * A**2 * S / H - 0.12 * A + 0.03 * Y,
+                     0.004 * A**2 * S - 0.04 * H + 3e-4 * Y,
+                     0.02 - 0.02 * S - 0.4 * Y * S], axis=1)
+    np.testing.assert_allclose(np.asarray(dc)[:4], want, rtol=1e-13)
+    t.chem[2, 2] = 0.0
+    chem = Chemistry(m, rd_dt=5.0)
+    chem.bind(t)
+    with pytest.raises(ChemistryError) as ei:
+        chem.solve(pack(t), step=5)
+    msg = str(ei.value)
+    assert "step 5" in msg and "non-finite" in msg and "cells [2]" in msg
 
 
 # ---------------------------------------------------------------------- Turing

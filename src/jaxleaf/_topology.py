@@ -94,11 +94,29 @@ def split_element(t: Tissue, c: int, a: int, b: int, xy, topo: Topology | None =
 
 
 def yield_walls(t: Tissue, threshold_length: float) -> list:
-    """Yielding: every element longer than ``threshold_length`` gets a midpoint node, inserted in
-    every polygon owning it (both cells; the outline is derived). Returns the new node indices."""
+    """Yielding: every element longer than ``threshold_length`` whose two nodes are both free
+    gets a midpoint node, inserted in every polygon owning it (both cells; the outline is
+    derived). Returns the new node indices.
+
+    An element touching a fixed node never yields, as in VirtualLeaf2021: the elements that
+    ``Mesh::InsertNodes`` (src/GUI/mesh.h) splits are those queued by ``Mesh::DisplaceNodes``
+    (src/GUI/mesh.cpp), which skips fixed nodes (``if (node.fixed) continue;``) and queues an
+    element of a moved node only if its neighbour is free::
+
+        if (!node.fixed) {
+          if (old_l1 > par.yielding_threshold*Node::target_length && !cit->nb1->fixed) {
+            node_insertion_queue.push( Edge(cit->nb1, &node) );
+          }
+          if (old_l2 > par.yielding_threshold*Node::target_length && !cit->nb2->fixed) {
+            node_insertion_queue.push( Edge(&node, cit->nb2 ) );
+          }
+
+    (the device loop's yield test, :func:`jaxleaf._loop.long_elements`, uses the same rule).
+    """
     topo = t.topology
     d = t.pos[topo.he_next] - t.pos[topo.he_node]
-    long = np.hypot(d[:, 0], d[:, 1]) > threshold_length
+    free = ~t.node_fixed[topo.he_node] & ~t.node_fixed[topo.he_next]
+    long = (np.hypot(d[:, 0], d[:, 1]) > threshold_length) & free
     once = (topo.he_twin < 0) | (np.arange(len(long)) < topo.he_twin)
     hs = np.nonzero(long & once)[0]
     new = []

@@ -85,17 +85,18 @@ def test_morphogen_gradient_matches_central_differences(morph):
 
 
 def test_morphogen_recovery_clean_and_noisy(morph):
-    """Two data sets fitted at once (vmapped): exact data recovered within 2 %, 3 % noisy data
+    """Two data sets fitted at once (vmapped LM): exact data recovered within 1e-6, 3 % noisy data
     within 3 reported standard errors; starting a factor 5 away. The noise is relative
     (multiplicative), so the loss is on log concentrations, where it is homoscedastic as the
     Gauss-Newton error estimate assumes."""
     t, truth, start, clean, noisy = morph
     res = fit_batch(start, t, None, ["D", "aux_breakdown"], datasets=[clean, noisy],
-                    learning_rate=0.1, steps=400, tol=1e-10, loss="log_mse")
+                    loss="log_mse")
     true = np.array([2.0, 0.05])
     ok, nz = res
     assert ok.start == pytest.approx([0.4, 0.25])
-    np.testing.assert_allclose(ok.values, true, rtol=0.02)
+    np.testing.assert_allclose(ok.values, true, rtol=1e-6)
+    assert ok.stopped == "converged" and nz.stopped == "converged"
     se = nz.uncertainty.stderr
     assert np.all(np.isfinite(se)) and np.all(se / true < 0.2), se
     assert np.all(np.abs(nz.values - true) < 3 * se), (nz.values, se)
@@ -103,6 +104,8 @@ def test_morphogen_recovery_clean_and_noisy(morph):
     assert nz.uncertainty.correlation.shape == (2, 2)
     # the noisy fit's residual variance estimates the noise (3 % relative = 0.03 in log)
     assert nz.uncertainty.residual_variance == pytest.approx(0.03 ** 2, rel=0.5)
+    assert not nz.uncertainty.sigma_given
+    assert "no sigma column; assumed equal in log (relative noise)" in nz.summary()
 
 
 @pytest.mark.slow
@@ -293,29 +296,49 @@ def test_fit_api_errors_are_fit_errors():
     ("fit_morphogen_growth", {"D": 0.5, "aux_breakdown": 0.05}),
 ])
 def test_cli_recovers_shipped_configs(tmp_path, name, true):
-    """`jaxleaf fit configs/<name>.toml --out DIR` from the committed synthetic data: every rate
-    within 2 %, the plots written."""
+    """`jaxleaf fit configs/<name>.toml --out DIR` from the committed synthetic data (2 % noise,
+    sigma column): converged (exit 0), every rate within 4 standard errors and 3 % of the
+    truth, the plots written (and the profiles where the config asks for them); each profile's
+    95 % interval within 10 % of its width of the Gauss-Newton one (these fits are nearly
+    linear)."""
     import csv
 
     out = tmp_path / "fit"
     rc = fit_main([str(REPO / "configs" / f"{name}.toml"), "--out", str(out), "--quiet"])
     assert rc == 0
-    for f in ("params.csv", "correlation.csv", "loss.csv", "loss.png", "predictions.csv",
-              "predicted_vs_observed.png", "summary.txt", "fit.toml"):
+    files = ["params.csv", "correlation.csv", "loss.csv", "loss.png", "predictions.csv",
+             "predicted_vs_observed.png", "summary.txt", "fit.toml"]
+    profiled = name != "fit_morphogen_growth"
+    files += ["profile.csv", "profile.png"] if profiled else []
+    for f in files:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    assert "stopped: converged" in (out / "summary.txt").read_text()
     with open(out / "params.csv") as fh:
-        got = {r["name"]: float(r["value"]) for r in csv.DictReader(fh)}
+        rows = {r["name"]: r for r in csv.DictReader(fh)}
     for k, v in true.items():
-        assert got[k] == pytest.approx(v, rel=0.02), (k, got)
+        got, se = float(rows[k]["value"]), float(rows[k]["stderr"])
+        assert abs(got - v) < 4 * se and got == pytest.approx(v, rel=0.03), (k, rows[k])
+        if profiled:
+            lo, hi = float(rows[k]["profile_lo"]), float(rows[k]["profile_hi"])
+            width = 2 * 1.96 * se
+            assert abs(lo - (got - 1.96 * se)) < 0.1 * width, rows[k]
+            assert abs(hi - (got + 1.96 * se)) < 0.1 * width, rows[k]
 
 
 @pytest.mark.slow
 def test_multistart_batch_finds_the_truth(morph):
+    """Multi-start (vmapped LM): every start converges to the exact-data optimum, and the
+    summary counts them."""
+    from jaxleaf._fit import best_of
+
     t, truth, start, clean, _ = morph
     res = fit_batch(start, t, clean, ["D", "aux_breakdown"], n_starts=3, spread=3.0,
-                    learning_rate=0.1, steps=300, uncertainty=False)
-    best = min(res, key=lambda r: r.loss)
-    np.testing.assert_allclose(best.values, [2.0, 0.05], rtol=0.02)
+                    uncertainty=False)
+    best = best_of(res)
+    np.testing.assert_allclose(best.values, [2.0, 0.05], rtol=1e-6)
+    assert all(r.converged for r in res)
+    assert best.n_at_best == 3
+    assert "3 starts, 3 converged, 3 reached the best optimum" in best.summary()
 
 
 @pytest.mark.slow
@@ -340,3 +363,147 @@ def test_notebook_runs():
     outs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
                    for o in c.get("outputs", []))
     assert "recovered" in outs, outs[-2000:]
+
+
+# ---------------------------------------------------------------------- issue 17: convergence
+# Data made without the fit module: jaxleaf.integrate at the truth, one leg per data time, then
+# multiplicative Gaussian noise with a seed and its standard deviation as a sigma column.
+def _config(name):
+    from jaxleaf._fit_cli import load_fit, prepare
+
+    cfg = load_fit(REPO / "configs" / f"{name}.toml")
+    model, tissue, chem = prepare(cfg)
+    return cfg, model, tissue, chem
+
+
+def _truth(cfg, model, truth):
+    from jaxleaf.models import get_model
+
+    merged = dict(cfg.scene.data.get("model", {}))
+    merged.update(truth)
+    return get_model(model.name).from_params(merged)
+
+
+def _integrate_clean(model, tissue, times, chemical):
+    """``(T, n_cells)`` true concentrations of ``chemical`` at ``times`` (jaxleaf.integrate)."""
+    chem = Chemistry(model)
+    chem.bind(tissue)
+    state = pack(tissue, headroom=1.0)
+    fields = chem.fields(state.cell_mask.shape[0])
+    c, w, t0 = state.chem, state.wall_chem, float(tissue.time)
+    k = list(model.cell_chemicals).index(chemical)
+    out = []
+    for t1 in times:
+        sol = jaxleaf.integrate(model, state, t1, t0=t0, chem=c, wall_chem=w, fields=fields,
+                                rtol=1e-11, atol=1e-14, max_steps=1 << 16)
+        assert bool(sol.ok)
+        c, w, t0 = sol.chem, sol.wall_chem, t1
+        out.append(np.asarray(c)[: tissue.n_cells, k])
+    return np.asarray(out)
+
+
+def _noisy(clean, times, chemical, noise, seed, sigma=True):
+    rng = np.random.default_rng(seed)
+    T, n = clean.shape
+    cols = {"time": np.repeat(np.asarray(times, float), n), "cell": np.tile(np.arange(n), T),
+            "chemical": np.asarray([chemical] * (T * n), object),
+            "value": (clean * (1 + noise * rng.standard_normal(clean.shape))).ravel()}
+    if sigma:
+        cols["sigma"] = noise * np.abs(clean).ravel()
+    return {k: np.asarray(v, object if k == "chemical" else float) for k, v in cols.items()}
+
+
+def _recovery_and_coverage(name, truth, chemical, n_seeds=20, seed0=100):
+    """``n_seeds`` noisy data sets fitted at once (vmapped LM) from the config's start."""
+    cfg, model, tissue, chem = _config(name)
+    times = [float(x) for x in cfg.synthetic["times"]]
+    clean = _integrate_clean(_truth(cfg, model, truth), tissue, times, chemical)
+    data = [_noisy(clean, times, chemical, 0.02, seed0 + s) for s in range(n_seeds)]
+    res = fit_batch(model, tissue, None, cfg.fit["params"], datasets=data, chemistry=chem)
+    return res
+
+
+@pytest.mark.parametrize("name,truth,true,chemical", [
+    pytest.param("fit_morphogen", {"D": [1.1], "aux_breakdown": 0.08}, [1.1, 0.08],
+                 "morphogen", id="fig3_morphogen"),
+    pytest.param("fit_auxin_transport", {"transport": 0.36, "D": [0.01, 0.0]}, [0.36, 0.01],
+                 "auxin", id="fig5_pin_transport", marks=pytest.mark.slow),
+])
+def test_recovery_within_4_se_and_2_se_coverage(name, truth, true, chemical):
+    """Issue 17: 20 data sets with 2 % multiplicative noise and a sigma column, made by
+    jaxleaf.integrate (not make_synthetic), fitted from the config's start (a factor 5 off) with
+    the default solver: every fit converged; the first 10 within 4 reported standard errors of
+    the truth; the 2-s.e. interval covers the truth in 15-20 of 20 for each parameter (95 %
+    nominal); chi-square per degree of freedom near 1 on average (sigma is right)."""
+    res = _recovery_and_coverage(name, truth, chemical)
+    true = np.asarray(true)
+    assert all(r.stopped == "converged" and r.ok and r.solver == "lm" for r in res), \
+        [(r.stopped, r.convergence) for r in res]
+    vals = np.stack([r.values for r in res])
+    se = np.stack([r.uncertainty.stderr for r in res])
+    z = np.abs(vals - true) / se
+    assert np.all(z[:10] < 4), z
+    covered = (z < 2).sum(axis=0)
+    assert np.all((covered >= 15) & (covered <= 20)), covered
+    chi = np.asarray([r.uncertainty.chi2_per_dof for r in res])
+    assert abs(chi.mean() - 1) < 0.1, chi
+    assert all(r.uncertainty.sigma_given and r.uncertainty.reliable for r in res)
+
+
+@pytest.fixture(scope="module")
+def shipped_morphogen():
+    return _config("fit_morphogen")
+
+
+def test_far_start_converges(shipped_morphogen):
+    """Issue 17: from a factor 10 off in both rates (D x 10, decay / 10) the default solver
+    converges (stopped "converged") to the same optimum as from the config's start."""
+    cfg, model, tissue, chem = shipped_morphogen
+    near = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem,
+               uncertainty=False)
+    far = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem,
+              start={"D": 20.0, "aux_breakdown": 0.005}, uncertainty=False)
+    assert near.stopped == "converged" and far.stopped == "converged", far.convergence
+    assert far.ok and far.convergence.grad <= far.convergence.gtol
+    assert far.convergence.step <= far.convergence.xtol
+    np.testing.assert_allclose(far.values, near.values, rtol=1e-5)
+    assert far.loss == pytest.approx(near.loss, rel=1e-8)
+
+
+def test_fit_that_cannot_converge_says_so(shipped_morphogen, tmp_path, capsys):
+    """Issue 17: 2 iterations from a factor 5 off cannot converge: stopped "max_steps",
+    ok false, a WARNING line, standard errors marked unreliable; the CLI exits 1 and still
+    writes its outputs."""
+    cfg, model, tissue, chem = shipped_morphogen
+    r = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem, steps=2)
+    assert r.stopped == "max_steps" and not r.ok and r.steps == 2
+    assert not r.uncertainty.reliable
+    text = r.summary()
+    assert "WARNING: the fit did not converge (stopped: max_steps" in text
+    assert "UNRELIABLE" in text
+    out = tmp_path / "fit"
+    rc = fit_main([str(REPO / "configs" / "fit_morphogen.toml"), "--out", str(out), "--quiet",
+                   "--set", "fit.steps=2", "--set", "fit.profile=[]"])
+    printed = capsys.readouterr().out
+    assert rc == 1
+    assert "stopped: max_steps" in printed and "WARNING" in printed
+    assert (out / "params.csv").is_file()
+
+
+def test_default_cli_fit_converges_with_chi_square(tmp_path, capsys):
+    """The shipped Fig. 3 fit (2 % noise, sigma column) with its defaults: converged with LM,
+    within 4 s.e. of the [synthetic] truth, chi-square per dof reported; exit 0."""
+    import csv
+
+    out = tmp_path / "fit"
+    rc = fit_main([str(REPO / "configs" / "fit_morphogen.toml"), "--out", str(out), "--quiet",
+                   "--set", "fit.profile=[]"])
+    printed = capsys.readouterr().out
+    assert rc == 0, printed
+    assert "stopped: converged" in printed and "of lm" in printed
+    assert "chi2/dof" in printed and "WARNING" not in printed
+    with open(out / "params.csv") as fh:
+        rows = {r["name"]: r for r in csv.DictReader(fh)}
+    for k, v in {"D": 2.0, "aux_breakdown": 0.05}.items():
+        assert abs(float(rows[k]["value"]) - v) < 4 * float(rows[k]["stderr"]), rows[k]
+        assert rows[k]["reliable"] == "True"

@@ -111,8 +111,8 @@ def test_bad_input_subprocess_one_line_exit_2(tmp_path, cache_env):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1, r.stderr
-    assert lines[0] == (f"jaxleaf: error: {DEMO}: mechanics.lambda_lenght: unknown key; did you "
-                        "mean 'lambda_length'? allowed: " + lines[0].split("allowed: ")[1])
+    assert lines[0] == (f"jaxleaf: error: {DEMO}: --set mechanics.lambda_lenght: unknown key; "
+                        "did you mean 'lambda_length'? allowed: " + lines[0].split("allowed: ")[1])
     assert not out.exists()
 
 
@@ -428,3 +428,81 @@ def test_ctrl_c_while_rendering_says_the_run_is_complete_subprocess(tiny, tmp_pa
                     f"with: jaxleaf render {out}")
     assert len(list((out / "frames").glob("*.npz"))) == 9
     assert not list(out.glob(".render-*"))  # the staging directory is cleaned up
+
+
+# ----------------------------------------------------------------------------- silent traps
+
+
+SCREEN_FILE = REPO / "configs" / "screen_margin.toml"
+FIT_FILE = REPO / "configs" / "fit_morphogen.toml"
+
+
+@pytest.mark.parametrize("args,want", [
+    (["run", DEMO, "--set", "chemistry.model=morphogen"],
+     f"{DEMO}: --set chemistry.model: effect 'chemistry' is not enabled (effects.enabled = "
+     "['area', 'wall_springs', 'growth', 'division', 'yielding']), so this would do nothing; "
+     "add it to effects.enabled"),
+    (["run", DEMO, "--set", "growth.cell_expansion_rate=-1"],
+     f"{DEMO}: --set growth.cell_expansion_rate: must be >= 0, got -1"),
+    (["run", DEMO, "--set", "tissue.leafml=configs/leaves/auxin_growth.xml.gz"],
+     f"{DEMO}: --set tissue.leafml: no such file: {{cwd}}/configs/leaves/auxin_growth.xml.gz"),
+    (["run", SCREEN_FILE], f"{SCREEN_FILE}: this is a screen file, not a scene (it has a "
+     f"[screen] section); run it with: jaxleaf screen {SCREEN_FILE}"),
+    (["run", FIT_FILE], f"{FIT_FILE}: this is a fit file, not a scene (it has a [fit] section); "
+     f"run it with: jaxleaf fit {FIT_FILE}"),
+    (["screen", DEMO], f"{DEMO}: this is a scene file, not a screen (no [screen] section); run "
+     f"it with: jaxleaf run {DEMO}"),
+])
+def test_silent_traps_are_one_line_errors_subprocess(tmp_path, cache_env, args, want):
+    """Settings that would do nothing, --set keys blamed on --set, --set paths relative to the
+    working directory (here: not the repository), the wrong command for a file."""
+    r = jaxleaf_cmd([*args, "--out", tmp_path / "o"], cache_env, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr == f"jaxleaf: error: {want.format(cwd=tmp_path)}\n" and r.stdout == ""
+    assert not (tmp_path / "o").exists()
+
+
+def test_set_path_relative_to_cwd_and_moved_run_resumes_subprocess(tiny, tmp_path, cache_env):
+    """``--set tissue.leafml=REL`` is relative to the working directory; the run folder copies
+    the leaf and names it relative to itself, records versions, and still resumes after being
+    moved (the original leaf deleted)."""
+    import json
+    import shutil
+
+    src = REPO / "configs" / "leaves" / "auxin_growth.xml.gz"
+    (tmp_path / "mine").mkdir()
+    shutil.copy(src, tmp_path / "mine" / "leaf.xml.gz")
+    r = jaxleaf_cmd(["run", tiny, "--out", "run1", "-q", "--no-pictures", "--set", "run.steps=1",
+                     "--set", "tissue.leafml=mine/leaf.xml.gz"], cache_env, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    sc = tomllib.loads((tmp_path / "run1" / "scene.toml").read_text())
+    assert sc["tissue"] == {"leafml": "input/leaf.xml.gz"}
+    assert (tmp_path / "run1" / "input" / "leaf.xml.gz").read_bytes() == src.read_bytes()
+    v = json.loads((tmp_path / "run1" / "versions.json").read_text())
+    import jax
+
+    assert v["jax"] == jax.__version__ and v["jaxleaf"] == _cli.version()
+    assert v["python"] == ".".join(map(str, sys.version_info[:3]))
+    assert v["backend"] == "cpu" and v["device"] and "diffrax" in v
+    (tmp_path / "moved").mkdir()
+    (tmp_path / "run1").rename(tmp_path / "moved" / "run1")
+    shutil.rmtree(tmp_path / "mine")
+    r = jaxleaf_cmd(["run", "--resume", "moved/run1", "-q", "--no-pictures", "--set",
+                     "run.steps=2"], cache_env, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    out = tmp_path / "moved" / "run1"
+    assert sorted(p.name for p in (out / "frames").glob("*.npz")) == [
+        "000000.npz", "000001.npz", "000002.npz"]
+    assert tomllib.loads((out / "scene.toml").read_text())["tissue"] == {
+        "leafml": "input/leaf.xml.gz"}
+    v2 = json.loads((out / "versions.json").read_text())
+    assert v2["command"] == v["command"] and v2["resumed"][0]["from_step"] == 1
+
+
+def test_version_and_help_subprocess(cache_env):
+    r = jaxleaf_cmd(["--version"], cache_env)
+    assert r.returncode == 0 and r.stdout == f"jaxleaf {_cli.version()}\n"
+    r = jaxleaf_cmd(["--help"], cache_env)
+    assert r.returncode == 0
+    listed = [ln.split()[0] for ln in r.stdout.splitlines() if ln.startswith("    ")]
+    assert listed == ["run", "render", "info", "convert", "fit", "screen"]

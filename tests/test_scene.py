@@ -210,10 +210,10 @@ def test_bad_set_override(tmp_path):
         load_scene(p, sets=["steps=3"])
     with pytest.raises(SceneError) as ei:
         load_scene(p, sets=["run.stpes=3"])
-    assert ei.value.key == "run.stpes" and "did you mean 'steps'" in str(ei.value)
+    assert ei.value.key == "--set run.stpes" and "did you mean 'steps'" in str(ei.value)
     with pytest.raises(SceneError) as ei:
         load_scene(p, sets=["run.steps=-1"])
-    assert ei.value.key == "run.steps"
+    assert ei.value.key == "--set run.steps"
 
 
 def test_unknown_chemistry_model(tmp_path):

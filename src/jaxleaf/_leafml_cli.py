@@ -33,12 +33,12 @@ import tempfile
 import warnings
 from pathlib import Path
 
+from ._atomic import file_mode
+
 LEAFML_SUFFIXES = (".xml", ".xml.gz", ".leafml", ".leafml.gz")
 SNAPSHOT_SUFFIXES = (".npz",)
 VTU_SUFFIXES = (".vtu",)
 
-
-from ._atomic import file_mode
 
 _MODE = file_mode()  # what open() would give a new file (mkstemp makes 0600)
 

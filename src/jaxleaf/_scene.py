@@ -66,8 +66,17 @@ Layout (VirtualLeaf parameter names and defaults where they exist)::
     fps = 10
     dpi = 100
 
-Parameters of an effect that is not enabled are validated but unused (so an effect can be
-switched off with ``--set effects.enabled=[...]`` without editing its section away).
+Settings of an effect that is not enabled would do nothing, so they are an error: a section of
+the file for such an effect (``[chemistry]``/``[model]``: "chemistry"; ``[cell_length]``;
+``[growth]``: "growth" or "division"; ``[topology]``: "division" or "yielding"; ``[mechanics]``:
+"area", "wall_springs" or "cell_length"), and any override (``--set``) of a key in one. The one
+exception: when ``effects.enabled`` itself is overridden, the file's sections of the effects it
+switches off are validated but unused (an effect is switched off with ``--set
+effects.enabled=[...]`` without editing its section away).
+
+``--set`` values are blamed on ``--set section.key`` in error messages, and a file path given with
+``--set`` (``tissue.snapshot``, ``tissue.leafml``) is relative to the working directory; paths in
+the file (and keyword overrides of :func:`load_scene`) are relative to the file's folder.
 """
 
 from __future__ import annotations
@@ -138,6 +147,18 @@ class Key:
 
 
 REQUIRED = object()
+
+#: Sections that only matter when one of these effects is enabled.
+EFFECT_SECTIONS = {
+    "chemistry": ("chemistry",), "model": ("chemistry",), "cell_length": ("cell_length",),
+    "growth": ("growth", "division"), "topology": ("division", "yielding"),
+    "mechanics": ENERGY_EFFECTS,
+}
+#: Scene keys that are file paths.
+PATH_KEYS = ("tissue.snapshot", "tissue.leafml")
+#: Sections that mark another kind of file, and the command that reads it.
+OTHER_FILES = {"screen": ("screen", "screen"), "parameters": ("screen", "screen"),
+               "fit": ("fit", "fit"), "data": ("fit", "fit"), "synthetic": ("fit", "fit")}
 
 SCHEMA: dict[str, dict[str, Key]] = {
     "effects": {
@@ -635,26 +656,83 @@ def load_scene(path, sets: list | tuple = (), **overrides) -> Scene:
     else:
         p = Path(path)
         file, raw, base = str(p), _read_toml(p), p.resolve().parent
-    flat = {}
+    flat, from_set = {}, set()
     for item in sets:
         try:
             k, v = parse_set(item)
         except ValueError as e:
             raise SceneError(file, None, str(e)) from None
+        if k in PATH_KEYS and isinstance(v, str) and v:  # typed here: relative to the cwd
+            q = Path(v).expanduser()
+            v = str(q if q.is_absolute() else Path.cwd() / q)
         flat[k] = v
-    flat.update(_flatten_overrides(overrides))
-    raw = apply_overrides(raw, flat, file)
-    data = resolve(raw, file, base)
-    tissue = build_tissue(data, file, base)
-    scene = Scene(path=file, data=data, tissue=tissue, effects=tuple(
-        e for e in EFFECTS if e in data["effects"]["enabled"]))
-    _check_against_tissue(scene)
+        from_set.add(k)
+    kw = _flatten_overrides(overrides)
+    flat.update(kw)
+    from_set -= set(kw)
+    try:
+        file_raw = raw
+        raw = apply_overrides(raw, flat, file)
+        data = resolve(raw, file, base)
+        _check_enabled(file, file_raw, flat, data)
+        tissue = build_tissue(data, file, base)
+        scene = Scene(path=file, data=data, tissue=tissue, effects=tuple(
+            e for e in EFFECTS if e in data["effects"]["enabled"]))
+        _check_against_tissue(scene)
+    except SceneError as e:
+        k = _blame_set(e, from_set, file_raw)
+        if k is None:
+            raise
+        raise SceneError(e.file, f"--set {k}", e.message) from None
     return scene
+
+
+def _blame_set(e: SceneError, from_set: set, file_raw: dict) -> str | None:
+    """The ``--set`` key an error is about (its key, or the section it introduced), or None."""
+    if not e.key or e.key.startswith("--set") or not from_set:
+        return None
+    if e.key in from_set:
+        return e.key
+    for k in sorted(from_set):
+        sec = k.split(".")[0]
+        if e.key == sec and sec not in file_raw:
+            return k
+    return None
+
+
+def _check_enabled(file, file_raw: dict, flat: dict, data: dict) -> None:
+    """Settings of an effect that is not enabled are an error (see the module docstring)."""
+    enabled = data["effects"]["enabled"]
+
+    def off(sec):
+        need = EFFECT_SECTIONS.get(sec)
+        return need is not None and not any(e in enabled for e in need)
+
+    def hint(sec):
+        need = EFFECT_SECTIONS[sec]
+        names = " or ".join(repr(e) for e in need)
+        return (f"effect {names} is not enabled (effects.enabled = {enabled}), so this would do "
+                f"nothing; add {'one' if len(need) > 1 else 'it'} to effects.enabled")
+
+    for k in flat:
+        sec = k.split(".")[0]
+        if off(sec):
+            raise SceneError(file, k, hint(sec))
+    if "effects.enabled" in flat:  # switching an effect off leaves its section unused
+        return
+    for sec in file_raw:
+        if off(sec) and isinstance(file_raw[sec], dict) and file_raw[sec]:
+            raise SceneError(file, sec, f"[{sec}] is given but {hint(sec)}, or remove [{sec}]")
 
 
 def resolve(raw: dict, file, base: Path) -> dict:
     """Validate every section and key of a raw scene dict; return it with defaults filled in."""
     allowed_sections = set(SCHEMA) | set(FREE_SECTIONS) | {"tissue"}
+    other = next((k for k in raw if k in OTHER_FILES), None)
+    if other is not None:
+        kind, cmd = OTHER_FILES[other]
+        raise SceneError(file, None, f"this is a {kind} file, not a scene (it has a [{other}] "
+                         f"section); run it with: jaxleaf {cmd} {file}")
     for k, v in raw.items():
         if k in TOP_LEVEL_KEYS:
             if not isinstance(v, str):

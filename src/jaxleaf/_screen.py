@@ -280,6 +280,15 @@ def load_screen(path, **overrides) -> ScreenSpec:
         raise ScreenError(file, None, f"not valid TOML: {e}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ScreenError(file, None, f"cannot read: {e}") from None
+    if "screen" not in raw:
+        from ._scene import SCHEMA
+
+        kind = "fit" if "fit" in raw else ("scene" if any(
+            k in SCHEMA or k in ("tissue", "model") for k in raw) else None)
+        if kind is not None:
+            cmd = "fit" if kind == "fit" else "run"
+            raise ScreenError(file, None, f"this is a {kind} file, not a screen (no [screen] "
+                              f"section); run it with: jaxleaf {cmd} {file}")
     for k, v in raw.items():
         if k not in SECTIONS:
             import difflib

@@ -278,6 +278,63 @@ def test_float32_fig2a_scene_stays_valid():
     assert_valid(res.tissue)
 
 
+def test_float32_chemistry_and_energy_match_float64():
+    """float32 against float64 on the same tissue: the Fig. 5 model's solve on VirtualLeaf's
+    4-cell leaf (virtualleaf convention, t = 200) and Tutorial 5 on a hex patch (physical) agree
+    to 1e-5 of each chemical's range (measured 1-3e-7), with the same number of solver steps
+    within 10 %; the energy of the same positions agrees to 1e-6."""
+    from jaxleaf._chemistry import integrate
+
+    cases = []
+    t = jl.read_leafml(CONFIGS / "leaves" / "auxin_growth.xml.gz")
+    m = AuxinGrowth(leaf_tip_source=0.01, D=(0.001, 0.0))
+    m.initial_conditions(t)
+    cases.append((m, t, 200.0, "virtualleaf"))
+    h = jl.hex_tissue(4, 4, radius=10.0)
+    v = Venation(D=(0.01, 0.0), leaf_tip_source=0.01)
+    v.initial_conditions(h)
+    cases.append((v, h, 100.0, "physical"))
+    for model, tis, t1, conv in cases:
+        out = {}
+        for dt in (np.float64, np.float32):
+            sol = integrate(model, pack(tis, dtype=dt), t1, convention=conv)
+            assert bool(sol.ok) and sol.chem.dtype == dt
+            out[dt] = (np.asarray(sol.chem[: tis.n_cells], float),
+                       np.asarray(sol.wall_chem, float), int(sol.num_steps))
+        (c64, w64, n64), (c32, w32, n32) = out[np.float64], out[np.float32]
+        assert np.all(np.ptp(c64, axis=0) > 0)  # something happened
+        np.testing.assert_array_less(np.abs(c32 - c64).max(axis=0), 1e-5 * np.abs(c64).max(0))
+        assert np.abs(w32 - w64).max() < 1e-5 * np.abs(w64).max()
+        assert abs(n32 - n64) <= 0.1 * n64 + 1
+    r = jl.random_tissue(5, 40)
+    e = [float(HAM.energy(pack(r, dtype=dt), MechParams())) for dt in (np.float64, np.float32)]
+    assert e[1] == pytest.approx(e[0], rel=1e-6)
+
+
+@pytest.mark.slow
+def test_float32_growth_statistics_match_float64():
+    """Fig. 2A grown 400 steps with seeds 1-3 in float32 and in float64: the mean of each tissue
+    statistic over the seeds differs by less than three standard errors of the difference
+    (the seed-to-seed spread), plus 1 % of the value for statistics that hardly vary."""
+    keys = ("tissue_area", "convexity", "isoperimetric_ratio", "mean_aspect_ratio",
+            "mean_cell_area", "mean_neighbours")
+    vals = {}
+    for dt in ("float64", "float32"):
+        rows = []
+        for seed in (1, 2, 3):
+            sc = jl.load_scene(CONFIGS / "fig2a_stiff_margin.toml",
+                               run={"dtype": dt, "steps": 400, "max_cells": 10_000,
+                                    "seed": seed})
+            st = jl.stats(jl.run(sc, progress=False).tissue)
+            assert st["step"] == 400
+            rows.append([float(st[k]) for k in keys])
+        vals[dt] = np.array(rows)
+    a, b = vals["float64"], vals["float32"]
+    se = np.sqrt(a.var(axis=0, ddof=1) / 3 + b.var(axis=0, ddof=1) / 3)
+    diff = np.abs(a.mean(axis=0) - b.mean(axis=0))
+    assert np.all(diff < 3 * se + 0.01 * np.abs(a.mean(axis=0))), dict(zip(keys, diff / (se + 1e-300)))
+
+
 def _fig5_scene(**run):
     if (CONFIGS / "fig5_auxin_growth.toml").is_file():
         return jl.load_scene(CONFIGS / "fig5_auxin_growth.toml", run=dict(dtype="float32", **run))

@@ -3,6 +3,7 @@
     .venv/bin/python docs/make_figures.py            # all of them (~10 minutes on 2 cores)
     .venv/bin/python docs/make_figures.py fig3 turing  # some of them
     .venv/bin/python docs/make_figures.py --cached     # redraw from runs/figures/*.npz
+    .venv/bin/python docs/make_figures.py --values fig2 fig4 fig5   # measured values only
 
 Each picture is the last state of a shipped scene (configs/*.toml) run with the overrides below:
 cells coloured by the scene's ``output.color_by`` (a chemical where the model has one), membranes
@@ -10,6 +11,20 @@ drawn by PIN where the model has PIN, margin (outline) nodes marked as dots. A l
 with the cell count, the run time and the colour range is printed (and written to
 docs/images/figures.txt), so the README can quote what each picture shows. The final tissues are
 kept in runs/figures/NAME.npz (git-ignored), so ``--cached`` redraws without rerunning.
+
+``--values`` draws nothing: it measures the numbers the README quotes next to the pictures and
+writes them to figures.txt as ``NAME.values:`` lines (replacing older ones), each with the commit
+it ran on (``+`` when the working tree had changes):
+
+- ``fig2``: the statistics of the Fig. 2A/B/C runs (the same scenes and overrides as their
+  pictures): cells, convexity, isoperimetric ratio, mean aspect ratio.
+- ``fig4``: Fig. 4's leaf with other chemistry: VirtualLeaf's Tutorial 5 model (``venation``,
+  its tutorial5_init.xml parameters and rd_dt 10, VirtualLeaf's convention) to t = 4000, and the
+  Fig. 4 model without AUX1 import (``aux1transport`` 0): the polar PIN file from a source cell
+  and the margin cells' share of the auxin.
+- ``fig5``: the Fig. 5 scene with seeds 1-5 while the cluster has 9-20 cells: the inner cells'
+  auxin share over their cell share (mean over those steps), and the fraction of those steps in
+  which an interior (non-margin) cell holds the auxin maximum.
 
 Where one or two source cells would take the whole colour scale (Fig. 3), the scale is capped
 at a quantile of the cell values (said in the picture's title); cells above it saturate. Fig. 4
@@ -97,16 +112,117 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
     return line
 
 
-def main(argv: list[str]) -> int:
-    cached = "--cached" in argv
-    argv = [a for a in argv if a != "--cached"]
-    names = argv or list(FIGURES)
-    unknown = [n for n in names if not any(k.startswith(n) for k in FIGURES)]
-    if unknown:
-        print(f"unknown figure(s) {unknown}; choose from {', '.join(FIGURES)}", file=sys.stderr)
-        return 2
-    chosen = [k for k in FIGURES if any(k.startswith(n) for n in names)]
-    lines = [make(n, cached=cached) for n in chosen]
+def _revision() -> str:
+    import subprocess
+
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=REPO, capture_output=True, text=True).stdout
+
+    rev = git("rev-parse", "--short", "HEAD").strip() or "unknown"
+    return rev + ("+" if git("status", "--porcelain", "--untracked-files=no").strip() else "")
+
+
+def _load(scene, sets=()):
+    from jaxleaf import load_scene
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unknown VirtualLeaf parameters in leaf files
+        if isinstance(scene, dict):
+            return load_scene(scene, sets=list(sets))
+        return load_scene(REPO / "configs" / f"{scene}.toml", sets=list(sets))
+
+
+def values_fig2() -> list[str]:
+    """Statistics of the Fig. 2 runs (the pictures' scenes and overrides)."""
+    from jaxleaf import run, stats
+
+    out = []
+    for name in ("fig2a_stiff_margin", "fig2b_soft_margin", "fig2c_elongation"):
+        scene_name, sets, _ = FIGURES[name]
+        t0 = time.perf_counter()
+        t = run(_load(scene_name, sets), out=None, progress=False).tissue
+        st = stats(t)
+        out.append(f"{name}.values: {st['cells']} cells after {st['step']} steps "
+                   f"({time.perf_counter() - t0:.0f} s); convexity {st['convexity']:.3f}, "
+                   f"isoperimetric ratio {st['isoperimetric_ratio']:.3f}, mean aspect ratio "
+                   f"{st['mean_aspect_ratio']:.2f}")
+    return out
+
+
+def _fig4_measure(t):
+    from jaxleaf._stats import margin_cells, source_polar_file
+
+    f = source_polar_file(t)
+    y = np.array([t.pos[r].mean(axis=0)[1] for r in t.cells])
+    depth = (y.max() - y) / (y.max() - y.min())
+    a = t.chem[:, 0]
+    share = a[margin_cells(t)].sum() / a.sum() if a.sum() > 0 else float("nan")
+    return (f"step {t.step} (t = {t.time:g}): polar PIN file {len(f)} cells from the source, "
+            f"reaching depth {depth[f].max() if f else 0:.2f}; margin cells hold "
+            f"{100 * share:.1f} % of the auxin")
+
+
+def values_fig4() -> list[str]:
+    """Fig. 4's leaf with VirtualLeaf's Tutorial 5 model, and the Fig. 4 model without AUX1."""
+    leaf = str(REPO / "configs" / "leaves" / "tutorial3_init.xml.gz")
+    variants = {
+        "fig4_tutorial5": ({"model": "venation", "rd_dt": 10.0}, {}, (100, 400)),
+        "fig4_no_aux1": ({"model": "leaf_venation", "rd_dt": 100.0},
+                         dict(_load("fig4_venation")["model"], aux1transport=0.0),
+                         (300, 600, 1500)),
+    }
+    out = []
+    for name, (chem, model, at) in variants.items():
+        scene = _load({"tissue": {"leafml": leaf}, "effects": {"enabled": ["chemistry"]},
+                       "chemistry": dict(chem, convention="virtualleaf", max_steps=16384,
+                                         initial_conditions=True),
+                       "model": model, "run": {"steps": max(at), "seed": 1}})
+        sim = scene.simulation()
+        parts = []
+        while sim.tissue.step < max(at):
+            sim.step()
+            if sim.tissue.step in at:
+                parts.append(_fig4_measure(sim.tissue))
+        out.append(f"{name}.values: " + "; ".join(parts))
+    return out
+
+
+def values_fig5(seeds=(1, 2, 3, 4, 5)) -> list[str]:
+    """The Fig. 5 scene's early phase (9-20 cells) for several seeds."""
+    from jaxleaf._stats import margin_cells
+
+    enrich, interior = [], []
+    for seed in seeds:
+        scene = _load("fig5_auxin_growth", [f"run.seed={seed}", "run.max_cells=21"])
+        sim = scene.simulation()
+        e, m = [], []
+        while sim.tissue.n_cells <= 20 and sim.tissue.step < 3000:
+            sim.step()
+            t = sim.tissue
+            mc = margin_cells(t)
+            if not 8 < t.n_cells <= 20 or mc.all():
+                continue
+            cen = np.array([t.pos[r].mean(axis=0) for r in t.cells])
+            a, c = t.areas(), t.chem[:, 0]
+            r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
+            inner = r / r[mc].mean() < 0.5
+            if inner.any():
+                e.append((c[inner].sum() / c.sum()) / inner.mean())
+            m.append(not mc[np.argmax(c)])
+        enrich.append(float(np.mean(e)))
+        interior.append(float(np.mean(m)))
+    n_int = sum(f >= 0.5 for f in interior)
+    return [f"fig5_auxin_growth.values: seeds {list(seeds)} at 9-20 cells: inner cells hold "
+            f"{min(enrich):.2f}-{max(enrich):.2f}x their share of the auxin (per seed "
+            f"{', '.join(f'{x:.2f}' for x in enrich)}); an interior cell holds the maximum in "
+            f"{', '.join(f'{100 * x:.0f}' for x in interior)} % of the steps (at least half of "
+            f"them for {n_int} of {len(seeds)} seeds)"]
+
+
+VALUES = {"fig2": values_fig2, "fig4": values_fig4, "fig5": values_fig5}
+
+
+def _write_lines(lines: list[str]) -> None:
     log = OUT / "figures.txt"
     old = {}
     if log.is_file():
@@ -116,7 +232,36 @@ def main(argv: list[str]) -> int:
         if " in nan s" in ln and k in old:
             ln = ln.replace(" in nan s", " in " + old[k].split(" in ")[1].split(" s;")[0] + " s")
         old[k] = ln
-    log.write_text("".join(old[k] + "\n" for k in FIGURES if k in old))
+    order = [k for k in FIGURES if k in old] + sorted(k for k in old if k not in FIGURES)
+    log.write_text("".join(old[k] + "\n" for k in order))
+
+
+def main(argv: list[str]) -> int:
+    if "--values" in argv:
+        names = [a for a in argv if a != "--values"] or list(VALUES)
+        unknown = [n for n in names if n not in VALUES]
+        if unknown:
+            print(f"unknown value set(s) {unknown}; choose from {', '.join(VALUES)}",
+                  file=sys.stderr)
+            return 2
+        rev = _revision()
+        lines = []
+        for n in names:
+            for ln in VALUES[n]():
+                ln = f"{ln} [commit {rev}]"
+                print(ln, flush=True)
+                lines.append(ln)
+        _write_lines(lines)
+        return 0
+    cached = "--cached" in argv
+    argv = [a for a in argv if a != "--cached"]
+    names = argv or list(FIGURES)
+    unknown = [n for n in names if not any(k.startswith(n) for k in FIGURES)]
+    if unknown:
+        print(f"unknown figure(s) {unknown}; choose from {', '.join(FIGURES)}", file=sys.stderr)
+        return 2
+    chosen = [k for k in FIGURES if any(k.startswith(n) for n in names)]
+    _write_lines([make(n, cached=cached) for n in chosen])
     return 0
 
 

@@ -1,13 +1,18 @@
 """Grow VirtualLeaf's Tutorial 1B from the one-cell start to N cells; report speed and statistics.
 
     python benchmarks/grow.py --cells 1024 --json [--criterion virtualleaf|per_node] [--out DIR]
+                              [--repeat K] [--cache DIR]
 
 Tutorial 1B parameters: lambda_length 100, T 1, mc_stepsize 0.4, yielding_threshold 4,
 rel_perimeter_stiffness 2, cell_expansion_rate 5 per step, division at 2x base area. Prints one JSON
-line with cells, nodes, steps, sweeps, proposals, wall_s (including compilation), compile_s (time
-spent tracing and compiling, measured with JAX's compilation log), run_s = wall_s - compile_s,
-proposals_per_s (over run_s), host_s (time in host-side topology updates and packing), and the
-final tissue's statistics. ``--out DIR`` writes the final tissue as a snapshot.
+line per repeat with cells, nodes, steps, sweeps, proposals, wall_s (including compilation),
+compile_s (time spent tracing, lowering and compiling or loading from the cache, from JAX's
+compilation events), run_s = wall_s - compile_s, proposals_per_s (over run_s), host_s (host-side
+topology updates and packing), device_s (from dispatching each device program to its results on
+the host, compilation excluded), the needed and padded table sizes of the final tissue
+(``needed`` / ``capacity``), and the final tissue's statistics. ``--repeat K`` grows the tissue K
+times in one process (the later repeats are warm: nothing left to compile). ``--out DIR`` writes
+the final tissue as a snapshot. Runs on the engine in this checkout's ``src`` (or ``--src``).
 """
 
 from __future__ import annotations
@@ -18,7 +23,10 @@ import os
 import sys
 import time
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
+_SRC = os.path.join(os.path.dirname(__file__), "..", "src")
+if "--src" in sys.argv:  # another checkout's engine (side-by-side baselines)
+    _SRC = sys.argv[sys.argv.index("--src") + 1]
+sys.path.insert(0, _SRC)
 
 
 def tissue_stats(t):
@@ -72,6 +80,8 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--validate", action="store_true", help="validate() after every step")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--src", default=None, help="engine source folder (default: this checkout)")
     ap.add_argument("--cache", default=None,
                     help="JAX persistent compilation cache dir (a second run then compiles "
                          "~nothing)")
@@ -100,19 +110,35 @@ def main(argv=None):
     thr = a.energy_threshold
     if thr is None:
         thr = 1000.0 if a.criterion == "virtualleaf" else 0.5
+    for _ in range(a.repeat):
+        compile_s[0] = 0.0
+        out, t = _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s)
+        print(json.dumps(out) if a.json else out, flush=True)
+    if a.out:
+        os.makedirs(a.out, exist_ok=True)
+        from jaxleaf._snapshot import write_snapshot
+
+        write_snapshot(os.path.join(a.out, "final.npz"), t)
+
+
+def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
+    import jax
+
     t = jl.one_cell()
     params = jl.MechParams(lambda_length=100.0, T=1.0, mc_stepsize=0.4,
                            rel_perimeter_stiffness=2.0, energy_threshold=thr)
     sim = Simulation(t, params=params, mechanics=MechanicsOptions(criterion=a.criterion),
                      seed=a.seed)
+    advance = getattr(sim, "advance", None)  # engines before the device loop step one by one
     t0 = time.perf_counter()
     sweeps = proposals = steps = caps = 0
     while t.n_cells < a.cells:
-        r = sim.step()
-        steps += 1
-        sweeps += r["sweeps"]
-        proposals += r["proposals"]
-        caps += r["hit_cap"]
+        recs = advance(64) if advance is not None and not a.validate else [sim.step()]
+        for r in recs:
+            steps += 1
+            sweeps += r["sweeps"]
+            proposals += r["proposals"]
+            caps += r["hit_cap"]
         if a.validate:
             t.validate()
         if steps > 20000:
@@ -123,18 +149,16 @@ def main(argv=None):
         "proposals": proposals, "wall_s": round(wall, 3), "compile_s": round(compile_s[0], 3),
         "run_s": round(wall - compile_s[0], 3),
         "proposals_per_s": round(proposals / max(wall - compile_s[0], 1e-9)),
+        "host_s": round(getattr(sim, "host_s", float("nan")), 3),
+        "device_s": round(getattr(sim, "device_s", float("nan")), 3),
         "sweep_cap_hits": caps, "repacks": sim.n_packs, "criterion": a.criterion,
         "energy_threshold": thr, "capacity": sim.capacity._asdict(),
         "needed": needed_capacity(t)._asdict(),
         "backend": jax.default_backend(), "device": str(jax.devices()[0]),
+        "engine": os.path.abspath(_SRC),
     }
     out.update(tissue_stats(t))
-    if a.out:
-        os.makedirs(a.out, exist_ok=True)
-        from jaxleaf._snapshot import write_snapshot
-
-        write_snapshot(os.path.join(a.out, "final.npz"), t)
-    print(json.dumps(out) if a.json else out)
+    return out, t
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import jaxleaf
 from jaxleaf import Capacity, Simulation
 from jaxleaf._batch import BatchSimulation, integrate_batch, stack_trees
 
-CAP = Capacity(N=128, E=256, C=16, W=64, G=16, S=32, Sc=64, P=512, B=64, Sm=8)
+CAP = Capacity(N=128, E=256, C=16, W=64, G=32, S=32, Sc=64, P=512, B=64, Sm=8)
 
 GROW = {
     "tissue": {"start": "one_cell"},

@@ -7,7 +7,7 @@ import pytest
 
 import jaxleaf as jl
 from jaxleaf._metropolis import relax
-from jaxleaf._simulate import Simulation, _relax_step
+from jaxleaf._simulate import Simulation
 from jaxleaf._state import pack
 from jaxleaf._topology import divide_cell, remap_wall_state, yield_walls
 
@@ -135,24 +135,36 @@ def test_random_divisions_keep_tissue_valid():
     assert refused < done
 
 
+def _count_compiles():
+    """A list that grows by one for every XLA compilation (or cache load) from now on."""
+    seen = []
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            seen.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    return seen
+
+
 def test_growth_within_capacity_does_not_recompile():
     t = jl.one_cell()
     big = jl.Capacity(N=1024, E=2048, C=256, W=1024, G=64, S=64, Sc=256, P=2048, B=256, Sm=16)
     sim = Simulation(t, seed=0, capacity=big)
     sim.run(3)
-    n0 = _relax_step._cache_size()
-    assert n0 >= 1
+    compiles = _count_compiles()
     recs = sim.run(400, max_cells=16)
     assert sum(r["divisions"] for r in recs) >= 10 and t.n_cells >= 16
+    assert sum(r["nodes"] for r in recs) > 0 and t.n_nodes > 40  # yielding happened too
     assert sim.capacity == big  # stayed within the given capacity
-    assert _relax_step._cache_size() == n0  # divisions and yielding within capacity: no new program
+    assert compiles == []  # divisions and yielding within capacity: no new program at all
     # Crossing the capacity does compile a new program (so the check above can fail).
     t2 = jl.one_cell()
     sim2 = Simulation(t2, seed=0, capacity=sim.capacity)
     sim2.tissue = jl.hex_tissue(20, 20)
     sim2._repack()
     sim2.step()
-    assert _relax_step._cache_size() == n0 + 1
+    assert len(compiles) >= 1
 
 
 @pytest.mark.slow

@@ -56,7 +56,8 @@ import numpy as np
 
 from ._energy import Hamiltonian
 from ._geometry import cell_areas
-from ._metropolis import relax
+from ._loop import DIVIDE, NONFINITE, YIELD, Partial, grow_loop
+from ._simulate import loop_args
 from ._state import Capacity, TissueState, pack, unpack_into
 
 RUNNING, OK, FAILED, DIVERGED = "running", "ok", "failed", "diverged"
@@ -173,19 +174,19 @@ def _over_members(f, xs, mode, mesh=None):
     raise ValueError(f"unknown batch mode {mode!r}; choose one of {', '.join(MODES)}")
 
 
-@functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple",
-                                             "mode", "mesh"))
-def _relax_batch(states, ham, params, base_keys, steps, max_sweeps, min_sweeps, criterion,
-                 proposal, check_simple, mode="vmap", mesh=None):
-    def one(state, p, k, s):
-        key = jax.random.fold_in(k, s)
-        return relax(state, ham, p, key, max_sweeps, criterion, proposal, min_sweeps,
-                     check_simple)
+@functools.partial(jax.jit, static_argnames=("ham", "opts", "mode", "mesh"))
+def _loop_batch(states, ham, rules, params, base_keys, steps, base_areas, max_steps, max_sweeps,
+                min_sweeps, yield_thr, partials, opts, mode="vmap", mesh=None):
+    """:func:`jaxleaf._loop.grow_loop` over the members (``opts``: its static keywords as a
+    tuple of pairs): each member runs until its own host event, a member with ``max_steps`` 0
+    does nothing."""
+    kw = dict(opts)
 
-    out, st = _over_members(one, (states, params, base_keys, steps), mode, mesh)
-    live = out.node_mask[:, :, None]
-    finite = jnp.all(jnp.where(live, jnp.isfinite(out.pos), True), axis=(1, 2))
-    return out, st, finite
+    def one(state, rule, p, k, s, b, n, y, part):
+        return grow_loop(state, ham, rule, p, k, s, b, n, max_sweeps, min_sweeps, y, part, **kw)
+
+    return _over_members(one, (states, rules, params, base_keys, steps, base_areas, max_steps,
+                               yield_thr, partials), mode, mesh)
 
 
 @eqx.filter_jit
@@ -408,28 +409,14 @@ class BatchSimulation:
         steps = np.array([s.tissue.step for s in sims], np.int32)
         stats, bad = None, set()
         put = self._mesh.put  # inputs sharded as the kernels were compiled for
+        divide = None
+        in_loop = self.has_housekeeping and not self.has_chemistry
         if self.mechanics is not None:
-            mo = self.mechanics
-            params = self._stacked("params", lambda: stack_trees([s.params for s in sims]))
-            keys = self._stacked("keys", lambda: jnp.stack([self._base_keys[m] for m in slots]))
-            with jax.named_scope("relax"):
-                batch, st, finite = _relax_batch(put(batch), self.ham, put(params), put(keys),
-                                                 put(jnp.asarray(steps)), mo.max_sweeps,
-                                                 mo.min_sweeps, mo.criterion, mo.proposal,
-                                                 mo.check_simple, self.mode,
-                                                 self._mesh.mesh)
-            stats = jax.device_get(st)
-            finite = np.asarray(finite)
-            for m in run:
-                if not finite[first[m]]:
-                    self.freeze(m, DIVERGED, f"non-finite node positions at step "
-                                f"{self.sims[m].tissue.step}")
-                    bad.add(m)
+            batch, stats, divide = self._relax(batch, slots, first, run, bad, steps, in_loop)
         infos: dict = {}
         if self.has_chemistry:
             batch = self._chemistry(batch, slots, first, run, bad, infos)
-        divide = None
-        if self.has_housekeeping:
+        if self.has_housekeeping and not (in_loop and self.mechanics is not None):
             rules = self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
             bases = jnp.asarray(np.array([s.tissue.base_area for s in sims], self.dtype))
             batch, divide = _housekeep_batch(put(rules), put(batch), put(bases))
@@ -456,9 +443,7 @@ class BatchSimulation:
                 bad.add(m)
                 continue
             if stats is not None:
-                sw, pr, ac = int(stats.sweeps[j]), int(stats.proposals[j]), int(stats.accepted[j])
-                rec.update(sweeps=sw, proposals=pr, accept_rate=ac / pr if pr else 0.0,
-                           hit_cap=bool(stats.hit_cap[j]))
+                rec.update(stats[m])
             rec.update(infos.get(m, {}))
             if new_state is not None:
                 if new_state.capacity != self.capacity:
@@ -488,6 +473,110 @@ class BatchSimulation:
             self.status[m].wall_s += dt / len(run)
         return out
 
+    def _relax(self, batch, slots, first, run, bad, steps, in_loop):
+        """One growth step's relaxation of every running member: :func:`_loop_batch` with one
+        step per member, called again for the members that stopped to yield (their host
+        yielding, as :class:`Simulation`'s, then a repack of their row) until every member's
+        step has ended; with ``in_loop`` the housekeeping rule runs on the device at the end of
+        the step, as in :class:`Simulation`. Returns the batch, the per-member step statistics
+        and the division flags (``in_loop``) by slot."""
+        mo = self.mechanics
+        sims = [self.sims[m] for m in slots]
+        put = self._mesh.put
+        dt = np.dtype(self.dtype)
+        params = self._stacked("params", lambda: stack_trees([s.params for s in sims]))
+        keys = self._stacked("keys", lambda: jnp.stack([self._base_keys[m] for m in slots]))
+        rules = (self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
+                 if in_loop else None)
+        opts, thr = loop_args(sims[0])
+        yt = np.array([thr * float(s.params.edge_rest_length) for s in sims], dt)
+        bases = np.array([s.tissue.base_area for s in sims], dt)
+        B = len(slots)
+        parts = Partial(*[np.zeros(B, x.dtype) for x in Partial.zero()])
+        todo = {m for m in run if m not in bad}
+        stats, divide = {}, np.zeros((B, self.capacity.C), bool)
+        while todo:
+            n = np.array([1 if (m in todo and first[m] == j) else 0
+                          for j, m in enumerate(slots)], np.int32)
+            with jax.named_scope("relax"):
+                out = _loop_batch(put(batch), self.ham, put(rules), put(params), put(keys),
+                                  put(jnp.asarray(steps)), put(jnp.asarray(bases)),
+                                  put(jnp.asarray(n)), np.int32(mo.max_sweeps),
+                                  np.int32(mo.min_sweeps), put(jnp.asarray(yt)), put(parts),
+                                  tuple(sorted(opts.items())), self.mode, self._mesh.mesh)
+            batch = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), batch,
+                                (out.pos, out.target_area, out.cell_type))
+            h = jax.device_get((out.reason, out.n_steps, out.sweeps[:, 0], out.proposals[:, 0],
+                                out.accepted[:, 0], out.hit_cap[:, 0], out.partial))
+            reason, nst, sw, pr, ac, cap, part_h = h
+            parts = Partial(*[np.asarray(x) for x in part_h])
+            if in_loop and np.any(reason == DIVIDE):
+                divide = np.asarray(out.divide)
+            changed, regrow = {}, False
+            for m in sorted(todo):
+                j = first[m]
+                if reason[j] == NONFINITE:
+                    self.freeze(m, DIVERGED, f"non-finite node positions at step "
+                                f"{self.sims[m].tissue.step + 1}")
+                    bad.add(m)
+                    todo.discard(m)
+                elif reason[j] == YIELD:
+                    try:
+                        changed[j] = self._yield_member(m, batch, j)
+                        regrow = regrow or (changed[j] is not None
+                                            and changed[j].capacity != self.capacity)
+                    except Exception as e:  # noqa: BLE001  (one member's failure freezes it)
+                        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                        self.freeze(m, FAILED, f"{type(e).__name__}: {msg}")
+                        bad.add(m)
+                        todo.discard(m)
+                elif nst[j]:
+                    p_ = int(pr[j])
+                    stats[m] = dict(sweeps=int(sw[j]), proposals=p_,
+                                    accept_rate=int(ac[j]) / p_ if p_ else 0.0,
+                                    hit_cap=bool(cap[j]))
+                    todo.discard(m)
+            changed = {j: st for j, st in changed.items() if st is not None}
+            if regrow:
+                # a member outgrew the batch: every running member's mid-step arrays into its
+                # tissue (the yielded ones are there already), then all repacked at the grown
+                # capacity (same members, same slots)
+                for st in changed.values():
+                    self.capacity = self.capacity.grow(st.capacity)
+                for m in self.running:
+                    if first[m] not in changed:
+                        self._sync_member(m, batch, first[m])
+                self._rebuild()
+                batch = self._batch
+                divide = np.zeros((B, self.capacity.C), bool) if in_loop else divide
+            elif changed:
+                batch = self._set_member_rows(batch, changed)
+        return batch, stats, divide
+
+    def _sync_member(self, m: int, batch, j: int) -> None:
+        """Row ``j``'s positions, target areas and cell types into member ``m``'s tissue."""
+        t = self.sims[m].tissue
+        pos, ta, ct = jax.device_get((batch.pos[j], batch.target_area[j], batch.cell_type[j]))
+        t.pos = np.array(pos, np.float64)[: t.n_nodes]
+        t.cell["target_area"] = np.array(ta, np.float64)[: t.n_cells]
+        t.cell["cell_type"] = np.array(ct, np.int32)[: t.n_cells]
+
+    def _yield_member(self, m: int, batch, j: int):
+        """Member ``m`` (row ``j``) stopped to yield: its arrays into its tissue, the host
+        yielding, and its repacked state (``None`` if nothing was inserted; a larger capacity
+        than the batch's if it outgrew it)."""
+        s = self.sims[m]
+        self._sync_member(m, batch, j)
+        if not s._yield_host():
+            return None
+        return pack(s.tissue, self.capacity, s.dtype)
+
+    def _set_member_rows(self, batch, rows: dict):
+        idx = list(rows)
+        k = _pow2(len(idx))  # few distinct update sizes, few compiles
+        idx += [idx[0]] * (k - len(idx))
+        return _set_rows(batch, jnp.asarray(idx), _stack_states([rows[j] for j in idx]))
+
     def _host_step(self, m: int, view: _HostView, cell_type, divide):
         """Member ``m``'s host part of a growth step: the relaxed arrays into its tissue, then
         :meth:`Simulation.update_topology` (divisions, yielding, wall remapping) and a repack on a
@@ -502,7 +591,8 @@ class BatchSimulation:
         unpack_into(view, t)
         if self.has_housekeeping:
             t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
-        changed, divisions = s.update_topology(divide if self.has_housekeeping else None)
+        changed, divisions = s.update_topology(divide if self.has_housekeeping else None,
+                                               yielding=self.mechanics is None)
         t.step = step + 1
         if s.chemistry is None:
             t.time = float(t.step)

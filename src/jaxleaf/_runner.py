@@ -322,7 +322,7 @@ class _Summary:
         csv.writer(buf).writerow(self.cols)
         atomic_write_text(self.path, buf.getvalue() + "".join(self.lines), fsync)
 
-    def add(self, rec: dict) -> None:
+    def add(self, rec: dict, write: bool = True) -> None:
         if self.cols is None:
             self.cols = [c for c in SUMMARY_COLUMNS if c in rec] + [
                 k for k in rec if k not in SUMMARY_COLUMNS]
@@ -333,7 +333,13 @@ class _Summary:
             self._format_all()
         else:
             self.lines.append(self._line(rec))
-        self._write()
+        if write:
+            self._write()
+
+    def add_done(self) -> None:
+        """Write the file after ``add(..., write=False)`` calls."""
+        if self.cols is not None:
+            self._write()
 
     def close(self, records: list | None = None) -> None:
         if self.cols is not None:
@@ -506,11 +512,17 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
                 if max_cells is not None and sim.tissue.n_cells >= max_cells:
                     break
                 in_step = True
-                rec = sim.step()
+                # Up to the next frame (or the end): the steps between run on the device in
+                # one program, returning early after a division (max_cells, frames).
+                step = sim.tissue.step
+                recs = sim.advance(min(end_step, (step // every + 1) * every) - step)
                 in_step = False
-                records.append(rec)
+                records.extend(recs)
                 if summary is not None:
-                    summary.add(rec)
+                    for rec in recs:
+                        summary.add(rec, write=False)
+                    summary.add_done()
+                rec = recs[-1]
                 if rec["step"] % every == 0:
                     save(sim.tissue)
                     last_saved = sim.tissue.step

@@ -15,7 +15,6 @@ checkpoint of step ``s`` (tissue, colours, capacity) continues bit-identically.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time as _time
 from typing import Any
 
@@ -27,7 +26,7 @@ import numpy as np
 from ._energy import Hamiltonian, MechParams
 from ._geometry import cell_areas
 from ._growth import ConstantGrowth
-from ._metropolis import relax
+from ._loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial, grow_loop
 from ._state import DEFAULT_HEADROOM, Capacity, pack, unpack_into
 from ._tissue import Tissue
 from ._topology import divide_cell, remap_wall_state, yield_walls
@@ -64,24 +63,33 @@ def _energy(ham, state, params):
     return ham.energy(state, params)
 
 
-@functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple"))
-def _relax_step(state, ham, params, key, step, max_sweeps, criterion, proposal, min_sweeps,
-                check_simple):
-    """One program per growth step: derive the step key, relax, and measure the relaxed energy
-    (an eager ``fold_in`` and a separate energy call each cost a dispatch per step)."""
-    state, st = relax(state, ham, params, jax.random.fold_in(key, step), max_sweeps, criterion,
-                      proposal, min_sweeps, check_simple)
-    return state, st, ham.energy(state, params)
-
-
 @eqx.filter_jit
 def _housekeep(rule, state, base_area):
     areas = cell_areas(state)
     return rule(state, areas, base_area)
 
 
+def loop_args(sim) -> dict:
+    """The static and traced options of :func:`jaxleaf._loop.grow_loop` for a simulation's
+    mechanics and topology (shared by :class:`Simulation` and batches)."""
+    m, topo = sim.mechanics, sim.topology
+    yielding = topo is not None and topo.yielding
+    thr = topo.yielding_threshold if yielding else 0.0
+    return dict(criterion=m.criterion, proposal=m.proposal, check_simple=m.check_simple,
+                yielding=yielding), thr
+
+
 class Simulation:
     """A running growth simulation (host object owning the tissue and its packed state).
+
+    One growth step follows VirtualLeaf's ``TimeStep`` order (``VirtualLeaf.cpp``): Metropolis
+    sweeps, each followed by yielding (node insertion into long elements), until the relaxation
+    criterion holds; then, for a scene with chemistry, the reaction-transport solve over ``rd_dt``
+    on the relaxed tissue (VirtualLeaf solves after housekeeping, on the divided tissue: see
+    "Where jaxleaf differs" in the README); then housekeeping (growth and the division decision)
+    and the divisions. The sweeps, yield tests and (without chemistry) the housekeeping of many
+    steps run in one device program (:func:`jaxleaf._loop.grow_loop`) that returns to the host
+    only to yield, to divide, or when the requested steps are done.
 
     Args:
         tissue: the host tissue (modified in place as the run proceeds).
@@ -119,33 +127,116 @@ class Simulation:
         static = topology is None or not (topology.division or topology.yielding)
         self.state = pack(tissue, capacity, dtype, headroom=1.0 if static else DEFAULT_HEADROOM)
         self.n_packs = 1
+        #: host seconds spent in topology updates and repacking (benchmarks)
+        self.host_s = 0.0
+        #: seconds from dispatching a device loop to its results on the host (benchmarks)
+        self.device_s = 0.0
 
     @property
     def capacity(self) -> Capacity:
         return self.state.capacity
 
     def _repack(self):
+        t0 = _time.perf_counter()
         self.state = pack(self.tissue, self.state.capacity, self.dtype)
         self.n_packs += 1
+        self.host_s += _time.perf_counter() - t0
 
     def step(self) -> dict:
         """Run one growth step; returns a record for ``summary.csv``."""
+        return self.advance(1)[0]
+
+    def advance(self, n: int) -> list:
+        """Run growth steps until ``n`` are done or a division happened (so a caller can stop
+        at ``max_cells`` and save frames after topology changes); returns their records (at
+        least one if ``n >= 1``), one per growth step, for ``summary.csv``.
+
+        Scenes without chemistry run all their steps in :func:`jaxleaf._loop.grow_loop` (up to
+        :data:`jaxleaf._loop.CHUNK` per device call); with chemistry, one step per call.
+        """
+        out: list = []
+        n = int(n)
+        while len(out) < n:
+            recs, divided = self._advance_once(n - len(out))
+            out.extend(recs)
+            if divided:
+                break
+        return out
+
+    def _advance_once(self, n: int):
         t0 = _time.perf_counter()
         t = self.tissue
-        step = t.step
-        state = self.state
-        energy = None
-        rec = {"step": step + 1}
-        if self.mechanics is not None:
-            m = self.mechanics
-            state, st, energy = _relax_step(state, self.ham, self.params, self._key, step,
-                                            m.max_sweeps, m.criterion, m.proposal, m.min_sweeps,
-                                            m.check_simple)
-            sweeps, props, acc = int(st.sweeps), int(st.proposals), int(st.accepted)
-            rec.update(sweeps=sweeps, proposals=props,
-                       accept_rate=acc / props if props else 0.0, hit_cap=bool(st.hit_cap))
+        if self.mechanics is None:
+            rec = {"step": t.step + 1, "sweeps": 0, "proposals": 0, "accept_rate": 0.0,
+                   "hit_cap": False, "energy": 0.0}
+            divisions = self._finish_step(self.state, rec, yield_too=True)
+            rec["wall_s"] = _time.perf_counter() - t0
+            return [rec], bool(divisions)
+        in_loop = self.chemistry is None  # housekeeping on the device
+        rule = self.housekeeping if in_loop else None
+        k_max = min(n, CHUNK) if in_loop else 1
+        opts, thr = loop_args(self)
+        m = self.mechanics
+        part = Partial.zero()
+        recs: list = []
+        while True:
+            state = self.state
+            td = _time.perf_counter()
+            r = grow_loop(state, self.ham, rule, self.params, self._key,
+                          np.int32(t.step), np.asarray(t.base_area, state.pos.dtype),
+                          np.int32(k_max - len(recs)), np.int32(m.max_sweeps),
+                          np.int32(m.min_sweeps),
+                          np.asarray(thr * float(self.params.edge_rest_length), state.pos.dtype),
+                          part, **opts)
+            reason = int(r.reason)  # waits for the device
+            ns = int(r.n_steps)
+            self.device_s += _time.perf_counter() - td
+            if ns:
+                st = jax.device_get((r.sweeps, r.proposals, r.accepted, r.hit_cap, r.energy))
+            state = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), state,
+                                (r.pos, r.target_area, r.cell_type))
+            self.state = state
+            for i in range(ns):
+                sw, pr, ac = int(st[0][i]), int(st[1][i]), int(st[2][i])
+                recs.append({"step": t.step + 1, "sweeps": sw, "proposals": pr,
+                             "accept_rate": ac / pr if pr else 0.0, "hit_cap": bool(st[3][i]),
+                             "energy": float(st[4][i])})
+                if in_loop:
+                    t.step += 1
+                    t.time = float(t.step)
+                    if i < ns - 1 or reason != DIVIDE:
+                        recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
+                                        divisions=0)
+            if in_loop and ns:
+                self._sync_step()
+            if reason == NONFINITE:
+                self._nonfinite(state, t.step)
+            if reason == YIELD:
+                part = r.partial
+                self._yield()
+                continue
+            break
+        if in_loop:
+            unpack_into(self.state, t)
+            t.cell["cell_type"] = np.array(r.cell_type, np.int32)[: t.n_cells]
+            divisions = []
+            if reason == DIVIDE:
+                divisions = self._divide(r.divide)
+                recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
+                                divisions=len(divisions))
+            self._sync_step()
         else:
-            rec.update(sweeps=0, proposals=0, accept_rate=0.0, hit_cap=False)
+            divisions = self._finish_step(state, recs[-1], yield_too=False)
+        wall = _time.perf_counter() - t0
+        for rec in recs:
+            rec["wall_s"] = wall / len(recs)
+        return recs, bool(divisions)
+
+    def _finish_step(self, state, rec, yield_too: bool) -> list:
+        """The rest of a step after relaxation (one step per call): chemistry, housekeeping,
+        divisions (and, without mechanics, yielding)."""
+        t = self.tissue
+        step = t.step
         if self.chemistry is not None:
             state, info = self.chemistry.solve(state, step)
             rec.update(info or {})
@@ -160,28 +251,65 @@ class Simulation:
         unpack_into(state, t)
         if self.housekeeping is not None:
             t.cell["cell_type"] = np.array(hk.cell_type, np.int32)[: t.n_cells]
-        changed, divisions = self.update_topology(divide)
+        changed, divisions = self.update_topology(divide, yielding=yield_too)
         t.step = step + 1
         if self.chemistry is None:
             t.time = float(t.step)  # mechanics only: time counts growth steps
         if changed:
             self._repack()
         else:
-            self.state = eqx.tree_at(lambda s: (s.step, s.time), self.state,
-                                     (jnp.asarray(t.step, jnp.int32),
-                                      jnp.asarray(t.time, self.state.time.dtype)))
+            self._sync_step()
         rec.update(time=t.time, cells=t.n_cells, nodes=t.n_nodes, divisions=len(divisions))
-        # Energy of the relaxed tissue (before this step's growth and divisions).
-        rec["energy"] = float(energy) if energy is not None else 0.0
-        rec["wall_s"] = _time.perf_counter() - t0
-        return rec
+        return divisions
 
-    def update_topology(self, divide) -> tuple[bool, list]:
+    def _sync_step(self):
+        t = self.tissue
+        self.state = eqx.tree_at(lambda s: (s.step, s.time), self.state,
+                                 (np.asarray(t.step, np.int32),
+                                  np.asarray(t.time, self.state.time.dtype)))
+
+    def _nonfinite(self, state, step):
+        pos = np.asarray(state.pos)[: self.tissue.n_nodes]
+        bad = np.nonzero(~np.all(np.isfinite(pos), axis=1))[0]
+        where = f"node {int(bad[0])}" if bad.size else "the energy"
+        raise SimulationError(f"non-finite mechanics at step {step + 1}: {where} "
+                              f"({bad.size} non-finite node positions)")
+
+    def _yield(self):
+        """Insert midpoints into long elements (after a sweep) and repack."""
+        t0 = _time.perf_counter()
+        t = self.tissue
+        unpack_into(self.state, t)
+        t.cell["cell_type"] = np.array(self.state.cell_type, np.int32)[: t.n_cells]
+        changed = self._yield_host()
+        self.host_s += _time.perf_counter() - t0
+        if changed:
+            self._repack()
+
+    def _yield_host(self) -> bool:
+        t = self.tissue
+        thr = self.topology.yielding_threshold * float(self.params.edge_rest_length)
+        old_topo, old_pos = t.topology, t.pos.copy()
+        old_state, old_type = dict(t.wall_state), dict(t.wall_type)
+        if yield_walls(t, thr):
+            remap_wall_state(t, old_topo, old_pos, old_state, old_type, np.arange(t.n_cells))
+            return True
+        return False
+
+    def _divide(self, divide) -> list:
+        t0 = _time.perf_counter()
+        changed, divisions = self.update_topology(divide, yielding=False)
+        self.host_s += _time.perf_counter() - t0
+        if changed:
+            self._repack()
+        return divisions
+
+    def update_topology(self, divide, yielding: bool = True) -> tuple[bool, list]:
         """The host half of a growth step, after ``unpack_into``: divide the cells flagged in
         ``divide`` (``(C,)`` bool, host or device array, or ``None``) over their short axes,
-        yield long walls, and remap the wall-side amounts (shared by length) and wall types onto
-        the new walls; the chemistry's ``on_divide`` hook sees the divisions. Shared by
-        :class:`BatchSimulation`.
+        then (``yielding``) yield long walls, and remap the wall-side amounts (shared by length)
+        and wall types onto the new walls; the chemistry's ``on_divide`` hook sees the
+        divisions. Shared by :class:`BatchSimulation`.
 
         Returns ``(changed, divisions)``: whether the topology changed (the caller repacks) and
         the ``DivisionResult`` list.
@@ -207,27 +335,26 @@ class Simulation:
                                      np.asarray(parent_of))
                     if self.chemistry is not None and hasattr(self.chemistry, "on_divide"):
                         self.chemistry.on_divide(t, divisions)
-        if topo_opts is not None and topo_opts.yielding:
-            thr = topo_opts.yielding_threshold * float(self.params.edge_rest_length)
-            old_topo, old_pos = t.topology, t.pos.copy()
-            old_state, old_type = dict(t.wall_state), dict(t.wall_type)
-            if yield_walls(t, thr):
-                changed = True
-                remap_wall_state(t, old_topo, old_pos, old_state, old_type, np.arange(t.n_cells))
+        if yielding and topo_opts is not None and topo_opts.yielding:
+            changed = self._yield_host() or changed
         return changed, divisions
 
     def run(self, steps: int, max_cells: int | None = None, callback=None) -> list:
         """Run up to ``steps`` growth steps, stopping once the tissue has ``max_cells`` cells.
 
-        ``callback(sim, record)`` is called after every step (saving frames, progress bars);
-        returning ``False`` from it stops the run. Returns the list of step records.
+        ``callback(sim, record)`` is called after every step's record (saving frames, progress
+        bars; steps between divisions run on the device in one program, so the tissue a callback
+        sees is the latest one, not necessarily that step's); returning ``False`` from it stops
+        the run. Returns the list of step records.
         """
-        records = []
-        for _ in range(int(steps)):
-            rec = self.step()
-            records.append(rec)
-            if callback is not None and callback(self, rec) is False:
-                break
+        records: list = []
+        steps = int(steps)
+        while len(records) < steps:
             if max_cells is not None and self.tissue.n_cells >= max_cells:
                 break
+            k = steps - len(records) if callback is None else 1
+            for rec in self.advance(k):
+                records.append(rec)
+                if callback is not None and callback(self, rec) is False:
+                    return records
         return records

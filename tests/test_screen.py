@@ -464,3 +464,56 @@ def test_cli_ctrl_c_one_line_exit_130_members_kept(files):
     assert err.strip().splitlines()[-1] == (
         f"jaxleaf: interrupted; {kept} finished member(s) kept in {out / 'members'}; rerun the "
         "same command to continue")
+
+
+GRID_SCENE = """
+[tissue]
+start = "grid"
+nx = 2
+ny = 2
+size = 20.0
+sub = 4
+[growth]
+rel_cell_div_threshold = 1.0
+[run]
+steps = 6
+[output]
+pictures = false
+"""
+
+
+def test_cli_set_and_stopped_column(tmp_path, monkeypatch):
+    """``jaxleaf screen --set``: scene overrides for every member (recorded, so a rerun with other
+    values is refused; a bad key is blamed on --set); the ``stopped`` column says which members
+    stopped at run.max_cells and which after run.steps, with a warning when they differ."""
+    import subprocess
+    import sys
+
+    (tmp_path / "scene.toml").write_text(GRID_SCENE)
+    (tmp_path / "s.toml").write_text(
+        '[screen]\nscene = "scene.toml"\nseeds = [1]\nbatch_size = 2\n[parameters]\n'
+        '"growth.rel_cell_div_threshold" = [1.0, 10.0]\n[metrics]\nbuiltin = ["cells"]\n')
+    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    env = dict(os.environ, JAXLEAF_CACHE_DIR="")
+
+    def cli(*args):
+        return subprocess.run([sys.executable, "-c", code, "screen", "s.toml", "--out", "out",
+                               "--no-plot", *args], cwd=tmp_path, env=env, capture_output=True,
+                              text=True, timeout=300)
+
+    r = cli("--set", "run.steps=3", "--set", "run.max_cells=5")
+    assert r.returncode == 0, r.stderr
+    rows = read_csv(tmp_path / "out" / "results.csv")
+    assert [(r["stopped"], r["steps"], r["cells"]) for r in rows] == [
+        ("max_cells", "1", "5"), ("steps", "3", "4")]
+    assert ("jaxleaf screen: warning: members stopped for different reasons (1 at "
+            "run.max_cells, 1 after run.steps)") in r.stderr
+    # the same checks in this process (each CLI call costs a JAX start)
+    monkeypatch.chdir(tmp_path)  # the file name as the CLI gave it
+    spec = load_screen("s.toml", sets=["run.steps=4", "run.max_cells=5"])
+    with pytest.raises(ScreenError, match=r"different screen \(file or --set\)"):
+        screen(spec, out=tmp_path / "out", progress=False)
+    with pytest.raises(ScreenError) as ei:
+        load_screen("s.toml", sets=["run.stpes=4"])
+    assert str(ei.value) == ("s.toml: --set run.stpes: unknown key; did you mean 'steps'? "
+                             "allowed: dtype, max_cells, save_every, seed, steps")

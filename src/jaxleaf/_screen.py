@@ -38,11 +38,17 @@ Output directory::
 
     DIR/screen.toml        the screen as given (a rerun must match it)
     DIR/members/NNNNNN.json  one result row per member, written atomically when it finishes
-    DIR/results.csv        the table (also results.parquet when pyarrow is installed)
+    DIR/results.csv        the table (also results.parquet when pyarrow is installed): member,
+                           parameters, seed, status, stopped ("max_cells": at run.max_cells;
+                           "steps": after run.steps; "failed"), steps, metrics; a warning is
+                           printed when finished members stopped for different reasons
     DIR/plot.png           heatmap (two parameters) or lines (one parameter) of plot.metric
     DIR/snapshots/NNNNNN.npz final tissues (screen.snapshots)
 
 Rerunning the same screen into the same DIR skips the members that have a row (resume).
+``--set section.key=value`` on the command line (``sets`` of :func:`load_screen`) overrides a
+scene key for every member after ``[set]``; it is recorded in ``DIR/screen.toml`` (as comments), so
+a rerun with other ``--set`` values is refused like a different screen file.
 Every problem with a screen file raises :class:`ScreenError`, one line ``FILE: KEY: message``.
 """
 
@@ -157,6 +163,7 @@ class ScreenSpec:
     snapshots: bool
     plot: tuple  # ((key, value), ...)
     search_path: str = ""
+    cli_sets: tuple = ()  # the keys of ``sets`` given on the command line (``--set``)
 
     @property
     def param_keys(self) -> list:
@@ -265,10 +272,13 @@ def _parse_param(file, key: str, v) -> Param:
                       "{ min = ..., max = ..., n = ... }")
 
 
-def load_screen(path, **overrides) -> ScreenSpec:
+def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
     """Read and validate a screen file (see the module docstring); ``overrides`` replace
-    ``[screen]`` keys (e.g. ``batch_size=4``). The base scene and every parameter's extreme
-    values are validated by loading the scene. Raises :class:`ScreenError`."""
+    ``[screen]`` keys (e.g. ``batch_size=4``); ``sets`` (``"section.key=value"``, the CLI's
+    ``--set``) add scene overrides for every member after the file's ``[set]`` (a file path
+    given there is relative to the working directory). The base scene and every parameter's
+    extreme values are validated by loading the scene. Raises :class:`ScreenError`."""
+    sets_cli = list(sets)
     p = Path(path)
     file = str(p)
     if not p.is_file():
@@ -354,10 +364,26 @@ def load_screen(path, **overrides) -> ScreenSpec:
                           "map")
     snaps = _check_type(file, "screen.snapshots", scr.get("snapshots", False), (bool,),
                         "true or false")
-    sets = raw.get("set", {})
+    sets = dict(raw.get("set", {}))
     for k in sets:
         if "." not in k:
             raise ScreenError(file, f"set.{k}", "an override must name \"section.key\"")
+    cli = []
+    from ._scene import PATH_KEYS, parse_set
+
+    for item in sets_cli:
+        try:
+            k, v = parse_set(item)
+        except ValueError as e:
+            raise ScreenError(file, None, str(e)) from None
+        if k in [q.key for q in params]:
+            raise ScreenError(file, f"--set {k}", "is a screened parameter ([parameters]); "
+                              "it cannot also be set")
+        if k in PATH_KEYS and isinstance(v, str) and v:
+            q = Path(v).expanduser()
+            v = str(q if q.is_absolute() else Path.cwd() / q)
+        sets[k] = v
+        cli.append(k)
     # metrics
     mt = raw.get("metrics", {})
     for k in mt:
@@ -390,7 +416,7 @@ def load_screen(path, **overrides) -> ScreenSpec:
                       n=int(n), sample_seed=int(sample_seed), seeds=seeds or (),
                       sets=tuple(sets.items()), metrics=tuple(builtin), user_metrics=tuple(user),
                       batch_size=int(bs), mode=mode, snapshots=bool(snaps),
-                      plot=tuple(plot.items()), search_path=search)
+                      plot=tuple(plot.items()), search_path=search, cli_sets=tuple(cli))
     _validate_scenes(spec)
     return spec
 
@@ -403,6 +429,8 @@ def _validate_scenes(spec: ScreenSpec) -> ScreenSpec:
     try:
         base = load_scene(spec.scene, **dict(spec.sets))
     except SceneError as e:
+        if e.key in spec.cli_sets:
+            raise ScreenError(spec.path, f"--set {e.key}", e.message) from None
         raise ScreenError(spec.path, "set" if spec.sets else "screen.scene", str(e)) from None
     if not spec.seeds:
         object.__setattr__(spec, "seeds", (base.seed,))
@@ -529,7 +557,9 @@ def run_batch(spec: ScreenSpec, members: list, out: str | None = None, on_row=No
                         st.status, st.message, met = "failed", met, {}
                     elif out is not None and spec.snapshots:
                         _write_snapshot(out, m, b.sims[j].tissue)
-                row = _row(spec, m, st.label, met, st.steps, st.wall_s)
+                sc, t = scenes[j], b.sims[j].tissue
+                why = ("max_cells" if sc.max_cells and t.n_cells >= sc.max_cells else "steps")
+                row = _row(spec, m, st.label, met, st.steps, st.wall_s, why)
                 rows[m.index] = row
                 if on_row is not None:
                     on_row(row)
@@ -630,7 +660,7 @@ def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
                              if bad.any() else "")
                           + "; try solver='kvaerno5' (stiff), a larger max_steps or smaller rates")
                 met, steps = {}, 0
-            row = _row(spec, m, status, met, steps, wall)
+            row = _row(spec, m, status, met, steps, wall, "steps")
             rows[m.index] = row
             if on_row is not None:
                 on_row(row)
@@ -650,15 +680,36 @@ def _metrics_or_fail(spec, tissue):
         return f"failed: metric: {type(e).__name__}: {e}"
 
 
-def _row(spec, m: Member, status: str, metrics: dict, steps: int, wall_s: float) -> dict:
+#: Why a member stopped (the ``stopped`` column): its cell limit, its step count, or a failure.
+STOPPED = ("max_cells", "steps", "failed")
+
+
+def _row(spec, m: Member, status: str, metrics: dict, steps: int, wall_s: float,
+         stopped: str | None = None) -> dict:
     row = {"member": m.index}
     row.update(dict(m.params))
     row["seed"] = m.seed
     row["status"] = status.replace("\n", " ")
+    row["stopped"] = stopped if status == "ok" and stopped else "failed"
     row["steps"] = int(steps)
     row.update(metrics)
     row["wall_s"] = float(wall_s)
     return row
+
+
+def stopped_warning(rows: list) -> str | None:
+    """A warning when the members that finished stopped for different reasons (some at their
+    cell limit, some at their step count): their final tissues differ in size, so metrics of
+    shape mix size with shape. ``None`` when they all stopped alike."""
+    counts = {}
+    for r in rows:
+        if r.get("status") == "ok" and r.get("stopped") in ("max_cells", "steps"):
+            counts[r["stopped"]] = counts.get(r["stopped"], 0) + 1
+    if len(counts) < 2:
+        return None
+    return (f"members stopped for different reasons ({counts['max_cells']} at run.max_cells, "
+            f"{counts['steps']} after run.steps): their tissues differ in size, so compare "
+            "metrics with care (the table's 'stopped' column says which)")
 
 
 def _write_snapshot(out, m: Member, tissue) -> None:
@@ -687,9 +738,13 @@ class ResultStore:
             raise ScreenError(self.spec.path, "--out", f"{out} is a non-empty directory that is "
                               "not a jaxleaf screen; choose another --out")
         text = Path(self.spec.path).read_text()
+        if self.spec.cli_sets:  # part of what the results are of (comments: still a screen)
+            sets = dict(self.spec.sets)
+            text += "\n# jaxleaf screen --set (command line):\n" + "".join(
+                f"#   {k}={sets[k]!r}\n" for k in self.spec.cli_sets)
         if (out / "screen.toml").is_file() and (out / "screen.toml").read_text() != text:
             raise ScreenError(self.spec.path, "--out", f"{out} holds results of a different "
-                              "screen file; choose another --out (or delete it)")
+                              "screen (file or --set); choose another --out (or delete it)")
         self.dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(out / "screen.toml", text)
 
@@ -1009,6 +1064,9 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
             client.close()
             cluster.close()
     ordered = [rows[m.index] for m in members]
+    warn = stopped_warning(ordered)
+    if warn and progress:
+        (stream or sys.stderr).write(f"jaxleaf screen: warning: {warn}\n")
     table, pl = [], None
     if out is not None:
         table_rows = [{k: v for k, v in r.items() if k != "wall_s"} for r in ordered]

@@ -1,4 +1,5 @@
-"""``jaxleaf screen SCREEN.toml --out DIR [--scheduler ADDRESS|local:N] [--batch-size N]``.
+"""``jaxleaf screen SCREEN.toml --out DIR [--set section.key=value ...] [--scheduler ADDR|local:N]
+[--batch-size N]``.
 
 Runs a parameter screen (:mod:`jaxleaf._screen`); rerunning into the same ``--out`` resumes.
 Bad input prints ``jaxleaf: error: FILE: KEY: message`` and exits 2; a screen whose members all
@@ -26,6 +27,9 @@ def main(argv: list | None = None) -> int:
     p.add_argument("--out", help="output directory (default runs/<screen name>); resumable")
     p.add_argument("--scheduler", help="Dask scheduler address (tcp://HOST:PORT), or local:N "
                    "for N worker processes on 127.0.0.1, pinned one per core")
+    p.add_argument("--set", dest="sets", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a scene key for every member "
+                   "(after the file's [set]; value parsed as TOML); repeatable")
     p.add_argument("--batch-size", type=int, help="override screen.batch_size")
     p.add_argument("--mode", choices=("auto", "vmap", "map"), help="override screen.mode")
     p.add_argument("--no-plot", action="store_true", help="skip plot.png")
@@ -52,7 +56,7 @@ def main(argv: list | None = None) -> int:
         ov["mode"] = a.mode
     out = Path(a.out) if a.out else Path("runs") / Path(a.screen).stem
     try:
-        spec = load_screen(a.screen, **ov)
+        spec = load_screen(a.screen, sets=a.sets, **ov)
     except ScreenError as e:
         return _err(str(e))
     from ._cli import enable_compilation_cache

@@ -1,10 +1,11 @@
 """Iterations and wall time to converge: Levenberg-Marquardt vs BFGS vs Adam on the shipped Fig. 3
 (configs/fit_morphogen.toml) and Fig. 5 (configs/fit_auxin_transport.toml) fits; and the check
 that the default fit of every shipped fit config stops "converged" at the optimum (loss within
-1e-6 relative of a 10x-longer run with 1000x tighter tolerances).
+1e-6 relative of a 10x-longer run with 1000x tighter tolerances); and the recovery / coverage
+counts of 20 noisy data sets (the procedure of the tests, numbers recorded).
 
     .venv/bin/python benchmarks/fit_speed.py [--out benchmarks/results/fit_speed.json]
-        [--repeats 3] [--only speed|configs]
+        [--repeats 3] [--only speed|optx_lm|configs|coverage]
 
 Per fit: the first call (compile + run) and the median of ``repeats`` further calls (run only:
 every program is compiled by then), so compile time = first - run. Adam: the optax defaults of a
@@ -76,6 +77,58 @@ def speed(repeats: int) -> list:
     return rows
 
 
+def optx_lm(repeats: int) -> list:
+    """optimistix.LevenbergMarquardt through ``optimistix.least_squares`` (one jitted solve,
+    forward-mode Jacobian, rtol = atol = 1e-8) on the same residuals, for comparison with
+    jaxleaf's own LM (host-side damping, one jitted residual + Jacobian evaluation per
+    iteration)."""
+    import dataclasses
+
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    import optimistix as optx
+
+    from jaxleaf._fit import _device_targets, _starts, _theta, get_values, setup
+
+    @eqx.filter_jit
+    def solve(u0, dev, fwd):
+        def fn(u, args):
+            return fwd.residuals(u, args)[0].reshape(-1)
+
+        return optx.least_squares(fn, optx.LevenbergMarquardt(rtol=1e-8, atol=1e-8), u0,
+                                  args=dev, options={"jac": "fwd"}, max_steps=100, throw=False)
+
+    rows = []
+    for fig, name in (("Fig. 3 morphogen", "fit_morphogen"),
+                      ("Fig. 5 PIN transport", "fit_auxin_transport")):
+        cfg, model, source, chem = _load(name)
+        problem, tg = setup(model, source, cfg.data_file, cfg.fit["params"], chemistry=chem)
+        dev = _device_targets(tg)
+        fwd = dataclasses.replace(problem, adjoint="forward")
+        u0 = jnp.asarray(_starts(problem.specs, get_values(problem.model, problem.specs)))
+        times, sol = [], None
+        for _ in range(repeats + 1):
+            t0 = time.perf_counter()
+            sol = solve(u0, dev, fwd)
+            jax.block_until_ready(sol.value)
+            times.append(time.perf_counter() - t0)
+        r = np.asarray(fwd.residuals(sol.value, dev)[0]).ravel()
+        n = int(np.sum(tg.mask))
+        run = statistics.median(times[1:])
+        row = dict(fit=fig, config=f"configs/{name}.toml", solver="optimistix.LevenbergMarquardt",
+                   iterations=int(sol.stats["num_steps"]), result=str(sol.result),
+                   loss=float(r @ r / n),
+                   values=dict(zip([s.name for s in problem.specs],
+                                   map(float, np.asarray(_theta(problem.specs, sol.value))))),
+                   first_call_s=round(times[0], 3), run_s=round(run, 3),
+                   compile_s=round(times[0] - run, 3))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
 def configs() -> list:
     """Default fit of each shipped config vs a 10x-longer, 1000x tighter run."""
     from jaxleaf._fit_cli import load_fit, run_fit
@@ -108,11 +161,76 @@ def configs() -> list:
     return rows
 
 
+def coverage(n_seeds: int = 20) -> list:
+    """The procedure of tests/test_fit.py::test_recovery_within_4_se_and_2_se_coverage, with
+    the counts recorded: ``n_seeds`` data sets (2 % multiplicative noise, sigma column) made by
+    ``jaxleaf.integrate`` at the truth, fitted at once from the config's start."""
+    import numpy as np
+
+    import jaxleaf
+    from jaxleaf import pack
+    from jaxleaf._chemistry import Chemistry
+    from jaxleaf._fit import fit_batch
+    from jaxleaf.models import get_model
+
+    rows = []
+    for fig, name, truth, chemical in (
+            ("Fig. 3 morphogen", "fit_morphogen", {"D": [1.1], "aux_breakdown": 0.08},
+             "morphogen"),
+            ("Fig. 5 PIN transport", "fit_auxin_transport",
+             {"transport": 0.36, "D": [0.01, 0.0]}, "auxin")):
+        cfg, model, tissue, chem = _load(name)
+        merged = dict(cfg.scene.data.get("model", {}))
+        merged.update(truth)
+        true_model = get_model(model.name).from_params(merged)
+        times = [float(x) for x in cfg.synthetic["times"]]
+        ch = Chemistry(true_model)
+        ch.bind(tissue)
+        state = pack(tissue, headroom=1.0)
+        fields = ch.fields(state.cell_mask.shape[0])
+        c, w, t0 = state.chem, state.wall_chem, float(tissue.time)
+        k = list(true_model.cell_chemicals).index(chemical)
+        clean = []
+        for t1 in times:
+            sol = jaxleaf.integrate(true_model, state, t1, t0=t0, chem=c, wall_chem=w,
+                                    fields=fields, rtol=1e-11, atol=1e-14, max_steps=1 << 16)
+            c, w, t0 = sol.chem, sol.wall_chem, t1
+            clean.append(np.asarray(c)[: tissue.n_cells, k])
+        clean = np.asarray(clean)
+        T, n = clean.shape
+        data = []
+        for s in range(n_seeds):
+            rng = np.random.default_rng(100 + s)
+            data.append({"time": np.repeat(times, n), "cell": np.tile(np.arange(n), T),
+                         "chemical": np.asarray([chemical] * (T * n), object),
+                         "value": (clean * (1 + 0.02 * rng.standard_normal(clean.shape))).ravel(),
+                         "sigma": 0.02 * np.abs(clean).ravel()})
+        t_start = time.perf_counter()
+        res = fit_batch(model, tissue, None, cfg.fit["params"], datasets=data, chemistry=chem)
+        wall = time.perf_counter() - t_start
+        true = np.asarray([v[0] if isinstance(v, list) else v for v in truth.values()])
+        vals = np.stack([r.values for r in res])
+        se = np.stack([r.uncertainty.stderr for r in res])
+        z = np.abs(vals - true) / se
+        row = dict(fit=fig, config=f"configs/{name}.toml", truth=truth, seeds=n_seeds,
+                   noise="2 % multiplicative, sigma column", params=list(res[0].names),
+                   converged=sum(r.converged for r in res),
+                   iterations=[r.steps for r in res],
+                   max_z_first_10=[float(x) for x in z[:10].max(axis=0)],
+                   covered_2se=[int(x) for x in (z < 2).sum(axis=0)],
+                   rel_stderr_median=[float(x) for x in np.median(se / true, axis=0)],
+                   chi2_per_dof_mean=float(np.mean([r.uncertainty.chi2_per_dof for r in res])),
+                   wall_s_with_compile=round(wall, 2))
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "fit_speed.json"))
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--only", choices=("speed", "configs"))
+    ap.add_argument("--only", choices=("speed", "optx_lm", "configs", "coverage"))
     a = ap.parse_args(argv)
     import jax
 
@@ -128,8 +246,12 @@ def main(argv=None) -> int:
     result["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     if a.only in (None, "speed"):
         result["speed"] = speed(a.repeats)
+    if a.only in (None, "optx_lm"):
+        result["optimistix_lm"] = optx_lm(a.repeats)
     if a.only in (None, "configs"):
         result["configs"] = configs()
+    if a.only in (None, "coverage"):
+        result["coverage"] = coverage()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out}")

@@ -17,11 +17,13 @@ Cell chemicals ``(auxin, pin, aux1, van3)`` (VirtualLeaf's order), wall-side che
   shipped values, and it stays on).
 - aux_sink walls drain ``sam_efflux a / (ka + a)`` and draw PIN as if the outside held
   ``sam_auxin`` (VirtualLeaf's shoot-apical-meristem sink).
+- PIN turnover, which Tutorials 4-5 do not have: auxin induces PIN,
+  ``dP_i/dt = (pin_prod_in_epidermis at the margin, else pin_prod) a - pin_breakdown P_i``.
 
 Everything else is :mod:`jaxleaf.models._pin`: up-the-gradient insertion
 ``dP_ij/dt = k1 P_i R(a_j) / (km + P_i) - k2 P_ij``, ``R(a) = r a / (kr + a)``, PIN export
-``transport P_ij a_i / (ka + a_i)``, auxin-induced PIN, source walls injecting ``leaf_tip_source``
-per unit length, no auxin decay (``aux_cons`` 0).
+``transport P_ij a_i / (ka + a_i)``, source walls injecting ``leaf_tip_source`` per unit
+length, no auxin decay (``aux_cons`` 0).
 
 Defaults are the parameters of VirtualLeaf's ``one_acc_point_van3.xml`` (the leaf file of this
 model with a single auxin convergence point): ``k1`` 2e-4, ``k2`` 1e-7, ``r`` 500, ``kr`` 100,

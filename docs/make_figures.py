@@ -22,9 +22,10 @@ it ran on (``+`` when the working tree had changes):
   its tutorial5_init.xml parameters and rd_dt 10, VirtualLeaf's convention) to t = 4000, and the
   Fig. 4 model without AUX1 import (``aux1transport`` 0): the polar PIN file from a source cell
   and the margin cells' share of the auxin.
-- ``fig5``: the Fig. 5 scene with seeds 1-5 while the cluster has 9-20 cells: the inner cells'
-  auxin share over their cell share (mean over those steps), and the fraction of those steps in
-  which an interior (non-margin) cell holds the auxin maximum.
+- ``fig5``: the picture's run (area / convex hull at its end), and the Fig. 5 scene with seeds
+  1-5 while the cluster has 9-20 cells: the inner cells' auxin share over their cell share (mean
+  over those steps), and the fraction of those steps in which an interior (non-margin) cell
+  holds the auxin maximum.
 
 Where one or two source cells would take the whole colour scale (Fig. 3), the scale is capped
 at a quantile of the cell values (said in the picture's title); cells above it saturate. Fig. 4
@@ -212,7 +213,13 @@ def values_fig5(seeds=(1, 2, 3, 4, 5)) -> list[str]:
         enrich.append(float(np.mean(e)))
         interior.append(float(np.mean(m)))
     n_int = sum(f >= 0.5 for f in interior)
-    return [f"fig5_auxin_growth.values: seeds {list(seeds)} at 9-20 cells: inner cells hold "
+    from jaxleaf import run, stats
+
+    late = stats(run(_load(*FIGURES["fig5_auxin_growth"][:2]), out=None,
+                     progress=False).tissue)
+    return [f"fig5_auxin_growth.values: the picture's run (seed 1): {late['cells']} cells, "
+            f"area / convex hull {late['convexity']:.3f}; seeds {list(seeds)} at 9-20 cells: "
+            f"inner cells hold "
             f"{min(enrich):.2f}-{max(enrich):.2f}x their share of the auxin (per seed "
             f"{', '.join(f'{x:.2f}' for x in enrich)}); an interior cell holds the maximum in "
             f"{', '.join(f'{100 * x:.0f}' for x in interior)} % of the steps (at least half of "

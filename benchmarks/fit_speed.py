@@ -118,7 +118,9 @@ def optx_lm(repeats: int) -> list:
         n = int(np.sum(tg.mask))
         run = statistics.median(times[1:])
         row = dict(fit=fig, config=f"configs/{name}.toml", solver="optimistix.LevenbergMarquardt",
-                   iterations=int(sol.stats["num_steps"]), result=str(sol.result),
+                   iterations=int(sol.stats["num_steps"]),
+                   result="successful" if sol.result == optx.RESULTS.successful
+                   else str(sol.result),
                    loss=float(r @ r / n),
                    values=dict(zip([s.name for s in problem.specs],
                                    map(float, np.asarray(_theta(problem.specs, sol.value))))),
@@ -242,6 +244,7 @@ def main(argv=None) -> int:
     result["machine"] = dict(platform=platform.platform(), machine=platform.machine(),
                              cpus=os.cpu_count(), devices=[str(d) for d in jax.devices()],
                              jax=jax.__version__, python=sys.version.split()[0],
+                             load_average_at_start=os.getloadavg(),
                              note="2-core x86_64 CPU, no GPU, shared with other work")
     result["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     if a.only in (None, "speed"):

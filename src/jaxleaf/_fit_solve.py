@@ -248,27 +248,31 @@ def _bfgs_init(u, targets, problem, batched, rtol):
 
 
 @eqx.filter_jit
-def _bfgs_step(u, state, targets, problem, batched, rtol):
+def _bfgs_step(u, state, done, targets, problem, batched, rtol):
+    """One BFGS step of every member; members that are ``done (S,)`` keep ``u`` and state."""
     solver = _bfgs_solver(rtol)
     ax = 0 if batched else None
 
-    def one(uu, ss, tt):
+    def one(uu, ss, dd, tt):
         fn = _loss_with_jvp(problem, tt)
-        y, ss, _ = solver.step(lambda y, a: (fn(y), None), uu, None, {}, ss, frozenset())
-        term, result = solver.terminate(lambda y, a: (fn(y), None), y, None, {}, ss,
+        y, new, _ = solver.step(lambda y, a: (fn(y), None), uu, None, {}, ss, frozenset())
+        term, result = solver.terminate(lambda y, a: (fn(y), None), y, None, {}, new,
                                         frozenset())
-        return y, ss, ss.f_info.f, term, result._value
+        y = jnp.where(dd, uu, y)
+        new = jax.tree.map(lambda a, b: jnp.where(dd, a, b) if eqx.is_array(a) else b, ss, new)
+        return y, new, new.f_info.f, term, result._value
 
-    return jax.vmap(one, in_axes=(0, 0, ax))(u, state, targets)
+    return jax.vmap(one, in_axes=(0, 0, 0, ax))(u, state, done, targets)
 
 
 def bfgs(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
          xtol: float = XTOL, bar=None, rtol: float = 1e-12):
     """BFGS (``optimistix.BFGS``, backtracking Armijo line search) from ``u0 (S, P)``, stepped
     from the host so the convergence test and the progress bar see every step. Returns
-    ``(u (S, P), history (k, S) loss at the accepted point, Convergence list, needs_check)``:
-    the gradient half of the test is done by the caller at the result (it needs the
-    Jacobian)."""
+    ``(u (S, P), history (k, S) loss at the accepted point, Convergence list)``; a member
+    stops when its accepted step is below ``xtol`` (then the caller does the gradient half of
+    the test at the result: it needs the Jacobian), when optimistix reports a failure, or after
+    50 steps without an accepted move ("stalled")."""
     u = jnp.asarray(u0, float)
     S = u.shape[0]
     state = _bfgs_init(u, targets, problem, batched, rtol)
@@ -281,7 +285,8 @@ def bfgs(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
     prev = np.asarray(u0, float)
     stuck = np.zeros(S, int)
     for k in range(1, int(steps) + 1):
-        y, state_new, f, term, result = _bfgs_step(u, state, targets, problem, batched, rtol)
+        y, state, f, term, result = _bfgs_step(u, state, jnp.asarray(done), targets, problem,
+                                               batched, rtol)
         y_np, f_np = np.asarray(y, float), np.asarray(f, float)
         moved = np.abs(y_np - prev).max(axis=1)
         iters += ~done
@@ -290,12 +295,7 @@ def bfgs(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
         stuck = np.where(act & (moved == 0), stuck + 1, 0)
         best_u[act] = y_np[act]
         hist.append(np.where(done, hist[-1], f_np) if hist else f_np)
-        # a member that is done keeps its state: step the rest only
-        keep = jnp.asarray(done)
-        u = jnp.where(keep[:, None], u, y)
-        state = jax.tree.map(lambda a, b: jnp.where(
-            keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b) if eqx.is_array(a) else b,
-            state, state_new)
+        u = y
         prev = np.where(done[:, None], prev, y_np)
         small = act & (last_step <= xtol)
         stopped[small] = "converged"  # provisional: the gradient test decides (caller)

@@ -1,11 +1,16 @@
-"""Fitting model rates to measured concentrations by gradient descent through the diffrax solve.
+"""Fitting model rates to measured concentrations, differentiating through the diffrax solve.
 
 A biologist has concentrations (or reporter intensities) in the cells of a tissue at a few times
 and wants the model rates that explain them. :func:`fit` minimises a loss between the model's
-predicted concentrations and the data over named model parameters, with an optax optimiser (Adam by
-default, learning-rate schedule, gradient clipping, early stop), differentiating through the
-reaction-transport solve of :mod:`jaxleaf._chemistry` (diffrax, ``RecursiveCheckpointAdjoint`` by
-default, ``DirectAdjoint`` on request).
+predicted concentrations and the data over named model parameters, differentiating through the
+reaction-transport solve of :mod:`jaxleaf._chemistry`. Solvers (:mod:`jaxleaf._fit_solve`):
+Levenberg-Marquardt on forward-mode Jacobians (the default for least-squares losses with few
+parameters), BFGS from optimistix (other losses; reverse-mode gradients, diffrax
+``RecursiveCheckpointAdjoint`` by default, ``DirectAdjoint`` on request), or an optax optimiser
+(Adam ..., learning-rate schedule, gradient clipping). Every fit ends with one convergence test
+(scaled gradient and step, :class:`jaxleaf._fit_solve.Convergence`): ``stopped`` is
+"converged", "max_steps" or "stalled", and ``ok`` is true only when converged. Profile-likelihood
+intervals: :mod:`jaxleaf._fit_profile`.
 
 Two settings:
 
@@ -32,16 +37,20 @@ optional ``sigma`` per row), or ``.npz`` with the same columns or a dense ``valu
 
 Uncertainty (:func:`uncertainty`): the Gauss-Newton curvature ``J^T J`` of the residuals at the
 optimum, with ``J`` from ``jax.jacfwd`` (diffrax ``ForwardMode``) in the transformed space,
-scaled by the residual variance ``s^2 = SSR / (n_obs - n_params)`` into a covariance, mapped to the
-parameters by the delta method. Caveat: this is a local, linearised estimate; it assumes Gaussian,
-independent noise of equal variance (or the given ``sigma``), a model that can fit the data, and an
-identifiable optimum. Strongly correlated parameters show up as large standard errors and
+inverted into a covariance (with a ``sigma`` column: ``(J^T J)^-1``, and the chi-square
+``SSR`` per degree of freedom reported; without: scaled by the residual variance
+``s^2 = SSR / (n_obs - n_params)``), mapped to the parameters by the delta method; flagged
+unreliable unless the fit converged. Caveat: this is a local, linearised estimate; it assumes
+Gaussian, independent noise of equal variance (or the given ``sigma``), a model that can fit the
+data, and an identifiable optimum (the profiles of :mod:`jaxleaf._fit_profile` do not assume
+the loss is quadratic). Strongly correlated parameters show up as large standard errors and
 correlations near +-1 (reported): such parameters are not separately determined by the data, only a
 combination of them is (fit fewer parameters, or measure other times/cells).
 
-A failed solve during the fit (max steps, non-finite values) gives a NaN loss; the optimiser is
-wrapped in ``optax.apply_if_finite`` so such an update is skipped (counted in ``FitResult.skipped``)
-instead of stepping on a made-up residual.
+A failed solve during the fit (max steps, non-finite values) gives a NaN loss: Levenberg-Marquardt
+refuses that trial step (and raises its damping), BFGS's line search backtracks, and optax
+updates are skipped (``optax.apply_if_finite``, counted in ``FitResult.skipped``), instead of
+stepping on a made-up residual.
 
 Synthetic data for the shipped fit files: ``python -m jaxleaf._fit --make-synthetic FIT.toml``
 (the ``[synthetic]`` section: true values, times, noise, seed).
@@ -1054,9 +1063,9 @@ class FitResult:
                     f"degrees of freedom (chi2/dof {unc.chi2_per_dof:.3g}; ~1 when sigma is "
                     "right)")
         if self.loss_name == "log_mse":
+            sd = math.sqrt(unc.residual_variance)
             return (f"  noise: no sigma column; assumed equal in log (relative noise) for every "
-                    f"observation, estimated from the residuals: s = {math.sqrt(unc.residual_variance):.3g}"
-                    " in log")
+                    f"observation, estimated from the residuals: s = {sd:.3g} in log")
         return (f"  noise: no sigma column; assumed equal (absolute) for every observation, "
                 f"estimated from the residuals: s = {math.sqrt(unc.residual_variance):.3g}. "
                 "For multiplicative (relative) noise use loss = \"log_mse\"")
@@ -1900,7 +1909,8 @@ def _main(argv=None) -> int:
 __all__ = ["fit", "fit_batch", "FitResult", "FitError", "Uncertainty", "GrowthHistory",
            "record_history", "replay", "read_data", "build_targets", "param_specs",
            "make_optimizer", "uncertainty", "write_outputs", "synthetic_columns",
-           "write_data_csv", "ParamSpec", "Problem", "setup"]
+           "write_data_csv", "ParamSpec", "Problem", "setup", "best_of", "resolve_solver",
+           "Convergence", "loss_weights"]
 
 if __name__ == "__main__":
     sys.exit(_main())

@@ -31,10 +31,10 @@ def profile(res, names, *, points: int = 13, span: float = 4.0, max_u_span: floa
     "converged" (points,) bool, "interval" (lo, hi) (NaN where the profile does not reach 3.84
     inside the grid), "gn_interval" (lo, hi), "value", "stderr"}}``.
     """
+    import jax.numpy as jnp
+
     from ._fit import FitError, _theta
     from ._fit_solve import GTOL, XTOL, lm
-
-    import jax.numpy as jnp
 
     if res.problem is None or res.uncertainty is None:
         raise FitError("profiles need a fit result with its problem and uncertainty",

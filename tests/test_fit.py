@@ -260,6 +260,14 @@ file = "data.csv"
     ('["D"]', "time,cell,chemical,value\n", "data.file", "empty data"),
     ('["D"]', "time,cell,chemical,value\n1,0,auxin,0.1\n", "data", "unknown chemical 'auxin'"),
     ('["D"]', "time,cell,chemical,value\n1,0,morphogen,\n", "data.file", "no observations"),
+    ('["D"]\nprofile = ["aux_breakdown"]', "time,cell,chemical,value\n1,0,morphogen,0.1\n",
+     "fit.profile", "'aux_breakdown' is not fitted"),
+    ('["D"]\noptimizer = "newton"', "time,cell,chemical,value\n1,0,morphogen,0.1\n",
+     "fit.optimizer", "'newton' is not one of auto, lm, bfgs"),
+    ('["D"]\nloss = "huber"\noptimizer = "lm"', "time,cell,chemical,value\n1,0,morphogen,0.1\n",
+     "fit.optimizer", "'lm' needs a least-squares loss"),
+    ('["D"]\ngtol = -1.0', "time,cell,chemical,value\n1,0,morphogen,0.1\n",
+     "fit.gtol", "must be > 0"),
 ])
 def test_bad_fit_file_gives_one_line_error(tmp_path, capsys, params, data, key, msg):
     f = tmp_path / "bad.toml"
@@ -507,3 +515,19 @@ def test_default_cli_fit_converges_with_chi_square(tmp_path, capsys):
     for k, v in {"D": 2.0, "aux_breakdown": 0.05}.items():
         assert abs(float(rows[k]["value"]) - v) < 4 * float(rows[k]["stderr"]), rows[k]
         assert rows[k]["reliable"] == "True"
+
+
+@pytest.mark.slow
+def test_adam_with_the_old_defaults_stalls_and_says_so(shipped_morphogen):
+    """Issue 17's report: Adam (peak learning rate 0.1, warm-up cosine, 400 steps, the
+    stalled-loss rule) on the shipped Fig. 3 data stops early above the optimum; it is now
+    reported as "stalled" with ok false, not as convergence, and the LM optimum is lower."""
+    cfg, model, tissue, chem = shipped_morphogen
+    adam = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem,
+               optimizer="adam", learning_rate=0.1, steps=400, tol=1e-9, uncertainty=False)
+    lm = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem,
+             uncertainty=False)
+    assert adam.stopped == "stalled" and not adam.ok, adam.convergence
+    assert adam.convergence.grad > adam.convergence.gtol
+    assert "WARNING: the fit did not converge (stopped: stalled" in adam.summary()
+    assert lm.converged and lm.loss < adam.loss

@@ -431,41 +431,6 @@ builtin = ["chem_spread"]
         assert abs(rate - sigma) < 0.2 * abs(sigma), (DH, rate, sigma)
 
 
-def test_cli_ctrl_c_one_line_exit_130_members_kept(files):
-    """Ctrl-C in ``jaxleaf screen`` (after the first member finished): one line saying what is
-    kept, status 130, no KeyboardInterrupt traceback."""
-    import selectors
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    (files / "slow.toml").write_text(SCREEN.replace("batch_size = 2", "batch_size = 1")
-                                     .replace("[1.0, 2.0]", "[1.0, 1.5, 2.0]"))
-    out = files / "out"
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
-    env = dict(os.environ, JAXLEAF_CACHE_DIR="", PYTHONUNBUFFERED="1")
-    p = subprocess.Popen([sys.executable, "-c", code, "screen", str(files / "slow.toml"),
-                          "--out", str(out), "--no-plot"], cwd=files, env=env, text=True,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    sel = selectors.DefaultSelector()
-    sel.register(p.stderr, selectors.EVENT_READ)
-    seen, end = "", time.monotonic() + 300
-    while "members" not in seen and time.monotonic() < end and p.poll() is None:
-        if sel.select(timeout=1.0):
-            seen += p.stderr.readline()
-    assert "1/6 members" in seen, seen
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=120)
-    assert p.returncode == 130, err
-    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
-    kept = len(list((out / "members").glob("*.json")))
-    assert 1 <= kept < 6
-    assert err.strip().splitlines()[-1] == (
-        f"jaxleaf: interrupted; {kept} finished member(s) kept in {out / 'members'}; rerun the "
-        "same command to continue")
-
-
 GRID_SCENE = """
 [tissue]
 start = "grid"
@@ -482,37 +447,60 @@ pictures = false
 """
 
 
-def test_cli_set_and_stopped_column(tmp_path, monkeypatch):
-    """``jaxleaf screen --set``: scene overrides for every member (recorded, so a rerun with other
-    values is refused; a bad key is blamed on --set); the ``stopped`` column says which members
-    stopped at run.max_cells and which after run.steps, with a warning when they differ."""
+def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
+    """``jaxleaf screen --set``: scene overrides for every member. Ctrl-C after the first member
+    finished: one line saying what is kept, status 130, no traceback; the same command then
+    continues. The ``stopped`` column says which members stopped at run.max_cells and which after
+    run.steps, with a warning since they differ. Another --set into the same directory is
+    refused, a bad --set key is blamed on --set."""
+    import selectors
+    import signal
     import subprocess
     import sys
+    import time
 
     (tmp_path / "scene.toml").write_text(GRID_SCENE)
     (tmp_path / "s.toml").write_text(
-        '[screen]\nscene = "scene.toml"\nseeds = [1]\nbatch_size = 2\n[parameters]\n'
+        '[screen]\nscene = "scene.toml"\nseeds = [1, 2, 3]\nbatch_size = 1\n[parameters]\n'
         '"growth.rel_cell_div_threshold" = [1.0, 10.0]\n[metrics]\nbuiltin = ["cells"]\n')
     code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
-    env = dict(os.environ, JAXLEAF_CACHE_DIR="")
-
-    def cli(*args):
-        return subprocess.run([sys.executable, "-c", code, "screen", "s.toml", "--out", "out",
-                               "--no-plot", *args], cwd=tmp_path, env=env, capture_output=True,
-                              text=True, timeout=300)
-
-    r = cli("--set", "run.steps=3", "--set", "run.max_cells=5")
+    env = dict(os.environ, JAXLEAF_CACHE_DIR=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
+    args = [sys.executable, "-c", code, "screen", "s.toml", "--out", "out", "--no-plot",
+            "--set", "run.steps=3", "--set", "run.max_cells=5"]
+    out = tmp_path / "out"
+    p = subprocess.Popen(args, cwd=tmp_path, env=env, text=True, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE)
+    sel = selectors.DefaultSelector()
+    sel.register(p.stderr, selectors.EVENT_READ)
+    seen, end = "", time.monotonic() + 300
+    while "members" not in seen and time.monotonic() < end and p.poll() is None:
+        if sel.select(timeout=1.0):
+            seen += p.stderr.readline()
+    assert "1/6 members" in seen, seen
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    kept = len(list((out / "members").glob("*.json")))
+    assert 1 <= kept < 6
+    assert err.strip().splitlines()[-1] == (
+        f"jaxleaf: interrupted; {kept} finished member(s) kept in {Path('out') / 'members'}; "
+        "rerun the same command to continue")
+    r = subprocess.run(args, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
-    rows = read_csv(tmp_path / "out" / "results.csv")
-    assert [(r["stopped"], r["steps"], r["cells"]) for r in rows] == [
-        ("max_cells", "1", "5"), ("steps", "3", "4")]
-    assert ("jaxleaf screen: warning: members stopped for different reasons (1 at "
-            "run.max_cells, 1 after run.steps)") in r.stderr
+    assert f"members:  6 ({6 - kept} run, {kept} already done, 6 ok)" in r.stdout
+    rows = read_csv(out / "results.csv")
+    assert [r["stopped"] for r in rows] == ["max_cells"] * 3 + ["steps"] * 3
+    for row in rows:  # max_cells: 5 or more cells, at most 3 steps; steps: all 3, fewer cells
+        n, k = int(row["cells"]), int(row["steps"])
+        assert (n >= 5 and k <= 3) if row["stopped"] == "max_cells" else (n < 5 and k == 3), row
+    assert ("jaxleaf screen: warning: members stopped for different reasons (3 at "
+            "run.max_cells, 3 after run.steps)") in r.stderr
     # the same checks in this process (each CLI call costs a JAX start)
     monkeypatch.chdir(tmp_path)  # the file name as the CLI gave it
     spec = load_screen("s.toml", sets=["run.steps=4", "run.max_cells=5"])
     with pytest.raises(ScreenError, match=r"different screen \(file or --set\)"):
-        screen(spec, out=tmp_path / "out", progress=False)
+        screen(spec, out=out, progress=False)
     with pytest.raises(ScreenError) as ei:
         load_screen("s.toml", sets=["run.stpes=4"])
     assert str(ei.value) == ("s.toml: --set run.stpes: unknown key; did you mean 'steps'? "

@@ -185,49 +185,43 @@ def test_rerun_into_same_directory_replaces_outputs_with_overwrite(tiny, tmp_pat
     assert not (out / "pictures").exists()
 
 
-def test_rerun_refused_without_overwrite_subprocess(tiny, tmp_path, cache_env):
-    """A finished run is never deleted silently: a second run into its directory (explicit --out
-    or the default runs/<scene>) is refused with one line naming the directory and --overwrite."""
-    args = ["run", tiny, "-q", "--no-pictures", "--set", "run.steps=2"]
-    r = jaxleaf_cmd(args, cache_env, cwd=tmp_path)  # default --out: runs/tiny
-    assert r.returncode == 0, r.stderr
-    out = tmp_path / "runs" / "tiny"
-    before = {p.name: p.stat().st_mtime_ns for p in out.rglob("*")}
-    assert "frames" in before and "000002.npz" in before
-    r = jaxleaf_cmd(args[:-1] + ["run.steps=4"], cache_env, cwd=tmp_path)
-    assert r.returncode == 2 and r.stdout == ""
-    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
-    assert r.stderr.startswith(f"jaxleaf: error: {tiny}: --out: runs/tiny already holds a "
-                               "jaxleaf run; pass --overwrite")
-    assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*")} == before  # untouched
-    # the Python API refuses the same way (overwrite=True replaces: the in-process test above)
-    with pytest.raises(SceneError, match="already holds a jaxleaf run"):
-        run(load_scene(tiny, run__steps=1), out=out, progress=False)
-    assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*")} == before
-
-
 def _modes(out: Path) -> dict:
     return {str(p.relative_to(out)): (p.is_dir(), p.stat().st_mode & 0o777)
             for p in [out, *out.rglob("*")]}
 
 
-def test_outputs_get_the_umask_subprocess(tiny, tmp_path, cache_env, umask=0o027):
+def test_rerun_refused_without_overwrite_and_outputs_get_the_umask_subprocess(tiny, tmp_path,
+                                                                               cache_env):
     """Every file of a run (scene.toml, summary.csv, frames, versions.json, pictures, movie) is
-    0o666 & ~umask and every directory 0o777 & ~umask, as any file the user writes: not the
-    private 0600 of a temporary file."""
-    out = tmp_path / "out"
+    0o666 & ~umask and every directory 0o777 & ~umask, as any file the user writes (not the
+    private 0600 of a temporary file). A finished run is never deleted silently: a second run
+    into its directory (here the default runs/<scene>) is refused with one line naming the
+    directory and --overwrite."""
+    umask = 0o027
     code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
-    r = subprocess.run(["sh", "-c", f"umask {umask:03o}; exec \"$@\"", "sh", sys.executable,
-                        "-c", code, "run", str(tiny), "--out", str(out), "-q",
-                        "--set", "run.steps=2", "--set", "output.movie=true"],
-                       capture_output=True, text=True, env=cache_env, cwd=tmp_path, timeout=300)
+    args = ["sh", "-c", f"umask {umask:03o}; exec \"$@\"", "sh", sys.executable, "-c", code,
+            "run", str(tiny), "-q", "--set", "run.steps=2", "--set", "output.movie=true"]
+    r = subprocess.run(args, capture_output=True, text=True, env=cache_env, cwd=tmp_path,
+                       timeout=300)
     assert r.returncode == 0, r.stderr
+    out = tmp_path / "runs" / "tiny"  # the default --out
     modes = _modes(out)
     for name in ("scene.toml", "summary.csv", "versions.json", "frames/000000.npz",
                  "frames/000002.npz", "pictures", "pictures/000002.png", "movie.gif"):
         assert name in modes, sorted(modes)
     want = {True: 0o777 & ~umask, False: 0o666 & ~umask}
     assert {k: m for k, (d, m) in modes.items() if m != want[d]} == {}
+    before = {p.name: p.stat().st_mtime_ns for p in out.rglob("*")}
+    r = jaxleaf_cmd(["run", tiny, "-q", "--set", "run.steps=4"], cache_env, cwd=tmp_path)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr == (f"jaxleaf: error: {tiny}: --out: runs/tiny already holds a jaxleaf run; "
+                        "pass --overwrite to replace it, or choose another --out\n")
+    assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*")} == before  # untouched
+    # the Python API refuses the same way (overwrite=True replaces: the in-process test above)
+    with pytest.raises(SceneError, match="already holds a jaxleaf run"):
+        run(load_scene(tiny, run__steps=1), out=out, progress=False)
+    assert {p.name: p.stat().st_mtime_ns for p in out.rglob("*")} == before
 
 
 @pytest.mark.parametrize("where", ["file", "proc"])
@@ -437,28 +431,41 @@ SCREEN_FILE = REPO / "configs" / "screen_margin.toml"
 FIT_FILE = REPO / "configs" / "fit_morphogen.toml"
 
 
-@pytest.mark.parametrize("args,want", [
+TRAPS = [
     (["run", DEMO, "--set", "chemistry.model=morphogen"],
      f"{DEMO}: --set chemistry.model: effect 'chemistry' is not enabled (effects.enabled = "
      "['area', 'wall_springs', 'growth', 'division', 'yielding']), so this would do nothing; "
      "add it to effects.enabled"),
-    (["run", DEMO, "--set", "growth.cell_expansion_rate=-1"],
-     f"{DEMO}: --set growth.cell_expansion_rate: must be >= 0, got -1"),
     (["run", DEMO, "--set", "tissue.leafml=configs/leaves/auxin_growth.xml.gz"],
      f"{DEMO}: --set tissue.leafml: no such file: {{cwd}}/configs/leaves/auxin_growth.xml.gz"),
     (["run", SCREEN_FILE], f"{SCREEN_FILE}: this is a screen file, not a scene (it has a "
      f"[screen] section); run it with: jaxleaf screen {SCREEN_FILE}"),
+    (["run", DEMO, "--set", "growth.cell_expansion_rate=-1"],
+     f"{DEMO}: --set growth.cell_expansion_rate: must be >= 0, got -1"),
     (["run", FIT_FILE], f"{FIT_FILE}: this is a fit file, not a scene (it has a [fit] section); "
      f"run it with: jaxleaf fit {FIT_FILE}"),
     (["screen", DEMO], f"{DEMO}: this is a scene file, not a screen (no [screen] section); run "
      f"it with: jaxleaf run {DEMO}"),
-])
+]
+
+
+@pytest.mark.parametrize("args,want", TRAPS[:3])
 def test_silent_traps_are_one_line_errors_subprocess(tmp_path, cache_env, args, want):
-    """Settings that would do nothing, --set keys blamed on --set, --set paths relative to the
-    working directory (here: not the repository), the wrong command for a file."""
+    """Settings that would do nothing, --set paths relative to the working directory (here: not
+    the repository), the wrong command for a file: one line, exit 2, nothing written."""
     r = jaxleaf_cmd([*args, "--out", tmp_path / "o"], cache_env, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     assert r.stderr == f"jaxleaf: error: {want.format(cwd=tmp_path)}\n" and r.stdout == ""
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("args,want", TRAPS)
+def test_silent_traps_in_process(tmp_path, monkeypatch, capsys, args, want):
+    """All of them through main() here (a JAX start each is too slow for the subprocess)."""
+    monkeypatch.chdir(tmp_path)
+    assert _cli.main([*map(str, args), "--out", str(tmp_path / "o")]) == 2
+    cap = capsys.readouterr()
+    assert cap.err == f"jaxleaf: error: {want.format(cwd=tmp_path)}\n" and cap.out == ""
     assert not (tmp_path / "o").exists()
 
 
@@ -499,10 +506,10 @@ def test_set_path_relative_to_cwd_and_moved_run_resumes_subprocess(tiny, tmp_pat
     assert v2["command"] == v["command"] and v2["resumed"][0]["from_step"] == 1
 
 
-def test_version_and_help_subprocess(cache_env):
+def test_version_subprocess_and_help(cache_env, capsys):
     r = jaxleaf_cmd(["--version"], cache_env)
     assert r.returncode == 0 and r.stdout == f"jaxleaf {_cli.version()}\n"
-    r = jaxleaf_cmd(["--help"], cache_env)
-    assert r.returncode == 0
-    listed = [ln.split()[0] for ln in r.stdout.splitlines() if ln.startswith("    ")]
+    assert _cli.main(["--help"]) == 0
+    listed = [ln.split()[0] for ln in capsys.readouterr().out.splitlines()
+              if ln.startswith("    ")]
     assert listed == ["run", "render", "info", "convert", "fit", "screen"]

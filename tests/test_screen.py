@@ -496,6 +496,10 @@ def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
         assert (n >= 5 and k <= 3) if row["stopped"] == "max_cells" else (n < 5 and k == 3), row
     assert ("jaxleaf screen: warning: members stopped for different reasons (3 at "
             "run.max_cells, 3 after run.steps)") in r.stderr
+    from jaxleaf._atomic import file_mode
+
+    for f in ("results.csv", "screen.toml", "members/000000.json"):  # the umask, not 0600
+        assert (out / f).stat().st_mode & 0o777 == file_mode(), f
     # the same checks in this process (each CLI call costs a JAX start)
     monkeypatch.chdir(tmp_path)  # the file name as the CLI gave it
     spec = load_screen("s.toml", sets=["run.steps=4", "run.max_cells=5"])

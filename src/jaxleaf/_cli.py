@@ -178,9 +178,13 @@ def _saved(out: Path) -> str:
 
 
 def _render_interrupted(e) -> int:
-    what = "the run stopped with a checkpoint" if e.stopped else "the simulation is complete"
-    return _err(f"{e.out}: interrupted while rendering pictures; {what} (step {e.step}, frames "
-                f"in {e.out / 'frames'}); draw them with: jaxleaf render {e.out}", 130)
+    if e.stopped:  # Ctrl-C twice: the run stopped with a checkpoint, then rendering stopped
+        return _err(f"{e.out}: interrupted while rendering pictures; the run stopped with a "
+                    f"checkpoint at step {e.step}; resume with: jaxleaf run --resume {e.out}",
+                    130)
+    return _err(f"{e.out}: interrupted while rendering pictures; the simulation is complete "
+                f"(step {e.step}, frames in {e.out / 'frames'}); draw them with: jaxleaf render "
+                f"{e.out}", 130)
 
 
 def _cmd_run(a) -> int:

@@ -379,6 +379,9 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
         if k in [q.key for q in params]:
             raise ScreenError(file, f"--set {k}", "is a screened parameter ([parameters]); "
                               "it cannot also be set")
+        if k == "run.seed":
+            raise ScreenError(file, f"--set {k}", "the members' seeds are screen.seeds; set "
+                              "those in the screen file instead")
         if k in PATH_KEYS and isinstance(v, str) and v:
             q = Path(v).expanduser()
             v = str(q if q.is_absolute() else Path.cwd() / q)

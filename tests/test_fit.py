@@ -531,3 +531,15 @@ def test_adam_with_the_old_defaults_stalls_and_says_so(shipped_morphogen):
     assert adam.convergence.grad > adam.convergence.gtol
     assert "WARNING: the fit did not converge (stopped: stalled" in adam.summary()
     assert lm.converged and lm.loss < adam.loss
+
+
+def test_optimum_at_a_bound_converges(shipped_morphogen):
+    """The projected gradient: with the decay bounded to [0.1, 1] (the data's optimum, 0.05,
+    lies below), the fit converges with the decay at its lower bound and says so."""
+    cfg, model, tissue, chem = shipped_morphogen
+    r = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem,
+            bounds={"aux_breakdown": [0.1, 1.0]}, uncertainty=False)
+    assert r.stopped == "converged", r.convergence
+    assert r.convergence.at_bound == ("aux_breakdown",)
+    assert r.values[1] == pytest.approx(0.1, rel=1e-5)
+    assert "at a bound" in r.summary()

@@ -1077,6 +1077,9 @@ class FitResult:
                  f"{f', {self.skipped} skipped' if self.skipped else ''})"]
         if c is not None:
             lines.append(f"  convergence: {c.describe()}")
+            if c.at_bound:
+                lines.append(f"  at a bound (the gradient pushes outwards; left out of the test): "
+                             f"{', '.join(c.at_bound)}")
         if self.members and len(self.members) > 1:
             nc = sum(m.converged for m in self.members)
             lines.append(f"  multi-start: {len(self.members)} starts, {nc} converged, "
@@ -1343,7 +1346,7 @@ def _run(problem, tgs, dev, batched, u0, thetas, *, optimizer, steps, gtol, xtol
          clip, tol, patience, loss_tol, with_uncertainty, progress, stream, t_start, label):
     """Fit members ``u0 (S, P)`` with the resolved solver, test convergence at each result and
     build one :class:`FitResult` per member."""
-    from ._fit_solve import Convergence, bfgs, gn_eval, lm, scaled_gradient
+    from ._fit_solve import Convergence, at_bound, bfgs, gn_eval, lm, scaled_gradient
 
     name, factory = resolve_solver(optimizer, problem.loss, len(problem.specs))
     S = u0.shape[0]
@@ -1372,9 +1375,11 @@ def _run(problem, tgs, dev, batched, u0, thetas, *, optimizer, steps, gtol, xtol
                         for i in range(S)]
             ssr, g, H, ok, pred = (np.array(x) for x in gn_eval(jnp.asarray(u_best), dev,
                                                                 problem, batched))
-            sg = scaled_gradient(g, H)
+            bound = at_bound(problem.specs, u_best, g)
+            sg = scaled_gradient(np.where(bound, 0.0, g), np.where(bound[:, :, None], 0.0, H))
             for i, c in enumerate(conv):
                 c.grad = float(sg[i])
+                c.at_bound = tuple(sp.name for j, sp in enumerate(problem.specs) if bound[i, j])
                 if c.grad <= gtol and c.step <= xtol and ok[i]:
                     c.stopped = "converged"
                 elif c.stopped == "converged":  # BFGS stopped moving short of the optimum

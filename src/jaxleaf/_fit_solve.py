@@ -10,7 +10,9 @@ of 1e-6 in the rate; bounded parameters: the sigmoid's argument):
   curvature of its quadratic part) is at most ``gtol``. It is the distance to the minimum along
   each coordinate that a Newton step would predict, so it vanishes at a noisy optimum and at an
   exact fit alike, whatever the loss's units. A parameter the data do not touch (``H_ii = 0``,
-  ``g_i = 0``) counts as 0.
+  ``g_i = 0``) counts as 0. The gradient is projected: a bounded parameter whose sigmoid is
+  saturated (within ``BOUND_EPS`` of a bound) with the gradient pushing it outwards is at an
+  active bound; its component is dropped from the test and LM holds it there.
 - **step**: the last accepted step (or, when no step is accepted any more, the step the solver
   proposes) is at most ``xtol`` in every coordinate.
 
@@ -40,6 +42,7 @@ import numpy as np
 GTOL = 1e-6
 XTOL = 1e-6
 MAX_U_STEP = 2.0  # largest LM step in u per iteration (a factor e^2 in a log-rate)
+BOUND_EPS = 1e-7  # sigmoid within this of 0 or 1: at the bound
 
 
 @dataclasses.dataclass
@@ -58,6 +61,7 @@ class Convergence:
     stopped: str
     iterations: int
     solver: str
+    at_bound: tuple = ()
 
     @property
     def converged(self) -> bool:
@@ -66,6 +70,19 @@ class Convergence:
     def describe(self) -> str:
         return (f"scaled gradient {self.grad:.2g} (tol {self.gtol:g}), last step {self.step:.2g} "
                 f"(tol {self.xtol:g}) in the fitted (log) space")
+
+
+def at_bound(specs, u, g) -> np.ndarray:
+    """``(S, P)`` bool: bounded parameters at an active bound (sigmoid saturated, gradient of
+    the loss pointing outwards, so descent would push them further)."""
+    u, g = np.atleast_2d(np.asarray(u, float)), np.atleast_2d(np.asarray(g, float))
+    out = np.zeros(u.shape, bool)
+    for i, s in enumerate(specs):
+        if s.transform in ("sigmoid", "log_sigmoid"):
+            with np.errstate(over="ignore"):
+                f = 1.0 / (1.0 + np.exp(-u[:, i]))
+            out[:, i] = ((f < BOUND_EPS) & (g[:, i] > 0)) | ((f > 1 - BOUND_EPS) & (g[:, i] < 0))
+    return out
 
 
 # ---------------------------------------------------------------------- Gauss-Newton evaluation
@@ -151,10 +168,13 @@ def lm(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
     iters = np.zeros(S, int)
     hist = [np.where(ok, ssr, np.nan)]
     eye = np.eye(P)
+    specs = problem.specs
     for k in range(1, int(steps) + 1):
         if done.all():
             break
-        # the damped system on the free coordinates (fixed ones: identity rows, zero gradient)
+        # the damped system on the free coordinates (fixed ones and those at an active bound:
+        # identity rows, zero gradient)
+        free = ~fixed & ~at_bound(specs, u, g)
         dsc = np.maximum(dscale, 1e-12 * np.maximum(dmax, 1e-300))
         A = H + lam[:, None, None] * (dsc[:, :, None] * eye)
         A = np.where(free[:, :, None] & free[:, None, :], A, eye)
@@ -172,7 +192,7 @@ def lm(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
         u_try = u + delta
         ssr_t, g_t, H_t, ok_t, pred_t = (np.array(x) for x in gn_eval(
             jnp.asarray(u_try), targets, problem, batched))
-        g_t = np.where(free, g_t, 0.0)
+        g_t = np.where(fixed, 0.0, g_t)
         with np.errstate(divide="ignore", invalid="ignore"):
             rho = np.where(gain > 0, 0.5 * (ssr - ssr_t) / gain, -np.inf)
         accept = ~done & ok_t & np.isfinite(ssr_t) & (rho > 1e-4)
@@ -187,6 +207,7 @@ def lm(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
         nu = np.where(a, 2.0, np.where(done, nu, nu * 2))
         # convergence: scaled gradient at the current point and the step (the accepted one, or
         # the one just proposed and refused: near the optimum the solver's noise refuses it)
+        free = ~fixed & ~at_bound(specs, u, g)
         sg = scaled_gradient(np.where(free, g, 0.0), np.where(free[:, :, None], H, 0.0))
         step_now = np.where(a, step_size, np.minimum(last_step, step_size))
         conv = ~done & (sg <= gtol) & (step_now <= xtol)
@@ -200,10 +221,13 @@ def lm(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
         if bar is not None:
             best = np.nanmin(hist[-1]) if np.isfinite(hist[-1]).any() else math.nan
             bar.update(k, float(hist[-1][0]), float(best))
+    bound = at_bound(specs, u, g) & ~fixed
+    free = ~fixed & ~bound
     sg = scaled_gradient(np.where(free, g, 0.0), np.where(free[:, :, None], H, 0.0))
     judged = np.where(np.isfinite(judged), judged, last_step)
     conv = [Convergence(grad=float(sg[i]), step=float(judged[i]), gtol=gtol, xtol=xtol,
-                        stopped=str(stopped[i]), iterations=int(iters[i]), solver="lm")
+                        stopped=str(stopped[i]), iterations=int(iters[i]), solver="lm",
+                        at_bound=tuple(sp.name for j, sp in enumerate(specs) if bound[i, j]))
             for i in range(S)]
     return LMResult(u=u, ssr=ssr, g=g, H=H, ok=ok, pred=pred, history=np.asarray(hist),
                     conv=conv)

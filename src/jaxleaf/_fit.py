@@ -1084,7 +1084,7 @@ class FitResult:
             nc = sum(m.converged for m in self.members)
             lines.append(f"  multi-start: {len(self.members)} starts, {nc} converged, "
                          f"{self.n_at_best} reached the best optimum (loss within "
-                         f"{BEST_RTOL:g} relative)")
+                         f"{BEST_RTOL:g} relative, or values within {BEST_UTOL:g} in log)")
         unc = self.uncertainty
         for i, n in enumerate(self.names):
             s = f"  {n:24s} {self.values[i]:.6g}  (start {self.start[i]:.4g})"
@@ -1119,20 +1119,22 @@ class FitResult:
         return write_outputs(self, out)
 
 
-BEST_RTOL = 1e-6  # members within this relative loss of the best reached the best optimum
+BEST_RTOL = 1e-6  # members within this relative loss of the best reached the best optimum,
+BEST_UTOL = 1e-4  # or within this of its values in the fitted (log) space (exact data: loss ~ 0)
 
 
 def best_of(results: list) -> FitResult:
     """The best member of a multi-start (converged first, then the lowest loss), with
     ``members`` and ``n_at_best`` (converged members whose loss is within ``BEST_RTOL`` relative
-    of the best) set."""
+    of the best, or whose fitted values are within ``BEST_UTOL`` of its in the transformed
+    space) set."""
     def key(r):
         return (not r.converged, r.loss if math.isfinite(r.loss) else math.inf)
 
     best = min(results, key=key)
     tol = BEST_RTOL * abs(best.loss) + 1e-300
-    best.n_at_best = sum(1 for r in results if r.converged and math.isfinite(r.loss)
-                         and abs(r.loss - best.loss) <= tol)
+    best.n_at_best = sum(1 for r in results if r.converged and math.isfinite(r.loss) and (
+        abs(r.loss - best.loss) <= tol or np.max(np.abs(r.u - best.u)) <= BEST_UTOL))
     best.members = results
     return best
 

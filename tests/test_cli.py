@@ -324,6 +324,13 @@ def test_progress_bar_terminal_and_log():
     s = io.StringIO()
     Progress(10, stream=s, enabled=False).update(rec)
     assert s.getvalue() == ""
+    s = io.StringIO()  # a run resumed at step 3 of 6 counts on from there
+    p = Progress(3, stream=s, start=3)
+    p.update(dict(rec, step=4))
+    assert s.getvalue().startswith("step 4/6 cells 7")
+    s = TTY()
+    Progress(3, stream=s, start=3).update(dict(rec, step=5))
+    assert "5/6 steps" in s.getvalue()
 
 
 def test_python_api_run(tiny):
@@ -494,9 +501,10 @@ def test_set_path_relative_to_cwd_and_moved_run_resumes_subprocess(tiny, tmp_pat
     (tmp_path / "moved").mkdir()
     (tmp_path / "run1").rename(tmp_path / "moved" / "run1")
     shutil.rmtree(tmp_path / "mine")
-    r = jaxleaf_cmd(["run", "--resume", "moved/run1", "-q", "--no-pictures", "--set",
+    r = jaxleaf_cmd(["run", "--resume", "moved/run1", "--no-pictures", "--set",
                      "run.steps=2"], cache_env, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
+    assert "step 2/2 cells" in r.stderr and "step 1/1" not in r.stderr  # the run's step numbers
     out = tmp_path / "moved" / "run1"
     assert sorted(p.name for p in (out / "frames").glob("*.npz")) == [
         "000000.npz", "000001.npz", "000002.npz"]

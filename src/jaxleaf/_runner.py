@@ -131,15 +131,18 @@ class Progress:
         step, el = rec["step"] - self.start, time.perf_counter() - self.t0
         done = min(max(step, 0), self.total)
         eta = el / done * (self.total - done) if done else 0.0
+        # Step numbers are the run's own (a resumed run goes on from its checkpoint: 4/6, not
+        # 1/3); the bar and the ETA count this session's steps.
+        at, end = self.start + done, self.start + self.total
         if self.tty:
             n = int(self.width * done / self.total)
             bar = "#" * n + "." * (self.width - n)
-            self.stream.write(f"\r[{bar}] {done}/{self.total} steps  {rec['cells']} cells  "
+            self.stream.write(f"\r[{bar}] {at}/{end} steps  {rec['cells']} cells  "
                               f"{self._fmt(el)} elapsed  ETA {self._fmt(eta)}   ")
             self.stream.flush()
         elif step == 1 or step % self.log_every == 0 or el - self.last_log > 10:
             self.last_log = el
-            self.stream.write(f"step {done}/{self.total} cells {rec['cells']} nodes {rec['nodes']} "
+            self.stream.write(f"step {at}/{end} cells {rec['cells']} nodes {rec['nodes']} "
                               f"energy {rec['energy']:.6g} sweeps {rec['sweeps']} "
                               f"elapsed {el:.1f}s eta {eta:.0f}s\n")
             self.stream.flush()

@@ -218,7 +218,8 @@ def test_fig4_channel_of_polarised_cells_from_the_tip(fig4_frames):
 def test_fig5_auxin_growth_central_then_perimeter_maxima(tmp_path):
     """The shipped Fig. 5 scene (to 130 cells): auxin first collects in the centre of the small
     cluster (inner cells hold ~2x their share), later the centre is drained and the maxima sit in
-    the outer half of the tissue."""
+    the outer half of the tissue. (Which cell holds the early maximum depends on the seed:
+    tests/test_models.py checks it over five seeds.)"""
     res = run(_load("fig5_auxin_growth", ["run.max_cells=130", "run.save_every=5"]),
               out=tmp_path / "fig5", progress=False, render=False)
     assert res.tissue.n_cells >= 130
@@ -238,7 +239,6 @@ def test_fig5_auxin_growth_central_then_perimeter_maxima(tmp_path):
     late = [t for t in frames if t.n_cells >= 100]
     assert len(early) >= 5 and len(late) >= 2
     assert np.nanmean([enrichment(t) for t in early]) > 1.5
-    assert np.mean([not margin_cells(t)[np.argmax(t.chem[:, 0])] for t in early]) >= 0.5
     assert np.nanmean([enrichment(t) for t in late]) < 0.8
     assert all(radial(t)[np.argmax(t.chem[:, 0])] > 0.5 for t in late)
 

@@ -537,6 +537,26 @@ def test_yielding_skips_elements_touching_fixed_nodes():
     assert len(yield_walls(free, 4 * L_T)) == 10
 
 
+def test_growth_never_yields_elements_at_fixed_nodes():
+    """End to end (the device loop's yield test and the host's yield_walls): a growing cell
+    whose elements all pass the yield threshold gets nodes in every element but the four that
+    touch its two fixed nodes, and the run goes on (no endless yield exit)."""
+    t = jl.one_cell(n=10, radius=20.0)  # elements 12.4 long
+    t.node_fixed[[0, 5]] = True
+    sim = Simulation(t, mechanics=MechanicsOptions(criterion="fixed", max_sweeps=5),
+                     topology=TopologyOptions(yielding_threshold=2.0, division=False),
+                     housekeeping=ConstantGrowth(cell_expansion_rate=30.0), seed=0)
+    sim.run(10)
+    assert t.step == 10
+    assert_valid(t)
+    ring = t.cells[0]
+    k = len(ring)
+    for v in (0, 5):
+        i = ring.index(v)
+        assert {ring[i - 1], ring[(i + 1) % k]} <= set(range(10)), v  # original neighbours
+    assert k > 10 + 6  # the free elements did yield
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", range(4, 24))
 def test_fuzz_random_moves_divisions_insertions_long(seed):

@@ -74,7 +74,7 @@ def _propose(key, shape, dtype, stepsize, proposal: str):
 
 
 def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, ref, sums, g, key,
-                 proposal: str = "square", check_simple: bool = True):
+                 proposal: str = "square", check_simple: bool = True, draws=None):
     """Propose and accept/reject moves of all nodes of colour ``g``.
 
     Work is laid out flat per colour: ``S`` node slots, ``Sc`` corner slots (each corner knows its
@@ -90,8 +90,12 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     nodes = state.colour_nodes[g]  # (S,)
     S = nodes.shape[0]
     valid = nodes < N
-    kp, ku = jax.random.split(key)
-    dx = _propose(kp, nodes.shape, pos.dtype, params.mc_stepsize, proposal)
+    if draws is None:
+        kp, ku = jax.random.split(key)
+        dx = _propose(kp, nodes.shape, pos.dtype, params.mc_stepsize, proposal)
+        u = jax.random.uniform(ku, nodes.shape, pos.dtype)
+    else:  # drawn for the whole sweep at once (one RNG program per sweep, not per colour)
+        dx, u = draws
     x = pos[nodes]
     x_new = x + dx
     hc = state.col_corners[g]  # (Sc,)
@@ -152,7 +156,6 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
         hits = hits | _segment_hits(pos[op], mx, op, mnode, qu, qv, pq_u, pq_v, qmask)
         hits = hits | _segment_hits(mx, pos[on], mnode, on, qu, qv, pq_u, pq_v, qmask)
         bad = bad | jnp.zeros(S, bool).at[mrank].max(hits & mvalid, mode="drop")
-    u = jax.random.uniform(ku, nodes.shape, pos.dtype)
     # Metropolis: accept if dH < -T log u (at T = 0: only strictly downhill moves).
     acc = valid & ~bad & (dH < -params.T * jnp.log(u))
     pos = pos.at[nodes].set(jnp.where(acc[:, None], x_new, x), mode="drop")
@@ -171,11 +174,15 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
           proposal: str = "square", check_simple: bool = True):
     """One Monte Carlo step over all colours in a random order. Returns
     ``(pos, dH, accepted, proposals)``."""
-    G = state.colour_nodes.shape[0]
-    ko, kc = jax.random.split(key)
+    G, S = state.colour_nodes.shape
+    ko, kp, ku = jax.random.split(key, 3)
     # Random permutation of the colours in use (unused colour slots sort last).
     prio = jax.random.uniform(ko, (G,), pos.dtype) + (jnp.arange(G) >= state.n_colours)
     order = jnp.argsort(prio)
+    # Every proposal and acceptance draw of the sweep at once: on a CPU each random-number
+    # program is a fixed cost, which per colour was a sizeable part of a small tissue's sweep.
+    dxs = _propose(kp, (G, S), pos.dtype, params.mc_stepsize, proposal)
+    us = jax.random.uniform(ku, (G, S), pos.dtype)
     ref = reference_points(state, pos)
     sums = cell_sums(state, pos, ref, moments=ham.needs_moments)
 
@@ -183,8 +190,8 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
         pos, sums, dh, na, npr = carry
         g = order[i]
         pos, sums, d, a, p = colour_batch(
-            state, ham, params, pos, ref, sums, g, jax.random.fold_in(kc, g), proposal, check_simple
-        )
+            state, ham, params, pos, ref, sums, g, None, proposal, check_simple,
+            draws=(dxs[g], us[g]))
         return pos, sums, dh + d, na + a, npr + p
 
     z = jnp.zeros((), jnp.int32)

@@ -247,14 +247,14 @@ def main(argv=None) -> int:
                              load_average_at_start=os.getloadavg(),
                              note="2-core x86_64 CPU, no GPU, shared with other work")
     result["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
-    if a.only in (None, "speed"):
-        result["speed"] = speed(a.repeats)
-    if a.only in (None, "optx_lm"):
-        result["optimistix_lm"] = optx_lm(a.repeats)
-    if a.only in (None, "configs"):
-        result["configs"] = configs()
-    if a.only in (None, "coverage"):
-        result["coverage"] = coverage()
+    sections = {"speed": lambda: speed(a.repeats), "optimistix_lm": lambda: optx_lm(a.repeats),
+                "configs": configs, "coverage": coverage}
+    for key, run in sections.items():
+        if a.only in (None, key, "optx_lm" if key == "optimistix_lm" else key):
+            t0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+            result[key] = run()
+            result.setdefault("section_dates", {})[key] = dict(
+                start=t0, load_average_at_end=os.getloadavg())
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {out}")

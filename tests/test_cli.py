@@ -87,6 +87,7 @@ def test_demo_end_to_end_subprocess(tmp_path, cache_env):
     assert "Traceback" not in r.stderr
     # Not a terminal: plain log lines, then where the pictures are.
     assert "step 1/12" in r.stderr and "done:" in r.stderr
+    assert f"rendering 4 pictures and the movie into {out / 'pictures'} ..." in r.stderr
     assert f"pictures: {out / 'pictures'}" in r.stdout and "movie.gif" in r.stdout
     frames = sorted(p.name for p in (out / "frames").glob("*.npz"))
     assert frames == ["000000.npz", "000005.npz", "000010.npz", "000012.npz"]

@@ -473,9 +473,10 @@ def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
     sel = selectors.DefaultSelector()
     sel.register(p.stderr, selectors.EVENT_READ)
     seen, end = "", time.monotonic() + 300
-    while "members" not in seen and time.monotonic() < end and p.poll() is None:
+    while "1/6 members" not in seen and time.monotonic() < end and p.poll() is None:
         if sel.select(timeout=1.0):
             seen += p.stderr.readline()
+    assert "jaxleaf screen: 6 to run (0 done already) in 6 batch(es) of up to 1" in seen, seen
     assert "1/6 members" in seen, seen
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)

@@ -565,6 +565,11 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
         bar.close(f"{what}: {sim.tissue.n_cells} cells, {sim.tissue.n_nodes} nodes after "
                   f"{sim.tissue.step} steps in {wall:.1f} s")
         if out is not None and render and frames:
+            if progress:  # can take a while: say what is going on
+                movie = " and the movie" if ocfg["movie"] else ""
+                (stream or sys.stderr).write(f"rendering {len(frames)} pictures{movie} into "
+                                             f"{out / 'pictures'} ...\n")
+                (stream or sys.stderr).flush()
             try:
                 pictures, movies = render_outputs(out, movie=ocfg["movie"])
             except ValueError as e:  # e.g. colour quantity a model did not provide

@@ -1043,6 +1043,12 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
         bar.update(row)
 
     batches = spec.batches(todo)
+    if progress and batches:  # the first rows come only after a batch compiled and ran
+        (stream or sys.stderr).write(
+            f"jaxleaf screen: {len(todo)} to run ({len(done)} done already) in {len(batches)} "
+            f"batch(es) of up to {spec.batch_size}; a row is written as each member finishes "
+            "(the first batch compiles first)\n")
+        (stream or sys.stderr).flush()
     client, cluster = _client_for(scheduler, pin) if batches else (None, None)  # all done
     if cluster is not None and progress and 0 < len(batches) < len(cluster.workers):
         nw = len(cluster.workers)

@@ -1052,6 +1052,11 @@ class FitResult:
         if unc is not None and unc.chi2_check():
             out.append(f"WARNING: chi-square per degree of freedom {unc.chi2_per_dof:.3g} is "
                        f"{unc.chi2_check()}")
+        for name, pr in (self.profiles or {}).items():
+            if not all(math.isfinite(x) for x in pr["interval"]):
+                out.append(f"WARNING: the profile of {name} does not reach the 95 % level on "
+                           "one side or both within its grid: the data do not bound it there "
+                           "(its Gauss-Newton interval is not to be trusted; see profile.png)")
         return out
 
     def noise_line(self) -> str:
@@ -1097,8 +1102,9 @@ class FitResult:
                 elif not unc.identifiable[i]:
                     s += "  NOT IDENTIFIABLE from these data"
             if self.profiles and n in self.profiles:
-                lo, hi = self.profiles[n]["interval"]
-                s += f"  profile 95 %: [{lo:.4g}, {hi:.4g}]"
+                lo, hi = (f"{x:.4g}" if math.isfinite(x) else "open"
+                          for x in self.profiles[n]["interval"])
+                s += f"  profile 95 %: [{lo}, {hi}]"
             lines.append(s)
         if unc is not None and len(self.names) > 1:
             P = len(self.names)

@@ -159,7 +159,7 @@ def lm(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
     g = np.where(free, g, 0.0)
     dscale = np.maximum(np.diagonal(H, axis1=1, axis2=2).copy(), 0.0)
     dmax = dscale.max(axis=1, keepdims=True)
-    lam = 1e-3 * np.where(dmax[:, 0] > 0, 1.0, 1.0)
+    lam = np.full(S, 1e-3)  # relative to the Moré scaling
     nu = np.full(S, 2.0)
     done = ~ok.copy()
     stopped = np.where(ok, "max_steps", "stalled").astype(object)

@@ -332,7 +332,8 @@ def test_float32_growth_statistics_match_float64():
     a, b = vals["float64"], vals["float32"]
     se = np.sqrt(a.var(axis=0, ddof=1) / 3 + b.var(axis=0, ddof=1) / 3)
     diff = np.abs(a.mean(axis=0) - b.mean(axis=0))
-    assert np.all(diff < 3 * se + 0.01 * np.abs(a.mean(axis=0))), dict(zip(keys, diff / (se + 1e-300)))
+    ok = diff < 3 * se + 0.01 * np.abs(a.mean(axis=0))
+    assert np.all(ok), dict(zip(keys, diff / (se + 1e-300)))
 
 
 def _fig5_scene(**run):

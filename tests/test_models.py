@@ -246,8 +246,9 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
     """Up-the-gradient polarisation on a static patch fed at the tip: every cell that holds a
     meaningful amount of membrane PIN (at least 5 % of the largest cell's) has its most PIN-loaded
     membrane on the wall to its neighbour with the most auxin, and every membrane holds the
-    quasi-steady amount of Tutorial 5's PINflux for its neighbour's auxin. This checks the polarisation rule, not a venation channel: on this
-    patch auxin falls off smoothly from the tip (Fig. 4 itself: tests/test_scenes_chemistry.py)."""
+    quasi-steady amount of Tutorial 5's PINflux for its neighbour's auxin. This checks the
+    polarisation rule, not a venation channel: on this patch auxin falls off smoothly from the
+    tip (Fig. 4 itself: tests/test_scenes_chemistry.py)."""
     t = hex_tissue(5, 7, radius=10.0)
     m = Venation(D=(0.1, 0.0), leaf_tip_source=0.01, aux_breakdown=1e-4)
     chem = Chemistry(m, rd_dt=1000.0)
@@ -482,23 +483,6 @@ def _clone_growth_vs_auxin(hist):
     return growth, sig
 
 
-@pytest.mark.slow
-def test_auxin_growth_central_phase_over_five_seeds():
-    """What the README says of Fig. 5's early phase, seeds 1-5, 9-20 cells: for every seed the
-    cells within half the radius hold more than 1.5x their share of the auxin (measured
-    1.81-2.21), and an interior cell holds the maximum in at least half of those steps for at
-    least 2 of the 5 seeds (measured: 2; 20-69 % of the steps)."""
-    enrich, interior = [], []
-    for seed in range(1, 6):
-        hist, _ = _fig5_history(21, seed=seed)
-        early = [h for h in hist if 8 < h["n"] <= 20 and (~h["margin"]).any()]
-        assert len(early) >= 5, seed
-        enrich.append(np.nanmean([_inner_enrichment(h) for h in early]))
-        interior.append(np.mean([not h["margin"][np.argmax(h["c"])] for h in early]))
-    assert min(enrich) > 1.5, enrich
-    assert sum(f >= 0.5 for f in interior) >= 2, interior
-
-
 @pytest.mark.parametrize("mode", [0, 1, 2])
 def test_auxin_growth_initial_pin_stock_and_division_modes(mode):
     """A PIN stock ``pin_initval`` per cell, perimeter source walls; at division (0) daughters
@@ -526,8 +510,9 @@ def test_auxin_growth_initial_pin_stock_and_division_modes(mode):
 
 def test_auxin_growth_early_central_maximum_and_auxin_driven_growth():
     """Fig. 5, the small cluster (seed 1): auxin accumulates in its centre (the inner cells hold
-    more than 1.5x their share; measured 1.81) and cells grow where auxin is. Which cell holds
-    the single maximum depends on the seed: tested over five seeds in the slow tier."""
+    more than 1.5x their share; measured 1.58) and cells grow where auxin is. Which cell holds
+    the single maximum, and how strong the central phase is, depend on the seed: the shipped
+    scene over five seeds is tests/test_scenes_chemistry.py's slow test."""
     hist, t = _fig5_history(40)
     # every margin wall, also those made by divisions, is a source wall
     assert all(t.wall_type.get(k) == WALL_SOURCE for k in t.topology.wall_keys if k[1] == -1)

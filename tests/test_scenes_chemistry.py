@@ -243,6 +243,42 @@ def test_fig5_auxin_growth_central_then_perimeter_maxima(tmp_path):
     assert all(radial(t)[np.argmax(t.chem[:, 0])] > 0.5 for t in late)
 
 
+def _fig5_early(seed):
+    """The shipped Fig. 5 scene while the cluster has 9-20 cells (as ``docs/make_figures.py
+    --values fig5`` measures it): the inner cells' auxin share over their cell share (mean over
+    those steps) and the fraction of those steps in which an interior cell holds the maximum."""
+    sim = _load("fig5_auxin_growth", [f"run.seed={seed}", "run.max_cells=21"]).simulation()
+    e, m = [], []
+    while sim.tissue.n_cells <= 20 and sim.tissue.step < 3000:
+        sim.step()
+        t = sim.tissue
+        mc = margin_cells(t)
+        if not 8 < t.n_cells <= 20 or mc.all():
+            continue
+        cen = np.array([t.pos[r].mean(axis=0) for r in t.cells])
+        a, c = t.areas(), t.chem[:, 0]
+        r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
+        inner = r / r[mc].mean() < 0.5
+        if inner.any():
+            e.append((c[inner].sum() / c.sum()) / inner.mean())
+        m.append(not mc[np.argmax(c)])
+    assert len(m) >= 5, seed
+    return float(np.mean(e)), float(np.mean(m))
+
+
+@pytest.mark.slow
+def test_fig5_central_phase_over_five_seeds():
+    """README, Fig. 5: over seeds 1-5 the inner cells of the 9-20-cell cluster hold more than
+    their share of the auxin on average over the seeds (> 1.5x) and for most seeds, and for
+    some seeds an interior cell holds the maximum in at least a third of those steps. Measured
+    values (docs/images/figures.txt) are seed-dependent and move whenever the random draws of
+    the mechanics change; these bounds are what the README claims."""
+    enrich, interior = zip(*[_fig5_early(seed) for seed in range(1, 6)])
+    assert np.mean(enrich) > 1.5, enrich
+    assert sum(x > 1.5 for x in enrich) >= 3, enrich
+    assert sum(f >= 1 / 3 for f in interior) >= 2, interior
+
+
 @pytest.mark.slow
 def test_turing_spots():
     res = run(_load("turing", ["tissue.nx=20", "tissue.ny=20", "run.steps=25"]),

@@ -19,8 +19,9 @@ the outside counting as a cell without auxin (VirtualLeaf's boundary polygon hol
 margin membrane only loses PIN. One deliberate difference (README, "Where jaxleaf differs"): in
 VirtualLeaf the same boundary polygon is also a zero-auxin sink for the transport terms of margin
 walls (``-L D[0] c`` and ``-transport P_i,out c / (ka + c)``); here the outside is no-flux unless
-``outside_sink = 1``, which restores VirtualLeaf's terms. Only ``D[0]`` is used (VirtualLeaf's D array: the tutorial does not
-diffuse PIN); ``aux_sink`` walls do nothing (the tutorial has no sink). Housekeeping
+``outside_sink = 1``, which restores VirtualLeaf's terms. Only ``D[0]`` is used (VirtualLeaf's
+D array: the tutorial does not diffuse PIN); ``aux_sink`` walls do nothing (the tutorial has no
+sink). Housekeeping
 (``CellHouseKeeping``): every cell grows ``A_T += c / (1 + c) * cell_expansion_rate`` and divides
 at ``a > rel_cell_div_threshold * base_area``; at a division (``OnDivide``) both daughters get a
 fresh cytosolic stock ``initval[1]`` and their membranes are emptied (``SetTransporters(1, 0)``

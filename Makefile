@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/jaxleaf run configs/demo.toml --out runs/demo
+	$(BIN)/jaxleaf run configs/demo.toml --out runs/demo --overwrite
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

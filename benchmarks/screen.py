@@ -6,6 +6,7 @@
                                 [--cli-members 4]
     python benchmarks/screen.py --what chem-designs --sizes 1,2,4,8,32,128
     python benchmarks/screen.py --what host-devices --sizes 32 --cells 128 [--t1 100]
+    python benchmarks/screen.py --what vs-virtualleaf [--src SRC ...] [--members 32] [--json]
 
 Two workloads:
 - growth: the Fig. 2A scene (configs/fig2a_stiff_margin.toml) grown from one cell to ``--cells``
@@ -25,6 +26,9 @@ Two workloads:
 - host-devices: one process with one XLA CPU device per core against one device
   (:func:`host_devices`), growth and chemistry-only ``map`` batches. Run it on its own: it gives
   this whole process one device per core.
+- vs-virtualleaf: the speed issue's 32-member Fig. 2A/B screen as ``jaxleaf screen`` processes,
+  one process and ``--scheduler local:N``, first run and rerun, for one or more engines side by
+  side (:func:`vs_virtualleaf`).
 - chem-designs: per-member cost of the chemistry right-hand side and of whole solves for each
   way of batching them (:func:`chem_designs`), the measurement behind "batches do not share
   work on this CPU".
@@ -492,6 +496,57 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+#: VirtualLeaf2021 on this machine kind (speed issue, measured 2026-12-17: release build, classic
+#: mechanics, drawing and file output off; two runs at a time): VirtualLeaf is not built here.
+VIRTUALLEAF_SCREEN_S = 33.9
+
+
+def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2):
+    """The speed issue's screen, end to end as a user runs it: Fig. 2A/B, margin stiffness
+    0.5 / 1 / 1.5 / 2 x seeds 1-8 (32 members), one cell -> ``cells`` cells, as ``jaxleaf
+    screen`` processes: one process (the CLI shards its batches over one host device per core)
+    and ``--scheduler local:N``; each first with an empty compilation cache ("first run"), then
+    again ("rerun"). ``srcs``: engine source folders to compare side by side (this checkout's
+    and, e.g., a ``git worktree`` of an earlier commit), run alternately per configuration so
+    they share the machine's load. VirtualLeaf's own figure is the issue's
+    (:data:`VIRTUALLEAF_SCREEN_S`), not measured here."""
+    import shutil
+    import tempfile
+
+    tmp = tempfile.mkdtemp(prefix="jaxleaf-vsvl-")
+    cfg = os.path.join(os.path.abspath(ROOT), "configs", "fig2a_stiff_margin.toml")
+    seeds = list(range(1, members // 4 + 1))
+    text = (f'[screen]\nscene = "{cfg}"\nseeds = {seeds}\n'
+            f'[set]\n"run.max_cells" = {cells}\n'
+            '[parameters]\n"mechanics.rel_perimeter_stiffness" = [0.5, 1.0, 1.5, 2.0]\n'
+            '[metrics]\nbuiltin = ["cells", "convexity"]\n')
+    path = os.path.join(tmp, "s.toml")
+    with open(path, "w") as f:
+        f.write(text)
+    try:
+        for sched in (None, f"local:{workers}"):
+            caches = {src: os.path.join(tmp, f"cache{k}-{sched}") for k, src in enumerate(srcs)}
+            for rnd in ("first run", "rerun"):
+                for k, src in enumerate(srcs):
+                    env = dict(os.environ, JAXLEAF_CACHE_DIR=caches[src],
+                               PYTHONPATH=os.path.abspath(src))
+                    env.pop("XLA_FLAGS", None)
+                    out = os.path.join(tmp, f"out{k}-{sched}-{rnd[0]}")
+                    cmd = [sys.executable, "-c", "import sys; from jaxleaf._cli import main; "
+                           "sys.exit(main(sys.argv[1:]))", "screen", path, "--out", out,
+                           "--quiet", "--no-plot"] + (["--scheduler", sched] if sched else [])
+                    t0 = time.perf_counter()
+                    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
+                    wall = time.perf_counter() - t0
+                    emit({"workload": "vs-virtualleaf screen (Fig. 2A/B, 32 members)",
+                          "engine": os.path.abspath(src), "cells": cells, "members": members,
+                          "mode": sched or "one process", "cache": rnd, "wall_s": wall,
+                          "virtualleaf_s": VIRTUALLEAF_SCREEN_S,
+                          "vs_virtualleaf": VIRTUALLEAF_SCREEN_S / wall})
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (a minute or two)")
@@ -510,6 +565,10 @@ def main(argv=None) -> int:
     p.add_argument("--cli-members", type=int, default=0,
                    help="end-to-end: also time this many members as separate `jaxleaf run` "
                         "processes (the shell-loop baseline)")
+    p.add_argument("--src", action="append", default=None,
+                   help="vs-virtualleaf: engine source folder (repeat to compare; default: this "
+                        "checkout's src)")
+    p.add_argument("--members", type=int, default=32, help="vs-virtualleaf: screen members")
     a = p.parse_args(argv)
     sizes = [int(x) for x in (a.sizes or ("1,4" if a.quick else "1,8,32,128")).split(",")]
     cells = a.cells or (16 if a.quick else 128)
@@ -546,6 +605,9 @@ def main(argv=None) -> int:
         end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache)
     if "chem-designs" in whats:
         chem_designs(sizes, a.t1, emit)
+    if "vs-virtualleaf" in whats:
+        vs_virtualleaf(emit, a.src or [os.path.join(ROOT, "src")], a.members, a.cells or 128,
+                       a.workers)
     if "end-to-end-chem" in whats:
         end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache, "chemistry")
     return 0

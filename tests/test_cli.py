@@ -346,6 +346,21 @@ def test_max_cells_stops_run(tiny):
     assert res.tissue.n_cells >= 5 and res.tissue.step < 50
 
 
+def test_relaxation_at_max_sweeps_reported_in_summary_and_last_line(tiny):
+    """A relaxation stopped by max_sweeps (one sweep cannot bring the sweep's energy change
+    above -1e-9) is in summary.csv's hit_cap and in the run's last line."""
+    buf = io.StringIO()
+    res = run(load_scene(tiny, run__steps=3, mechanics={"max_sweeps": 1,
+                                                        "energy_threshold": 1e-9}),
+              progress=True, stream=buf)
+    assert list(res.history["hit_cap"]) == [True, True, True]
+    assert list(res.history["sweeps"]) == [1, 1, 1]
+    last = buf.getvalue().strip().splitlines()[-1]
+    assert "3 of 3 relaxations stopped at max_sweeps" in last
+    res = run(load_scene(tiny, run__steps=3), progress=True, stream=(buf := io.StringIO()))
+    assert not any(res.history["hit_cap"]) and "max_sweeps" not in buf.getvalue()
+
+
 # ----------------------------------------------------------------------------- Ctrl-C, pipes
 
 

@@ -562,8 +562,11 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
     render = ocfg["pictures"] if render is None else render
     pictures, movies = [], []
     try:  # from here on the simulation is complete (or checkpointed): Ctrl-C says so
+        capped = sum(bool(r.get("hit_cap")) for r in records)
+        cap_note = (f"; {capped} of {len(records)} relaxations stopped at max_sweeps, not "
+                    "relaxed (summary.csv: hit_cap)" if capped else "")
         bar.close(f"{what}: {sim.tissue.n_cells} cells, {sim.tissue.n_nodes} nodes after "
-                  f"{sim.tissue.step} steps in {wall:.1f} s")
+                  f"{sim.tissue.step} steps in {wall:.1f} s{cap_note}")
         if out is not None and render and frames:
             if progress:  # can take a while: say what is going on
                 movie = " and the movie" if ocfg["movie"] else ""

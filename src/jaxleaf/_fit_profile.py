@@ -131,9 +131,9 @@ def plot_profiles(profiles: dict, path, title: str | None = None):
             for x in (lo, hi):
                 if math.isfinite(x):
                     ax.axvline(x, color=col, lw=0.8, alpha=0.7)
-        lo, hi = p["interval"]
+        lo, hi = (f"{x:.4g}" if math.isfinite(x) else "open" for x in p["interval"])
         glo, ghi = p["gn_interval"]
-        ax.set_title(f"{name}: profile [{lo:.4g}, {hi:.4g}]\nGauss-Newton [{glo:.4g}, {ghi:.4g}]",
+        ax.set_title(f"{name}: profile 95 % [{lo}, {hi}]\nGauss-Newton [{glo:.4g}, {ghi:.4g}]",
                      fontsize=9)
         ax.set_xlabel(name)
         ax.xaxis.set_major_locator(plt.MaxNLocator(5))

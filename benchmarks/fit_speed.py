@@ -5,7 +5,7 @@ that the default fit of every shipped fit config stops "converged" at the optimu
 counts of 20 noisy data sets (the procedure of the tests, numbers recorded).
 
     .venv/bin/python benchmarks/fit_speed.py [--out benchmarks/results/fit_speed.json]
-        [--repeats 3] [--only speed|optx_lm|configs|coverage]
+        [--repeats 3] [--only speed|optx_lm|configs|coverage|identifiability]
 
 Per fit: the first call (compile + run) and the median of ``repeats`` further calls (run only:
 every program is compiled by then), so compile time = first - run. Adam: the optax defaults of a
@@ -228,11 +228,37 @@ def coverage(n_seeds: int = 20) -> list:
     return rows
 
 
+def identifiability() -> dict:
+    """The README's non-identifiable pair: the Fig. 5 data fitted for transport and k1 (D at its
+    true value 0.01), from transport 0.5, with both profiled."""
+    import math
+
+    from jaxleaf._fit_cli import load_fit, run_fit
+
+    sets = ["model.transport=0.5", "model.D=[0.01, 0.0]", 'fit.params=["transport", "k1"]',
+            'fit.profile=["transport", "k1"]']
+    r = run_fit(load_fit(REPO / "configs" / "fit_auxin_transport.toml", sets), progress=False)
+    unc = r.uncertainty
+    row = dict(config="configs/fit_auxin_transport.toml", sets=sets, stopped=r.stopped,
+               iterations=r.steps, values=dict(zip(r.names, map(float, r.values))),
+               rel_stderr=dict(zip(r.names, map(float, unc.stderr / r.values))),
+               identifiable=dict(zip(r.names, map(bool, unc.identifiable))),
+               correlation=float(unc.correlation[0, 1]), chi2_per_dof=unc.chi2_per_dof,
+               profile_intervals={k: [None if not math.isfinite(x) else x
+                                      for x in v["interval"]] for k, v in r.profiles.items()},
+               max_delta_chi2_on_grid={k: float(max(v["delta_chi2"]))
+                                       for k, v in r.profiles.items()},
+               warnings=r.warnings())
+    print(json.dumps(row), flush=True)
+    return row
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "fit_speed.json"))
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--only", choices=("speed", "optx_lm", "configs", "coverage"))
+    ap.add_argument("--only", choices=("speed", "optx_lm", "configs", "coverage",
+                                            "identifiability"))
     a = ap.parse_args(argv)
     import jax
 
@@ -248,7 +274,7 @@ def main(argv=None) -> int:
                              note="2-core x86_64 CPU, no GPU, shared with other work")
     result["date"] = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     sections = {"speed": lambda: speed(a.repeats), "optimistix_lm": lambda: optx_lm(a.repeats),
-                "configs": configs, "coverage": coverage}
+                "configs": configs, "coverage": coverage, "identifiability": identifiability}
     for key, run in sections.items():
         if a.only in (None, key, "optx_lm" if key == "optimistix_lm" else key):
             t0 = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())

@@ -158,11 +158,10 @@ def test_degenerate_cell_or_wall_is_an_error_naming_it():
 
 
 def test_pin_conserved_between_membranes_and_cytosol():
-    """Without PIN production/breakdown, membrane + cytosolic PIN is conserved (and auxin enters
+    """Tutorial 5 makes and breaks no PIN: membrane + cytosolic PIN is conserved (and auxin enters
     through the source walls meanwhile)."""
     t = hex_tissue(4, 4, radius=10.0)
-    m = Venation(D=(0.01, 0.0), pin_prod=0.0, pin_prod_in_epidermis=0.0, pin_breakdown=0.0,
-                 leaf_tip_source=0.01)
+    m = Venation(D=(0.01, 0.0), leaf_tip_source=0.01)
     chem = Chemistry(m, rd_dt=100.0, rtol=1e-9, atol=1e-12)
     chem.initial_conditions(t)
     rng = np.random.default_rng(1)

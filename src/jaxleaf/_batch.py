@@ -56,7 +56,7 @@ import numpy as np
 
 from ._energy import Hamiltonian
 from ._geometry import cell_areas
-from ._loop import DIVIDE, NONFINITE, YIELD, Partial, grow_loop
+from ._loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial, grow_loop
 from ._simulate import loop_args
 from ._state import Capacity, TissueState, pack, unpack_into
 
@@ -321,6 +321,8 @@ class BatchSimulation:
         self._batch = None
         self._cache: dict = {}
         self.n_rebuilds = 0
+        #: growth steps a member may run in one :meth:`step` (set by :meth:`run`; default one)
+        self._budget: dict = {}
 
     # ------------------------------------------------------------------ bookkeeping
     def __len__(self) -> int:
@@ -412,7 +414,8 @@ class BatchSimulation:
         divide = None
         in_loop = self.has_housekeeping and not self.has_chemistry
         if self.mechanics is not None:
-            batch, stats, divide = self._relax(batch, slots, first, run, bad, steps, in_loop)
+            batch, stats, divide, steps = self._relax(batch, slots, first, run, bad, steps,
+                                                      in_loop)
         infos: dict = {}
         if self.has_chemistry:
             batch = self._chemistry(batch, slots, first, run, bad, infos)
@@ -435,28 +438,32 @@ class BatchSimulation:
             j = first[m]
             view = _HostView(host[0][j], host[1][j], host[2][j], wall_chem[j], host[3][j])
             try:
-                rec, new_state = self._host_step(m, view, host[4][j],
-                                                 None if divide is None else divide[j])
+                n_done = len(stats[m]) if stats is not None else 1
+                recs, new_state = self._host_step(m, view, host[4][j],
+                                                  None if divide is None else divide[j], n_done)
             except Exception as e:  # noqa: BLE001  (one member's failure freezes it only)
                 msg = str(e).splitlines()[0] if str(e) else type(e).__name__
                 self.freeze(m, FAILED, f"{type(e).__name__}: {msg}")
                 bad.add(m)
                 continue
             if stats is not None:
-                rec.update(stats[m])
+                for rec, st in zip(recs, stats[m]):
+                    rec.update(st)
+            rec = recs[-1]
             rec.update(infos.get(m, {}))
             if new_state is not None:
                 if new_state.capacity != self.capacity:
                     self.capacity = self.capacity.grow(new_state.capacity)
                     regrow = True
                 changed_rows[j] = new_state
-            self.records[m].append(rec)
+            self.records[m].extend(recs)
             self.status[m].steps = int(self.sims[m].tissue.step)
             out[m] = rec
         # step and time of every row (a repacked row carries them already)
         tt = np.array([self.sims[m].tissue.time for m in slots], np.dtype(self.dtype))
+        st_ = np.array([self.sims[m].tissue.step for m in slots], np.int32)
         self._batch = eqx.tree_at(lambda s: (s.step, s.time), self._batch,
-                                  (jnp.asarray(steps + 1), jnp.asarray(tt)))
+                                  (jnp.asarray(st_), jnp.asarray(tt)))
         if regrow:
             self._rebuild()
         elif changed_rows:
@@ -494,9 +501,14 @@ class BatchSimulation:
         B = len(slots)
         parts = Partial(*[np.zeros(B, x.dtype) for x in Partial.zero()])
         todo = {m for m in run if m not in bad}
-        stats, divide = {}, np.zeros((B, self.capacity.C), bool)
+        stats, divide = {m: [] for m in todo}, np.zeros((B, self.capacity.C), bool)
+        # growth steps each member may run in this call: one, or with the housekeeping on the
+        # device up to its budget (BatchSimulation.run), returning at its first division
+        want = {m: (min(CHUNK, max(int(self._budget.get(m, 1)), 1)) if in_loop else 1)
+                for m in todo}
+        steps = np.array(steps, np.int32)
         while todo:
-            n = np.array([1 if (m in todo and first[m] == j) else 0
+            n = np.array([want[m] - len(stats[m]) if (m in todo and first[m] == j) else 0
                           for j, m in enumerate(slots)], np.int32)
             with jax.named_scope("relax"):
                 out = _loop_batch(put(batch), self.ham, put(rules), put(params), put(keys),
@@ -506,15 +518,24 @@ class BatchSimulation:
                                   tuple(sorted(opts.items())), self.mode, self._mesh.mesh)
             batch = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), batch,
                                 (out.pos, out.target_area, out.cell_type))
-            h = jax.device_get((out.reason, out.n_steps, out.sweeps[:, 0], out.proposals[:, 0],
-                                out.accepted[:, 0], out.hit_cap[:, 0], out.partial))
+            h = jax.device_get((out.reason, out.n_steps, out.sweeps, out.proposals,
+                                out.accepted, out.hit_cap, out.partial))
             reason, nst, sw, pr, ac, cap, part_h = h
             parts = Partial(*[np.asarray(x) for x in part_h])
             if in_loop and np.any(reason == DIVIDE):
-                divide = np.asarray(out.divide)
+                dv = np.asarray(out.divide)
+                for m in todo:
+                    if reason[first[m]] == DIVIDE:
+                        divide[first[m]] = dv[first[m]]
             changed, regrow = {}, False
             for m in sorted(todo):
                 j = first[m]
+                for i in range(int(nst[j])):  # the member's completed steps
+                    p_ = int(pr[j, i])
+                    stats[m].append(dict(sweeps=int(sw[j, i]), proposals=p_,
+                                         accept_rate=int(ac[j, i]) / p_ if p_ else 0.0,
+                                         hit_cap=bool(cap[j, i])))
+                steps[j] += int(nst[j])
                 if reason[j] == NONFINITE:
                     self.freeze(m, DIVERGED, f"non-finite node positions at step "
                                 f"{self.sims[m].tissue.step + 1}")
@@ -530,11 +551,7 @@ class BatchSimulation:
                         self.freeze(m, FAILED, f"{type(e).__name__}: {msg}")
                         bad.add(m)
                         todo.discard(m)
-                elif nst[j]:
-                    p_ = int(pr[j])
-                    stats[m] = dict(sweeps=int(sw[j]), proposals=p_,
-                                    accept_rate=int(ac[j]) / p_ if p_ else 0.0,
-                                    hit_cap=bool(cap[j]))
+                elif reason[j] == DIVIDE or len(stats[m]) >= want[m]:
                     todo.discard(m)
             changed = {j: st for j, st in changed.items() if st is not None}
             if regrow:
@@ -551,7 +568,7 @@ class BatchSimulation:
                 divide = np.zeros((B, self.capacity.C), bool) if in_loop else divide
             elif changed:
                 batch = self._set_member_rows(batch, changed)
-        return batch, stats, divide
+        return batch, stats, divide, steps
 
     def _sync_member(self, m: int, batch, j: int) -> None:
         """Row ``j``'s positions, target areas and cell types into member ``m``'s tissue."""
@@ -577,28 +594,33 @@ class BatchSimulation:
         idx += [idx[0]] * (k - len(idx))
         return _set_rows(batch, jnp.asarray(idx), _stack_states([rows[j] for j in idx]))
 
-    def _host_step(self, m: int, view: _HostView, cell_type, divide):
-        """Member ``m``'s host part of a growth step: the relaxed arrays into its tissue, then
-        :meth:`Simulation.update_topology` (divisions, yielding, wall remapping) and a repack on a
-        topology change. Returns the step record and the repacked state (``None`` if the
-        topology did not change)."""
+    def _host_step(self, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
+        """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into
+        its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
+        mechanics; with mechanics the device loop stopped for it) and a repack on a topology
+        change. Returns the steps' records and the repacked state (``None`` if the topology did
+        not change)."""
         s = self.sims[m]
         t = s.tissue
         step = t.step
-        rec = {"step": step + 1}
+        recs = [{"step": step + 1 + i} for i in range(n_done)]
         if self.mechanics is None:
-            rec.update(sweeps=0, proposals=0, accept_rate=0.0, hit_cap=False)
+            recs[0].update(sweeps=0, proposals=0, accept_rate=0.0, hit_cap=False)
+        for i, rec in enumerate(recs[:-1]):  # before the last step's divisions
+            rec.update(time=float(step + 1 + i) if s.chemistry is None else t.time,
+                       cells=t.n_cells, nodes=t.n_nodes, divisions=0)
         unpack_into(view, t)
         if self.has_housekeeping:
             t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
         changed, divisions = s.update_topology(divide if self.has_housekeeping else None,
                                                yielding=self.mechanics is None)
-        t.step = step + 1
+        t.step = step + n_done
         if s.chemistry is None:
             t.time = float(t.step)
         new_state = pack(t, self.capacity, s.dtype) if changed else None
-        rec.update(time=t.time, cells=t.n_cells, nodes=t.n_nodes, divisions=len(divisions))
-        return rec, new_state
+        recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
+                        divisions=len(divisions))
+        return recs, new_state
 
     def _chemistry(self, batch, slots, first, run, bad, infos):
         from ._chemistry import canonical_model
@@ -689,7 +711,14 @@ class BatchSimulation:
 
         check()
         while self.running:
-            recs = self.step(on_finish=finish)
+            # members without chemistry run up to their remaining steps per call (the device
+            # loop returns at each member's divisions, so max_cells is checked after them)
+            self._budget = {m: steps[m] - (self.sims[m].tissue.step - start[m])
+                            for m in self.running}
+            try:
+                recs = self.step(on_finish=finish)
+            finally:
+                self._budget = {}
             check()
             if callback is not None and callback(self, recs) is False:
                 break

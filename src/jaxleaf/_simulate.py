@@ -131,6 +131,8 @@ class Simulation:
         self.host_s = 0.0
         #: seconds from dispatching a device loop to its results on the host (benchmarks)
         self.device_s = 0.0
+        #: device programs run (grow_loop calls)
+        self.n_calls = 0
 
     @property
     def capacity(self) -> Capacity:
@@ -188,6 +190,7 @@ class Simulation:
                           np.int32(m.min_sweeps),
                           np.asarray(thr * float(self.params.edge_rest_length), state.pos.dtype),
                           part, **opts)
+            self.n_calls += 1
             reason = int(r.reason)  # waits for the device
             ns = int(r.n_steps)
             self.device_s += _time.perf_counter() - td
@@ -209,8 +212,8 @@ class Simulation:
                                         divisions=0)
             if in_loop and ns:
                 self._sync_step()
-            if reason == NONFINITE:
-                self._nonfinite(state, t.step)
+            if reason == NONFINITE:  # (the failed step is the last counted, in_loop)
+                self._nonfinite(state, t.step if in_loop else t.step + 1)
             if reason == YIELD:
                 part = r.partial
                 self._yield()
@@ -272,7 +275,7 @@ class Simulation:
         pos = np.asarray(state.pos)[: self.tissue.n_nodes]
         bad = np.nonzero(~np.all(np.isfinite(pos), axis=1))[0]
         where = f"node {int(bad[0])}" if bad.size else "the energy"
-        raise SimulationError(f"non-finite mechanics at step {step + 1}: {where} "
+        raise SimulationError(f"non-finite mechanics at step {step}: {where} "
                               f"({bad.size} non-finite node positions)")
 
     def _yield(self):

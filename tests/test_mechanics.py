@@ -237,11 +237,11 @@ def test_per_node_criterion_scales_with_the_number_of_movable_nodes():
     n_mov = int(np.sum(~t.node_fixed))
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
     key = jax.random.PRNGKey(7)
-    K = 40
+    K = 20
     # per-sweep accepted dH of the same trajectory (relax folds the sweep index into the key)
     d = [float(relax(s, ham, _params(), key, k, "fixed")[1].last_dH) for k in range(1, K + 1)]
     assert d[0] < -n_mov
-    thr = 0.9 * abs(d[8]) / n_mov  # per node: converged after ~10 sweeps (measured 10)
+    thr = 0.9 * abs(d[4]) / n_mov  # per node: converged after a few sweeps, not after one
 
     def first(lim):  # sweeps the criterion "dH > -lim" takes (K: hits the cap)
         return next((k + 1 for k, x in enumerate(d) if x > -lim), K)

@@ -9,7 +9,7 @@ line per repeat with cells, nodes, steps, sweeps, proposals, wall_s (including c
 compile_s (time spent tracing, lowering and compiling or loading from the cache, from JAX's
 compilation events), run_s = wall_s - compile_s, proposals_per_s (over run_s), host_s (host-side
 topology updates and packing), device_s (from dispatching each device program to its results on
-the host, compilation excluded), the needed and padded table sizes of the final tissue
+the host, less compile_s: all compilation happens inside those calls), the needed and padded table sizes of the final tissue
 (``needed`` / ``capacity``), and the final tissue's statistics. ``--repeat K`` grows the tissue K
 times in one process (the later repeats are warm: nothing left to compile). ``--out DIR`` writes
 the final tissue as a snapshot. Runs on the engine in this checkout's ``src`` (or ``--src``).
@@ -150,7 +150,8 @@ def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
         "run_s": round(wall - compile_s[0], 3),
         "proposals_per_s": round(proposals / max(wall - compile_s[0], 1e-9)),
         "host_s": round(getattr(sim, "host_s", float("nan")), 3),
-        "device_s": round(getattr(sim, "device_s", float("nan")), 3),
+        # (every compilation happens inside those device calls: take it out)
+        "device_s": round(getattr(sim, "device_s", float("nan")) - compile_s[0], 3),
         "sweep_cap_hits": caps, "repacks": sim.n_packs, "criterion": a.criterion,
         "energy_threshold": thr, "capacity": sim.capacity._asdict(),
         "needed": needed_capacity(t)._asdict(),

@@ -9,7 +9,8 @@ line per repeat with cells, nodes, steps, sweeps, proposals, wall_s (including c
 compile_s (time spent tracing, lowering and compiling or loading from the cache, from JAX's
 compilation events), run_s = wall_s - compile_s, proposals_per_s (over run_s), host_s (host-side
 topology updates and packing), device_s (from dispatching each device program to its results on
-the host, less compile_s: all compilation happens inside those calls), the needed and padded table sizes of the final tissue
+the host, less compile_s: all compilation happens inside those calls), the needed and padded
+table sizes of the final tissue
 (``needed`` / ``capacity``), and the final tissue's statistics. ``--repeat K`` grows the tissue K
 times in one process (the later repeats are warm: nothing left to compile). ``--out DIR`` writes
 the final tissue as a snapshot. Runs on the engine in this checkout's ``src`` (or ``--src``).

@@ -114,6 +114,17 @@ def test_failed_chemistry_member_reported_others_equal_alone():
         assert b.sims[m].tissue.time == ref.tissue.time
 
 
+def test_member_without_dilution_reference_fails_not_silently_undiluted():
+    sims = [scene(CHEM).simulation() for _ in range(2)]
+    assert sims[1].chemistry.dilution
+    sims[1].chemistry._ref_area = None  # as if never bound to its initial tissue
+    b = BatchSimulation(sims)
+    b.run(2)
+    assert b.status[0].label == "ok"
+    st = b.status[1]
+    assert st.status == "failed" and "no dilution reference areas" in st.message
+
+
 @pytest.mark.parametrize("mode", ["vmap", pytest.param("map", marks=pytest.mark.slow)])
 def test_integrate_batch_equals_integrate(mode):
     from jaxleaf._chemistry import integrate

@@ -623,7 +623,7 @@ class BatchSimulation:
         return recs, new_state
 
     def _chemistry(self, batch, slots, first, run, bad, infos):
-        from ._chemistry import canonical_model
+        from ._chemistry import ChemistryError, canonical_model
 
         chems = [self.sims[m].chemistry for m in slots]
         c0 = chems[0]
@@ -633,10 +633,14 @@ class BatchSimulation:
                                lambda: stack_trees([canonical_model(c.model) for c in chems]))
         n_live = [int(self.sims[m].tissue.n_cells) for m in slots]
         refs, fields = [], []
-        for c, n in zip(chems, n_live):  # as Chemistry.solve computes them
-            ref = np.zeros(C)
-            if c.dilution and c._ref_area is not None and len(c._ref_area) == n:
-                ref[:n] = c._ref_area
+        for m, c, n in zip(slots, chems, n_live):  # as Chemistry.solve computes them
+            try:
+                ref = c.dilution_reference(C, n, self.sims[m].tissue.step)
+            except ChemistryError as e:  # no silent "no dilution": the member fails
+                if m in run and m not in bad:
+                    self.freeze(m, FAILED, f"ChemistryError: {e}")
+                    bad.add(m)
+                ref = np.zeros(C)
             refs.append(ref.astype(dt))
             fields.append({k: np.asarray(v) for k, v in c.fields(C).items()})
         fields = {k: jnp.asarray(np.stack([f[k] for f in fields])) for k in fields[0]}

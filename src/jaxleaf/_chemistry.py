@@ -455,13 +455,10 @@ class Chemistry:
         self.model.on_divide(tissue, divisions)
 
     # ------------------------------------------------------------------ device side
-    def solve(self, state: TissueState, step: int):
-        """Integrate over ``rd_dt`` from ``state.time``; returns ``(state, info)``.
-
-        Raises ChemistryError (naming step, cells, chemical) if the solve fails.
-        """
-        C = state.cell_mask.shape[0]
-        n_live = int(np.sum(np.asarray(state.cell_mask)))
+    def dilution_reference(self, C: int, n_live: int, step: int) -> np.ndarray:
+        """``(C,)`` the cell areas of the last solve (or of the bound tissue) that this solve's
+        dilution is relative to (zeros without dilution); raises :class:`ChemistryError`
+        when they are missing or do not match the ``n_live`` cells."""
         ref = np.zeros(C)
         if self.dilution:
             # No silent fallback to "no dilution": without the reference the amounts of the
@@ -475,6 +472,16 @@ class Chemistry:
                                      f"{len(self._ref_area)} dilution reference areas (cells "
                                      "were added without Chemistry.on_divide)")
             ref[:n_live] = self._ref_area
+        return ref
+
+    def solve(self, state: TissueState, step: int):
+        """Integrate over ``rd_dt`` from ``state.time``; returns ``(state, info)``.
+
+        Raises ChemistryError (naming step, cells, chemical) if the solve fails.
+        """
+        C = state.cell_mask.shape[0]
+        n_live = int(np.sum(np.asarray(state.cell_mask)))
+        ref = self.dilution_reference(C, n_live, step)
         fields = self.fields(C)
         dt = state.pos.dtype
         sol, chem0, areas = _solve_step(canonical_model(self.model, state.pos.dtype), state, fields,

@@ -612,9 +612,7 @@ class _Recorder:
         inner = self.inner
         t = inner._tissue
         n, C = t.n_cells, state.cell_mask.shape[0]
-        ref = np.zeros(n)
-        if inner.dilution and inner._ref_area is not None and len(inner._ref_area) == n:
-            ref = np.asarray(inner._ref_area, float).copy()
+        ref = inner.dilution_reference(n, n, step)  # raises as the solve would
         copy = t.copy()
         copy.pos = np.array(state.pos, np.float64)[: t.n_nodes]
         copy.cell["target_area"] = np.array(state.target_area, np.float64)[:n]

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._geometry import cell_areas
-from ._metropolis import sweep
+from ._metropolis import converged, sweep
 
 #: Exit reasons of :func:`grow_loop`.
 DONE, YIELD, DIVIDE, NONFINITE = 0, 1, 2, 3
@@ -153,15 +153,7 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
 
         pos, d, a, p = jax.lax.cond(do_sweep, run_sweep, no_sweep, c.pos)
         s = part.sweeps + do_sweep.astype(i32)
-        if criterion == "virtualleaf":
-            conv = d > -params.energy_threshold
-        elif criterion == "per_node":
-            conv = d / n_mov > -params.energy_threshold
-        elif criterion == "fixed":
-            conv = jnp.zeros((), bool)
-        else:
-            raise ValueError(f"unknown relaxation criterion {criterion!r}")
-        conv = conv & (s >= min_sweeps)
+        conv = converged(criterion, d, n_mov, params.energy_threshold) & (s >= min_sweeps)
         capped = s >= max_sweeps
         ended = part.pending | conv | capped
         hit = jnp.where(part.pending, part.hit_cap, ~conv & capped)

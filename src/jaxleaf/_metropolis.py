@@ -201,6 +201,18 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
     return pos, dh, na, npr
 
 
+def converged(criterion: str, d, n_mov, threshold):
+    """Has a relaxation converged after a sweep whose accepted energy change is ``d``? (module
+    docstring; ``n_mov`` movable nodes; ``"fixed"`` never converges)."""
+    if criterion == "virtualleaf":
+        return d > -threshold
+    if criterion == "per_node":
+        return d / n_mov > -threshold
+    if criterion == "fixed":
+        return jnp.zeros((), bool)
+    raise ValueError(f"unknown relaxation criterion {criterion!r}")
+
+
 @functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple"))
 def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_sweeps,
           criterion: str = "virtualleaf", proposal: str = "square", min_sweeps=1,
@@ -229,15 +241,7 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
         pos, s, dh, last, na, npr, done = c
         pos, d, a, p = sweep(state, ham, params, pos, jax.random.fold_in(key, s), proposal,
                              check_simple)
-        if criterion == "virtualleaf":
-            conv = d > -params.energy_threshold
-        elif criterion == "per_node":
-            conv = d / n_mov > -params.energy_threshold
-        elif criterion == "fixed":
-            conv = jnp.zeros((), bool)
-        else:
-            raise ValueError(f"unknown relaxation criterion {criterion!r}")
-        done = conv & (s + 1 >= min_sweeps)
+        done = converged(criterion, d, n_mov, params.energy_threshold) & (s + 1 >= min_sweeps)
         return pos, s + 1, dh + d, d, na + a, npr + p, done
 
     z = jnp.zeros((), jnp.int32)

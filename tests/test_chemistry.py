@@ -370,9 +370,8 @@ def test_from_params_and_registry():
 
 def test_growth_loop_chunks_equal_one_solve_meinhardt():
     """The growth loop restarts the solve every ``rd_dt``: 40 chunks of 5 time units must give the
-    same state as one solve over 200 (on a static tissue, Meinhardt's nonlinear model, where the
-    outcome was seen to depend on rd_dt during growth: that dependence is the model's, since the
-    activator drains through the margin sink while the tissue grows, not the chunking's)."""
+    same state as one solve over 200 (on a static tissue, Meinhardt's nonlinear model from
+    VirtualLeaf's file: restarting the solver every rd_dt changes nothing but rounding)."""
     from pathlib import Path
 
     scene = Path(__file__).resolve().parents[1] / "configs" / "meinhardt.toml"
@@ -385,5 +384,5 @@ def test_growth_loop_chunks_equal_one_solve_meinhardt():
     a, b = out
     assert a.time == b.time == 200.0
     np.testing.assert_allclose(a.chem, b.chem, rtol=1e-6, atol=1e-9)
-    # and something happened: the activator drains through the margin from 1/3
-    assert b.chem[:, 1].max() < 0.2
+    # and something happened: the file's Y seed (cell 15) made A, which spread to every cell
+    assert b.chem[15, 1] > 0.1 and np.median(b.chem[:, 1]) > 1e-3

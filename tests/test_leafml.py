@@ -1,4 +1,5 @@
 import gzip
+import re
 import warnings
 from pathlib import Path
 
@@ -234,3 +235,38 @@ def test_wall_without_counterpart(tmp_path):
         "</walls>", '<wall index="99" c1="0" c2="2" n1="0" n2="1" wall_type="normal"/></walls>'))
     with pytest.raises(LeafMLError, match=r"wall 99 \(between cell 0 and cell 2"):
         read_leafml(q)
+
+
+def test_name_chemicals_reads_the_files_values_in_the_models_order():
+    """LeafML names no chemicals: name_chemicals gives a file's ``c0..`` / ``tr0..`` a model's
+    names when the counts fit; all-zero transporters go when the model has none (VirtualLeaf
+    stores one per chemical on every wall); non-zero ones, or other counts, are errors."""
+    from jaxleaf._leafml import name_chemicals
+
+    src = Path(__file__).resolve().parents[1] / "configs" / "leaves" / "meinhardt_init.xml.gz"
+    t = read_leafml(src)
+    assert t.chem_names == ("c0", "c1", "c2", "c3") and t.wall_chem_names == ("tr0", "tr1",
+                                                                                "tr2", "tr3")
+    chem = t.chem.copy()
+    with pytest.raises(LeafMLError, match="3 cell chemicals per cell, the model needs 4"):
+        name_chemicals(_with_names(t.copy(), 3), ("Y", "A", "H", "S"), ())
+    bad = t.copy()
+    key = next(iter(bad.wall_state))
+    bad.wall_state[key] = bad.wall_state[key] + 0.5
+    with pytest.raises(LeafMLError, match=re.escape(f"wall {key} carries non-zero")):
+        name_chemicals(bad, ("Y", "A", "H", "S"), ())
+    with pytest.raises(LeafMLError, match="4 transporters per wall side, the model needs 1"):
+        name_chemicals(t.copy(), ("Y", "A", "H", "S"), ("P",))
+    name_chemicals(t, ("Y", "A", "H", "S"), ())
+    assert t.chem_names == ("Y", "A", "H", "S") and t.wall_chem_names == ()
+    assert t.wall_state == {} and np.array_equal(t.chem, chem)
+    t.validate()
+    name_chemicals(t, ("u", "v", "w", "x"), ())  # already named: left alone
+    assert t.chem_names == ("Y", "A", "H", "S")
+
+
+def _with_names(t, n):
+    """``t`` cut to its first ``n`` chemicals, named as the reader names them."""
+    t.chem = t.chem[:, :n].copy()
+    t.chem_names = tuple(f"c{i}" for i in range(n))
+    return t

@@ -592,7 +592,7 @@ def test_meinhardt_margin_is_a_sink_for_A_only():
 
 def test_meinhardt_grows_with_finite_non_negative_chemistry():
     t = hex_tissue(3, 3, radius=10.0)
-    m = Meinhardt(cell_expansion_rate=60.0, growth_switch_cells=12.0)
+    m = Meinhardt(cell_expansion_rate=60.0, constituous_expansion_limit=12.0)
     chem = Chemistry(m, rd_dt=5.0)
     chem.initial_conditions(t, seed=1)
     sim = Simulation(t, params=MechParams(mc_stepsize=1.0),
@@ -626,6 +626,151 @@ def test_meinhardt_reaction_rates_are_virtualleafs_and_H_zero_is_an_error():
         chem.solve(pack(t), step=5)
     msg = str(ei.value)
     assert "step 5" in msg and "non-finite" in msg and "cells [2]" in msg
+
+
+
+def test_meinhardt_rhs_in_virtualleafs_convention_by_hand():
+    """The whole right-hand side on a 3x3 hex tissue with random values, against the plugin's
+    C++ by hand (MeinhardtPlugin::CellDynamics + CelltoCellTransport, mesh.cpp Derivatives): per
+    wall element of length l between cells i and j, dc_i += l * D * (c_j - c_i); on the margin
+    only dA_i -= l * D[1] * A_i; nothing divided by area."""
+    t = hex_tissue(3, 3, radius=10.0)
+    m = Meinhardt()
+    m.initial_conditions(t)
+    rng = np.random.default_rng(7)
+    t.chem[:] = rng.uniform(0.1, 2.0, t.chem.shape)
+    dc, _ = rates(m, pack(t), convention="virtualleaf")
+    Y, A, H, S = t.chem.T
+    want = np.stack([0.002 * A - 0.1 * Y + Y**2 / (1 + 10 * Y**2),
+                     0.004 * A**2 * S / H - 0.12 * A + 0.03 * Y,
+                     0.004 * A**2 * S - 0.04 * H + 3e-4 * Y,
+                     0.02 - 0.02 * S - 0.4 * Y * S], axis=1)
+    D = np.array([0.0, 0.002, 0.018, 0.02])
+    topo = t.topology
+    d = t.pos[topo.he_next] - t.pos[topo.he_node]
+    for h, (i, length) in enumerate(zip(topo.he_cell, np.hypot(d[:, 0], d[:, 1]))):
+        j = topo.he_twin[h]
+        if j < 0:
+            want[i, 1] -= length * D[1] * A[i]
+        else:
+            want[i] += length * D * (t.chem[topo.he_cell[j]] - t.chem[i])
+    assert (topo.he_twin < 0).any() and (topo.he_twin >= 0).any()
+    np.testing.assert_allclose(np.asarray(dc)[: t.n_cells], want, rtol=1e-12, atol=1e-15)
+
+
+def _meinhardt_file_course(convention, t_end=1000.0, dt=10.0, homogeneous=False):
+    """A, Y every ``dt`` on VirtualLeaf's static 16-cell meinhardt_init.xml tissue."""
+    from jaxleaf._chemistry import integrate
+    from jaxleaf._leafml import name_chemicals, read_leafml
+
+    t = read_leafml(Path(__file__).resolve().parents[1] / "configs" / "leaves"
+                    / "meinhardt_init.xml.gz")
+    m = Meinhardt()
+    if homogeneous:
+        m.initial_conditions(t, seed=1)
+    else:
+        name_chemicals(t, m.cell_chemicals, m.wall_chemicals)
+    s = pack(t)
+    chem, out = s.chem, []
+    for k in range(int(t_end / dt)):
+        sol = integrate(m, s, (k + 1) * dt, t0=k * dt, chem=chem, convention=convention,
+                        rtol=1e-6, atol=1e-12)
+        assert bool(sol.ok)
+        chem = sol.chem
+        out.append(np.asarray(chem[: t.n_cells]))
+    return t, np.array(out)  # (steps, cells, 4)
+
+
+def test_meinhardt_activator_does_not_collapse_from_virtualleafs_file():
+    """VirtualLeaf's experiment (the file's values: Y = 1 in margin cell 15 only, A = 0,
+    H = 7e-215) on its static 16 cells for t = 0..1000: the seed's rho0 Y keeps making A, which
+    pulses there (VirtualLeaf, run on this machine kind: between ~0.2 and ~2.8) and spreads to
+    every other cell (VirtualLeaf: median 0.004-0.05). The two ways jaxleaf's old scene lost it,
+    each alone: the homogeneous start without the Y seed (A = 0 is stable: it collapses), and
+    the physical convention (flux / area: ~270x slower diffusion, A stays in the seed cell)."""
+    t, c = _meinhardt_file_course("virtualleaf")
+    A, Y = c[:, :, 1], c[:, :, 0]
+    seed = int(np.argmax(t.chem[:, 0]))
+    assert seed == 15 and margin_cells(t)[seed]
+    late = A[10:, seed]  # after t = 100
+    assert late.max() > 2.0 and late.min() > 0.1  # pulses, never collapses
+    peaks = [k for k in range(1, len(late) - 1) if late[k - 1] < late[k] >= late[k + 1]
+             and late[k] > 1.0]
+    assert len(peaks) >= 5
+    others = np.delete(A, seed, axis=1)
+    assert np.median(others[10:], axis=1).min() > 1e-3
+    assert 0.85 < Y[-1, seed] < 0.95 and np.delete(Y[-1], seed).max() < 0.5
+    # without the seed: collapse
+    _, h = _meinhardt_file_course("virtualleaf", dt=1000.0, homogeneous=True)
+    assert h[-1, :, 1].max() < 1e-10
+    # physical convention: the seed stays on, the others see almost nothing
+    _, p = _meinhardt_file_course("physical", dt=1000.0)
+    assert p[-1, seed, 1] > 0.1 and np.median(np.delete(p[-1, :, 1], seed)) < 1e-5
+
+
+def test_meinhardt_growth_switch_is_virtualleafs():
+    """CellHouseKeeping: below constituous_expansion_limit every cell grows by the rate; then
+    max(0, (1 - vessel_inh_level S) rate) for Y < 0.5 and vessel_expansion_rate for Y >= 0.5; a
+    limit of 0 means constant growth always (``!par->constituous_expansion_limit``)."""
+    t = grid(2, 2, size=10.0)
+    t.chem = np.array([[0.0, 0, 1, 0.4], [0.0, 0, 1, 1.3], [0.7, 0, 1, 0.2], [0.49, 0, 1, 0.9]])
+    t.chem_names = Meinhardt.cell_chemicals
+    s = pack(t)
+    a = jnp.zeros(s.cell_mask.shape[0])
+    for limit, want in ((4.0, [0.6, 0.0, 0.25, 0.1]), (5.0, [1.0] * 4), (0.0, [1.0] * 4)):
+        m = Meinhardt(constituous_expansion_limit=limit)
+        hk = m.housekeeping(s, a, jnp.asarray(t.base_area))
+        np.testing.assert_allclose(np.asarray(hk.target_area - s.target_area)[:4], want,
+                                   rtol=1e-12)
+    assert np.asarray(hk.cell_type)[:4].tolist() == [0, 0, 1, 0]
+
+
+def test_vessel_pattern_tells_lines_from_a_cluster():
+    """The measure the slow growth test uses: a compact cluster and a line of vessel cells."""
+    from jaxleaf.models.meinhardt import vessel_pattern
+
+    t = hex_tissue(9, 9, radius=5.0)
+    cen = cell_centroids_host(t)
+    mid = cen.mean(axis=0)
+    r = np.linalg.norm(cen - mid, axis=1)
+    t.chem = np.zeros((t.n_cells, 4))
+    t.chem[np.argsort(r)[:40], 0] = 0.9  # a round cluster of 40 cells
+    blob = vessel_pattern(t)
+    assert blob["vessels"] == 40 and blob["components"] == [40]
+    assert blob["interior"] > 0.3 and blob["diameter"] <= 2 * np.sqrt(40) and blob["tips"] == 0
+    t.chem[:, 0] = 0.0
+    row = np.nonzero(np.abs(cen[:, 1] - cen[np.argmin(r), 1]) < 1.0)[0]
+    t.chem[row, 0] = 0.9  # one row of cells
+    line = vessel_pattern(t)
+    assert line["components"] == [len(row)] and line["interior"] == 0.0
+    assert line["diameter"] == len(row) - 1 and line["tips"] == 2
+
+
+
+@pytest.mark.slow
+def test_meinhardt_scene_grows_a_branching_vessel_network():
+    """configs/meinhardt.toml, VirtualLeaf's experiment, to t = 16500 (VirtualLeaf, run on this
+    machine kind with rseed 1: ~440 cells, a branching network of vessel cells one or two cells
+    wide growing out of the seed, only the seed a vessel cell on the margin). Lines, not a
+    blob: one connected network, almost no vessel cell surrounded by vessel cells (a round
+    cluster: > 30 %), a longest path well above a cluster's (~1.1 sqrt(n)), at least 3 tips."""
+    import warnings
+
+    from jaxleaf.models.meinhardt import vessel_pattern
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # VirtualLeaf parameters of the leaf file
+        scene = jaxleaf.load_scene(Path(__file__).resolve().parents[1] / "configs"
+                                   / "meinhardt.toml")
+    t = jaxleaf.run(scene, out=None, progress=False).tissue
+    assert t.time == 16500.0 and 300 <= t.n_cells <= 800
+    p = vessel_pattern(t)
+    n = p["components"][0]
+    assert p["vessels"] >= 40 and n >= 0.9 * p["vessels"], p
+    assert p["interior"] <= 0.1 and p["diameter"] >= 2.5 * np.sqrt(n) and p["tips"] >= 3, p
+    Y = t.chem[:, 0]
+    assert np.sum(margin_cells(t) & (Y >= 0.5)) <= 3
+    assert np.mean((Y > 0.2) & (Y < 0.5)) < 0.02  # Y is bimodal
 
 
 # ---------------------------------------------------------------------- Turing

@@ -14,6 +14,7 @@ import pytest
 
 from jaxleaf import load_scene, read_snapshot, run
 from jaxleaf._cli import main as cli_main
+from jaxleaf._scene import SceneError
 from jaxleaf._stats import cell_neighbours, membrane_polarity, source_polar_file
 from jaxleaf._tissue import WALL_SOURCE
 from jaxleaf.models._base import margin_cells
@@ -112,9 +113,36 @@ def test_fig3_one_cell_is_the_source():
     assert t.n_cells == 1 and t.cell["source"].tolist() == [1.0]
 
 
-def test_meinhardt_starts_from_sixteen_cells():
-    t = _load("meinhardt").tissue
-    assert t.n_cells == 16 and t.chem_names == ("Y", "A", "H", "S")
+def test_meinhardt_is_virtualleafs_file():
+    """The file's concentrations, read in the plugin's order (Y, A, H, S): one Y = 1 seed cell
+    on the margin, A = 0, H = 7.0879e-215, S = 1; its zero transporters dropped (the model has
+    no wall chemicals); VirtualLeaf's convention and the file's rd_dt, ode_accuracy and dt."""
+    s = _load("meinhardt")
+    t = s.tissue
+    assert t.n_cells == 16 and t.chem_names == ("Y", "A", "H", "S") and t.wall_state == {}
+    assert np.nonzero(t.chem[:, 0])[0].tolist() == [15] and t.chem[15, 0] == 1.0
+    assert np.all(t.chem[:, 1] == 0) and np.all(t.chem[:, 2] == 7.0879e-215)
+    assert np.all(t.chem[:, 3] == 1)
+    c = s["chemistry"]
+    assert (c["convention"], c["rd_dt"], c["ode_accuracy"], c["dt"]) == ("virtualleaf", 5.0,
+                                                                          1e-4, 0.05)
+    assert s["model"]["constituous_expansion_limit"] == 16.0
+
+
+def test_leafml_chemicals_must_fit_the_model():
+    """A LeafML file's unnamed chemicals are read in the model's order only when the counts
+    fit: otherwise one line naming the file and what differs."""
+    import tomllib
+
+    data = tomllib.loads((CONFIGS / "meinhardt.toml").read_text())
+    data["tissue"]["leafml"] = str(CONFIGS / data["tissue"]["leafml"])
+    data["chemistry"]["model"] = "turing"
+    del data["model"]
+    with pytest.raises(SceneError) as ei:
+        load_scene(data)
+    msg = str(ei.value)
+    assert "\n" not in msg and "tissue.leafml" in msg and "meinhardt_init.xml.gz" in msg
+    assert "4 cell chemicals" in msg and "needs 2 (A, H)" in msg
 
 
 def test_turing_full_grid():

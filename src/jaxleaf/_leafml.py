@@ -432,6 +432,38 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
     return t
 
 
+def name_chemicals(tissue: Tissue, chem_names, wall_chem_names, source="the file") -> None:
+    """Give a tissue read by :func:`read_leafml` without names (chemicals ``c0, c1, ...``,
+    transporters ``tr0, ...``) a model's names, in place; nothing else changes.
+
+    A LeafML file names no chemicals: a VirtualLeaf plugin reads chemical ``i`` as its ``i``-th
+    (the Meinhardt plugin: Y, A, H, S), so the counts must match. VirtualLeaf stores one
+    transporter per chemical on both sides of every wall, whether its model has wall chemicals or
+    not: a model without them takes a file whose transporters are all zero (a non-zero amount
+    would be lost, so it is an error). A tissue that already has names keeps them.
+    Raises :class:`LeafMLError` (one line naming ``source`` and what differs).
+    """
+    cn, wn = tuple(chem_names), tuple(wall_chem_names)
+    dc = tuple(f"c{i}" for i in range(len(tissue.chem_names)))
+    dw = tuple(f"tr{i}" for i in range(len(tissue.wall_chem_names)))
+    if tissue.chem_names != dc or tissue.wall_chem_names != dw:
+        return
+    if len(cn) != len(dc):
+        raise LeafMLError(f"{source}: the file has {len(dc)} cell chemicals per cell, the model "
+                          f"needs {len(cn)} ({', '.join(cn)})")
+    if wn and len(wn) != len(dw):
+        raise LeafMLError(f"{source}: the file has {len(dw)} transporters per wall side, the "
+                          f"model needs {len(wn)} ({', '.join(wn)})")
+    if not wn and dw:
+        bad = [k for k, v in tissue.wall_state.items() if np.any(np.asarray(v) != 0)]
+        if bad:
+            raise LeafMLError(f"{source}: wall {bad[0]} carries non-zero transporters, but the "
+                              "model has no wall chemicals (they would be lost)")
+        tissue.wall_state = {}
+    tissue.chem_names = cn
+    tissue.wall_chem_names = wn
+
+
 # ----------------------------------------------------------------------------------------- write
 def _add_par(parent, name, v):
     el = ET.SubElement(parent, "par", name=name)

@@ -903,6 +903,14 @@ def _apply_initial_conditions(data: dict, tissue: Tissue, file) -> None:
             raise SceneError(file, "chemistry.model",
                              f"initial conditions of {model.name!r} failed: {e}") from None
         return
+    if src == "leafml":  # a LeafML file names no chemicals: read them in the model's order
+        from ._leafml import LeafMLError, name_chemicals
+
+        try:
+            name_chemicals(tissue, model.cell_chemicals, model.wall_chemicals,
+                           source=Path(data["tissue"]["leafml"]).name)
+        except LeafMLError as e:
+            raise SceneError(file, "tissue.leafml", str(e)) from None
     want, have = tuple(model.cell_chemicals), tuple(tissue.chem_names)
     wwant, whave = tuple(model.wall_chemicals), tuple(tissue.wall_chem_names)
     if want != have or wwant != whave:

@@ -1,18 +1,35 @@
-"""VirtualLeaf's Meinhardt plugin: leaf venation by reaction-diffusion with growth (Meinhardt 1976,
-"Morphogenesis of lines and nets"), four species Y (differentiation), A (activator),
-H (inhibitor), S (substrate):
+"""VirtualLeaf's Meinhardt plugin (``src/Models/Meinhardt/meinhardt.cpp``): leaf venation by
+reaction-diffusion with growth (Meinhardt 1976, "Morphogenesis of lines and nets"), four species
+Y (differentiation), A (activator), H (inhibitor), S (substrate):
 
     dY/dt = d A - e Y + Y^2 / (1 + f Y^2)
     dA/dt = c A^2 S / H - mu A + rho0 Y
     dH/dt = c A^2 S - nu H + rho1 Y
     dS/dt = c0 - gamma S - eps Y S
 
-with diffusion ``D = (0, 0.002, 0.018, 0.02)`` per unit wall length. The margin is a sink for A
-(flux ``D[1] * A`` to a zero-concentration outside), no-flux for the others. Growth: constant
-(``cell_expansion_rate``) while the tissue has fewer than ``growth_switch_cells`` (16) cells; then
-cells with ``Y < 0.5`` grow by ``max(0, (1 - vessel_inh_level * S) * cell_expansion_rate)`` and
-"vessel" cells (``Y >= 0.5``, given cell type 1) by ``vessel_expansion_rate``. Division at
-``rel_cell_div_threshold * base_area``. Parameters: VirtualLeaf's defaults (MODEL.md).
+(``CellDynamics``), with diffusion ``D = (0, 0.002, 0.018, 0.02)`` per unit wall length
+(``CelltoCellTransport``: ``L * D * (c2 - c1)``). A wall on the margin carries no diffusion; it
+is a sink for A (``-L * D[1] * A`` into the cell), no-flux for the others. No wall chemicals
+(``WallDynamics`` is zero), and ``OnDivide`` is empty: both daughters keep the parent's values.
+The plugin adds fluxes to the cell values without dividing by area: use it with
+``convention = "virtualleaf"``: in the physical convention (flux / area) its diffusion and sink
+are 240-280x slower on VirtualLeaf's 16-cell start (cell areas 243-283) and A stays in the seed
+cell (tests/test_models.py).
+
+Growth (``CellHouseKeeping``): while the tissue has fewer than ``constituous_expansion_limit``
+cells (0: always) every cell's target area grows by ``cell_expansion_rate``; then cells with
+``Y < 0.5`` grow by ``max(0, (1 - vessel_inh_level * S) * cell_expansion_rate)`` and "vessel"
+cells (``Y >= 0.5``) by ``vessel_expansion_rate``. Division at ``rel_cell_div_threshold *
+base_area``. jaxleaf also gives vessel cells cell type 1 (VirtualLeaf leaves the type alone; the
+type is only read by pictures and statistics here). Parameters: the defaults are the plugin's
+file's, ``meinhardt_init.xml``.
+
+Initial values: VirtualLeaf's experiment is its file's concentrations (``configs/meinhardt.toml``
+reads them with ``chemistry.initial_conditions = false``): Y = 0, A = 0, H = 7e-215, S = 1 in
+every cell but one margin cell with Y = 1, whose ``rho0 Y`` is the only lasting source of A
+(A = 0 is otherwise stable). :meth:`Meinhardt.initial_conditions` is jaxleaf's own start for
+generated tissues: the homogeneous steady state without Y, ``initval``, perturbed by
+``perturbation``; it has no Y seed and its A decays to 0 (tests/test_models.py).
 
 ``A^2 S / H`` is divided as written: a live cell with ``H = 0`` is an error of the solve
 (:class:`jaxleaf._chemistry.ChemistryError` naming the step and the cell), never a zero rate.
@@ -47,8 +64,9 @@ class Meinhardt(AbstractModel):
     vessel_inh_level: jnp.ndarray = param(1.0)
     vessel_expansion_rate: jnp.ndarray = param(0.25)
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
-    growth_switch_cells: jnp.ndarray = param(16.0)
-    #: initial (Y, A, H, S): the homogeneous steady state without Y; perturbed by ``perturbation``
+    #: constant growth below this many cells; 0: always (VirtualLeaf's ``!limit ||``)
+    constituous_expansion_limit: jnp.ndarray = param(16.0)
+    #: jaxleaf's start (initial_conditions): (Y, A, H, S), the steady state without Y, perturbed
     initval: jnp.ndarray = param((0.0, 1 / 3, 1 / 90, 1.0))
     perturbation: jnp.ndarray = param(0.01)
 
@@ -78,7 +96,9 @@ class Meinhardt(AbstractModel):
         vessel = Y >= 0.5
         inhibited = (1 - self.vessel_inh_level * S) * self.cell_expansion_rate
         late = jnp.where(vessel, self.vessel_expansion_rate, jnp.maximum(0.0, inhibited))
-        rate = jnp.where(n < self.growth_switch_cells, self.cell_expansion_rate, late)
+        limit = self.constituous_expansion_limit
+        constant = (limit == 0) | (n < limit)
+        rate = jnp.where(constant, self.cell_expansion_rate, late)
         ta = jnp.where(state.cell_mask, state.target_area + rate, state.target_area)
         divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
         ctype = jnp.where(state.cell_mask & vessel, 1, state.cell_type)
@@ -91,3 +111,53 @@ class Meinhardt(AbstractModel):
             1 + float(self.perturbation) * rng.uniform(-1, 1, (tissue.n_cells, 4)))
         set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals, v)
         return tissue
+
+
+def vessel_pattern(tissue, threshold: float = 0.5) -> dict:
+    """Shape of the vessel cells (``Y >= threshold``; Y is chemical 0) as a graph: cells joined
+    when they share a wall. Lines (a venation network) and a compact cluster differ in every
+    entry:
+
+    - ``vessels``: number of vessel cells; ``components``: sizes of the connected groups, largest
+      first;
+    - ``interior``: fraction of vessel cells whose neighbours are all vessel cells (0 for lines
+      one or two cells wide; about half for a round cluster of 40 cells);
+    - ``diameter``: the largest group's longest shortest path, in cells (n - 1 for a straight
+      line of n cells, about ``1.1 sqrt(n)`` for a round cluster);
+    - ``tips``: vessel cells of the largest group with exactly one vessel neighbour (2 for one
+      unbranched line, more for a branching network, ~0 for a cluster).
+
+    Host-side numpy; ``tissue`` a :class:`jaxleaf.Tissue` carrying the Meinhardt chemicals.
+    """
+    from collections import deque
+
+    from .._stats import cell_neighbours
+
+    ves = np.asarray(tissue.chem[:, 0]) >= threshold
+    nb = cell_neighbours(tissue)
+    vn = {i: [j for j in nb[i] if ves[j]] for i in np.nonzero(ves)[0].tolist()}
+
+    def bfs(src, allowed):
+        dist = {src: 0}
+        q = deque([src])
+        while q:
+            u = q.popleft()
+            for v in vn[u]:
+                if v in allowed and v not in dist:
+                    dist[v] = dist[u] + 1
+                    q.append(v)
+        return dist
+
+    comps, seen = [], set()
+    for i in vn:
+        if i not in seen:
+            c = set(bfs(i, vn))
+            seen |= c
+            comps.append(c)
+    comps.sort(key=len, reverse=True)
+    big = comps[0] if comps else set()
+    diameter = max((max(bfs(i, big).values()) for i in big), default=0)
+    n = len(vn)
+    interior = sum(1 for i in vn if len(vn[i]) == len(nb[i])) / n if n else 0.0
+    return dict(vessels=n, components=[len(c) for c in comps], interior=interior,
+                diameter=diameter, tips=sum(1 for i in big if len(vn[i]) == 1))

@@ -8,7 +8,8 @@ Output directory layout (``run(scene, out=DIR)``)::
     DIR/versions.json       jaxleaf, JAX, jaxlib, diffrax, equinox, optax, NumPy and Python
                             versions, platform, JAX backend and device, command line, start
                             time (a resumed run appends its own record under "resumed")
-    DIR/summary.csv         one row per growth step (step, time, cells, nodes, energy, sweeps, ...)
+    DIR/summary.csv         one row per growth step (step, time, cells, nodes, energy, sweeps,
+                            ..., tissue_area and total_<chemical> amounts: see tissue_totals)
     DIR/frames/NNNNNN.npz   snapshots (jaxleaf._snapshot), step 0 and every run.save_every steps
                             and the last step; every one is a checkpoint (see below)
     DIR/pictures/NNNNNN.png one picture per snapshot (output.pictures)
@@ -58,9 +59,23 @@ import numpy as np
 from ._atomic import atomic_write_text
 from ._scene import Scene, SceneError, dumps_toml, load_scene
 
+
+def tissue_totals(tissue) -> dict:
+    """``tissue_area`` (sum of the cell areas, length units squared) and ``total_<chemical>``
+    per cell chemical (its amount: sum over cells of concentration times area) of a tissue,
+    for summary.csv (the rows where the host holds the tissue: every step with chemistry, the
+    division and frame steps of a mechanics-only run, whose steps in between stay on the
+    device)."""
+    areas = tissue.areas()
+    out = {"tissue_area": float(areas.sum())}
+    for i, name in enumerate(tissue.chem_names):
+        out[f"total_{name}"] = float(np.dot(tissue.chem[:, i], areas))
+    return out
+
+
 #: First columns of summary.csv (other record keys, e.g. chemistry solver info, follow).
-SUMMARY_COLUMNS = ("step", "time", "cells", "nodes", "energy", "sweeps", "proposals",
-                   "accept_rate", "hit_cap", "divisions", "wall_s")
+SUMMARY_COLUMNS = ("step", "time", "cells", "nodes", "tissue_area", "energy", "sweeps",
+                   "proposals", "accept_rate", "hit_cap", "divisions", "wall_s")
 RUN_OUTPUTS = ("scene.toml", "versions.json", "input", "summary.csv", "frames", "pictures",
                "movie.gif", "movie.mp4")
 
@@ -104,19 +119,36 @@ def history_arrays(records: list) -> dict:
     return out
 
 
+def _notebook_stream(stream) -> bool:
+    """A Jupyter kernel's output stream: it redraws a line on ``\\r`` as a terminal does."""
+    return type(stream).__module__.split(".")[0] == "ipykernel"
+
+
 class Progress:
-    """A small progress display: a bar with steps, cells and ETA on a terminal, log lines else."""
+    """A small progress display: a bar with steps, cells and ETA on a terminal (or in a Jupyter
+    notebook), log lines else.
+
+    The ETA is honest about ``max_cells``: a run stops at ``total`` steps or when the tissue has
+    ``max_cells`` cells, whichever comes first. Cells grow about exponentially, so the steps to
+    ``max_cells`` are estimated from the growth rate so far (``log(cells / start_cells)`` per
+    step) and the time per step from the recent steps (the first step compiles: it is left out
+    once there are later ones); the bar shows the larger of the two fractions done.
+    """
 
     def __init__(self, total: int, stream=None, enabled: bool = True, width: int = 28,
-                 start: int = 0):
+                 start: int = 0, max_cells: int | None = None, start_cells: int | None = None):
         self.total, self.width = max(int(total), 1), width
         self.start = int(start)  # step number the run starts from (resumed runs, snapshots)
+        self.max_cells = int(max_cells) if max_cells else None
+        self.start_cells = int(start_cells) if start_cells else None
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.tty = enabled and ((hasattr(self.stream, "isatty") and self.stream.isatty())
+                                or _notebook_stream(self.stream))
         self.t0 = time.perf_counter()
         self.last_log = -math.inf
         self.log_every = max(1, self.total // 20)
+        self.times: list = []  # (steps done, elapsed s) per update, for the recent rate
 
     @staticmethod
     def _fmt(s: float) -> str:
@@ -125,26 +157,57 @@ class Progress:
             return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
         return f"{s // 60}:{s % 60:02d}"
 
+    def estimate(self, done: int, cells: int, el: float) -> tuple:
+        """``(fraction done, seconds left, limited by max_cells)`` after ``done`` steps."""
+        steps_left, frac, by_cells = self.total - done, done / self.total, False
+        c0, cmax = self.start_cells, self.max_cells
+        if cmax and c0 and done and cmax > c0:
+            frac_c = math.log(max(cells, c0) / c0) / math.log(cmax / c0)
+            if cells > c0:
+                rate = math.log(cells / c0) / done  # log-cells per step so far
+                left_c = max(math.log(cmax / cells) / rate, 0.0)
+                if left_c < steps_left:
+                    steps_left, by_cells = left_c, True
+            frac = min(max(frac, frac_c), 1.0)
+        # Seconds per step over the later half of the time since the first step (which also
+        # compiled); steps come back from the device in chunks, so measure over time, not over
+        # updates. Before a second point: the first step's time.
+        ref = self.times[0] if self.times else (0, 0.0)
+        mid = next((p for p in self.times if p[1] >= (ref[1] + el) / 2), ref)
+        if done > mid[0] and el > mid[1]:
+            ref = mid
+        per = (el - ref[1]) / (done - ref[0]) if done > ref[0] and el > ref[1] else (
+            el / done if done else 0.0)
+        return frac, per * steps_left, by_cells
+
     def update(self, rec: dict) -> None:
         if not self.enabled:
             return
         step, el = rec["step"] - self.start, time.perf_counter() - self.t0
         done = min(max(step, 0), self.total)
-        eta = el / done * (self.total - done) if done else 0.0
+        self.times.append((done, el))
+        frac, eta, by_cells = self.estimate(done, int(rec["cells"]), el)
+        to = f" to {self.max_cells} cells" if by_cells else ""
         # Step numbers are the run's own (a resumed run goes on from its checkpoint: 4/6, not
         # 1/3); the bar and the ETA count this session's steps.
         at, end = self.start + done, self.start + self.total
         if self.tty:
-            n = int(self.width * done / self.total)
+            n = int(self.width * frac)
             bar = "#" * n + "." * (self.width - n)
             self.stream.write(f"\r[{bar}] {at}/{end} steps  {rec['cells']} cells  "
-                              f"{self._fmt(el)} elapsed  ETA {self._fmt(eta)}   ")
+                              f"{self._fmt(el)} elapsed  ETA {self._fmt(eta)}{to}   ")
             self.stream.flush()
         elif step == 1 or step % self.log_every == 0 or el - self.last_log > 10:
             self.last_log = el
             self.stream.write(f"step {at}/{end} cells {rec['cells']} nodes {rec['nodes']} "
                               f"energy {rec['energy']:.6g} sweeps {rec['sweeps']} "
-                              f"elapsed {el:.1f}s eta {eta:.0f}s\n")
+                              f"elapsed {el:.1f}s eta {eta:.0f}s{to}\n")
+            self.stream.flush()
+
+    def say(self, msg: str) -> None:
+        """A line saying what a long phase does (compiling, rendering), before it starts."""
+        if self.enabled:
+            self.stream.write(msg + "\n")
             self.stream.flush()
 
     def close(self, msg: str = "") -> None:
@@ -332,7 +395,9 @@ class _Summary:
         self.rows.append(rec)
         new = [k for k in rec if k not in self.cols]
         if new:  # a later record brought new columns: re-format every row
-            self.cols += new
+            cols = self.cols + new
+            self.cols = [c for c in SUMMARY_COLUMNS if c in cols] + [
+                c for c in cols if c not in SUMMARY_COLUMNS]
             self._format_all()
         else:
             self.lines.append(self._line(rec))
@@ -438,10 +503,12 @@ class _SigintStop:
 
 # ----------------------------------------------------------------------------- rendering
 def render_outputs(out, color_by: str | None = None, walls_by: str | None = None,
-                   fps: int | None = None, dpi: int | None = None, movie: bool = True):
+                   fps: int | None = None, dpi: int | None = None, movie: bool = True,
+                   **options):
     """:func:`jaxleaf._render.render_run` on a run directory, atomically: the pictures are
     rendered into a hidden staging directory that then replaces ``out/pictures`` in one rename,
-    and the movies are renamed into place. Returns ``(png_paths, movie_paths)``; raises
+    and the movies and the growth curve (``growth.png``) are renamed into place. ``options``:
+    the colour-scale options of ``render_run``. Returns ``(png_paths, movie_paths)``; raises
     ValueError like ``render_run``."""
     from ._render import render_run
 
@@ -450,11 +517,12 @@ def render_outputs(out, color_by: str | None = None, walls_by: str | None = None
     stage = Path(tempfile.mkdtemp(prefix=".render-", dir=out))
     try:
         (stage / "frames").symlink_to((out / "frames").resolve(), target_is_directory=True)
-        if (out / "scene.toml").is_file():
-            shutil.copy2(out / "scene.toml", stage / "scene.toml")
+        for name in ("scene.toml", "summary.csv"):
+            if (out / name).is_file():
+                shutil.copy2(out / name, stage / name)
         try:
             pngs, movies = render_run(stage, color_by=color_by, walls_by=walls_by, fps=fps,
-                                      dpi=dpi, movie=movie)
+                                      dpi=dpi, movie=movie, **options)
         except ValueError as e:  # name the run directory, not the staging one
             raise ValueError(str(e).replace(str(stage), str(out))) from None
         pics = out / "pictures"
@@ -465,11 +533,11 @@ def render_outputs(out, color_by: str | None = None, walls_by: str | None = None
         (stage / "pictures").rename(pics)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-        final = []
-        for m in movies:
-            os.replace(m, out / m.name)
-            final.append(out / m.name)
-        return [pics / Path(p).name for p in pngs], final
+        final, growth = [], []
+        for m in movies + [p for p in pngs if Path(p).parent == stage]:  # + growth.png
+            os.replace(m, out / Path(m).name)
+            (final if m in movies else growth).append(out / Path(m).name)
+        return [pics / Path(p).name for p in pngs if Path(p).parent != stage] + growth, final
     finally:
         shutil.rmtree(stage, ignore_errors=True)  # the frames link is removed, not followed
 
@@ -501,7 +569,7 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
     every = rcfg["save_every"]
     max_cells = scene.max_cells
     bar = Progress(end_step - sim.tissue.step, stream=stream, enabled=progress,
-                   start=sim.tissue.step)
+                   start=sim.tissue.step, max_cells=max_cells, start_cells=sim.tissue.n_cells)
     chem_error = None
     if sim.chemistry is not None:
         from ._chemistry import ChemistryError as chem_error
@@ -509,6 +577,11 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
     interrupted = False
     in_step = False
     failure = None
+    if sim.tissue.step < end_step and not (max_cells and sim.tissue.n_cells >= max_cells):
+        # The first device call compiles the step programs (read from the persistent cache on
+        # a later run): tens of seconds on a CPU, so say so.
+        bar.say(f"step {sim.tissue.step + 1}: the first step compiles the step programs (a "
+                "later run of this scene reads them from the compilation cache) ...")
     with _SigintStop() as sigint:
         try:
             while sim.tissue.step < end_step:
@@ -520,6 +593,7 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
                 step = sim.tissue.step
                 recs = sim.advance(min(end_step, (step // every + 1) * every) - step)
                 in_step = False
+                recs[-1].update(tissue_totals(sim.tissue))
                 records.extend(recs)
                 if summary is not None:
                     for rec in recs:
@@ -568,11 +642,8 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
         bar.close(f"{what}: {sim.tissue.n_cells} cells, {sim.tissue.n_nodes} nodes after "
                   f"{sim.tissue.step} steps in {wall:.1f} s{cap_note}")
         if out is not None and render and frames:
-            if progress:  # can take a while: say what is going on
-                movie = " and the movie" if ocfg["movie"] else ""
-                (stream or sys.stderr).write(f"rendering {len(frames)} pictures{movie} into "
-                                             f"{out / 'pictures'} ...\n")
-                (stream or sys.stderr).flush()
+            movie = " and the movie" if ocfg["movie"] else ""  # can take a while: say so
+            bar.say(f"rendering {len(frames)} pictures{movie} into {out / 'pictures'} ...")
             try:
                 pictures, movies = render_outputs(out, movie=ocfg["movie"])
             except ValueError as e:  # e.g. colour quantity a model did not provide

@@ -334,6 +334,26 @@ def test_progress_bar_terminal_and_log():
     assert "5/6 steps" in s.getvalue()
 
 
+def test_eta_counts_max_cells_from_the_growth_so_far():
+    """A run stops at run.steps or run.max_cells: 100 steps took 1 -> 8 cells (3 doublings), so
+    64 cells (3 more) come after about 100 more steps, not the 900 left of run.steps; the time
+    per step is the recent one (the first step also compiled)."""
+    s = io.StringIO()
+    p = Progress(1000, stream=s, max_cells=64, start_cells=1)
+    p.times = [(1, 10.0), (50, 20.0), (100, 30.0)]  # 10 s compiling, then 0.2 s per step
+    frac, eta, by_cells = p.estimate(100, 8, 30.0)
+    assert by_cells and eta == pytest.approx(100 * 0.2) and frac == pytest.approx(0.5)
+    q = Progress(1000, stream=s)  # no max_cells: the steps left
+    q.times = list(p.times)
+    frac, eta, by_cells = q.estimate(100, 8, 30.0)
+    assert not by_cells and eta == pytest.approx(900 * 0.2) and frac == pytest.approx(0.1)
+    p.times = [(1, 10.0), (2, 10.5)]  # slow growth: run.steps comes first
+    frac, eta, by_cells = p.estimate(2, 1, 10.5)
+    assert not by_cells and eta == pytest.approx(998 * 0.5)
+    p.update({"step": 3, "cells": 2, "nodes": 9, "energy": 1.0, "sweeps": 1})
+    assert "to 64 cells" in s.getvalue().splitlines()[-1]
+
+
 def test_python_api_run(tiny):
     res = run(load_scene(tiny, run__steps=3), out=None, progress=False)
     assert res.tissue.step == 3 and res.frames == [] and res.out is None

@@ -3,7 +3,11 @@
     jaxleaf run SCENE [--out DIR] [--overwrite] [--set section.key=value ...] [--seed N] [--quiet]
     jaxleaf run --resume DIR [--set run.steps=N ...] [--quiet]
     jaxleaf render DIR [--color-by QUANTITY] [--walls-by CHEMICAL] [--fps N] [--dpi N]
+                   [--scale linear|log] [--color-range run|frame] [--vmin X] [--vmax X]
+                   [--vmax-quantile Q] [--cmap NAME] [--overlay source_polar_file]
     jaxleaf info SNAPSHOT|RUN_DIR|LEAFML
+    jaxleaf view DIR [--out FILE]        (one HTML page to watch the run; jaxleaf._view)
+    jaxleaf convert DIR out.pvd          (ParaView time series; jaxleaf._leafml_cli)
 
 Bad input prints one line ``jaxleaf: error: <file>: <key>: <message>`` to stderr and exits with
 status 2 (nothing written); so does an unreadable (corrupt, truncated) snapshot or a run directory
@@ -38,11 +42,13 @@ EXTERNAL = {
     "convert": "jaxleaf._leafml_cli:main",
     "fit": "jaxleaf._fit_cli:main",
     "screen": "jaxleaf._screen_cli:main",
+    "view": "jaxleaf._view:main",
 }
 EXTERNAL_HELP = {
     "convert": "convert between LeafML and snapshots",
     "fit": "fit parameters to data",
     "screen": "parameter screens",
+    "view": "one HTML page to watch a run (frame slider, colours, hover)",
 }
 
 
@@ -119,10 +125,22 @@ def _parser() -> argparse.ArgumentParser:
     d = sub.add_parser("render", help="re-render pictures and movie of a run directory")
     d.add_argument("dir", help="run directory (with frames/*.npz)")
     d.add_argument("--color-by", help="cell quantity: area, cell_type, a chemical name, ...")
-    d.add_argument("--walls-by", help="wall chemical drawn per membrane side (e.g. PIN)")
+    d.add_argument("--walls-by", help="wall chemical drawn per membrane side (PIN or pin: "
+                   "any case)")
     d.add_argument("--fps", type=int)
     d.add_argument("--dpi", type=int)
     d.add_argument("--no-movie", action="store_true")
+    d.add_argument("--scale", choices=("linear", "log"), help="colour scale (default: the "
+                   "scene's output.scale)")
+    d.add_argument("--color-range", choices=("run", "frame"), help="one colour scale for the "
+                   "whole run, or each frame its own")
+    d.add_argument("--vmin", type=float, help="low end of the colour scale")
+    d.add_argument("--vmax", type=float, help="high end of the colour scale")
+    d.add_argument("--vmax-quantile", type=float, metavar="Q",
+                   help="cap the scale at this quantile of the values (0 < Q <= 1)")
+    d.add_argument("--cmap", help="a matplotlib colour map (viridis, magma, Greys, ...)")
+    d.add_argument("--overlay", choices=("source_polar_file",),
+                   help="draw Fig. 4's PIN channel (the polar file from a source wall)")
     i = sub.add_parser("info", help="counts and statistics of a snapshot")
     i.add_argument("path", help="snapshot .npz, run directory (its last frame) or LeafML .xml")
     for name, text in EXTERNAL_HELP.items():  # listed here, parsed by their own modules
@@ -134,10 +152,14 @@ def _print_result(res) -> None:
     print(f"output:   {res.out}")
     print(f"summary:  {res.out / 'summary.csv'}")
     print(f"frames:   {res.out / 'frames'} ({len(res.frames)} snapshots)")
-    if res.pictures:
-        print(f"pictures: {res.out / 'pictures'} ({len(res.pictures)} PNG)")
+    growth = [p for p in res.pictures if Path(p).name == "growth.png"]
+    frames = [p for p in res.pictures if p not in growth]
+    if frames:
+        print(f"pictures: {res.out / 'pictures'} ({len(frames)} PNG)")
     for m in res.movies:
         print(f"movie:    {m}")
+    for g in growth:
+        print(f"growth:   {g}")
 
 
 def _cmd_resume(a) -> int:
@@ -231,15 +253,24 @@ def _cmd_render(a) -> int:
     d = Path(a.dir)
     if not d.is_dir():
         return _err(f"{d}: no such run directory")
+    q = a.vmax_quantile
+    if q is not None and not 0 < q <= 1:
+        return _err(f"{d}: --vmax-quantile: must be > 0 and <= 1, got {q:g}")
     try:
-        pngs, movies = render_outputs(d, color_by=a.color_by, walls_by=a.walls_by, fps=a.fps,
-                                      dpi=a.dpi, movie=not a.no_movie)
+        pngs, movies = render_outputs(
+            d, color_by=a.color_by, walls_by=a.walls_by, fps=a.fps, dpi=a.dpi,
+            movie=not a.no_movie, vmin=a.vmin, vmax=a.vmax, vmax_quantile=q, scale=a.scale,
+            cmap=a.cmap, color_range=a.color_range, overlay=a.overlay)
     except ValueError as e:
         msg = str(e)
         return _err(msg if msg.startswith(str(d)) else f"{d}: {msg}")
-    print(f"pictures: {d / 'pictures'} ({len(pngs)} PNG)")
+    growth = [p for p in pngs if p.name == "growth.png" and p.parent == d]
+    frames = [p for p in pngs if p not in growth]
+    print(f"pictures: {d / 'pictures'} ({len(frames)} PNG)")
     for m in movies:
         print(f"movie:    {m}")
+    for g in growth:
+        print(f"growth:   {g}")
     return 0
 
 

@@ -163,14 +163,15 @@ def write_wall_vtu(path, tissue: Tissue) -> Path:
     return Path(path)
 
 
-def write_pvd(path, entries) -> Path:
+def write_pvd(path, entries, relative_to=None) -> Path:
     """Write a ParaView time-series collection (``.pvd``) of ``entries = [(time, file), ...]``.
 
     Files are referenced relative to the ``.pvd``'s folder where possible (so the set can be
-    moved as a whole). Several files at one time (e.g. cells and walls) become parts 0, 1, ...
+    moved as a whole), or to ``relative_to`` (the folder the ``.pvd`` will be moved to). Several
+    files at one time (e.g. cells and walls) become parts 0, 1, ...
     """
     path = Path(path)
-    base = path.resolve().parent
+    base = Path(relative_to).resolve() if relative_to is not None else path.resolve().parent
     lines = ['<?xml version="1.0"?>',
              '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
              "  <Collection>"]

@@ -9,6 +9,14 @@ Formats are chosen by extension:
 - ``.npz``: a jaxleaf snapshot (:func:`jaxleaf.read_snapshot` / :func:`jaxleaf.write_snapshot`);
 - ``.vtu`` (output only): the cells as a VTK UnstructuredGrid for ParaView
   (:func:`jaxleaf.write_vtu`); ``--walls-vtu`` writes the walls (:func:`jaxleaf.write_wall_vtu`);
+- ``.pvd`` (output only, from a run directory or a snapshot): a ParaView time series, one
+  time step per snapshot of ``IN/frames`` (at the snapshot's ``time``), each with two parts,
+  the cells (part 0) and the walls (part 1, with the transporters per side); the ``.vtu`` files
+  go to a folder beside the ``.pvd`` named after it (``out.pvd`` -> ``out/000040_cells.vtu``,
+  ``out/000040_walls.vtu``). A folder that holds anything but such ``.vtu`` files is refused;
+  one written before is replaced, as an existing output file is. Snapshot times that do not
+  increase (a mechanics-only run from a LeafML file starts at the file's time, then counts
+  steps) give a warning, and the step numbers are the series' times;
 - ``--cells-csv`` / ``--walls-csv``: one row per cell / wall (:func:`jaxleaf.write_cell_csv`,
   :func:`jaxleaf.write_wall_csv`).
 
@@ -38,6 +46,7 @@ from ._atomic import file_mode
 LEAFML_SUFFIXES = (".xml", ".xml.gz", ".leafml", ".leafml.gz")
 SNAPSHOT_SUFFIXES = (".npz",)
 VTU_SUFFIXES = (".vtu",)
+PVD_SUFFIXES = (".pvd",)
 
 
 _MODE = file_mode()  # what open() would give a new file (mkstemp makes 0600)
@@ -54,10 +63,11 @@ def _err(msg: str, code: int = 2) -> int:
 
 
 def file_kind(path: Path) -> str | None:
-    """``"leafml"``, ``"snapshot"``, ``"vtu"`` or ``None`` by the file name's extension."""
+    """``"leafml"``, ``"snapshot"``, ``"vtu"``, ``"pvd"`` or ``None`` by the file name's
+    extension."""
     name = path.name.lower()
     for kind, suffixes in (("leafml", LEAFML_SUFFIXES), ("snapshot", SNAPSHOT_SUFFIXES),
-                           ("vtu", VTU_SUFFIXES)):
+                           ("vtu", VTU_SUFFIXES), ("pvd", PVD_SUFFIXES)):
         if any(name.endswith(s) for s in suffixes):
             return kind
     return None
@@ -92,8 +102,9 @@ def read_any(path: Path):
     if not path.exists():
         raise ConvertError(f"{path}: no such file")
     kind = file_kind(path) or _sniff(path)
-    if kind == "vtu":
-        raise ConvertError(f"{path}: .vtu is an output format only (read .npz, .xml, .xml.gz)")
+    if kind in ("vtu", "pvd"):
+        raise ConvertError(f"{path}: .{kind} is an output format only (read .npz, .xml, "
+                           ".xml.gz or a run directory)")
     if kind is None:
         raise ConvertError(f"{path}: unknown input format; use a LeafML file (.xml, .xml.gz) "
                            "or a jaxleaf snapshot (.npz)")
@@ -126,6 +137,92 @@ def _check_out(path: Path, what: str) -> None:
         raise ConvertError(f"{path}: directory {path.parent} does not exist")
 
 
+def _series_sources(src: Path) -> list:
+    """The snapshots a ``.pvd`` series is made of: a run directory's frames (step order), or
+    the one snapshot / LeafML file given."""
+    if src.is_dir():
+        from ._runner import list_frames
+
+        frames = list_frames(src)
+        if not frames:
+            raise ConvertError(f"{src}: a directory without snapshots in {src / 'frames'} "
+                               "(give a run directory or a .npz, .xml or .xml.gz file)")
+        return frames
+    return [src]
+
+
+def _pvd_folder(dst: Path) -> Path:
+    """The folder of a ``.pvd``'s ``.vtu`` files; refused if it holds anything else."""
+    folder = dst.with_suffix("")
+    if folder.exists():
+        if not folder.is_dir():
+            raise ConvertError(f"{dst}: {folder} (the folder for its .vtu files) exists and is "
+                               "not a directory; remove it or choose another name")
+        other = [p.name for p in folder.iterdir() if not p.name.endswith(".vtu")]
+        if other:
+            raise ConvertError(f"{dst}: {folder} (the folder for its .vtu files) holds other "
+                               f"files ({', '.join(sorted(other)[:3])}); remove them or choose "
+                               "another name")
+    return folder
+
+
+def write_series(src: Path, dst: Path) -> list:
+    """A ParaView time series of ``src`` (see the module docstring) at ``dst`` (``.pvd``).
+
+    Everything is written into a hidden staging folder first; only then does it replace the
+    ``.vtu`` folder (one rename) and the ``.pvd`` (atomically). Returns ``[dst, folder]``."""
+    import shutil
+
+    from . import _export
+    from ._atomic import atomic_write_text, public_mkdtemp
+
+    folder = _pvd_folder(dst)
+    sources = _series_sources(src)
+    tissues = []
+    for p in sources:  # every input read completely before anything is written
+        t, _, _ = read_any(p)
+        tissues.append((p, t))
+    times = [float(t.time) for _, t in tissues]
+    if any(b <= a for a, b in zip(times, times[1:])):
+        # e.g. a mechanics-only run from a LeafML file: the file's time, then step counts
+        warnings.warn(f"{src}: snapshot times are not increasing ({', '.join(map(repr, times[:4]))}"
+                      f"{', ...' if len(times) > 4 else ''}); the series uses the step numbers "
+                      "as its times")
+        times = [float(t.step) for _, t in tissues]
+    stage = public_mkdtemp(f".{folder.name}.", dst.parent)
+    try:
+        entries = []
+        for (p, t), when in zip(tissues, times):
+            stem = f"{t.step:06d}"
+            cells, walls = stage / f"{stem}_cells.vtu", stage / f"{stem}_walls.vtu"
+            try:
+                _export.write_vtu(cells, t)
+                _export.write_wall_vtu(walls, t)
+            except (OSError, ValueError, TypeError) as e:
+                msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                raise ConvertError(f"{dst}: cannot write the frame of {p}: {msg}") from None
+            for f in (cells, walls):
+                os.chmod(f, _MODE)
+            # referenced where they will be, relative to the .pvd
+            entries += [(when, folder / cells.name), (when, folder / walls.name)]
+        pvd_tmp = stage / "series.pvd"
+        _export.write_pvd(pvd_tmp, entries, relative_to=dst.parent)
+        old = None
+        if folder.exists():
+            old = dst.parent / f".{folder.name}.old-{os.getpid()}"
+            folder.rename(old)
+        stage.rename(folder)
+        stage = folder / "series.pvd"
+        atomic_write_text(dst, stage.read_text())
+        stage.unlink()
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if stage.exists() and stage.is_dir() and stage != folder:
+            shutil.rmtree(stage, ignore_errors=True)
+    return [dst, folder]
+
+
 def convert(src, dst=None, cells_csv=None, walls_csv=None, walls_vtu=None) -> list:
     """Convert ``src`` (LeafML, snapshot or run directory) to ``dst`` and the optional exports.
 
@@ -141,7 +238,12 @@ def convert(src, dst=None, cells_csv=None, walls_csv=None, walls_vtu=None) -> li
         kind = file_kind(dst)
         if kind is None:
             raise ConvertError(f"{dst}: unknown output format {''.join(dst.suffixes) or '(none)'!r}"
-                               "; use .npz, .xml, .xml.gz or .vtu")
+                               "; use .npz, .xml, .xml.gz, .vtu or .pvd")
+        if kind == "pvd":
+            if cells_csv or walls_csv or walls_vtu:
+                raise ConvertError(f"{dst}: a .pvd series is written alone (no --cells-csv, "
+                                   "--walls-csv, --walls-vtu)")
+            return write_series(src, dst)
         jobs.append((dst, kind))
     for p, kind, what in ((cells_csv, "cells_csv", "--cells-csv"),
                           (walls_csv, "walls_csv", "--walls-csv"),
@@ -196,11 +298,13 @@ def _parser() -> argparse.ArgumentParser:
         description="Convert between VirtualLeaf LeafML (.xml, .xml.gz) and jaxleaf snapshots "
                     "(.npz), by extension; export cells to ParaView (.vtu) and tables to CSV.",
         epilog="examples: jaxleaf convert leaf.xml leaf.npz | jaxleaf convert runs/demo "
-               "final.xml.gz | jaxleaf convert leaf.npz leaf.vtu --cells-csv cells.csv")
+               "final.xml.gz | jaxleaf convert leaf.npz leaf.vtu --cells-csv cells.csv | "
+               "jaxleaf convert runs/demo demo.pvd")
     p.add_argument("input", metavar="IN", help="LeafML .xml/.xml.gz, snapshot .npz, or a run "
                    "directory (its last snapshot)")
     p.add_argument("output", metavar="OUT", nargs="?",
-                   help="output file: .npz, .xml, .xml.gz (gzip) or .vtu (cells, for ParaView)")
+                   help="output file: .npz, .xml, .xml.gz (gzip), .vtu (cells, for ParaView) "
+                        "or .pvd (a ParaView time series of a run directory's frames)")
     p.add_argument("--cells-csv", metavar="FILE", help="also write one CSV row per cell")
     p.add_argument("--walls-csv", metavar="FILE", help="also write one CSV row per wall")
     p.add_argument("--walls-vtu", metavar="FILE", help="also write the walls as .vtu lines")

@@ -65,6 +65,13 @@ Layout (VirtualLeaf parameter names and defaults where they exist)::
     movie = true
     fps = 10
     dpi = 100
+    scale = "linear"                     # or "log" (colour scale of the cells)
+    color_range = "run"                  # one scale for every frame, or "frame": each its own
+    vmin = 0.0                           # ends of the colour scale (default: the values')
+    vmax = 1.0
+    vmax_quantile = 1.0                  # cap the scale at this quantile of the values
+    cmap = "viridis"                     # a matplotlib colour map
+    overlay = ""                         # "source_polar_file": Fig. 4's channel as a line
 
 Settings of an effect that is not enabled would do nothing, so they are an error: a section of
 the file for such an effect (``[chemistry]``/``[model]``: "chemistry"; ``[cell_length]``;
@@ -219,6 +226,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "movie": Key("bool", True),
         "fps": Key("int", 10, lo=1),
         "dpi": Key("int", 100, lo=10, hi=1000),
+        "vmin": Key("float", None),
+        "vmax": Key("float", None),
+        "vmax_quantile": Key("float", 1.0, lo=0.0, lo_open=True),
+        "scale": Key("str", "linear", choices=("linear", "log")),
+        "cmap": Key("str", "viridis"),
+        "color_range": Key("str", "run", choices=("run", "frame")),
+        "overlay": Key("str", "", choices=("", "source_polar_file")),
     },
 }
 #: Sections whose keys are free-form (checked by their consumer): the model's parameters.
@@ -940,3 +954,18 @@ def _check_against_tissue(scene: Scene) -> None:
             check_quantity(scene.tissue, v, kind)
         except ValueError as e:
             raise SceneError(scene.path, f"output.{key}", str(e)) from None
+    from ._render import check_scale
+
+    try:
+        check_scale(out["cmap"])
+    except ValueError as e:
+        raise SceneError(scene.path, "output.cmap", str(e)) from None
+    if out["vmax_quantile"] > 1:
+        raise SceneError(scene.path, "output.vmax_quantile", f"must be > 0 and <= 1 (1: the "
+                         f"largest value), got {out['vmax_quantile']:g}")
+    if out["scale"] == "log" and out.get("vmin") is not None and not out["vmin"] > 0:
+        raise SceneError(scene.path, "output.vmin", f"a log scale needs vmin > 0, got "
+                         f"{out['vmin']:g}")
+    if out.get("vmin") is not None and out.get("vmax") is not None and out["vmax"] <= out["vmin"]:
+        raise SceneError(scene.path, "output.vmax", f"({out['vmax']:g}) must exceed output.vmin "
+                         f"({out['vmin']:g})")

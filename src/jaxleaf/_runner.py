@@ -63,9 +63,8 @@ from ._scene import Scene, SceneError, dumps_toml, load_scene
 def tissue_totals(tissue) -> dict:
     """``tissue_area`` (sum of the cell areas, length units squared) and ``total_<chemical>``
     per cell chemical (its amount: sum over cells of concentration times area) of a tissue,
-    for summary.csv (the rows where the host holds the tissue: every step with chemistry, the
-    division and frame steps of a mechanics-only run, whose steps in between stay on the
-    device)."""
+    for summary.csv (every step with chemistry; the division steps and the save_every frame
+    steps of a mechanics-only run, whose steps in between stay on the device)."""
     areas = tissue.areas()
     out = {"tissue_area": float(areas.sum())}
     for i, name in enumerate(tissue.chem_names):
@@ -589,11 +588,20 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
                     break
                 in_step = True
                 # Up to the next frame (or the end): the steps between run on the device in
-                # one program, returning early after a division (max_cells, frames).
+                # one program, returning early after a division (max_cells, frames). With
+                # chemistry every step is a device call of its own anyway: one at a time, so
+                # that each row gets the tissue's totals.
                 step = sim.tissue.step
-                recs = sim.advance(min(end_step, (step // every + 1) * every) - step)
+                n = 1 if sim.chemistry is not None else (
+                    min(end_step, (step // every + 1) * every) - step)
+                recs = sim.advance(n)
                 in_step = False
-                recs[-1].update(tissue_totals(sim.tissue))
+                last = recs[-1]
+                # The totals where the host holds the tissue: every chemistry step; else a
+                # division or a frame of the save_every schedule (not an unscheduled last step,
+                # so a run and a shorter one that is resumed to its length write the same rows).
+                if sim.chemistry is not None or last.get("divisions") or last["step"] % every == 0:
+                    last.update(tissue_totals(sim.tissue))
                 records.extend(recs)
                 if summary is not None:
                     for rec in recs:

@@ -163,7 +163,8 @@ def test_convert_run_to_pvd_time_series(run_dir, commands):
     assert frames[0].time > frames[1].time
     for r in commands[3:5]:  # the second conversion replaces the first
         assert r["rc"] == 0, r["err"]
-        assert r["out"] == f"wrote {d.parent / 'series.pvd'}\nwrote {d.parent / 'series'}\n"
+        assert r["out"] == (f"wrote {d.parent / 'series.pvd'}\n"
+                            f"wrote {d.parent / 'series_vtu'}\n")
         assert r["err"] == (f"jaxleaf: warning: {d}: snapshot times are not increasing "
                             f"({frames[0].time!r}, 10.0, 20.0, 30.0, ...); the series uses the "
                             "step numbers as its times\n")
@@ -173,18 +174,18 @@ def test_convert_run_to_pvd_time_series(run_dir, commands):
     assert len(ds) == 2 * len(frames) == 10
     assert [float(x.get("timestep")) for x in ds] == [t.step for t in frames for _ in (0, 1)]
     assert [x.get("part") for x in ds] == ["0", "1"] * len(frames)
-    assert [x.get("file") for x in ds] == [f"series/{t.step:06d}_{k}.vtu" for t in frames
+    assert [x.get("file") for x in ds] == [f"series_vtu/{t.step:06d}_{k}.vtu" for t in frames
                                            for k in ("cells", "walls")]
-    assert sorted(p.name for p in (d.parent / "series").iterdir()) == sorted(
+    assert sorted(p.name for p in (d.parent / "series_vtu").iterdir()) == sorted(
         Path(x.get("file")).name for x in ds)  # nothing else (no leftovers of the first)
     assert not [p for p in d.parent.iterdir() if p.name.startswith(".")]  # no staging left
     meshio = pytest.importorskip("meshio")
     for t in (frames[0], frames[-1]):
-        cells = meshio.read(d.parent / "series" / f"{t.step:06d}_cells.vtu")
+        cells = meshio.read(d.parent / "series_vtu" / f"{t.step:06d}_cells.vtu")
         assert len(cells.points) == t.n_nodes
         idx = np.concatenate(cells.cell_data["cell_index"])
         assert sorted(idx) == list(range(t.n_cells))
-        walls = meshio.read(d.parent / "series" / f"{t.step:06d}_walls.vtu")
+        walls = meshio.read(d.parent / "series_vtu" / f"{t.step:06d}_walls.vtu")
         assert {"tr0_1", "tr0_2", "tr1_1", "tr1_2"} <= set(walls.cell_data)
 
 
@@ -206,12 +207,16 @@ def test_pvd_times_are_the_snapshot_times(tmp_path, capsys):
 def test_pvd_refuses_a_folder_of_other_files(tmp_path, run_dir, capsys):
     from jaxleaf._leafml_cli import main
 
-    (tmp_path / "x").mkdir()
-    (tmp_path / "x" / "notes.txt").write_text("mine")
+    (tmp_path / "x_vtu").mkdir()
+    (tmp_path / "x_vtu" / "notes.txt").write_text("mine")
     assert main([str(run_dir[0]), str(tmp_path / "x.pvd")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "holds other files (notes.txt)" in err
-    assert not (tmp_path / "x.pvd").exists() and os.listdir(tmp_path / "x") == ["notes.txt"]
+    assert not (tmp_path / "x.pvd").exists() and os.listdir(tmp_path / "x_vtu") == ["notes.txt"]
+    # a .pvd named after the run folder writes beside it, not into it
+    (tmp_path / "run").symlink_to(run_dir[0], target_is_directory=True)
+    assert main([str(tmp_path / "run"), str(tmp_path / "run.pvd"), "-q"]) == 0, capsys.readouterr()
+    assert (tmp_path / "run_vtu").is_dir() and not list(run_dir[0].glob("*.vtu"))
 
 
 # ----------------------------------------------------------------------------- view

@@ -12,8 +12,9 @@ Formats are chosen by extension:
 - ``.pvd`` (output only, from a run directory or a snapshot): a ParaView time series, one
   time step per snapshot of ``IN/frames`` (at the snapshot's ``time``), each with two parts,
   the cells (part 0) and the walls (part 1, with the transporters per side); the ``.vtu`` files
-  go to a folder beside the ``.pvd`` named after it (``out.pvd`` -> ``out/000040_cells.vtu``,
-  ``out/000040_walls.vtu``). A folder that holds anything but such ``.vtu`` files is refused;
+  go to a folder beside the ``.pvd`` named after it (``out.pvd`` -> ``out_vtu/000040_cells.vtu``,
+  ``out_vtu/000040_walls.vtu``; so ``jaxleaf convert runs/demo runs/demo.pvd`` leaves the run
+  folder alone). A folder that holds anything but such ``.vtu`` files is refused;
   one written before is replaced, as an existing output file is. Snapshot times that do not
   increase (a mechanics-only run from a LeafML file starts at the file's time, then counts
   steps) give a warning, and the step numbers are the series' times;
@@ -153,7 +154,7 @@ def _series_sources(src: Path) -> list:
 
 def _pvd_folder(dst: Path) -> Path:
     """The folder of a ``.pvd``'s ``.vtu`` files; refused if it holds anything else."""
-    folder = dst.with_suffix("")
+    folder = dst.with_name(dst.stem + "_vtu")
     if folder.exists():
         if not folder.is_dir():
             raise ConvertError(f"{dst}: {folder} (the folder for its .vtu files) exists and is "

@@ -510,3 +510,27 @@ def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
         load_screen("s.toml", sets=["run.stpes=4"])
     assert str(ei.value) == ("s.toml: --set run.stpes: unknown key; did you mean 'steps'? "
                              "allowed: dtype, max_cells, save_every, seed, steps")
+
+
+@pytest.mark.slow
+def test_shipped_screen_margin_members_all_stop_at_max_cells(tmp_path):
+    """configs/screen_margin.toml compares like with like: every member stops at run.max_cells
+    (64 cells), none at the run.steps limit. Run here: the members of the slowest growth rate
+    (the grid's minimum; cells grow faster at every higher rate), all stiffnesses and seeds."""
+    import tomllib
+
+    shipped = REPO / "configs" / "screen_margin.toml"
+    raw = tomllib.loads(shipped.read_text())
+    rate = raw["parameters"]["growth.cell_expansion_rate"]
+    text = shipped.read_text().replace(
+        '"growth.cell_expansion_rate" = { min = 2.0, max = 8.0, n = 4 }',
+        f'"growth.cell_expansion_rate" = [{rate["min"]!r}]')
+    text = text.replace('scene = "fig2a_stiff_margin.toml"',
+                        f'scene = "{REPO / "configs" / "fig2a_stiff_margin.toml"}"')
+    assert text.count(f"[{rate['min']!r}]") == 1
+    (tmp_path / "slowest.toml").write_text(text)
+    res = screen(tmp_path / "slowest.toml", out=None, progress=False, plot=False)
+    assert len(res.rows) == 2 * len(raw["parameters"]["mechanics.rel_perimeter_stiffness"])
+    assert [r["stopped"] for r in res.rows] == ["max_cells"] * len(res.rows), [
+        (r["status"], r["cells"], r["steps"]) for r in res.rows]
+    assert all(r["cells"] >= 64 for r in res.rows)

@@ -10,7 +10,8 @@ fewer tolerances and repeats, for checking the script).
 Method (all times after a warm-up call, with ``jax.block_until_ready``, median of repeats; compile
 time is excluded and reported apart where it matters):
 
-1. Chemistry (Figs. 3-5 models ``morphogen``, ``venation``, ``auxin_growth`` and a stiff
+1. Chemistry (``morphogen`` (Fig. 3), ``venation`` (VirtualLeaf's Tutorial 5), ``auxin_growth``
+   (Fig. 5) and a stiff
    diffusion-decay case with rates from 1e-3 to ~1e4) on a fixed seeded random tissue
    (``random_tissue(seed=0, n=196)``: 196 cells) from seeded random initial chemicals, integrated
    over ``t = 0 .. 10``. Error: max over live entries of ``|y - ref| / (|ref| + 1e-8)`` against a
@@ -589,6 +590,13 @@ def report(res: dict) -> str:
     if "chemistry" in res:
         rows = res["chemistry"]
         md.append("### Chemistry: work-precision (t = 0..10, error vs Dopri8 @ rtol 1e-13)\n")
+        cm = res.get("chemistry_meta")
+        if cm:
+            md.append(f"Measured {cm['date']} (1-minute load average {cm['load_before']:.1f} "
+                      f"before, {cm['load_after']:.1f} after, on 2 cores: other jobs shared "
+                      "the CPU, so times and us/step are inflated and noisy; errors and step "
+                      "counts do not depend on the load). The other sections may come from "
+                      "other runs (results.json keeps each part's last run).\n")
         md.append("Error = max over live entries of |y - ref| / (|ref| + 1e-8); atol = 1e-3 rtol. "
                   "`FAIL` = the solver stopped (max_steps 65536 or a float32 step-size "
                   "underflow).\n")
@@ -691,7 +699,12 @@ def main(argv=None):
                jax=jax.__version__, diffrax=diffrax.__version__, quick=a.quick)
     if "chemistry" in parts:
         log("chemistry work-precision")
+        meta = dict(date=time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                    load_before=os.getloadavg()[0])
         res["chemistry"] = chemistry_bench(a.quick, log)
+        # each part may be rerun alone (--only): its own date and machine load, so timings of
+        # different runs are never read as one
+        res["chemistry_meta"] = dict(meta, load_after=os.getloadavg()[0])
         _write_csv(out / "chemistry.csv", res["chemistry"])
         plot_chemistry(res["chemistry"], out / "work_precision.png")
     if "mechanics" in parts:

@@ -880,13 +880,17 @@ def plot_results(rows: list, spec: ScreenSpec, path: Path, metric: str | None = 
 
 # ----------------------------------------------------------------------------- progress
 class MemberProgress:
-    """Members done / total with elapsed time and ETA: a bar on a terminal, lines otherwise."""
+    """Members done / total with elapsed time and ETA: a bar on a terminal (and in a Jupyter
+    notebook), lines otherwise."""
 
     def __init__(self, total: int, skipped: int = 0, stream=None, enabled: bool = True):
         self.total, self.skipped, self.done = total, skipped, skipped
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        from ._runner import _notebook_stream  # a Jupyter cell redraws on "\r" too
+
+        self.tty = enabled and ((hasattr(self.stream, "isatty") and self.stream.isatty())
+                                or _notebook_stream(self.stream))
         self.t0 = time.perf_counter()
         self.bad = 0
 

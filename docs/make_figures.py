@@ -31,7 +31,8 @@ Where one or two source cells would take the whole colour scale (Fig. 3), the sc
 at a quantile of the cell values (said in the picture's title); cells above it saturate. Fig. 4
 also draws its measured PIN channel, the longest polar file from a source-wall cell
 (:func:`jaxleaf._stats.source_polar_file`, the file the Fig. 4 test checks), as a white line
-through the cell centres.
+through the cell centres. Meinhardt's line adds the shape of its vessel cells
+(:func:`jaxleaf.models.meinhardt.vessel_pattern`, what its slow test checks).
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ FIGURES = {
     "fig4_venation": ("fig4_venation", [],
                       "Fig. 4: a travelling auxin peak leaves a PIN channel"),
     "fig5_auxin_growth": ("fig5_auxin_growth", [], "Fig. 5: auxin-driven growth, PIN (red)"),
-    "meinhardt": ("meinhardt", [], "Meinhardt: Y (vessel differentiation)"),
+    "meinhardt": ("meinhardt", [], "Meinhardt (VirtualLeaf's file): Y, vessel cells"),
     "turing": ("turing", [], "Turing: activator A, 50x50 grid"),
 }
 
@@ -104,6 +105,13 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
         cen = np.array([t.pos[t.cells[c]].mean(axis=0) for c in f])
         fig.axes[0].plot(cen[:, 0], cen[:, 1], color="white", lw=1.2, alpha=0.9)
         drawn = f"; polar PIN file {len(f)} cells"
+    if name == "meinhardt":
+        from jaxleaf.models.meinhardt import vessel_pattern
+
+        p = vessel_pattern(t)
+        drawn = (f"; t = {t.time:g}; {p['vessels']} vessel cells (Y >= 0.5) in groups "
+                 f"{p['components'][:4]}, diameter {p['diameter']} cells, {p['tips']} tips, "
+                 f"interior {p['interior']:.2f}")
     fig.savefig(path, dpi=dpi)
     line = (f"{name}: {t.n_cells} cells after {t.step} steps in {wall:.0f} s; "
             f"{o['color_by']} {np.min(v):.3g}..{np.max(v):.3g}"

@@ -696,7 +696,7 @@ def test_meinhardt_activator_does_not_collapse_from_virtualleafs_file():
     assert late.max() > 2.0 and late.min() > 0.1  # pulses, never collapses
     peaks = [k for k in range(1, len(late) - 1) if late[k - 1] < late[k] >= late[k + 1]
              and late[k] > 1.0]
-    assert len(peaks) >= 5
+    assert 9 <= len(peaks) <= 11  # a pulse every ~85 (VirtualLeaf's reference: ~175, unexplained)
     others = np.delete(A, seed, axis=1)
     assert np.median(others[10:], axis=1).min() > 1e-3
     assert 0.85 < Y[-1, seed] < 0.95 and np.delete(Y[-1], seed).max() < 0.5

@@ -161,7 +161,7 @@ def test_gap_measure_sees_two_close_same_coloured_margin_nodes():
 def test_checkerboard_test_setting_proposal_dependent_rejection_never_fires(seeds):
     """tests/test_mechanics.py's checkerboard-vs-sequential setting (2x2 cells of 6, sub 2,
     T 20, lambda_length 1, step 0.5; 16 margin nodes, 640 margin proposals per 40-sweep run):
-    the tissue is floppy enough that some 0.1 % of the colour steps (4 runs measured) start
+    the tissue is floppy enough that some colour steps (under 1 %, 4 runs measured) start
     with two same-coloured margin nodes within 2 dmax, but the proposal-dependent rejection
     never fires: not in 3,200 margin proposals (default tier), nor in 25,600 (slow tier: 95 %
     upper bound 1.2e-4 per margin proposal, < 0.08 changed outcomes per run of that test, far

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _proc_cache import process_env
 
 from jaxleaf._runner import list_frames
 from jaxleaf._snapshot import read_snapshot
@@ -57,9 +58,8 @@ def jaxleaf(args, env, cwd):
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    d = tmp_path_factory.mktemp("jaxcache")
-    return dict(os.environ, JAXLEAF_CACHE_DIR=str(d), PYTHONUNBUFFERED="1")
+def env():
+    return process_env()
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +137,7 @@ def test_pictures_growth_curve_and_scale_options(run_dir, commands):
         assert im.size[0] > im.size[1]  # the curve's wide figure, not a tissue picture
     r = commands[5]  # render with linear Greys 0.1..0.3, walls by "tr1"
     assert r["rc"] == 0, r["err"]
+    assert r["err"] == f"rendering 5 pictures into {d / 'pictures'} ...\n"  # said first
     assert f"pictures: {d / 'pictures'} (5 PNG)" in r["out"]
     assert f"growth:   {d / 'growth.png'}" in r["out"]
     with Image.open(d / "pictures" / "000040.png") as im:
@@ -232,6 +233,7 @@ def test_view_page_is_self_contained_and_holds_every_frame(run_dir, commands):
     d = run_dir[0]
     r = commands[0]
     assert r["rc"] == 0, r["err"]
+    assert r["err"] == f"reading 5 frames of {d} ...\n"
     assert r["out"].startswith(f"view:     {d / 'view.html'} (")
     text = (d / "view.html").read_text()
     # no server, no network: no external script, style, image or fetch

@@ -256,11 +256,17 @@ def _cmd_render(a) -> int:
     q = a.vmax_quantile
     if q is not None and not 0 < q <= 1:
         return _err(f"{d}: --vmax-quantile: must be > 0 and <= 1, got {q:g}")
+    def announce(n):  # a few seconds per dozen pictures: say what is going on
+        movie = "" if a.no_movie else " and the movie"
+        sys.stderr.write(f"rendering {n} pictures{movie} into {d / 'pictures'} ...\n")
+        sys.stderr.flush()
+
     try:
         pngs, movies = render_outputs(
             d, color_by=a.color_by, walls_by=a.walls_by, fps=a.fps, dpi=a.dpi,
-            movie=not a.no_movie, vmin=a.vmin, vmax=a.vmax, vmax_quantile=q, scale=a.scale,
-            cmap=a.cmap, color_range=a.color_range, overlay=a.overlay)
+            movie=not a.no_movie, announce=announce, vmin=a.vmin, vmax=a.vmax,
+            vmax_quantile=q, scale=a.scale, cmap=a.cmap, color_range=a.color_range,
+            overlay=a.overlay)
     except ValueError as e:
         msg = str(e)
         return _err(msg if msg.startswith(str(d)) else f"{d}: {msg}")

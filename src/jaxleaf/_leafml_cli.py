@@ -179,6 +179,9 @@ def write_series(src: Path, dst: Path) -> list:
 
     folder = _pvd_folder(dst)
     sources = _series_sources(src)
+    if len(sources) > 10:  # a second or more: say what is going on
+        sys.stderr.write(f"converting {len(sources)} frames of {src} ...\n")
+        sys.stderr.flush()
     tissues = []
     for p in sources:  # every input read completely before anything is written
         t, _, _ = read_any(p)

@@ -102,9 +102,10 @@ SCALES = ("linear", "log")
 OVERLAYS = ("", "source_polar_file")
 
 
-def check_scale(cmap: str, scale: str = "linear", overlay: str = "") -> None:
+def check_scale(cmap: str, scale: str = "linear", overlay: str = "", vmin=None,
+                vmax=None) -> None:
     """Raise ValueError (one line, with what is allowed) for an unknown colour map, scale or
-    overlay."""
+    overlay, or ends of the colour scale that cannot be (log with vmin <= 0, vmax < vmin)."""
     from matplotlib import colormaps
 
     if cmap not in colormaps:
@@ -116,6 +117,10 @@ def check_scale(cmap: str, scale: str = "linear", overlay: str = "") -> None:
         raise ValueError(f"unknown scale {scale!r}; allowed: {', '.join(SCALES)}")
     if overlay not in OVERLAYS:
         raise ValueError(f"unknown overlay {overlay!r}; allowed: '', source_polar_file")
+    if scale == "log" and vmin is not None and not vmin > 0:
+        raise ValueError(f"a log colour scale needs vmin > 0, got {vmin:g}")
+    if vmin is not None and vmax is not None and vmax < vmin:
+        raise ValueError(f"vmax ({vmax:g}) is below vmin ({vmin:g})")
 
 
 def color_range(values: list, scale: str = "linear", vmin: float | None = None,
@@ -326,7 +331,7 @@ SCALE_OPTIONS = ("vmin", "vmax", "vmax_quantile", "scale", "cmap", "color_range"
 
 def render_run(run_dir, color_by: str | None = None, walls_by: str | None = None,
                fps: int | None = None, dpi: int | None = None, movie: bool = True,
-               **options):
+               announce=None, **options):
     """Re-render a run directory's ``frames/*.npz`` to ``pictures/*.png`` and the movie.
 
     With a ``summary.csv`` the growth curve is drawn too (:func:`plot_growth`, ``run_dir /
@@ -336,7 +341,8 @@ def render_run(run_dir, color_by: str | None = None, walls_by: str | None = None
     ``vmax``, ``vmax_quantile``, ``scale`` (linear, log), ``cmap``, ``color_range`` (``"run"``:
     one scale for every frame, ``"frame"``: each its own) and ``overlay``. Returns
     ``(png_paths, movie_paths)``. Raises ValueError (one line) for an unknown quantity or
-    option, or a directory without snapshots.
+    option, or a directory without snapshots. ``announce(n)`` is called once everything is
+    checked, before the ``n`` pictures are drawn (so a caller can say what takes the time).
     """
     import tomllib
 
@@ -365,6 +371,10 @@ def render_run(run_dir, color_by: str | None = None, walls_by: str | None = None
     check_quantity(tissues[-1], color_by)
     if walls_by:
         check_quantity(tissues[-1], walls_by, "wall")
+    check_scale(opt["cmap"] or "viridis", opt["scale"] or "linear", opt["overlay"] or "",
+                opt["vmin"], opt["vmax"])
+    if announce is not None:
+        announce(len(tissues))
     pic_dir = run_dir / "pictures"
     for old in pic_dir.glob("*.png") if pic_dir.is_dir() else ():
         old.unlink()

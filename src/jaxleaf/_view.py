@@ -85,10 +85,13 @@ def _tab10() -> list:
     return [_hex(colormaps["tab10"](i)) for i in range(10)]
 
 
-def page_data(run_dir, color_by: str | None = None, walls_by: str | None = None) -> dict:
+def page_data(run_dir, color_by: str | None = None, walls_by: str | None = None,
+              announce=None) -> dict:
     """Everything the page shows, as a JSON-able dict (see :func:`frame_data`).
 
-    Raises ValueError (one line) for a directory without frames or an unknown quantity."""
+    Raises ValueError (one line) for a directory without frames or an unknown quantity (checked
+    on the last frame before the others are read); ``announce(n)`` is called then, before the
+    ``n`` frames are read."""
     import tomllib
 
     from ._render import check_quantity
@@ -99,11 +102,10 @@ def page_data(run_dir, color_by: str | None = None, walls_by: str | None = None)
     frames = list_frames(run_dir)
     if not frames:
         raise ValueError(f"{run_dir}: no snapshots in {run_dir / 'frames'}")
-    tissues = [read_snapshot(p) for p in frames]
     out_cfg = {}
     if (run_dir / "scene.toml").is_file():
         out_cfg = tomllib.loads((run_dir / "scene.toml").read_text()).get("output", {})
-    last = tissues[-1]
+    last = read_snapshot(frames[-1])
     color_by = color_by or out_cfg.get("color_by") or "area"
     walls_by = walls_by if walls_by is not None else (out_cfg.get("walls_by") or "")
     if color_by == "none":
@@ -113,7 +115,9 @@ def page_data(run_dir, color_by: str | None = None, walls_by: str | None = None)
         from ._render import resolve_wall_name
 
         walls_by = resolve_wall_name(last, walls_by)
-    data = [frame_data(t) for t in tissues]
+    if announce is not None:
+        announce(len(frames))
+    data = [frame_data(read_snapshot(p)) for p in frames[:-1]] + [frame_data(last)]
     quantities = sorted(set().union(*(d["values"] for d in data)))
     wall_chems = sorted(set().union(*(d["walls"] for d in data)))
     return {"run": str(run_dir), "frames": data, "quantities": quantities,
@@ -138,15 +142,16 @@ def html(data: dict) -> str:
 
 
 def write_view(run_dir, out=None, color_by: str | None = None,
-               walls_by: str | None = None) -> Path:
-    """Write the page for ``run_dir`` to ``out`` (default ``run_dir/view.html``), atomically."""
+               walls_by: str | None = None, announce=None) -> Path:
+    """Write the page for ``run_dir`` to ``out`` (default ``run_dir/view.html``), atomically;
+    ``announce(n)``: see :func:`page_data`."""
     run_dir = Path(run_dir)
     out = Path(out) if out is not None else run_dir / "view.html"
     if out.is_dir():
         raise ValueError(f"{out}: is a directory; give a file name for the page")
     if not out.parent.is_dir():
         raise ValueError(f"{out}: directory {out.parent} does not exist")
-    text = html(page_data(run_dir, color_by, walls_by))
+    text = html(page_data(run_dir, color_by, walls_by, announce))
     atomic_write_text(out, text)
     return out
 
@@ -168,8 +173,12 @@ def main(argv: list | None = None) -> int:
     d = Path(a.dir)
     if not d.is_dir():
         return _err(f"{d}: no such run directory")
+    def announce(n):  # reading many frames takes a while: say so
+        sys.stderr.write(f"reading {n} frames of {d} ...\n")
+        sys.stderr.flush()
+
     try:
-        out = write_view(d, a.out, a.color_by, a.walls_by)
+        out = write_view(d, a.out, a.color_by, a.walls_by, announce=announce)
     except ValueError as e:  # SnapshotError, unknown quantity, bad --out
         msg = str(e)
         return _err(msg if msg.startswith(str(d)) or msg.startswith(str(a.out)) else f"{d}: {msg}")

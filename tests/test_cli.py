@@ -9,6 +9,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from _proc_cache import process_env
 
 from jaxleaf import _cli
 from jaxleaf._runner import Progress, run
@@ -37,9 +38,8 @@ fps = 5
 
 
 @pytest.fixture(scope="session")
-def cache_env(tmp_path_factory):
-    d = tmp_path_factory.mktemp("jaxcache")
-    return dict(os.environ, JAXLEAF_CACHE_DIR=str(d), PYTHONUNBUFFERED="1")
+def cache_env():
+    return process_env()
 
 
 def jaxleaf_cmd(args, env, cwd=REPO, timeout=300):
@@ -85,8 +85,10 @@ def test_demo_end_to_end_subprocess(tmp_path, cache_env):
                      "run.save_every=5"], cache_env)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
-    # Not a terminal: plain log lines, then where the pictures are.
+    # Not a terminal: what the first step does, plain log lines, then where the pictures are.
+    assert r.stderr.startswith("step 1: the first step compiles the step programs")
     assert "step 1/12" in r.stderr and "done:" in r.stderr
+    assert f"growth:   {out / 'growth.png'}" in r.stdout
     assert f"rendering 4 pictures and the movie into {out / 'pictures'} ..." in r.stderr
     assert f"pictures: {out / 'pictures'}" in r.stdout and "movie.gif" in r.stdout
     frames = sorted(p.name for p in (out / "frames").glob("*.npz"))
@@ -226,16 +228,18 @@ def test_rerun_refused_without_overwrite_and_outputs_get_the_umask_subprocess(ti
 
 
 @pytest.mark.parametrize("where", ["file", "proc"])
-def test_out_that_cannot_be_created_one_line_subprocess(tiny, tmp_path, cache_env, where):
+def test_out_that_cannot_be_created_one_line(tiny, tmp_path, capsys, where):
+    """A path under a file, or one the kernel refuses (/proc): one line, exit 2 (through main();
+    the real process's one-line exit 2: test_bad_input_subprocess_one_line_exit_2)."""
     if where == "file":
         (tmp_path / "x_file").write_text("")
         out = tmp_path / "x_file" / "sub"
     else:
         out = Path("/proc/nope")
-    r = jaxleaf_cmd(["run", tiny, "--out", out, "-q"], cache_env, cwd=tmp_path)
-    assert r.returncode == 2, r.stderr
-    assert r.stderr.count("\n") == 1 and "Traceback" not in r.stderr, r.stderr
-    assert r.stderr.startswith(f"jaxleaf: error: {tiny}: --out: cannot create {out}")
+    assert _cli.main(["run", str(tiny), "--out", str(out), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    assert err.startswith(f"jaxleaf: error: {tiny}: --out: cannot create {out}")
     assert not out.exists()
 
 
@@ -492,10 +496,10 @@ TRAPS = [
 ]
 
 
-@pytest.mark.parametrize("args,want", TRAPS[:3])
+@pytest.mark.parametrize("args,want", TRAPS[1:2])
 def test_silent_traps_are_one_line_errors_subprocess(tmp_path, cache_env, args, want):
-    """Settings that would do nothing, --set paths relative to the working directory (here: not
-    the repository), the wrong command for a file: one line, exit 2, nothing written."""
+    """A --set path is relative to the process's working directory (here: not the repository):
+    one line, exit 2, nothing written. The other traps: the in-process test below."""
     r = jaxleaf_cmd([*args, "--out", tmp_path / "o"], cache_env, cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     assert r.stderr == f"jaxleaf: error: {want.format(cwd=tmp_path)}\n" and r.stdout == ""
@@ -550,10 +554,12 @@ def test_set_path_relative_to_cwd_and_moved_run_resumes_subprocess(tiny, tmp_pat
     assert v2["command"] == v["command"] and v2["resumed"][0]["from_step"] == 1
 
 
-def test_version_subprocess_and_help(cache_env, capsys):
-    r = jaxleaf_cmd(["--version"], cache_env)
-    assert r.returncode == 0 and r.stdout == f"jaxleaf {_cli.version()}\n"
+def test_version_and_help(capsys):
+    """In this process (the real process's exit statuses and one-line errors are covered by the
+    other *_subprocess tests; a JAX start each is the cost of the default tier)."""
+    assert _cli.main(["--version"]) == 0
+    assert capsys.readouterr().out == f"jaxleaf {_cli.version()}\n"
     assert _cli.main(["--help"]) == 0
     listed = [ln.split()[0] for ln in capsys.readouterr().out.splitlines()
               if ln.startswith("    ")]
-    assert listed == ["run", "render", "info", "convert", "fit", "screen"]
+    assert listed == ["run", "render", "info", "convert", "fit", "screen", "view"]

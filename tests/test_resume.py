@@ -7,7 +7,6 @@ clear line and exit status 2.
 """
 
 import csv
-import os
 import shutil
 import signal
 import subprocess
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _proc_cache import process_env
 
 from jaxleaf import _cli
 from jaxleaf._runner import ResumeError, list_frames, render_outputs, resume, run
@@ -62,9 +62,8 @@ def no_cache(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    d = tmp_path_factory.mktemp("jaxcache")
-    return dict(os.environ, JAXLEAF_CACHE_DIR=str(d), PYTHONUNBUFFERED="1")
+def env():
+    return process_env()
 
 
 @pytest.fixture(scope="module")

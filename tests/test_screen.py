@@ -194,13 +194,21 @@ def test_cli_bad_scheduler_exit_2(files, capsys, sched):
     assert not (files / "o").exists()
 
 
+#: ``jaxleaf screen`` twice in one process (a JAX start each costs the default tier): the
+#: arguments of each call separated by "--next"; its status and the device count printed.
 _CLI_DEVICES = (
     "import sys\n"
     "from jaxleaf._cli import main\n"
-    "rc = main(sys.argv[1:])\n"
     "import jax\n"
-    "print('DEVICES', len(jax.devices()))\n"
-    "sys.exit(rc)\n")
+    "calls = [[]]\n"
+    "for a in sys.argv[1:]:\n"
+    "    if a == '--next':\n"
+    "        calls.append([])\n"
+    "    else:\n"
+    "        calls[-1].append(a)\n"
+    "for argv in calls:\n"
+    "    rc = main(argv)\n"
+    "    print('RC', rc, 'DEVICES', len(jax.devices()), flush=True)\n")
 
 
 def test_cli_process_over_host_devices_same_table(files):
@@ -223,13 +231,19 @@ def test_cli_process_over_host_devices_same_table(files):
     script.write_text(_CLI_DEVICES)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env.update(JAX_PLATFORMS="cpu", JAXLEAF_CACHE_DIR="")
-    for name in ("screen.toml", "chem_screen.toml"):
-        r = subprocess.run([sys.executable, str(script), "screen", str(files / name), "--out",
-                            str(files / f"cli_{name}"), "--quiet", "--no-plot"],
-                           env=env, capture_output=True, text=True, timeout=600, cwd=files)
-        assert r.returncode == 0, r.stderr[-2000:]
-        n_dev = int(r.stdout.split("DEVICES")[-1])
-        assert n_dev == max(len(_usable_cores()), 1) or len(_usable_cores()) < 2
+    names = ("screen.toml", "chem_screen.toml")
+    args = []
+    for name in names:
+        args += ["--next"] * bool(args) + ["screen", str(files / name), "--out",
+                                           str(files / f"cli_{name}"), "--quiet", "--no-plot"]
+    r = subprocess.run([sys.executable, str(script), *args], env=env, capture_output=True,
+                       text=True, timeout=600, cwd=files)
+    assert r.returncode == 0, r.stderr[-2000:]
+    status = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("RC ")]
+    assert [x[1] for x in status] == ["0", "0"], r.stdout + r.stderr[-2000:]
+    for x in status:
+        assert int(x[3]) == max(len(_usable_cores()), 1) or len(_usable_cores()) < 2
+    for name in names:
         screen(files / name, out=files / f"here_{name}", progress=False, plot=False)
         a = read_csv(files / f"cli_{name}" / "results.csv")
         b = read_csv(files / f"here_{name}" / "results.csv")
@@ -348,7 +362,7 @@ def test_notebook_runs_small():
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
                     reason="needs Linux and two cores")
-@pytest.mark.parametrize("pin", [True, False])
+@pytest.mark.parametrize("pin", [True, pytest.param(False, marks=pytest.mark.slow)])
 def test_local_workers_pinned_to_distinct_cores(pin, tmp_path):
     """``local:2`` starts two worker processes; pinned, each may run on one core, a different one
     (benchmarks/README.md: measured faster); unpinned, each keeps this process's cores. Both use

@@ -1,0 +1,20 @@
+"""One persistent JAX compilation cache for every ``jaxleaf`` process the tests start.
+
+The CLI tests (test_cli, test_outputs, test_resume) run the real ``jaxleaf`` process; each one
+compiles its step programs unless an earlier process of the same test session compiled the same
+programs into this directory (a fresh temporary directory per pytest process, removed at its
+exit: the user's own cache, ``~/.cache/jaxleaf``, is never touched).
+"""
+
+import atexit
+import os
+import shutil
+import tempfile
+
+CACHE_DIR = tempfile.mkdtemp(prefix="jaxleaf-test-cache-")
+atexit.register(shutil.rmtree, CACHE_DIR, ignore_errors=True)
+
+
+def process_env(**extra) -> dict:
+    """The environment for a ``jaxleaf`` subprocess: this session's cache, unbuffered output."""
+    return dict(os.environ, JAXLEAF_CACHE_DIR=CACHE_DIR, PYTHONUNBUFFERED="1", **extra)

@@ -543,3 +543,62 @@ def test_optimum_at_a_bound_converges(shipped_morphogen):
     assert r.convergence.at_bound == ("aux_breakdown",)
     assert r.values[1] == pytest.approx(0.1, rel=1e-5)
     assert "at a bound" in r.summary()
+
+
+# ---------------------------------------------------------------------- issue 21: the fit CLI
+def test_fit_cli_set_paths_and_blame_subprocess(tmp_path):
+    """Issue 21 in real processes: a relative ``--set data.file`` is resolved against the
+    working directory (not the fit file's folder) and a missing one is blamed on ``--set``; a bad
+    ``--set`` value names ``--set``; both one line, exit 2."""
+    from test_fit_shape import jaxleaf_process
+
+    cfg = REPO / "configs" / "fit_morphogen.toml"
+    p = jaxleaf_process(["fit", cfg, "--out", tmp_path / "a", "--set",
+                         "data.file=configs/data/missing.csv"])
+    assert p.returncode == 2, p.stderr
+    line = p.stderr.strip()
+    assert "\n" not in line and "Traceback" not in line
+    assert f"--set data.file: no such data file: {REPO / 'configs' / 'data' / 'missing.csv'}" \
+        in line, line
+    p = jaxleaf_process(["fit", cfg, "--out", tmp_path / "b", "--set", "fit.steps=abc"])
+    assert p.returncode == 2
+    assert p.stderr.strip() == (f"jaxleaf: error: {cfg}: --set fit.steps: expected int, got str "
+                                "'abc'"), p.stderr
+
+
+@pytest.mark.slow  # ~35 s idle (the fit compiles before the first iteration), 145 s loaded
+def test_fit_cli_ctrl_c_saves_the_best_so_far_subprocess(tmp_path):
+    """Issue 21: Ctrl-C (SIGINT) during the iterations of ``jaxleaf fit``: exit 130, one line
+    saying what was saved, no traceback; params.csv (the best point so far) and loss.csv (the
+    trace) written; the summary says "interrupted". The command line's relative ``--set
+    data.file`` (from the repository root) is found, and the output paths are spaced
+    ("predicted_png: ")."""
+    import signal
+    import time
+
+    from test_fit_shape import jaxleaf_process
+
+    out = tmp_path / "fit"
+    p = jaxleaf_process(["fit", "configs/fit_morphogen.toml", "--out", out,
+                         "--set", "data.file=configs/data/fit_morphogen.csv",
+                         "--set", 'fit.optimizer="adam"', "--set", "fit.steps=10000000",
+                         "--set", "fit.profile=[]"], popen=True)
+    seen = ""
+    t0 = time.time()
+    while "fit step 1/" not in seen and time.time() - t0 < 240:
+        line = p.stderr.readline()
+        if not line:
+            break
+        seen += line
+    assert "fit step 1/" in seen, seen
+    time.sleep(0.5)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith("jaxleaf: interrupted: saved the best parameters so far"), stderr
+    assert "stopped: interrupted" in stdout
+    assert (out / "params.csv").is_file() and (out / "loss.csv").is_file()
+    assert len((out / "loss.csv").read_text().splitlines()) >= 2
+    assert "predicted_png: " in stdout and "output: " in stdout

@@ -48,7 +48,7 @@ import numpy as np
 
 from ._energy import Hamiltonian, MechParams
 from ._geometry import cell_sums
-from ._metropolis import _crosses
+from ._metropolis import _orient
 from ._state import TissueState
 
 #: Per-cell state fields that enter H and are differentiated.
@@ -128,6 +128,25 @@ def simple_tables(state: TissueState) -> SimpleTables:
     return SimpleTables(cell_pairs=jnp.asarray(cp), outline_pairs=jnp.asarray(op))
 
 
+#: Orientations within this fraction of the segments' lengths count as collinear (not a crossing).
+COLLINEAR_RTOL = 1e-9
+
+
+def _crosses_strict(a, b, c, d):
+    """Proper crossing of segments ab and cd, with nearly collinear points counted as on the
+    line: yielding inserts nodes on straight walls, so a cell's elements can be exactly
+    collinear, and there the plain sign test (the Metropolis kernel's, which only meets such a
+    pair at a random proposal) reads round-off as a crossing."""
+    o1, o2 = _orient(a, b, c), _orient(a, b, d)
+    o3, o4 = _orient(c, d, a), _orient(c, d, b)
+    lab = jnp.sqrt(jnp.sum((b - a) ** 2, -1))
+    lcd = jnp.sqrt(jnp.sum((d - c) ** 2, -1))
+    tol = COLLINEAR_RTOL * (lab + lcd)
+    t1, t2 = tol * lab, tol * lcd
+    return ((o1 * o2 < 0) & (jnp.abs(o1) > t1) & (jnp.abs(o2) > t1) &
+            (o3 * o4 < 0) & (jnp.abs(o3) > t2) & (jnp.abs(o4) > t2))
+
+
 def admissible(state: TissueState, tables: SimpleTables, pos, check_simple: bool = True):
     """The Metropolis kernel's admissibility tests on the whole tissue (scalar bool): every live
     cell's area is positive, and (``check_simple``) no element crosses a non-adjacent element of
@@ -140,7 +159,7 @@ def admissible(state: TissueState, tables: SimpleTables, pos, check_simple: bool
     for pr in (tables.cell_pairs, tables.outline_pairs):
         valid = pr[:, 0] < E
         e1, e2 = jnp.minimum(pr[:, 0], E - 1), jnp.minimum(pr[:, 1], E - 1)
-        hit = _crosses(pos[state.he_node[e1]], pos[state.he_next[e1]],
+        hit = _crosses_strict(pos[state.he_node[e1]], pos[state.he_next[e1]],
                        pos[state.he_node[e2]], pos[state.he_next[e2]])
         ok = ok & ~jnp.any(hit & valid)
     return ok

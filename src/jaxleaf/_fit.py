@@ -1014,6 +1014,8 @@ class FitResult:
     loss_name: str = "mse"
     n_at_best: int | None = None
     profiles: dict | None = None
+    quantity: str = "chemical"  # what the data columns are ("observable" for shape fits)
+    interrupted: bool = False  # Ctrl-C stopped the fit or its profiles
     problem: object = dataclasses.field(default=None, repr=False)  # for profile()
     targets: object = dataclasses.field(default=None, repr=False)  # (device, host) targets
 
@@ -1043,6 +1045,10 @@ class FitResult:
                        "or optimizer = \"lm\"")
         elif not self.ok:
             out.append("WARNING: the chemistry solve failed at the result")
+        if self.interrupted:
+            out.append("WARNING: interrupted (Ctrl-C): " + (
+                "the values are the best point reached so far" if self.stopped == "interrupted"
+                else "the profiles were not finished and are left out"))
         unc = self.uncertainty
         if unc is not None and not unc.reliable:
             out.append("WARNING: standard errors are UNRELIABLE (computed at a point that is not "
@@ -1295,10 +1301,11 @@ def _loss_from_ssr(problem, ssr, n_obs):
     return ssr / np.maximum(n_obs, 1)
 
 
-def _start_failed():
-    raise FitError("the chemistry solve fails (or gives non-finite values) at the starting "
-                   "parameters: try other start values, a larger chemistry.max_steps or "
-                   "solver = 'kvaerno5'", "fit.start")
+def _start_failed(problem=None):
+    msg = getattr(getattr(problem, "source", None), "failure_message", None)
+    raise FitError(msg or "the chemistry solve fails (or gives non-finite values) at the "
+                   "starting parameters: try other start values, a larger chemistry.max_steps "
+                   "or solver = 'kvaerno5'", "fit.start")
 
 
 def _optimise(problem, u0, targets, batched, opt, steps, tol, patience, loss_tol, bar):
@@ -1319,32 +1326,37 @@ def _optimise(problem, u0, targets, batched, opt, steps, tol, patience, loss_tol
     done = np.zeros(S, bool)
     skipped = np.zeros(S, int)
     k = 0
-    for k in range(1, int(steps) + 1):
-        u_prev = np.asarray(u)
-        u, opt_state, val, _ = step(u, opt_state, targets, problem, opt)
-        val = np.asarray(val, float)
-        if k == 1 and not np.isfinite(val[0]):
-            _start_failed()
-        hist.append(val)
-        fin = np.isfinite(val)
-        skipped += (~fin) & ~done
-        better = fin & (val < best) & ~done
-        best_u[better] = u_prev[better]
-        best[better] = val[better]
-        best_step[better] = np.abs(np.asarray(u) - u_prev).max(axis=1)[better]
-        bests.append(best.copy())
-        shown = val[0] if S == 1 else np.nanmin(val)
-        bar.update(k, float(shown), float(np.min(best)))
-        for i in range(S):
-            if done[i]:
-                continue
-            if loss_tol and best[i] <= loss_tol:
-                done[i], stopped[i] = True, "stalled"
-            elif tol and k > patience and np.isfinite(bests[-1 - patience][i]) and \
-                    bests[-1 - patience][i] - best[i] <= tol * abs(best[i]):
-                done[i], stopped[i] = True, "stalled"
-        if done.all():
-            break
+    try:  # Ctrl-C: stop with the best point so far ("interrupted")
+        for k in range(1, int(steps) + 1):
+            u_prev = np.asarray(u)
+            u, opt_state, val, _ = step(u, opt_state, targets, problem, opt)
+            val = np.asarray(val, float)
+            if k == 1 and not np.isfinite(val[0]):
+                _start_failed(problem)
+            hist.append(val)
+            fin = np.isfinite(val)
+            skipped += (~fin) & ~done
+            better = fin & (val < best) & ~done
+            best_u[better] = u_prev[better]
+            best[better] = val[better]
+            best_step[better] = np.abs(np.asarray(u) - u_prev).max(axis=1)[better]
+            bests.append(best.copy())
+            shown = val[0] if S == 1 else np.nanmin(val)
+            bar.update(k, float(shown), float(np.min(best)))
+            for i in range(S):
+                if done[i]:
+                    continue
+                if loss_tol and best[i] <= loss_tol:
+                    done[i], stopped[i] = True, "stalled"
+                elif tol and k > patience and np.isfinite(bests[-1 - patience][i]) and \
+                        bests[-1 - patience][i] - best[i] <= tol * abs(best[i]):
+                    done[i], stopped[i] = True, "stalled"
+            if done.all():
+                break
+    except KeyboardInterrupt:
+        if not hist:
+            raise
+        stopped = ["interrupted" if not d else w for d, w in zip(done, stopped)]
     return best_u, best, np.asarray(hist).reshape(-1, S), stopped, skipped, k, best_step
 
 
@@ -1363,7 +1375,7 @@ def _run(problem, tgs, dev, batched, u0, thetas, *, optimizer, steps, gtol, xtol
     try:
         if name == "lm":
             res = lm(problem, u0, dev, batched, steps, gtol=gtol, xtol=xtol, bar=bar,
-                     on_start_failure=lambda ok: None if ok[0] else _start_failed())
+                     on_start_failure=lambda ok: None if ok[0] else _start_failed(problem))
             u_best, conv = res.u, res.conv
             ssr, g, H, ok, pred = res.ssr, res.g, res.H, res.ok, res.pred
             hist = _loss_from_ssr(problem, res.history, n_obs[None])
@@ -1386,6 +1398,8 @@ def _run(problem, tgs, dev, batched, u0, thetas, *, optimizer, steps, gtol, xtol
             for i, c in enumerate(conv):
                 c.grad = float(sg[i])
                 c.at_bound = tuple(sp.name for j, sp in enumerate(problem.specs) if bound[i, j])
+                if c.stopped == "interrupted":
+                    continue
                 if c.grad <= gtol and c.step <= xtol and ok[i]:
                     c.stopped = "converged"
                 elif c.stopped == "converged":  # BFGS stopped moving short of the optimum
@@ -1446,7 +1460,8 @@ def _finish(problem, tg, dev_targets, u_best, start, losses, lrs, conv, skipped,
                      u=np.asarray(u_best), specs=problem.specs, observed=obs, predicted=prd,
                      rows=rows, times=tg.times, chem_names=tuple(problem.model.cell_chemicals),
                      uncertainty=unc, wall_s=wall_s, convergence=conv, solver=solver,
-                     loss_name=problem.loss, problem=problem, targets=(dev_targets, tg))
+                     loss_name=problem.loss, problem=problem, targets=(dev_targets, tg),
+                     quantity=getattr(problem.model, "quantity", "chemical"))
 
 
 def _starts(specs, start_values):
@@ -1563,21 +1578,7 @@ def fit_batch(model: AbstractModel, tissue_or_history, data, params, bounds=None
     t_start = _time.perf_counter()
     fit_kw = {k: kw.pop(k) for k in list(kw) if k in _SETUP_KEYS}
     start = kw.pop("start", None)
-    unc = kw.pop("uncertainty", True)
-    progress, stream = kw.pop("progress", False), kw.pop("stream", None)
-    tol, patience = kw.pop("tol", 1e-8), kw.pop("patience", None)
-    loss_tol = kw.pop("loss_tol", None)
-    clip = kw.pop("clip", 1.0)
-    optimizer = kw.pop("optimizer", None)
-    gtol, xtol = float(kw.pop("gtol", GTOL)), float(kw.pop("xtol", XTOL))
-    prof = kw.pop("profile", ()) or ()
-    prof_points = int(kw.pop("profile_points", 13))
-    opt_args = dict(learning_rate=kw.pop("learning_rate", 0.05),
-                    schedule=kw.pop("schedule", "warmup_cosine"), steps=kw.pop("steps", 300),
-                    warmup_steps=kw.pop("warmup_steps", None),
-                    end_fraction=kw.pop("end_fraction", 0.01))
-    if kw:
-        raise TypeError(f"fit_batch got unexpected keyword arguments {sorted(kw)}")
+    run = run_options(kw, "fit_batch")
     if datasets:
         cols = [d if isinstance(d, dict) and "value" in d else read_data(d) for d in datasets]
         pooled = {"time": np.concatenate([c["time"] for c in cols]),
@@ -1606,23 +1607,54 @@ def fit_batch(model: AbstractModel, tissue_or_history, data, params, bounds=None
         batched = True
     else:
         problem, tg = setup(model, tissue_or_history, data, params, bounds, **fit_kw)
-        theta0 = _start_values(problem, start)
-        if starts is None:
-            rng = np.random.default_rng(seed)
-            f = np.exp(rng.uniform(-math.log(spread), math.log(spread),
-                                   (max(int(n_starts), 1), len(theta0))))
-            f[0] = 1.0
-            starts = theta0[None] * f
-            for i, s in enumerate(problem.specs):  # keep bounded starts inside their bounds
-                if s.transform in ("sigmoid", "log_sigmoid"):
-                    w = 1e-3 * (s.hi - s.lo)
-                    starts[:, i] = np.clip(starts[:, i], s.lo + w, s.hi - w)
-        starts = np.atleast_2d(np.asarray(starts, float))
-        u0 = np.stack([_starts(problem.specs, th) for th in starts])
-        thetas = list(starts)
-        tgs = [tg] * len(starts)
-        dev = _device_targets(tg)
+        u0, thetas, tgs, dev = _one_dataset_members(problem, tg, start, starts, n_starts, spread,
+                                                    seed)
         batched = False
+    return _fit_members(problem, tgs, dev, batched, u0, thetas, t_start=t_start, **run)
+
+
+def run_options(kw: dict, who: str) -> dict:
+    """The solver, convergence, uncertainty and profile options of :func:`fit` taken out of
+    ``kw`` (defaults filled) for :func:`_fit_members`; anything left over is a TypeError."""
+    out = dict(unc=kw.pop("uncertainty", True), progress=kw.pop("progress", False),
+               stream=kw.pop("stream", None), tol=kw.pop("tol", 1e-8),
+               patience=kw.pop("patience", None), loss_tol=kw.pop("loss_tol", None),
+               clip=kw.pop("clip", 1.0), optimizer=kw.pop("optimizer", None),
+               gtol=float(kw.pop("gtol", GTOL)), xtol=float(kw.pop("xtol", XTOL)),
+               prof=kw.pop("profile", ()) or (), prof_points=int(kw.pop("profile_points", 13)))
+    out["opt_args"] = dict(learning_rate=kw.pop("learning_rate", 0.05),
+                           schedule=kw.pop("schedule", "warmup_cosine"),
+                           steps=kw.pop("steps", 300), warmup_steps=kw.pop("warmup_steps", None),
+                           end_fraction=kw.pop("end_fraction", 0.01))
+    if kw:
+        raise TypeError(f"{who} got unexpected keyword arguments {sorted(kw)}")
+    return out
+
+
+def _one_dataset_members(problem, tg, start, starts, n_starts, spread, seed):
+    """Starting points of a multi-start over one data set (``starts`` ``(S, P)`` values, or
+    ``n_starts`` log-uniform within a factor ``spread`` of the start values, the first being
+    them): ``(u0 (S, P), thetas, targets per member, device targets)``."""
+    theta0 = _start_values(problem, start)
+    if starts is None:
+        rng = np.random.default_rng(seed)
+        f = np.exp(rng.uniform(-math.log(spread), math.log(spread),
+                               (max(int(n_starts), 1), len(theta0))))
+        f[0] = 1.0
+        starts = theta0[None] * f
+        for i, s in enumerate(problem.specs):  # keep bounded starts inside their bounds
+            if s.transform in ("sigmoid", "log_sigmoid"):
+                w = 1e-3 * (s.hi - s.lo)
+                starts[:, i] = np.clip(starts[:, i], s.lo + w, s.hi - w)
+    starts = np.atleast_2d(np.asarray(starts, float))
+    u0 = np.stack([_starts(problem.specs, th) for th in starts])
+    return u0, list(starts), [tg] * len(starts), _device_targets(tg)
+
+
+def _fit_members(problem, tgs, dev, batched, u0, thetas, *, t_start, unc, progress, stream, tol,
+                 patience, loss_tol, clip, optimizer, gtol, xtol, prof, prof_points, opt_args):
+    """Run the solver over the members of a built problem, then the profiles (the part of
+    :func:`fit_batch` shared with other problems, e.g. :func:`jaxleaf._fit_shape.fit_shape`)."""
     names = [s.name for s in problem.specs]
     for n in prof:
         if n not in names:
@@ -1641,8 +1673,14 @@ def fit_batch(model: AbstractModel, tissue_or_history, data, params, bounds=None
 
         for r in out if S == 1 else [best_of(out)]:
             if r.converged and r.uncertainty is not None:
-                r.profiles = _profile(r, list(prof), points=prof_points, gtol=gtol, xtol=xtol,
-                                      progress=progress, stream=stream)
+                try:
+                    r.profiles = _profile(r, list(prof), points=prof_points, gtol=gtol,
+                                          xtol=xtol, progress=progress, stream=stream)
+                except KeyboardInterrupt:  # keep the fit, without its profiles
+                    r.interrupted = True
+                    break
+    for r in out:
+        r.interrupted = r.interrupted or r.stopped == "interrupted"
     return out
 
 
@@ -1744,7 +1782,7 @@ def write_outputs(res: FitResult, out) -> dict:
     p = out / "predictions.csv"
     with open(p, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["time", "cell", "chemical", "observed", "predicted"])
+        w.writerow(["time", "cell", res.quantity, "observed", "predicted"])
         for (ti, c, k), o, q in zip(res.rows, res.observed, res.predicted):
             w.writerow([f"{res.times[ti]:.10g}", int(c), res.chem_names[k], f"{o:.10g}",
                         f"{q:.10g}"])

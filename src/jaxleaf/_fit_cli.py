@@ -7,6 +7,8 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
     params = ["D", "aux_breakdown"]      # required: parameters to fit ("D[0]", VirtualLeaf names)
     setting = "auto"                     # "fixed" tissue | "growth" (replay a recorded growth run)
                                          # | "auto": growth when any mechanics/growth effect is on
+                                         # | "shape": mechanical parameters from cell shapes
+                                         #   (jaxleaf._fit_shape; data: cell, observable, value)
     loss = "mse"                         # "mse" | "sse" | "log_mse" | "huber" (huber_delta);
                                          # log_mse for multiplicative (relative) noise
     optimizer = "auto"                   # "auto": "lm" (Levenberg-Marquardt) for mse/sse/log_mse
@@ -52,7 +54,9 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
     by_position = false                  # x, y columns instead of cell indices
     seed = 0
 
-Paths are relative to the fit file. The growth setting runs the scene's simulation for
+Paths in the file are relative to the fit file; paths given with ``--set`` (``data.file``,
+``tissue.snapshot``, ``tissue.leafml``) are relative to the working directory, and errors
+in ``--set`` values name ``--set``. The growth setting runs the scene's simulation for
 ``run.steps`` steps (with the ``[model]`` values) once, records it and replays the chemistry.
 Outputs in DIR: ``params.csv``, ``correlation.csv``, ``loss.csv``, ``loss.png``,
 ``predictions.csv``, ``predicted_vs_observed.png``, ``summary.txt``, ``fit.toml`` (the input),
@@ -100,9 +104,13 @@ FIT_KEYS = {
 }
 DATA_KEYS = {"file": str}
 SYNTHETIC_KEYS = {"truth": dict, "times": list, "chemicals": list, "cells": list, "noise": float,
-                  "missing": float, "by_position": bool, "seed": int, "sigma": bool}
+                  "missing": float, "by_position": bool, "seed": int, "sigma": bool,
+                  "observables": list}
+#: Keys naming files: given with --set they are relative to the working directory, in the file
+#: relative to the file's folder (as jaxleaf run does for the scene's PATH_KEYS).
+FIT_PATH_KEYS = ("data.file",)
 OPTIMIZERS = SOLVERS
-SETTINGS = ("auto", "fixed", "growth")
+SETTINGS = ("auto", "fixed", "growth", "shape")
 FIT_DEFAULTS = dict(setting="auto", loss="mse", optimizer="auto", learning_rate=0.05,
                     schedule="warmup_cosine", warmup_steps=None, end_fraction=0.01, steps=300,
                     clip=1.0, tol=1e-8, patience=None, loss_tol=0.0, adjoint="recursive",
@@ -121,6 +129,15 @@ class FitConfig:
     data_file: Path | None
     synthetic: dict
     raw: dict
+    from_set: frozenset = frozenset()  # keys given with --set (errors about them name --set)
+    file_raw: dict = dataclasses.field(default_factory=dict)
+
+    def blame(self, e: FitError) -> FitError:
+        """``e`` naming ``--set KEY`` when it is about a key given with ``--set``."""
+        from ._scene import _blame_set
+
+        k = _blame_set(e, set(self.from_set), self.file_raw)
+        return e if k is None else FitError(e.message, f"--set {k}", self.path)
 
 
 def _suggest(name, allowed) -> str:
@@ -158,7 +175,7 @@ def _choice(file, key, v, allowed):
 def load_fit(path, sets=()) -> FitConfig:
     """Read and validate a fit file (and build its scene and tissue). Raises :class:`FitError`
     (one line, naming the file and key)."""
-    from ._scene import SceneError, apply_overrides, load_scene, parse_set
+    from ._scene import PATH_KEYS, SceneError, _blame_set, apply_overrides, parse_set
 
     p = Path(path)
     if not p.is_file():
@@ -176,12 +193,29 @@ def load_fit(path, sets=()) -> FitConfig:
             k, v = parse_set(item)
         except ValueError as e:
             raise FitError(str(e), "--set", p) from None
+        if k in PATH_KEYS + FIT_PATH_KEYS and isinstance(v, str) and v:
+            q = Path(v).expanduser()  # typed on the command line: relative to the cwd
+            v = str(q if q.is_absolute() else Path.cwd() / q)
         flat[k] = v
-    if flat:
-        try:
-            raw = apply_overrides(raw, flat, p)
-        except SceneError as e:
-            raise FitError(e.message, e.key, p) from None
+    file_raw = raw
+    try:
+        if flat:
+            try:
+                raw = apply_overrides(raw, flat, p)
+            except SceneError as e:
+                raise FitError(e.message, e.key, p) from None
+        return dataclasses.replace(_load_fit(p, raw), from_set=frozenset(flat),
+                                   file_raw=file_raw)
+    except FitError as e:
+        k = _blame_set(e, set(flat), file_raw)
+        if k is None:
+            raise
+        raise FitError(e.message, f"--set {k}", p) from None
+
+
+def _load_fit(p: Path, raw: dict) -> FitConfig:
+    from ._scene import ENERGY_EFFECTS, SceneError, load_scene
+
     base = p.resolve().parent
     fit_raw = raw.pop("fit", None)
     data_raw = raw.pop("data", None)
@@ -229,9 +263,16 @@ def load_fit(path, sets=()) -> FitConfig:
     if tissue:
         raw["tissue"] = tissue
     eff = raw.setdefault("effects", {}).get("enabled")
-    if eff is not None and "chemistry" not in eff:
-        raise FitError("a fit needs the effect 'chemistry'", "effects.enabled", p)
-    if eff is None:
+    if fopt["setting"] == "shape":
+        if eff is not None and not any(e in ENERGY_EFFECTS for e in eff):
+            raise FitError(f"a shape fit needs energy terms: one of {', '.join(ENERGY_EFFECTS)}",
+                           "effects.enabled", p)
+        if eff is None:
+            raw["effects"]["enabled"] = ["area", "wall_springs"]
+    elif eff is not None and "chemistry" not in eff:
+        raise FitError("a fit needs the effect 'chemistry' (or fit.setting = \"shape\" for "
+                       "mechanical parameters)", "effects.enabled", p)
+    elif eff is None:
         raw["effects"]["enabled"] = ["chemistry"]
     try:
         scene = load_scene(raw)
@@ -286,6 +327,8 @@ def run_fit(cfg: FitConfig, progress: bool = True, stream=None) -> FitResult | l
     """Run the fit of a loaded fit file; returns the :class:`FitResult` (the best of a
     multi-start, the others in ``result.members``)."""
     f = cfg.fit
+    if _setting(cfg) == "shape":
+        return _run_shape(cfg, progress, stream)
     model, source, chem = prepare(cfg, progress)
     kw = dict(bounds=f.get("bounds"), start=f.get("start"), loss=f["loss"],
               optimizer=f["optimizer"], gtol=f["gtol"], xtol=f["xtol"],
@@ -306,12 +349,72 @@ def run_fit(cfg: FitConfig, progress: bool = True, stream=None) -> FitResult | l
         raise e.located(cfg.path) from None
 
 
+def _shape_inputs(cfg: FitConfig):
+    """Tissue, mechanical parameters (the starting values) and Hamiltonian of a shape fit."""
+    from ._energy import Hamiltonian
+
+    sc = cfg.scene
+    opts = sc.mechanics_options()
+    return sc.initial_tissue(), sc.mech_params(), Hamiltonian.from_names(opts.terms)
+
+
+def _run_shape(cfg: FitConfig, progress: bool, stream):
+    from ._fit_shape import fit_shape
+
+    f = cfg.fit
+    tissue, mech, ham = _shape_inputs(cfg)
+    try:
+        res = fit_shape(tissue, cfg.data_file, f["params"], f.get("bounds"), mech=mech, ham=ham,
+                        loss=f["loss"], start=f.get("start"), n_starts=f["starts"],
+                        spread=f["spread"], seed=f["seed"], optimizer=f["optimizer"],
+                        gtol=f["gtol"], xtol=f["xtol"], profile=f["profile"],
+                        profile_points=f["profile_points"], learning_rate=f["learning_rate"],
+                        schedule=f["schedule"], steps=f["steps"],
+                        warmup_steps=f["warmup_steps"], end_fraction=f["end_fraction"],
+                        clip=f["clip"] or None, tol=f["tol"], patience=f["patience"],
+                        loss_tol=f["loss_tol"] or None, uncertainty=f["uncertainty"],
+                        progress=progress, stream=stream)
+    except FitError as e:
+        raise e.located(cfg.path) from None
+    return best_of(res) if len(res) > 1 else res[0]
+
+
+def _make_synthetic_shape(cfg: FitConfig, out) -> Path:
+    from ._fit_shape import synthetic_shape_columns, write_shape_csv
+
+    syn, p = cfg.synthetic, cfg.path
+    if "truth" not in syn:
+        raise FitError("[synthetic] needs truth = {...} (mechanical parameters)", "synthetic", p)
+    tissue, mech, ham = _shape_inputs(cfg)
+    import equinox as eqx
+
+    from ._fit_shape import ShapeModel
+
+    names = ShapeModel.param_names()
+    for k, v in syn["truth"].items():
+        if k not in names:
+            raise FitError(f"unknown parameter {k!r}; allowed: {', '.join(names)}",
+                           "synthetic.truth", p)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
+            raise FitError(f"{k}: expected a positive number, got {v!r}", "synthetic.truth", p)
+        mech = eqx.tree_at(lambda q, k=k: getattr(q, k), mech, float(v))
+    try:
+        cols = synthetic_shape_columns(tissue, mech, syn.get("observables", ["area"]), ham=ham,
+                                       noise=syn.get("noise", 0.0), seed=syn.get("seed", 0),
+                                       sigma=syn.get("sigma", False), cells=syn.get("cells"))
+    except FitError as e:
+        raise e.located(p) from None
+    return write_shape_csv(cols, out or cfg.data_file)
+
+
 def make_synthetic(path, out=None) -> Path:
     """Write the data file of a fit file from its ``[synthetic]`` section (true values in
     ``truth``; the rest of the scene as for the fit). Returns the path written."""
     cfg = load_fit(path)
     syn = cfg.synthetic
     p = cfg.path
+    if _setting(cfg) == "shape":
+        return _make_synthetic_shape(cfg, out)
     if "truth" not in syn or "times" not in syn:
         raise FitError("[synthetic] needs truth = {...} and times = [...]", "synthetic", p)
     model, source, chem = prepare(cfg)
@@ -378,18 +481,31 @@ def main(argv=None) -> int:
     try:
         res = run_fit(cfg, progress=not a.quiet)
     except FitError as e:
-        return _err(str(e))
+        return _err(str(cfg.blame(e)))
     except (RuntimeError, ValueError) as e:  # SimulationError/ChemistryError in the growth run
         return _err(f"{cfg.path}: fit failed: {str(e).splitlines()[0]}", 1)
+    except KeyboardInterrupt:  # before the solver's first iteration (compiling, recording)
+        sys.stdout.flush()
+        sys.stderr.write("jaxleaf: interrupted before the first fit iteration: nothing saved\n")
+        sys.stderr.flush()
+        return 130
     out.mkdir(parents=True, exist_ok=True)
     paths = res.write(out)
     shutil.copyfile(cfg.path, out / "fit.toml")
     print(res.summary())
-    print(f"output:   {out}")
-    for k in ("params", "loss_png", "predicted_png", "profile_png"):
-        if k not in paths:
-            continue
-        print(f"{k + ':':10s}{paths[k]}")
+    shown = [k for k in ("params", "loss_png", "predicted_png", "profile_png") if k in paths]
+    width = max(len("output:"), *(len(k) + 1 for k in shown)) + 1
+    print(f"{'output:':{width}s}{out}")
+    for k in shown:
+        print(f"{k + ':':{width}s}{paths[k]}")
+    if res.interrupted:
+        what = ("the best parameters so far (params.csv, not converged), the loss trace "
+                "(loss.csv) and the predictions" if res.stopped == "interrupted" else
+                "the converged fit without its profiles")
+        sys.stdout.flush()
+        sys.stderr.write(f"jaxleaf: interrupted: saved {what} in {out}\n")
+        sys.stderr.flush()
+        return 130
     return 0 if res.ok else 1
 
 

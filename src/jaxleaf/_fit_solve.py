@@ -18,8 +18,9 @@ of 1e-6 in the rate; bounded parameters: the sigmoid's argument):
 
 ``stopped`` is ``"converged"`` when both hold, ``"max_steps"`` when the step budget ran out first,
 ``"stalled"`` when the solver can make no more progress without meeting them (Levenberg-Marquardt's
-damping exhausted, BFGS's line search stuck, or Adam's loss flat over ``patience`` steps). A fit is
-``ok`` only when converged.
+damping exhausted, BFGS's line search stuck, or Adam's loss flat over ``patience`` steps),
+``"interrupted"`` on Ctrl-C (the last accepted point is kept). A fit is ``ok`` only when
+converged.
 
 Levenberg-Marquardt (:func:`lm`): each iteration evaluates the residuals and their Jacobian at one
 trial point (forward mode through the diffrax solve, ``jax.jacfwd``: ``P`` tangents ride along one
@@ -169,58 +170,62 @@ def lm(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
     hist = [np.where(ok, ssr, np.nan)]
     eye = np.eye(P)
     specs = problem.specs
-    for k in range(1, int(steps) + 1):
-        if done.all():
-            break
-        # the damped system on the free coordinates (fixed ones and those at an active bound:
-        # identity rows, zero gradient)
-        free = ~fixed & ~at_bound(specs, u, g)
-        dsc = np.maximum(dscale, 1e-12 * np.maximum(dmax, 1e-300))
-        A = H + lam[:, None, None] * (dsc[:, :, None] * eye)
-        A = np.where(free[:, :, None] & free[:, None, :], A, eye)
-        rhs = np.where(free, -g, 0.0)
-        try:
-            delta = np.linalg.solve(A, rhs[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            delta = np.stack([np.linalg.lstsq(A[i], rhs[i], rcond=None)[0] for i in range(S)])
-        big = np.abs(delta).max(axis=1)
-        delta *= np.where(big > MAX_U_STEP, MAX_U_STEP / np.maximum(big, 1e-300), 1.0)[:, None]
-        delta = np.where(done[:, None], 0.0, delta)
-        step_size = np.abs(delta).max(axis=1)
-        gain = -(np.einsum("sp,sp->s", delta, g) +
-                 0.5 * np.einsum("sp,spq,sq->s", delta, H, delta))  # of SSR / 2
-        u_try = u + delta
-        ssr_t, g_t, H_t, ok_t, pred_t = (np.array(x) for x in gn_eval(
-            jnp.asarray(u_try), targets, problem, batched))
-        g_t = np.where(fixed, 0.0, g_t)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rho = np.where(gain > 0, 0.5 * (ssr - ssr_t) / gain, -np.inf)
-        accept = ~done & ok_t & np.isfinite(ssr_t) & (rho > 1e-4)
-        iters += ~done
-        a = accept
-        u[a], ssr[a], g[a], H[a], pred[a] = u_try[a], ssr_t[a], g_t[a], H_t[a], pred_t[a]
-        last_step[a] = step_size[a]
-        dscale = np.maximum(dscale, np.diagonal(H, axis1=1, axis2=2))
-        dmax = dscale.max(axis=1, keepdims=True)
-        lam = np.where(a, lam * np.maximum(1 / 3, 1 - (2 * np.clip(rho, 0, 1) - 1) ** 3),
-                       np.where(done, lam, lam * nu))
-        nu = np.where(a, 2.0, np.where(done, nu, nu * 2))
-        # convergence: scaled gradient at the current point and the step (the accepted one, or
-        # the one just proposed and refused: near the optimum the solver's noise refuses it)
-        free = ~fixed & ~at_bound(specs, u, g)
-        sg = scaled_gradient(np.where(free, g, 0.0), np.where(free[:, :, None], H, 0.0))
-        step_now = np.where(a, step_size, np.minimum(last_step, step_size))
-        conv = ~done & (sg <= gtol) & (step_now <= xtol)
-        judged = np.where(~done, step_now, judged)
-        stopped[conv] = "converged"
-        done |= conv
-        stall = ~done & ((nu > 2.0 ** 40) | (lam > 1e16))
-        stopped[stall] = "stalled"
-        done |= stall
-        hist.append(np.where(ok, ssr, np.nan))
-        if bar is not None:
-            best = np.nanmin(hist[-1]) if np.isfinite(hist[-1]).any() else math.nan
-            bar.update(k, float(hist[-1][0]), float(best))
+    try:  # Ctrl-C: stop with the last accepted point of every member ("interrupted")
+        for k in range(1, int(steps) + 1):
+            if done.all():
+                break
+            # the damped system on the free coordinates (fixed ones and those at an active bound:
+            # identity rows, zero gradient)
+            free = ~fixed & ~at_bound(specs, u, g)
+            dsc = np.maximum(dscale, 1e-12 * np.maximum(dmax, 1e-300))
+            A = H + lam[:, None, None] * (dsc[:, :, None] * eye)
+            A = np.where(free[:, :, None] & free[:, None, :], A, eye)
+            rhs = np.where(free, -g, 0.0)
+            try:
+                delta = np.linalg.solve(A, rhs[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                delta = np.stack([np.linalg.lstsq(A[i], rhs[i], rcond=None)[0] for i in range(S)])
+            big = np.abs(delta).max(axis=1)
+            delta *= np.where(big > MAX_U_STEP, MAX_U_STEP / np.maximum(big, 1e-300), 1.0)[:, None]
+            delta = np.where(done[:, None], 0.0, delta)
+            step_size = np.abs(delta).max(axis=1)
+            gain = -(np.einsum("sp,sp->s", delta, g) +
+                     0.5 * np.einsum("sp,spq,sq->s", delta, H, delta))  # of SSR / 2
+            u_try = u + delta
+            ssr_t, g_t, H_t, ok_t, pred_t = (np.array(x) for x in gn_eval(
+                jnp.asarray(u_try), targets, problem, batched))
+            g_t = np.where(fixed, 0.0, g_t)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                rho = np.where(gain > 0, 0.5 * (ssr - ssr_t) / gain, -np.inf)
+            accept = ~done & ok_t & np.isfinite(ssr_t) & (rho > 1e-4)
+            iters += ~done
+            a = accept
+            u[a], ssr[a], g[a], H[a], pred[a] = u_try[a], ssr_t[a], g_t[a], H_t[a], pred_t[a]
+            last_step[a] = step_size[a]
+            dscale = np.maximum(dscale, np.diagonal(H, axis1=1, axis2=2))
+            dmax = dscale.max(axis=1, keepdims=True)
+            lam = np.where(a, lam * np.maximum(1 / 3, 1 - (2 * np.clip(rho, 0, 1) - 1) ** 3),
+                           np.where(done, lam, lam * nu))
+            nu = np.where(a, 2.0, np.where(done, nu, nu * 2))
+            # convergence: scaled gradient at the current point and the step (the accepted one, or
+            # the one just proposed and refused: near the optimum the solver's noise refuses it)
+            free = ~fixed & ~at_bound(specs, u, g)
+            sg = scaled_gradient(np.where(free, g, 0.0), np.where(free[:, :, None], H, 0.0))
+            step_now = np.where(a, step_size, np.minimum(last_step, step_size))
+            conv = ~done & (sg <= gtol) & (step_now <= xtol)
+            judged = np.where(~done, step_now, judged)
+            stopped[conv] = "converged"
+            done |= conv
+            stall = ~done & ((nu > 2.0 ** 40) | (lam > 1e16))
+            stopped[stall] = "stalled"
+            done |= stall
+            hist.append(np.where(ok, ssr, np.nan))
+            if bar is not None:
+                best = np.nanmin(hist[-1]) if np.isfinite(hist[-1]).any() else math.nan
+                bar.update(k, float(hist[-1][0]), float(best))
+    except KeyboardInterrupt:
+        stopped[~done] = "interrupted"
+        done[:] = True
     bound = at_bound(specs, u, g) & ~fixed
     free = ~fixed & ~bound
     sg = scaled_gradient(np.where(free, g, 0.0), np.where(free[:, :, None], H, 0.0))
@@ -308,29 +313,34 @@ def bfgs(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
     hist = []
     prev = np.asarray(u0, float)
     stuck = np.zeros(S, int)
-    for k in range(1, int(steps) + 1):
-        y, state, f, term, result = _bfgs_step(u, state, jnp.asarray(done), targets, problem,
-                                               batched, rtol)
-        y_np, f_np = np.asarray(y, float), np.asarray(f, float)
-        moved = np.abs(y_np - prev).max(axis=1)
-        iters += ~done
-        act = ~done
-        last_step = np.where(act & (moved > 0), moved, last_step)
-        stuck = np.where(act & (moved == 0), stuck + 1, 0)
-        best_u[act] = y_np[act]
-        hist.append(np.where(done, hist[-1], f_np) if hist else f_np)
-        u = y
-        prev = np.where(done[:, None], prev, y_np)
-        small = act & (last_step <= xtol)
-        stopped[small] = "converged"  # provisional: the gradient test decides (caller)
-        done |= small
-        bad = act & ~small & ((np.asarray(result) != 0) | (stuck > 50))
-        stopped[bad] = "stalled"
-        done |= bad
-        if bar is not None:
-            bar.update(k, float(hist[-1][0]), float(np.nanmin(hist[-1])))
-        if done.all():
-            break
+    try:  # Ctrl-C: stop with the last accepted point ("interrupted")
+        for k in range(1, int(steps) + 1):
+            y, state, f, term, result = _bfgs_step(u, state, jnp.asarray(done), targets, problem,
+                                                   batched, rtol)
+            y_np, f_np = np.asarray(y, float), np.asarray(f, float)
+            moved = np.abs(y_np - prev).max(axis=1)
+            iters += ~done
+            act = ~done
+            last_step = np.where(act & (moved > 0), moved, last_step)
+            stuck = np.where(act & (moved == 0), stuck + 1, 0)
+            best_u[act] = y_np[act]
+            hist.append(np.where(done, hist[-1], f_np) if hist else f_np)
+            u = y
+            prev = np.where(done[:, None], prev, y_np)
+            small = act & (last_step <= xtol)
+            stopped[small] = "converged"  # provisional: the gradient test decides (caller)
+            done |= small
+            bad = act & ~small & ((np.asarray(result) != 0) | (stuck > 50))
+            stopped[bad] = "stalled"
+            done |= bad
+            if bar is not None:
+                bar.update(k, float(hist[-1][0]), float(np.nanmin(hist[-1])))
+            if done.all():
+                break
+    except KeyboardInterrupt:
+        stopped[~done] = "interrupted"
+        if not hist:
+            raise
     conv = [Convergence(grad=math.nan, step=float(last_step[i]), gtol=gtol, xtol=xtol,
                         stopped=str(stopped[i]), iterations=int(iters[i]), solver="bfgs")
             for i in range(S)]

@@ -93,3 +93,41 @@ def test_frames_share_size_and_movie(tmp_path):
     movies = write_movie(pngs, tmp_path / "movie", fps=5)
     gif = Image.open(movies[0])
     assert movies[0].suffix == ".gif" and gif.n_frames == 2
+
+
+def test_walls_by_any_case_and_colour_range_options(tmp_path):
+    """``PIN`` and ``pin`` name the same transporter; the colour scale's ends: vmin/vmax, a
+    quantile cap, log (positive values only; others grey), per frame or over the run."""
+    from jaxleaf._render import check_scale, color_range, resolve_wall_name
+
+    t = pin_tissue()  # its transporter is "PIN"
+    assert resolve_wall_name(t, "pin") == resolve_wall_name(t, "PIN") == "PIN"
+    a, b = _wall_segments(t, "pin"), _wall_segments(t, "PIN")
+    assert np.array_equal(a[1], b[1])
+    with pytest.raises(ValueError, match="unknown wall chemical 'pn'"):
+        resolve_wall_name(t, "pn")
+    v = np.array([0.0, 1.0, 2.0, 3.0, 100.0])
+    assert color_range([v]) == (0.0, 100.0)
+    assert color_range([v], vmin=1.0, vmax=5.0) == (1.0, 5.0)
+    assert color_range([v], quantile=0.75) == (0.0, 3.0)
+    assert color_range([v], scale="log") == (1.0, 100.0)  # 0 has no place on a log scale
+    assert color_range([v[:2], v[2:]]) == color_range([v])  # a run: over all frames
+    with pytest.raises(ValueError, match="vmin > 0"):
+        color_range([v], scale="log", vmin=0.0)
+    for bad, msg in ((("viridsi",), "did you mean 'viridis'"), (("viridis", "lin"), "scale"),
+                     (("viridis", "log", "", -1.0), "vmin > 0")):
+        with pytest.raises(ValueError, match=msg):
+            check_scale(*bad)
+    # log: the zero cell grey, the others on the map
+    t.chem = np.array([0.0, 1e-3, 1e-2, 1e-1, 1.0, 1.0, 1.0, 1.0, 1.0])[:, None]
+    fig = render(t, color_by="auxin", scale="log", cmap="magma")
+    faces = fig.axes[0].collections[0].get_facecolors()
+    assert np.allclose(faces[0][:3], 0.75) and not np.allclose(faces[1][:3], 0.75)
+    assert "(log)" in fig.axes[0].get_title()
+    # per frame: each picture its own range; over the run: one
+    u = pin_tissue()
+    u.chem, u.step = u.chem * 10, 1
+    p1 = render_frames([t, u], tmp_path / "run", color_by="auxin", dpi=30)
+    p2 = render_frames([t, u], tmp_path / "frame", color_by="auxin", dpi=30, per_frame=True)
+    assert len(p1) == len(p2) == 2
+    assert Image.open(p1[0]).tobytes() != Image.open(p2[0]).tobytes()

@@ -10,7 +10,11 @@ Y (differentiation), A (activator), H (inhibitor), S (substrate):
 (``CellDynamics``), with diffusion ``D = (0, 0.002, 0.018, 0.02)`` per unit wall length
 (``CelltoCellTransport``: ``L * D * (c2 - c1)``). A wall on the margin carries no diffusion; it
 is a sink for A (``-L * D[1] * A`` into the cell), no-flux for the others. No wall chemicals
-(``WallDynamics`` is zero), and ``OnDivide`` is empty: both daughters keep the parent's values.
+(``WallDynamics`` is zero), no source cells or walls (A's only lasting source is ``rho0 Y``), and
+``OnDivide`` is empty: both daughters keep the parent's values (``Cell::DivideOverAxis`` copies
+them; so does jaxleaf, without dilution in VirtualLeaf's convention). One step-order difference
+remains: jaxleaf solves a step's chemistry before housekeeping and divisions, VirtualLeaf after
+(README, "Where jaxleaf differs"); a daughter's first solve therefore comes one step later.
 The plugin adds fluxes to the cell values without dividing by area: use it with
 ``convention = "virtualleaf"``: in the physical convention (flux / area) its diffusion and sink
 are 240-280x slower on VirtualLeaf's 16-cell start (cell areas 243-283) and A stays in the seed

@@ -1,6 +1,6 @@
 """Regenerate every README picture in docs/images/ (small versions of the paper's figures).
 
-    .venv/bin/python docs/make_figures.py            # all of them (~10 minutes on 2 cores)
+    .venv/bin/python docs/make_figures.py            # all of them (~15 minutes on 2 cores)
     .venv/bin/python docs/make_figures.py fig3 turing  # some of them
     .venv/bin/python docs/make_figures.py --cached     # redraw from runs/figures/*.npz
     .venv/bin/python docs/make_figures.py --values fig2 fig4 fig5   # measured values only

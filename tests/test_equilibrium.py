@@ -67,6 +67,7 @@ def test_polish_is_a_minimum_below_the_metropolis_start(setup):
     assert acc > 0 and dh < 0
 
 
+@pytest.mark.slow  # a second capacity compiles the polish again (~20 s)
 def test_padding_does_not_change_the_equilibrium(setup):
     """The same start packed without headroom polishes to the same positions and energy."""
     s, p, ham, t = setup["s"], setup["p"], setup["ham"], setup["t"].copy()
@@ -172,3 +173,17 @@ def test_fixed_nodes_forward_mode_and_node_positions():
         fd = (float(f(lam + h)) - float(f(lam - h))) / (2 * h)
         assert abs(g_rev - fd) <= FD_REL * abs(fd), (fixed, g_rev, fd)
         assert abs(g_fwd - g_rev) <= 1e-8 * abs(g_rev)
+
+
+def test_collinear_elements_are_not_crossings():
+    """Yielding puts nodes on straight walls: two disjoint collinear elements of one cell are
+    admissible (the plain sign test reads their round-off as a crossing), a proper crossing is
+    not."""
+    from jaxleaf._equilibrium import _crosses_strict
+
+    a, b = jnp.array([-17.99307075, -135.52277807]), jnp.array([6.18613965, -139.62013165])
+    third = a + (b - a) / 3  # the grown tissue's cell 72 had such a ring
+    two = a + 2 * (b - a) / 3
+    assert not bool(_crosses_strict(b, two, third, a))
+    assert bool(_crosses_strict(jnp.array([0.0, 0.0]), jnp.array([1.0, 1.0]),
+                                jnp.array([0.0, 1.0]), jnp.array([1.0, 0.0])))

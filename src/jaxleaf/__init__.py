@@ -11,7 +11,8 @@ Public surface (everything else is private and may change):
 - chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry``, ``models``;
 - screening: ``screen``, ``load_screen``, :class:`BatchSimulation`, ``integrate_batch``,
   ``use_host_devices``;
-- fitting: ``fit``, ``fit_batch``, ``record_history``, :class:`FitResult`;
+- fitting: ``fit``, ``fit_batch``, ``record_history``, :class:`FitResult`; mechanical
+  equilibrium with implicit gradients: ``equilibrium``, :class:`EquilibriumSolver`;
 - files: ``read_snapshot``/``write_snapshot``, ``read_leafml``/``write_leafml``, ``write_vtu``,
   ``write_pvd``, ``write_cell_csv``, ``write_wall_csv``.
 """
@@ -50,7 +51,8 @@ _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate
          "FitResult": "._fit", "GrowthHistory": "._fit", "record_history": "._fit",
          "screen": "._screen", "load_screen": "._screen", "ScreenError": "._screen",
          "ScreenSpec": "._screen", "ScreenResult": "._screen",
-         "use_host_devices": "._screen"}
+         "use_host_devices": "._screen", "equilibrium": "._equilibrium",
+         "EquilibriumSolver": "._equilibrium"}
 
 
 def __getattr__(name):

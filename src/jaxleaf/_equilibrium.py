@@ -19,7 +19,8 @@ Solver (:class:`EquilibriumSolver`): Newton steps ``p`` from truncated CG on the
 the steepest-descent direction or its last iterate is used), then a backtracking line search that
 accepts a trial point only if it is **admissible** (the Metropolis kernel's tests, applied to the
 whole tissue at once: every cell's area positive, no element crossing another element of its own
-cell, no outline element crossing another outline element) and lowers the energy (Armijo), or,
+cell, no outline element crossing another outline element; exactly collinear elements, which
+yielding makes, are not crossings) and lowers the energy (Armijo), or,
 once energy differences are round-off (``|dH| <= 64 eps |H|``), lowers the gradient norm. It stops
 when the largest gradient component over the movable nodes is at most ``gtol`` (converged) or no
 step can be accepted (stalled at round-off or at the admissibility boundary: ``converged`` false).

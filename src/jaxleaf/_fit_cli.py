@@ -43,6 +43,7 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
 
     [data]
     file = "data/fit_morphogen.csv"      # CSV (time, cell | x, y, chemical, value[, sigma]) or .npz
+                                         # shape fits: CSV (cell | x, y, observable, value[, sigma])
 
     [synthetic]                          # only read by `python -m jaxleaf._fit --make-synthetic`
     truth = { D = 2.0, aux_breakdown = 0.05 }
@@ -53,6 +54,8 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
     missing = 0.0                        # fraction of values left out (NaN)
     by_position = false                  # x, y columns instead of cell indices
     seed = 0
+    observables = ["area", "aspect_ratio"]  # shape fits: per-cell observables (truth: the
+                                         # [mechanics] parameters; no times)
 
 Paths in the file are relative to the fit file; paths given with ``--set`` (``data.file``,
 ``tissue.snapshot``, ``tissue.leafml``) are relative to the working directory, and errors

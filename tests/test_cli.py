@@ -433,7 +433,7 @@ def test_ctrl_c_anywhere_one_line_exit_130_subprocess(tmp_path, cache_env):
             time.sleep(0.05)
     time.sleep(0.3)  # now blocked reading the first bytes
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=60)
+    out, err = p.communicate(timeout=180)  # a loaded machine (4 agents on 2 cores) took 64 s
     os.close(w)
     assert p.returncode == 130, err
     assert err == "jaxleaf: interrupted\n" and out == ""
@@ -455,8 +455,10 @@ def test_ctrl_c_while_rendering_says_the_run_is_complete_subprocess(tiny, tmp_pa
     import signal
 
     out = tmp_path / "out"
+    # dpi 150: rendering the 9 pictures takes a few seconds, so the signal sent on "done:"
+    # arrives while they are drawn even on a loaded machine
     p = _popen(["run", tiny, "--out", out, "--set", "run.steps=8", "--set", "run.save_every=1",
-                "--set", "output.dpi=60"], cache_env, tmp_path)
+                "--set", "output.dpi=150"], cache_env, tmp_path)
     lines = _wait_for_line(p, "done:")
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=60)

@@ -25,12 +25,16 @@ from jaxleaf._snapshot import read_snapshot, write_snapshot
 
 REPO = Path(__file__).resolve().parents[1]
 
-#: Tutorial 1B from one cell: slow enough to be killed mid-run, small enough for the default tier.
+#: Tutorial 1B from one cell: slow enough to be killed mid-run (at least 200 sweeps a step: the
+#: device loop runs the 48 steps of the plain scene in ~0.2 s, too fast for a signal sent after
+#: the first frames), small enough for the default tier.
 GROW = """\
 [tissue]
 start = "one_cell"
 [effects]
 enabled = ["area", "wall_springs", "growth", "division", "yielding"]
+[mechanics]
+min_sweeps = 200
 [growth]
 cell_expansion_rate = 20.0
 [run]
@@ -193,7 +197,7 @@ def test_resume_of_a_finished_run_does_nothing_and_can_extend(reference, tmp_pat
 def test_sigint_stops_cleanly_with_a_checkpoint(grow_scene, reference, tmp_path, env):
     out = tmp_path / "ctrl-c"
     proc = start_run(grow_scene, out, env)
-    wait_for_frames(proc, out, 3)
+    wait_for_frames(proc, out, 2)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 130, stderr
@@ -314,7 +318,9 @@ def test_failed_render_leaves_previous_pictures_intact(reference, tmp_path, monk
     out = tmp_path / "pics"
     shutil.copytree(reference, out)
     pngs, movies = render_outputs(out, dpi=30, movie=True)
-    assert len(pngs) == len(list_frames(out)) and (out / "movie.gif").is_file()
+    # one picture per frame, then the growth curve
+    assert len(pngs) == len(list_frames(out)) + 1 and (out / "movie.gif").is_file()
+    assert pngs[-1] == out / "growth.png" and pngs[-1].is_file()
     before = {p.name: p.read_bytes() for p in (out / "pictures").iterdir()}
     gif = (out / "movie.gif").read_bytes()
     from jaxleaf import _render

@@ -32,7 +32,9 @@ at a quantile of the cell values (said in the picture's title); cells above it s
 also draws its measured PIN channel, the longest polar file from a source-wall cell
 (:func:`jaxleaf._stats.source_polar_file`, the file the Fig. 4 test checks), as a white line
 through the cell centres. Meinhardt's line adds the shape of its vessel cells
-(:func:`jaxleaf.models.meinhardt.vessel_pattern`, what its slow test checks).
+(:func:`jaxleaf.models.meinhardt.vessel_pattern`, what its slow test checks). LateralRoot's
+line counts the founder lineage by the plugin's colours
+(:func:`jaxleaf.models.lateral_root.lateral_root_colour`), CellTypes' the cells of each type.
 """
 
 from __future__ import annotations
@@ -68,6 +70,8 @@ FIGURES = {
     "fig5_auxin_growth": ("fig5_auxin_growth", [], "Fig. 5: auxin-driven growth, PIN (red)"),
     "meinhardt": ("meinhardt", [], "Meinhardt (VirtualLeaf's file): Y, vessel cells"),
     "turing": ("turing", [], "Turing: activator A, 50x50 grid"),
+    "lateral_root": ("lateral_root", [], "LateralRoot (VirtualLeaf2021's file): c0"),
+    "cell_types": ("cell_types", [], "CellTypes (VirtualLeaf2021's lateralRoot.xml)"),
 }
 
 
@@ -112,6 +116,15 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
         drawn = (f"; t = {t.time:g}; {p['vessels']} vessel cells (Y >= 0.5) in groups "
                  f"{p['components'][:4]}, diameter {p['diameter']} cells, {p['tips']} tips, "
                  f"interior {p['interior']:.2f}")
+    if name == "lateral_root":
+        from jaxleaf.models.lateral_root import lateral_root_colour
+
+        k = np.bincount(lateral_root_colour(t), minlength=3)
+        drawn = (f"; t = {t.time:g}; founder lineage {k[1] + k[2]} cells: {k[1]} active, "
+                 f"{k[2]} stopped (c0 0.49)")
+    if name == "cell_types":
+        ty, n = np.unique(t.cell["cell_type"], return_counts=True)
+        drawn = "; cell types " + ", ".join(f"{a}: {b}" for a, b in zip(ty, n))
     fig.savefig(path, dpi=dpi)
     line = (f"{name}: {t.n_cells} cells after {t.step} steps in {wall:.0f} s; "
             f"{o['color_by']} {np.min(v):.3g}..{np.max(v):.3g}"

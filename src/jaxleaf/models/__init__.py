@@ -12,7 +12,9 @@ from ._base import WallRates as WallRates
 from ._base import WallView as WallView
 from ._base import param as param
 from .auxin_growth import AuxinGrowth as AuxinGrowth
+from .cell_types import CellTypes as CellTypes
 from .diffusion import Diffusion as Diffusion
+from .lateral_root import LateralRoot as LateralRoot
 from .leaf_venation import LeafVenation as LeafVenation
 from .meinhardt import Meinhardt as Meinhardt
 from .morphogen import Morphogen as Morphogen
@@ -21,7 +23,7 @@ from .venation import Venation as Venation
 
 MODELS = {
     m.name: m for m in (Diffusion, Morphogen, Venation, LeafVenation, AuxinGrowth, Meinhardt,
-                        Turing)
+                        Turing, LateralRoot, CellTypes)
 }
 
 

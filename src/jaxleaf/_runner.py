@@ -87,7 +87,8 @@ class Result:
         tissue: the final tissue.
         history: ``{column: (steps,) array}`` of the per-step records (summary.csv's columns).
         frames: snapshot paths written (empty without ``out``).
-        pictures: PNG paths; movies: movie paths; out: the output directory or ``None``.
+        pictures: PNG paths (one per frame; the growth curve is ``out / "growth.png"``);
+            movies: movie paths; out: the output directory or ``None``.
         scene: the scene that ran. interrupted: stopped by Ctrl-C.
         resumed_from: the checkpoint step a resumed run continued from (``None``: a fresh run).
     """
@@ -654,6 +655,7 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
             bar.say(f"rendering {len(frames)} pictures{movie} into {out / 'pictures'} ...")
             try:
                 pictures, movies = render_outputs(out, movie=ocfg["movie"])
+                pictures = [p for p in pictures if p != out / "growth.png"]  # one per frame
             except ValueError as e:  # e.g. colour quantity a model did not provide
                 if progress:
                     (stream or sys.stderr).write(

@@ -15,13 +15,15 @@ import sys
 from pathlib import Path
 
 import pytest
+from _proc_cache import CACHE_DIR
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
-NAMES = ["quickstart.ipynb", "write_a_model.ipynb"]
+#: notebook -> the pictures it must show at least
+NAMES = {"quickstart.ipynb": 2, "write_a_model.ipynb": 2, "screen_margin.ipynb": 1}
 KERNEL = "jaxleaf-test"
 
 
@@ -38,7 +40,9 @@ def kernel_env(tmp_path_factory):
     old = os.environ.get("JUPYTER_PATH")
     os.environ["JUPYTER_PATH"] = os.pathsep.join([str(root)] + ([old] if old else []))
     os.environ["JAXLEAF_NOTEBOOK_SMALL"] = "1"
-    os.environ["JAXLEAF_CACHE_DIR"] = ""  # do not write the user's compilation cache
+    # not the user's compilation cache: the test session's (tests/_proc_cache.py), which the
+    # injected first cell switches on, so programs compiled by earlier processes are reused
+    os.environ["JAXLEAF_CACHE_DIR"] = CACHE_DIR
     os.environ["MPLBACKEND"] = "Agg"
     yield
     for k, v in saved.items():
@@ -63,14 +67,16 @@ def test_notebook_runs(name, kernel_env):
         "import os, sys\n"
         f"assert os.path.realpath(sys.executable) == os.path.realpath({sys.executable!r}), "
         "sys.executable\n"
-        "assert os.environ.get('JAXLEAF_NOTEBOOK_SMALL') == '1'")
+        "assert os.environ.get('JAXLEAF_NOTEBOOK_SMALL') == '1'\n"
+        "from jaxleaf._cli import enable_compilation_cache\n"
+        "enable_compilation_cache()")
     nb.cells.insert(0, check)
     client = nbclient.NotebookClient(nb, kernel_name=KERNEL, timeout=240,
                                      resources={"metadata": {"path": str(NOTEBOOKS)}})
     client.execute()
     images = sum(1 for c in nb.cells if c.cell_type == "code" for o in c.outputs
                  if "image/png" in o.get("data", {}) or "image/gif" in o.get("data", {}))
-    assert images >= 2, f"{name}: only {images} pictures shown"
+    assert images >= NAMES[name], f"{name}: only {images} pictures shown"
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if o.output_type == "error"]
     assert not errors

@@ -1,5 +1,5 @@
 """Parameter screens (jaxleaf._screen, ``jaxleaf screen``): sampling, bad files, a local run,
-resume, the Dask path (same table), a failing member, the notebook."""
+resume, the Dask path (same table), a failing member (the screen notebook: test_notebooks.py)."""
 
 import csv
 import os
@@ -344,20 +344,6 @@ def test_parquet_table_matches_csv(files):
     assert tab[0]["auxin_max"] == pytest.approx(res.rows[0]["auxin_max"], rel=1e-15)
     assert tab[1]["auxin_max"] is None and tab[1]["status"].startswith("failed")
     assert not list((files / "po").glob(".*tmp"))  # no temporary left behind
-
-
-def test_notebook_runs_small():
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    nb = nbformat.read(REPO / "notebooks" / "screen_margin.ipynb", as_version=4)
-    os.environ["JAXLEAF_NOTEBOOK_SMALL"] = "1"
-    try:
-        nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
-                                resources={"metadata": {"path": str(REPO / "notebooks")}}).execute()
-    finally:
-        os.environ.pop("JAXLEAF_NOTEBOOK_SMALL", None)
-    outs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
-    assert any("image/png" in o.get("data", {}) for o in outs)
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,

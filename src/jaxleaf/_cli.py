@@ -152,14 +152,12 @@ def _print_result(res) -> None:
     print(f"output:   {res.out}")
     print(f"summary:  {res.out / 'summary.csv'}")
     print(f"frames:   {res.out / 'frames'} ({len(res.frames)} snapshots)")
-    growth = [p for p in res.pictures if Path(p).name == "growth.png"]
-    frames = [p for p in res.pictures if p not in growth]
-    if frames:
-        print(f"pictures: {res.out / 'pictures'} ({len(frames)} PNG)")
+    if res.pictures:
+        print(f"pictures: {res.out / 'pictures'} ({len(res.pictures)} PNG)")
     for m in res.movies:
         print(f"movie:    {m}")
-    for g in growth:
-        print(f"growth:   {g}")
+    if res.pictures and (res.out / "growth.png").is_file():
+        print(f"growth:   {res.out / 'growth.png'}")
 
 
 def _cmd_resume(a) -> int:

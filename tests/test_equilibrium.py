@@ -111,13 +111,17 @@ def test_gradients_match_central_differences_of_repolished_tissues(setup):
     s = eqx.tree_at(lambda q: q.pos, s0, setup["fwd"](s0, p).pos)  # polished start
     loss = _observable_loss(s, np.random.default_rng(0))
 
-    @eqx.filter_jit
     def f(p, cells):
         st = eqx.tree_at(lambda q: (q.target_area, q.lambda_length, q.target_length), s, cells)
         return loss(solver(st, p).pos)
 
     cells = (s.target_area, s.lambda_length, s.target_length)
     gp, gc = eqx.filter_jit(jax.grad(f, argnums=(0, 1)))(p, cells)
+    fwd, loss_j = setup["fwd"], jax.jit(loss)
+
+    def f(p, cells):  # noqa: F811  the differences: the fixture's compiled polish, then the loss
+        st = eqx.tree_at(lambda q: (q.target_area, q.lambda_length, q.target_length), s, cells)
+        return loss_j(fwd(st, p).pos)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves((gp, gc)))
     for name in ("lambda_length", "rel_perimeter_stiffness", "edge_rest_length", "lambda_area"):
         v = float(getattr(p, name))

@@ -5,7 +5,8 @@
 Runs the shipped fit ``configs/fit_shape.toml`` (lambda_length and rel_perimeter_stiffness from
 2 % noisy areas and aspect ratios of a 219-cell tissue grown by jaxleaf, from a factor-3 start)
 exactly as ``jaxleaf fit`` does, then evaluates the loss along each parameter (+-4 standard errors)
-with the other held at its fitted value (a slice of the loss: every point is a tissue polished to its equilibrium).
+with the other held at its fitted value (a slice of the loss: every point is a tissue polished
+to its equilibrium).
 Writes ``docs/images/fit_shape.png`` and ``benchmarks/results/fit_shape.json`` (fitted values,
 standard errors, iterations, chi-square, the slices' 95 % intervals (Delta chi-square 3.84),
 wall times, the machine and the commit).

@@ -13,7 +13,9 @@ the host, less compile_s: all compilation happens inside those calls), the neede
 table sizes of the final tissue
 (``needed`` / ``capacity``), and the final tissue's statistics. ``--repeat K`` grows the tissue K
 times in one process (the later repeats are warm: nothing left to compile). ``--out DIR`` writes
-the final tissue as a snapshot. Runs on the engine in this checkout's ``src`` (or ``--src``).
+the final tissue as a snapshot. ``cpu_s`` is the process's CPU time over the run (steadier than
+``wall_s`` when other work shares the machine); ``--capacity-steps K`` sets the capacity sizes per
+octave. Runs on the engine in this checkout's ``src`` (or ``--src``).
 """
 
 from __future__ import annotations
@@ -83,6 +85,8 @@ def main(argv=None):
     ap.add_argument("--out", default=None)
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--src", default=None, help="engine source folder (default: this checkout)")
+    ap.add_argument("--capacity-steps", type=int, default=None,
+                    help="capacity sizes per octave (jaxleaf._state.CAPACITY_STEPS)")
     ap.add_argument("--cache", default=None,
                     help="JAX persistent compilation cache dir (a second run then compiles "
                          "~nothing)")
@@ -95,7 +99,11 @@ def main(argv=None):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
     import jaxleaf as jl
+    import jaxleaf._state
     from jaxleaf._simulate import MechanicsOptions, Simulation
+
+    if a.capacity_steps is not None:
+        jaxleaf._state.CAPACITY_STEPS = a.capacity_steps
     from jaxleaf._state import needed_capacity
 
     compile_s = [0.0]
@@ -131,7 +139,7 @@ def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
     sim = Simulation(t, params=params, mechanics=MechanicsOptions(criterion=a.criterion),
                      seed=a.seed)
     advance = getattr(sim, "advance", None)  # engines before the device loop step one by one
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sweeps = proposals = steps = caps = 0
     while t.n_cells < a.cells:
         recs = advance(64) if advance is not None and not a.validate else [sim.step()]
@@ -145,10 +153,14 @@ def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
         if steps > 20000:
             break
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     out = {
         "cells": t.n_cells, "nodes": t.n_nodes, "steps": steps, "sweeps": sweeps,
         "proposals": proposals, "wall_s": round(wall, 3), "compile_s": round(compile_s[0], 3),
         "run_s": round(wall - compile_s[0], 3),
+        # process CPU time (all threads): steadier than wall clock on a shared machine
+        "cpu_s": round(cpu, 3), "load": round(os.getloadavg()[0], 2),
+        "capacity_steps": getattr(sys.modules.get("jaxleaf._state"), "CAPACITY_STEPS", 1),
         "proposals_per_s": round(proposals / max(wall - compile_s[0], 1e-9)),
         "host_s": round(getattr(sim, "host_s", float("nan")), 3),
         # (every compilation happens inside those device calls: take it out)

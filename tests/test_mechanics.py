@@ -347,3 +347,62 @@ def test_float32_relaxation_stays_valid():
     assert s2.pos.dtype == jnp.float32
     jl.unpack_into(s2, t)
     t.validate()
+
+
+def _screen_cases():
+    tiny = jl.hex_tissue(3, 3, radius=10.0)
+    tiny.pos = tiny.pos * 1e-3
+    tiny.cell["target_area"] = tiny.areas()
+    return {
+        # huge steps at high temperature: the exact test rejects many moves
+        "huge_steps": (jl.random_tissue(4, 20), _params(T=1e6, mc_stepsize=8.0)),
+        # cells far smaller than a step: every node is risky, the test runs in every colour
+        "tiny_cells": (tiny, _params(edge_rest_length=0.01, T=1.0)),
+        # long thin cells: the long walls are within a few steps of each other
+        "elongated": (jl.rectangle(width=200.0, height=1.5, nx=60, ny=2), _params(T=10.0)),
+        # VirtualLeaf's Tutorial 1B setting: nothing is risky, the test is skipped
+        "tutorial_1b": (jl.random_tissue(5, 40), _params()),
+    }
+
+
+@pytest.mark.parametrize("case", ["huge_steps", "tiny_cells", "elongated", "tutorial_1b"])
+def test_screened_admissibility_makes_the_exact_tests_decisions(case):
+    """The screen (a cached distance per node) skips the exact simple-polygon test only where
+    it cannot fail: 40 sweeps with and without it make the same accept/reject decisions, so the
+    same positions bit for bit; and the cases exercise both sides of the screen."""
+    from jaxleaf._metropolis import max_step, safe_cache
+
+    t, p = _screen_cases()[case]
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
+    key = jax.random.PRNGKey(7)
+    exact, st_e = relax(s, ham, p, key, 40, "fixed", screen=False)
+    screened, st_s = relax(s, ham, p, key, 40, "fixed", screen=True)
+    np.testing.assert_array_equal(np.asarray(exact.pos), np.asarray(screened.pos))
+    assert int(st_e.accepted) == int(st_s.accepted) > 0
+    risky = int(safe_cache(s, s.pos, max_step(p.mc_stepsize, "square")).n_risky)
+    if case == "tutorial_1b":  # no colour is risky: the test is skipped in all of them
+        assert risky == 0
+    elif case == "tiny_cells":  # every colour is
+        assert risky == int(s.n_colours)
+    if case == "huge_steps":  # the exact test did reject: without it the trajectory differs
+        unchecked, _ = relax(s, ham, p, key, 40, "fixed", check_simple=False)
+        assert not np.array_equal(np.asarray(unchecked.pos), np.asarray(exact.pos))
+
+
+def test_segment_distance_against_dense_sampling(rng):
+    """The screen's squared segment distance (0 for crossing segments) against the minimum over
+    densely sampled point pairs (an upper bound that converges from above)."""
+    from jaxleaf._metropolis import _seg_dist2
+
+    seg = rng.normal(size=(200, 4, 2)) * rng.uniform(0.1, 5.0, size=(200, 1, 1))
+    seg[:20, 2:] = seg[:20, :2] + 1e-3 * rng.normal(size=(20, 2, 2))  # nearly touching
+    d2 = np.asarray(_seg_dist2(*[jnp.asarray(seg[:, i]) for i in range(4)]))
+    s = np.linspace(0.0, 1.0, 401)
+    p = seg[:, None, 0] + s[None, :, None] * (seg[:, None, 1] - seg[:, None, 0])
+    q = seg[:, None, 2] + s[None, :, None] * (seg[:, None, 3] - seg[:, None, 2])
+    brute = np.min(np.sum((p[:, :, None] - q[:, None, :]) ** 2, -1), axis=(1, 2))
+    length = np.linalg.norm(seg[:, 1] - seg[:, 0], axis=-1) + np.linalg.norm(
+        seg[:, 3] - seg[:, 2], axis=-1)
+    assert np.all(d2 <= brute + 1e-12)
+    assert np.all(np.sqrt(brute) - np.sqrt(d2) <= length / 400 + 1e-9)

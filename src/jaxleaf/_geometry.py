@@ -124,7 +124,12 @@ def cell_axes(state: TissueState, pos=None):
 
 def safe_norm(v, axis=-1):
     """Euclidean norm with a finite gradient at zero (double where)."""
-    n2 = jnp.sum(v * v, axis=axis)
+    if axis in (-1, v.ndim - 1) and v.shape[-1] == 2:
+        # per coordinate: a reduction over a trailing axis of 2 was several times slower than
+        # the two products and a sum on the CPU (benchmarks/sweep.py; same value)
+        n2 = v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1]
+    else:
+        n2 = jnp.sum(v * v, axis=axis)
     ok = n2 > 0
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
 

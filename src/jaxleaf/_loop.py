@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._geometry import cell_areas
-from ._metropolis import converged, sweep
+from ._metropolis import SafeCache, converged, max_step, safe_cache, sweep
 
 #: Exit reasons of :func:`grow_loop`.
 DONE, YIELD, DIVIDE, NONFINITE = 0, 1, 2, 3
@@ -87,15 +87,15 @@ def long_elements(state, pos, threshold):
     free = ~state.node_fixed[jnp.minimum(u, N - 1)] & ~state.node_fixed[jnp.minimum(v, N - 1)]
     # squared lengths: no sqrt, and the host's hypot agrees but for round-off at the threshold
     # (then the host inserts nothing and the loop goes on after one more sweep)
-    return state.he_mask & free & (jnp.sum(d * d, axis=-1) > threshold * threshold)
+    return state.he_mask & free & (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] > threshold * threshold)
 
 
 @functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple",
-                                             "yielding"))
+                                             "yielding", "screen"))
 def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sweeps,
               min_sweeps, yield_threshold, partial: Partial, *, criterion: str = "virtualleaf",
               proposal: str = "square", check_simple: bool = True,
-              yielding: bool = True) -> LoopOut:
+              yielding: bool = True, screen: bool = True) -> LoopOut:
     """Run growth steps on the device until the host must act (module docstring).
 
     Args:
@@ -108,7 +108,8 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
         max_steps: () int <= :data:`CHUNK`, growth steps to complete at most.
         max_sweeps, min_sweeps: per growth step. yield_threshold: () element length that yields.
         partial: the unfinished step of a previous call (:meth:`Partial.zero` at a step start).
-        criterion, proposal, check_simple: as :func:`jaxleaf._metropolis.relax`.
+        criterion, proposal, check_simple, screen: as :func:`jaxleaf._metropolis.relax` (the
+            screen's cache is measured at the call's start and carried across its sweeps).
         yielding: test for long elements after every sweep (static).
     Returns:
         :class:`LoopOut`.
@@ -121,6 +122,7 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
 
     class C(NamedTuple):
         pos: jnp.ndarray
+        cache: SafeCache | None
         ta: jnp.ndarray
         ct: jnp.ndarray
         k: jnp.ndarray
@@ -145,13 +147,13 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
         do_sweep = ~part.pending
         skey = jax.random.fold_in(jax.random.fold_in(key, step0 + c.k), part.sweeps)
 
-        def run_sweep(pos):
-            return sweep(with_dyn(c, pos), ham, params, pos, skey, proposal, check_simple)
+        def run_sweep(pos, cache):
+            return sweep(with_dyn(c, pos), ham, params, pos, skey, proposal, check_simple, cache)
 
-        def no_sweep(pos):
-            return pos, jnp.zeros((), dt), jnp.zeros((), i32), jnp.zeros((), i32)
+        def no_sweep(pos, cache):
+            return pos, cache, jnp.zeros((), dt), jnp.zeros((), i32), jnp.zeros((), i32)
 
-        pos, d, a, p = jax.lax.cond(do_sweep, run_sweep, no_sweep, c.pos)
+        pos, cache, d, a, p = jax.lax.cond(do_sweep, run_sweep, no_sweep, c.pos, c.cache)
         s = part.sweeps + do_sweep.astype(i32)
         conv = converged(criterion, d, n_mov, params.energy_threshold) & (s >= min_sweeps)
         capped = s >= max_sweeps
@@ -190,10 +192,13 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
             return c._replace(part=part,
                               reason=jnp.where(need_yield, YIELD, DONE).astype(i32))
 
-        return jax.lax.cond(finish, end_step, mid_step, c._replace(pos=pos))
+        return jax.lax.cond(finish, end_step, mid_step, c._replace(pos=pos, cache=cache))
 
     zk = jnp.zeros(K, i32)
-    init = C(pos=state.pos, ta=state.target_area, ct=state.cell_type, k=jnp.zeros((), i32),
+    cache = (safe_cache(state, state.pos, max_step(params.mc_stepsize, proposal))
+             if screen and check_simple else None)
+    init = C(pos=state.pos, cache=cache, ta=state.target_area, ct=state.cell_type,
+             k=jnp.zeros((), i32),
              part=Partial(*[jnp.asarray(x) for x in partial]), reason=jnp.zeros((), i32),
              divide=jnp.zeros_like(state.cell_mask), sw=zk, pr=zk, ac=zk,
              cap=jnp.zeros(K, bool), en=jnp.zeros(K, dt))

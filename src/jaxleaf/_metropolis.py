@@ -9,6 +9,24 @@ differences). A move is rejected if it makes any cell's area non-positive, if on
 elements properly crosses another element of a cell that owns the node, or (margin nodes) if a new
 outline element crosses another outline element. Fixed nodes are not in the colour tables.
 
+Screening (exact, cheaper): the simple-polygon test is most of a sweep's work, yet in a tissue
+whose cells are much larger than a step it never fails. A :class:`SafeCache` holds, measured at
+positions ``x0``, each node's smallest distance ``d`` from its elements to the other elements of its
+cells (the pairs the test checks) and, for margin nodes, from its outline elements to the other
+outline elements. Segment distance is 1-Lipschitz in each end point, so if every node sharing a
+cell with node ``i`` has moved at most ``m`` since ``x0`` (at most ``m + r`` when ``i`` is tested,
+``r`` >= any proposal length, each node moving once per sweep), the distance between one of ``i``'s
+elements and another element of its cell is now at least ``d - 2 (m + r)``, and ``i``'s new element
+lies within ``r`` of its old one: with ``d > 2 m + 3 r`` no crossing is possible. At the outline
+the other same-coloured margin nodes' proposed elements add one more ``r``: ``d > 2 m_out + 4 r``
+(``m_out`` over all outline nodes). A colour with no node failing these bounds skips the test (its
+answer is known: nothing crosses); any other colour runs it in full. The cache is measured again
+at a sweep's start when displacements have made a quarter of the colours more risky than at the
+measurement. Decisions are
+exactly those of the test in every colour (tests compare trajectories bit for bit). In float
+arithmetic the test itself could misjudge only segments within round-off of touching, which the
+screen never passes (its margins are whole step lengths).
+
 Relaxation repeats sweeps until a criterion holds, or ``max_sweeps`` is reached (reported):
 - ``"virtualleaf"``: the accepted dH of one sweep is above ``-energy_threshold`` (absolute; big
   tissues need more sweeps, as in VirtualLeaf);
@@ -64,6 +82,20 @@ def _segment_hits(a_pos, b_pos, skip1, skip2, eu, ev, pu, pv, emask):
     return jnp.any(hit, axis=-1)
 
 
+def _take(v, idx):
+    """``v[idx]`` for ``v`` ``(M, 2)``, as one gather per coordinate. Used for the big pair
+    tables of the exact test, where it measured faster on the CPU (the exact test without the
+    screen 7.6 -> 4.9 ms per sweep, 1024 cells); the colour step's small gathers measured slower
+    this way and stay row gathers (benchmarks/sweep.py)."""
+    return jnp.stack([v[:, 0][idx], v[:, 1][idx]], axis=-1)
+
+
+def max_step(stepsize, proposal: str):
+    """The longest move :func:`_propose` can make: half the square's diagonal, or the disk's
+    radius (with a little slack for round-off in the proposal itself)."""
+    return stepsize * ((0.5 ** 0.5) if proposal == "square" else 1.0) * (1 + 1e-9)
+
+
 def _propose(key, shape, dtype, stepsize, proposal: str):
     if proposal == "disk":
         k1, k2 = jax.random.split(key)
@@ -73,8 +105,48 @@ def _propose(key, shape, dtype, stepsize, proposal: str):
     return stepsize * (jax.random.uniform(key, shape + (2,), dtype) - 0.5)
 
 
+def _simple_bad(state: TissueState, pos, nodes, x_new, g):
+    """``(S,)`` bool: does node slot ``i``'s move to ``x_new[i]`` make one of its new elements
+    properly cross another element of a cell that owns the node, or (margin nodes) a new outline
+    element cross another outline element? (The exact test of the module docstring.)"""
+    E = state.he_node.shape[0]
+    S = nodes.shape[0]
+    # ... no new element may cross another element of the same cell ...
+    prank = state.col_pair_rank[g]  # (P,)
+    pmask = prank < S
+    xa = _take(x_new, jnp.minimum(prank, S - 1))
+    pu, pv = _take(pos, state.col_pair_u[g]), _take(pos, state.col_pair_v[g])
+    hit = (_crosses(_take(pos, state.col_pair_a1[g]), xa, pu, pv) & state.col_pair_free1[g]) | (
+        _crosses(xa, _take(pos, state.col_pair_a2[g]), pu, pv) & state.col_pair_free2[g])
+    bad = jax.ops.segment_max(hit & pmask, prank, S) > 0
+    # ... and (margin nodes) no new outline element may cross another outline element.
+    mrank = state.colour_margin[g]  # (Sm,) rank into nodes, sentinel S
+    mvalid = mrank < S
+    mr = jnp.minimum(mrank, S - 1)
+    mnode = nodes[mr]
+    mx = _take(x_new, mr)
+    op, on = state.out_prev[mnode], state.out_next[mnode]
+    B = state.margin_hes
+    bmask = (B < E)[None, :]
+    bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
+    pbu, pbv = _take(pos, bu), _take(pos, bv)
+    hits = _segment_hits(_take(pos, op), mx, op, mnode, bu, bv, pbu, pbv, bmask)
+    hits = hits | _segment_hits(mx, _take(pos, on), mnode, on, bu, bv, pbu, pbv, bmask)
+    # Same-coloured margin nodes share the outline polygon: also test against the proposed
+    # outline elements of the other margin nodes of this colour (whichever of those moves is
+    # accepted, the new elements cannot cross it; conservative).
+    qu = jnp.concatenate([op, mnode])[None, :]
+    qv = jnp.concatenate([mnode, on])[None, :]
+    qmask = jnp.concatenate([mvalid, mvalid])[None, :]
+    pq_u = jnp.concatenate([_take(pos, op), mx])[None, :]
+    pq_v = jnp.concatenate([mx, _take(pos, on)])[None, :]
+    hits = hits | _segment_hits(_take(pos, op), mx, op, mnode, qu, qv, pq_u, pq_v, qmask)
+    hits = hits | _segment_hits(mx, _take(pos, on), mnode, on, qu, qv, pq_u, pq_v, qmask)
+    return bad | jnp.zeros(S, bool).at[mrank].max(hits & mvalid, mode="drop")
+
+
 def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, ref, sums, g, key,
-                 proposal: str = "square", check_simple: bool = True, draws=None):
+                 proposal: str = "square", check_simple: bool = True, draws=None, risky=None):
     """Propose and accept/reject moves of all nodes of colour ``g``.
 
     Work is laid out flat per colour: ``S`` node slots, ``Sc`` corner slots (each corner knows its
@@ -124,41 +196,20 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     bad_c = cmask & ((csums.a + dsums.a) <= 0)
     bad = jax.ops.segment_max(bad_c, rank, S) > 0
     if check_simple:
-        # ... no new element may cross another element of the same cell ...
-        prank = state.col_pair_rank[g]  # (P,)
-        pmask = prank < S
-        xa = x_new[jnp.minimum(prank, S - 1)]
-        pu, pv = pos[state.col_pair_u[g]], pos[state.col_pair_v[g]]
-        hit = (_crosses(pos[state.col_pair_a1[g]], xa, pu, pv) & state.col_pair_free1[g]) | (
-            _crosses(xa, pos[state.col_pair_a2[g]], pu, pv) & state.col_pair_free2[g])
-        bad = bad | (jax.ops.segment_max(hit & pmask, prank, S) > 0)
-        # ... and (margin nodes) no new outline element may cross another outline element.
-        mrank = state.colour_margin[g]  # (Sm,) rank into nodes, sentinel S
-        mvalid = mrank < S
-        mr = jnp.minimum(mrank, S - 1)
-        mnode = nodes[mr]
-        mx = x_new[mr]
-        op, on = state.out_prev[mnode], state.out_next[mnode]
-        B = state.margin_hes
-        bmask = (B < E)[None, :]
-        bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
-        pbu, pbv = pos[bu], pos[bv]
-        hits = _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
-        hits = hits | _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
-        # Same-coloured margin nodes share the outline polygon: also test against the proposed
-        # outline elements of the other margin nodes of this colour (whichever of those moves is
-        # accepted, the new elements cannot cross it; conservative).
-        qu = jnp.concatenate([op, mnode])[None, :]
-        qv = jnp.concatenate([mnode, on])[None, :]
-        qmask = jnp.concatenate([mvalid, mvalid])[None, :]
-        pq_u = jnp.concatenate([pos[op], mx])[None, :]
-        pq_v = jnp.concatenate([mx, pos[on]])[None, :]
-        hits = hits | _segment_hits(pos[op], mx, op, mnode, qu, qv, pq_u, pq_v, qmask)
-        hits = hits | _segment_hits(mx, pos[on], mnode, on, qu, qv, pq_u, pq_v, qmask)
-        bad = bad | jnp.zeros(S, bool).at[mrank].max(hits & mvalid, mode="drop")
+        # ... and the exact simple-polygon test (below), unless no node of this colour can reach
+        # an element it could cross (``risky``, from a :class:`SafeCache`): then the test's answer
+        # is "no crossing" for every node, known without running it.
+        if risky is None:
+            bad = bad | _simple_bad(state, pos, nodes, x_new, g)
+        else:
+            # (closures, not operands: the branches then read only the state fields they use)
+            bad = bad | jax.lax.cond(jnp.any(risky),
+                                     lambda: _simple_bad(state, pos, nodes, x_new, g),
+                                     lambda: jnp.zeros(S, bool))
     # Metropolis: accept if dH < -T log u (at T = 0: only strictly downhill moves).
     acc = valid & ~bad & (dH < -params.T * jnp.log(u))
-    pos = pos.at[nodes].set(jnp.where(acc[:, None], x_new, x), mode="drop")
+    xs = jnp.where(acc[:, None], x_new, x)
+    pos = pos.at[nodes].set(xs, mode="drop")
     amask = acc[rk] & cmask
     tgt = jnp.where(amask, cell, C)
     sums = CellSums(
@@ -170,11 +221,127 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
             jnp.sum(valid, dtype=i32))
 
 
-def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
-          proposal: str = "square", check_simple: bool = True):
-    """One Monte Carlo step over all colours in a random order. Returns
-    ``(pos, dH, accepted, proposals)``."""
+class SafeCache(NamedTuple):
+    """What the screen of the exact admissibility test knows (module docstring, "Screening").
+
+    Distances are squared; ``inf`` where a node slot has no such element (or no node).
+    """
+
+    x0: jnp.ndarray  # (N, 2) positions the distances were measured at
+    d_pair: jnp.ndarray  # (G, S) min over the node's (corner, element) pairs at x0
+    d_margin: jnp.ndarray  # (G, S) margin nodes: min over (outline element, outline element)
+    n_risky: jnp.ndarray  # () int32 colours with a node risky at x0 itself (no displacement)
+
+
+def _seg_dist2(a, b, c, d):
+    """Squared distance between segments ab and cd ``(..., 2)``; 0 when they cross. (Written per
+    coordinate: reductions over a trailing axis of 2 were several times slower on the CPU.)"""
+    ax, ay, bx, by = a[..., 0], a[..., 1], b[..., 0], b[..., 1]
+    cx, cy, dx, dy = c[..., 0], c[..., 1], d[..., 0], d[..., 1]
+
+    def point_seg(px, py, ax, ay, bx, by):
+        ux, uy = bx - ax, by - ay
+        den = ux * ux + uy * uy
+        t = jnp.clip(((px - ax) * ux + (py - ay) * uy) / jnp.where(den > 0, den, 1.0), 0.0, 1.0)
+        qx, qy = px - ax - t * ux, py - ay - t * uy
+        return qx * qx + qy * qy
+
+    d2 = jnp.minimum(
+        jnp.minimum(point_seg(ax, ay, cx, cy, dx, dy), point_seg(bx, by, cx, cy, dx, dy)),
+        jnp.minimum(point_seg(cx, cy, ax, ay, bx, by), point_seg(dx, dy, ax, ay, bx, by)))
+    return jnp.where(_crosses(a, b, c, d), 0.0, d2)
+
+
+def safe_cache(state: TissueState, pos, stepsize) -> SafeCache:
+    """Measure, at ``pos`` ``(N, 2)``, every distance the exact test's crossings depend on: for
+    each node the nearest (own element, other element of the same cell) pair, the pairs of
+    :func:`_simple_bad`, and for margin nodes the nearest (own outline element, other outline
+    element) pair. Colour by colour over the same tables as the exact test: about one sweep's
+    exact tests."""
+    N = pos.shape[0]
+    E = state.he_node.shape[0]
     G, S = state.colour_nodes.shape
+    dt = pos.dtype
+    inf = jnp.asarray(jnp.inf, dt)
+    B = state.margin_hes
+    bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
+    pbu, pbv = _take(pos, bu[0])[None], _take(pos, bv[0])[None]
+
+    def to_outline(a, b, ia, ib):  # (Sm, 2) segments with end nodes ia, ib (Sm,)
+        ok = (B < E)[None, :] & (bu != ia[:, None]) & (bv != ia[:, None]) & (
+            bu != ib[:, None]) & (bv != ib[:, None])
+        d = _seg_dist2(a[:, None, :], b[:, None, :], pbu, pbv)
+        return jnp.min(jnp.where(ok, d, inf), axis=-1)
+
+    def colour(g, c):
+        d_pair, d_margin = c
+        nodes = state.colour_nodes[g]
+        x = _take(pos, nodes)
+        prank = state.col_pair_rank[g]
+        pmask = prank < S
+        xa = _take(x, jnp.minimum(prank, S - 1))
+        pu, pv = _take(pos, state.col_pair_u[g]), _take(pos, state.col_pair_v[g])
+        d1 = jnp.where(state.col_pair_free1[g],
+                       _seg_dist2(_take(pos, state.col_pair_a1[g]), xa, pu, pv), inf)
+        d2 = jnp.where(state.col_pair_free2[g],
+                       _seg_dist2(xa, _take(pos, state.col_pair_a2[g]), pu, pv), inf)
+        dp = jax.ops.segment_min(jnp.where(pmask, jnp.minimum(d1, d2), inf), prank, S)
+        dp = jnp.where(nodes < N, dp, inf)
+        mrank = state.colour_margin[g]
+        mnode = nodes[jnp.minimum(mrank, S - 1)]
+        op, on = state.out_prev[mnode], state.out_next[mnode]
+        xm = _take(pos, mnode)
+        dm = jnp.minimum(to_outline(_take(pos, op), xm, op, mnode),
+                         to_outline(xm, _take(pos, on), mnode, on))
+        dm = jnp.full((S,), inf).at[mrank].min(jnp.where(mrank < S, dm, inf), mode="drop")
+        return d_pair.at[g].set(dp), d_margin.at[g].set(dm)
+
+    full = jnp.full((G, S), inf)
+    d_pair, d_margin = jax.lax.fori_loop(0, state.n_colours, colour, (full, full))
+    valid = state.colour_nodes < N
+    risky = _risky(d_pair, d_margin, jnp.zeros((G, S), dt), jnp.zeros((), dt), stepsize)
+    return SafeCache(pos, d_pair, d_margin, jnp.sum(jnp.any(risky & valid, axis=1),
+                                                    dtype=jnp.int32))
+
+
+def _risky(d_pair, d_margin, m_node, m_out, r):
+    """Node slots whose exact test could fail (module docstring, "Screening"): ``m_node``, the
+    largest displacement since the cache of any node sharing a cell with the node, ``m_out`` that
+    of any outline node, ``r`` the largest proposal length."""
+    lim_p = 2.0 * m_node + 3.0 * r
+    lim_m = 2.0 * m_out + 4.0 * r
+    return (d_pair <= lim_p * lim_p) | (d_margin <= lim_m * lim_m)
+
+
+def _displacement_bounds(state: TissueState, pos, x0):
+    """``(N,)`` per node the largest displacement ``|pos - x0|`` over the nodes of its cells, and
+    ``()`` the largest over the outline nodes."""
+    N = pos.shape[0]
+    C = state.cell_mask.shape[0]
+    d = pos - x0
+    disp = jnp.where(state.node_mask, jnp.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]), 0.0)
+    hn = jnp.minimum(state.he_node, N - 1)
+    per_cell = jax.ops.segment_max(jnp.where(state.he_mask, disp[hn], 0.0), state.he_cell, C)
+    per_cell = jnp.maximum(per_cell, 0.0)
+    m_node = jax.ops.segment_max(
+        jnp.where(state.he_mask, per_cell[jnp.minimum(state.he_cell, C - 1)], 0.0),
+        state.he_node, N)
+    m_out = jnp.max(jnp.where(state.node_boundary, disp, 0.0))
+    return jnp.maximum(m_node, 0.0), m_out
+
+
+def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
+          proposal: str = "square", check_simple: bool = True, cache: SafeCache | None = None):
+    """One Monte Carlo step over all colours in a random order. Returns
+    ``(pos, cache, dH, accepted, proposals)``.
+
+    With a ``cache`` (:func:`safe_cache`) the exact admissibility test runs only in colours with a
+    risky node, and the cache is measured again at the sweep's start when displacements since it
+    was measured made a quarter of the colours more risky (module docstring, "Screening"); the
+    accept/reject decisions are those of ``cache=None`` (the exact test in every colour).
+    """
+    G, S = state.colour_nodes.shape
+    N = pos.shape[0]
     ko, kp, ku = jax.random.split(key, 3)
     # Random permutation of the colours in use (unused colour slots sort last).
     prio = jax.random.uniform(ko, (G,), pos.dtype) + (jnp.arange(G) >= state.n_colours)
@@ -185,20 +352,39 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
     us = jax.random.uniform(ku, (G, S), pos.dtype)
     ref = reference_points(state, pos)
     sums = cell_sums(state, pos, ref, moments=ham.needs_moments)
+    screen = check_simple and cache is not None
+    if screen:
+        r = max_step(params.mc_stepsize, proposal)
+        m_node, m_out = _displacement_bounds(state, pos, cache.x0)
+        valid = state.colour_nodes < N
+        risky = _risky(cache.d_pair, cache.d_margin, m_node[state.colour_nodes], m_out, r)
+        n_risky = jnp.sum(jnp.any(risky & valid, axis=1), dtype=jnp.int32)
+        # A new measurement costs about the test in every colour; a risky colour costs the test
+        # in that colour: measure again once a quarter of the colours more than at the
+        # measurement are risky (on a 64-cell tissue, measuring whenever one more node was
+        # risky re-measured in 15 of 50 sweeps).
+        stale = n_risky > cache.n_risky + jnp.maximum(state.n_colours // 4, 1)
+        cache = jax.lax.cond(stale, lambda: safe_cache(state, pos, r), lambda: cache)
+        m_node = jnp.where(stale, 0.0, m_node)
+        m_out = jnp.where(stale, 0.0, m_out)
 
     def body(i, carry):
         pos, sums, dh, na, npr = carry
         g = order[i]
+        risky = None
+        if screen:
+            risky = (state.colour_nodes[g] < N) & _risky(
+                cache.d_pair[g], cache.d_margin[g], m_node[state.colour_nodes[g]], m_out, r)
         pos, sums, d, a, p = colour_batch(
             state, ham, params, pos, ref, sums, g, None, proposal, check_simple,
-            draws=(dxs[g], us[g]))
+            draws=(dxs[g], us[g]), risky=risky)
         return pos, sums, dh + d, na + a, npr + p
 
     z = jnp.zeros((), jnp.int32)
     pos, _, dh, na, npr = jax.lax.fori_loop(
         0, state.n_colours, body, (pos, sums, jnp.zeros((), pos.dtype), z, z)
     )
-    return pos, dh, na, npr
+    return pos, cache, dh, na, npr
 
 
 def converged(criterion: str, d, n_mov, threshold):
@@ -213,10 +399,11 @@ def converged(criterion: str, d, n_mov, threshold):
     raise ValueError(f"unknown relaxation criterion {criterion!r}")
 
 
-@functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple"))
+@functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple",
+                                             "screen"))
 def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_sweeps,
           criterion: str = "virtualleaf", proposal: str = "square", min_sweeps=1,
-          check_simple: bool = True):
+          check_simple: bool = True, screen: bool = True):
     """Relax node positions by Metropolis sweeps until the criterion holds (see module docstring).
 
     Args:
@@ -226,6 +413,9 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
         key: PRNG key of this relaxation.
         max_sweeps: cap on sweeps (traced int).
         criterion: ``"virtualleaf"`` or ``"per_node"``; ``"fixed"`` runs exactly ``max_sweeps``.
+        check_simple: run the exact simple-polygon test (off: only areas must stay positive).
+        screen: skip that test where a :class:`SafeCache` shows it cannot fail (same decisions;
+            off: the test in every colour, the reference the screen is tested against).
     Returns:
         ``(state, RelaxStats)``.
     """
@@ -233,21 +423,24 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.pos.dtype), params)
     n_mov = jnp.maximum(jnp.sum(state.node_mask & ~state.node_fixed), 1)
 
+    cache = (safe_cache(state, state.pos, max_step(params.mc_stepsize, proposal))
+             if screen and check_simple else None)
+
     def cond(c):
-        pos, s, dh, last, na, npr, done = c
+        pos, cache, s, dh, last, na, npr, done = c
         return (s < max_sweeps) & ~done
 
     def body(c):
-        pos, s, dh, last, na, npr, done = c
-        pos, d, a, p = sweep(state, ham, params, pos, jax.random.fold_in(key, s), proposal,
-                             check_simple)
+        pos, cache, s, dh, last, na, npr, done = c
+        pos, cache, d, a, p = sweep(state, ham, params, pos, jax.random.fold_in(key, s),
+                                    proposal, check_simple, cache)
         done = converged(criterion, d, n_mov, params.energy_threshold) & (s + 1 >= min_sweeps)
-        return pos, s + 1, dh + d, d, na + a, npr + p, done
+        return pos, cache, s + 1, dh + d, d, na + a, npr + p, done
 
     z = jnp.zeros((), jnp.int32)
     zf = jnp.zeros((), state.pos.dtype)
-    pos, s, dh, last, na, npr, done = jax.lax.while_loop(
-        cond, body, (state.pos, z, zf, zf, z, z, jnp.zeros((), bool))
+    pos, _, s, dh, last, na, npr, done = jax.lax.while_loop(
+        cond, body, (state.pos, cache, z, zf, zf, z, z, jnp.zeros((), bool))
     )
     stats = RelaxStats(sweeps=s, proposals=npr, accepted=na, dH=dh, last_dH=last,
                        hit_cap=~done & (criterion != "fixed"))

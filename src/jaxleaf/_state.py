@@ -28,6 +28,22 @@ def _pow2(n: int, lo: int = 8) -> int:
     return 1 << (n - 1).bit_length()
 
 
+#: Capacity sizes per octave: 1 rounds up to powers of two, 2 to {1, 1.5} x powers of two,
+#: 4 to {1, 1.25, 1.5, 1.75} x ... (finer: less padded work per sweep, more capacity levels to
+#: compile while a tissue grows; benchmarks/README.md, "Capacities").
+CAPACITY_STEPS = 1
+
+
+def _round_up(n: int, lo: int = 8, steps: int | None = None) -> int:
+    """``n`` rounded up to the next capacity size (at least ``lo``; see :data:`CAPACITY_STEPS`)."""
+    steps = CAPACITY_STEPS if steps is None else steps
+    p = _pow2(n, lo)
+    if steps <= 1 or p <= 8 * steps:
+        return p
+    q = p // (2 * steps)  # the grid spacing in the octave (p/2, p]
+    return max(lo, -(-max(int(n), lo) // q) * q)
+
+
 class Capacity(NamedTuple):
     """Capacities (static shapes). ``G``: colours, ``S``: nodes per colour, ``Sc``: corners per
     colour, ``P``: (corner, element of the same cell) pairs per colour, tested for crossings,
@@ -166,7 +182,7 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
     if cap is None or any(n > c for n, c in zip(need, cap)):
         # Overflow (or first pack): grow every capacity together with headroom, so a growing
         # tissue recompiles a few times per doubling instead of once per array that overflows.
-        head = Capacity(*[_pow2(int(np.ceil((headroom if grows else 1.0) * n)), lo)
+        head = Capacity(*[_round_up(int(np.ceil((headroom if grows else 1.0) * n)), lo)
                           for n, grows, lo in zip(need, _GROWS, MIN_CAPACITY)])
         cap = head if cap is None else cap.grow(head)
     topo = t.topology

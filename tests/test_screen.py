@@ -211,10 +211,14 @@ _CLI_DEVICES = (
     "    print('RC', rc, 'DEVICES', len(jax.devices()), flush=True)\n")
 
 
-def test_cli_process_over_host_devices_same_table(files):
+@pytest.mark.parametrize("names", [
+    ("screen.toml",),
+    pytest.param(("screen.toml", "chem_screen.toml"), marks=pytest.mark.slow)])
+def test_cli_process_over_host_devices_same_table(files, names):
     """``jaxleaf screen`` as its own process asks XLA for one CPU device per core and shards each
     batch over them (``map``: one ``lax.map`` per device): the table equals the one this
-    process (one device) writes, growth screen and chemistry-only screen alike."""
+    process (one device) writes, growth screen and (slow tier; chemistry-only screens run in
+    this process in the default tier) chemistry-only screen alike."""
     import subprocess
     import sys
 
@@ -231,7 +235,6 @@ def test_cli_process_over_host_devices_same_table(files):
     script.write_text(_CLI_DEVICES)
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env.update(JAX_PLATFORMS="cpu", JAXLEAF_CACHE_DIR="")
-    names = ("screen.toml", "chem_screen.toml")
     args = []
     for name in names:
         args += ["--next"] * bool(args) + ["screen", str(files / name), "--out",
@@ -240,7 +243,7 @@ def test_cli_process_over_host_devices_same_table(files):
                        text=True, timeout=600, cwd=files)
     assert r.returncode == 0, r.stderr[-2000:]
     status = [ln.split() for ln in r.stdout.splitlines() if ln.startswith("RC ")]
-    assert [x[1] for x in status] == ["0", "0"], r.stdout + r.stderr[-2000:]
+    assert [x[1] for x in status] == ["0"] * len(names), r.stdout + r.stderr[-2000:]
     for x in status:
         assert int(x[3]) == max(len(_usable_cores()), 1) or len(_usable_cores()) < 2
     for name in names:

@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._geometry import cell_areas
-from ._metropolis import SafeCache, converged, max_step, safe_cache, sweep
+from ._metropolis import SafeCache, converged, sweep
 
 #: Exit reasons of :func:`grow_loop`.
 DONE, YIELD, DIVIDE, NONFINITE = 0, 1, 2, 3
@@ -109,7 +109,7 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
         max_sweeps, min_sweeps: per growth step. yield_threshold: () element length that yields.
         partial: the unfinished step of a previous call (:meth:`Partial.zero` at a step start).
         criterion, proposal, check_simple, screen: as :func:`jaxleaf._metropolis.relax` (the
-            screen's cache is measured at the call's start and carried across its sweeps).
+            screen's cache is measured in the call's first sweep and carried across its sweeps).
         yielding: test for long elements after every sweep (static).
     Returns:
         :class:`LoopOut`.
@@ -195,8 +195,7 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
         return jax.lax.cond(finish, end_step, mid_step, c._replace(pos=pos, cache=cache))
 
     zk = jnp.zeros(K, i32)
-    cache = (safe_cache(state, state.pos, max_step(params.mc_stepsize, proposal))
-             if screen and check_simple else None)
+    cache = SafeCache.unmeasured(state) if screen and check_simple else None
     init = C(pos=state.pos, cache=cache, ta=state.target_area, ct=state.cell_type,
              k=jnp.zeros((), i32),
              part=Partial(*[jnp.asarray(x) for x in partial]), reason=jnp.zeros((), i32),

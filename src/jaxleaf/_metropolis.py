@@ -232,6 +232,15 @@ class SafeCache(NamedTuple):
     d_margin: jnp.ndarray  # (G, S) margin nodes: min over (outline element, outline element)
     n_risky: jnp.ndarray  # () int32 colours with a node risky at x0 itself (no displacement)
 
+    @staticmethod
+    def unmeasured(state: TissueState) -> SafeCache:
+        """A cache that the first sweep measures (every node risky, and stale by construction):
+        the measurement then exists once in a program, inside the sweep, which halved the extra
+        compile time of the screen."""
+        G, S = state.colour_nodes.shape
+        z = jnp.zeros((G, S), state.pos.dtype)
+        return SafeCache(state.pos, z, z, jnp.asarray(-(G + 1), jnp.int32))
+
 
 def _seg_dist2(a, b, c, d):
     """Squared distance between segments ab and cd ``(..., 2)``; 0 when they cross. (Written per
@@ -423,8 +432,7 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.pos.dtype), params)
     n_mov = jnp.maximum(jnp.sum(state.node_mask & ~state.node_fixed), 1)
 
-    cache = (safe_cache(state, state.pos, max_step(params.mc_stepsize, proposal))
-             if screen and check_simple else None)
+    cache = SafeCache.unmeasured(state) if screen and check_simple else None
 
     def cond(c):
         pos, cache, s, dh, last, na, npr, done = c

@@ -235,8 +235,9 @@ class SafeCache(NamedTuple):
     @staticmethod
     def unmeasured(state: TissueState) -> SafeCache:
         """A cache that the first sweep measures (every node risky, and stale by construction):
-        the measurement then exists once in a program, inside the sweep, which halved the extra
-        compile time of the screen."""
+        the measurement then exists once in a program, inside the sweep (on the 256-cell state:
+        the screen's extra tracing and lowering went away, its extra XLA compile time went from
+        +54 % to +46 % of the unscreened relaxation's)."""
         G, S = state.colour_nodes.shape
         z = jnp.zeros((G, S), state.pos.dtype)
         return SafeCache(state.pos, z, z, jnp.asarray(-(G + 1), jnp.int32))

@@ -137,7 +137,7 @@ class TissueState(eqx.Module):
 #: Smallest capacities: small tissues all share one compiled program.
 MIN_CAPACITY = Capacity(N=64, E=128, C=16, W=64, G=16, S=16, Sc=32, P=256, B=32, Sm=8)
 #: Capacities that get headroom when they overflow (sizes that grow with the tissue); the colour
-#: count is structural and only rounded to a power of two.
+#: count is structural and only rounded up (no headroom).
 _GROWS = Capacity(N=True, E=True, C=True, W=True, G=False, S=True, Sc=True, P=True, B=True,
                   Sm=True)
 

@@ -11,6 +11,12 @@ import jaxleaf  # noqa: F401  (enables x64)
 
 jax.config.update("jax_enable_x64", True)
 
+# No persistent compilation cache in the test process: in-process `jaxleaf ... main()` calls would
+# otherwise switch on the user's (~/.cache/jaxleaf/jax) for every later test, which then wrote
+# into it (and a full run aborted inside JAX's cache write once). Subprocesses get the session's
+# own cache explicitly (tests/_proc_cache.py).
+os.environ["JAXLEAF_CACHE_DIR"] = ""
+
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -44,6 +44,7 @@ def _relaxed_tissue(seed=3):
     return t, ham, p
 
 
+@pytest.mark.slow  # ~65 s under load (compiling); recovery over 10 seeds is in the slow tier too
 def test_small_shape_fit_recovers_from_a_factor_3_start():
     """36 cells, 2 % noise on areas and aspect ratios with a sigma column: Levenberg-Marquardt
     from (3x, 1/3x) the truth converges; both parameters within 4 reported standard errors of the

@@ -590,6 +590,7 @@ def test_meinhardt_margin_is_a_sink_for_A_only():
     np.testing.assert_allclose(diff[:, 1], -0.002 * t.chem[:, 1] * mlen / t.areas(), rtol=1e-10)
 
 
+@pytest.mark.slow  # 50-72 s under load; the mechanism is tested in the default tier
 def test_meinhardt_grows_with_finite_non_negative_chemistry():
     t = hex_tissue(3, 3, radius=10.0)
     m = Meinhardt(cell_expansion_rate=60.0, constituous_expansion_limit=12.0)

@@ -301,18 +301,26 @@ def read_data(source) -> dict:
         if "values" in raw:
             raw = _dense_to_columns(raw, p)
         return _check_columns(raw, p)
+    cols = read_csv_columns(p, DATA_COLUMNS, "chemical", "time, cell, chemical, value")
+    out = {h: np.asarray(v, object if h == "chemical" else float) for h, v in cols.items()}
+    return _check_columns(out, p)
+
+
+def read_csv_columns(p, allowed, text_column: str, header: str) -> dict:
+    """Columns of the CSV data file ``p`` (``#`` lines skipped) as lists: ``text_column`` as
+    strings, the others as floats (empty: NaN). Every problem is one :class:`FitError` line
+    naming the file (and line and column); ``header`` is the header the message suggests."""
     try:
         with open(p, newline="") as f:
             rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
     except (OSError, UnicodeDecodeError) as e:
         raise FitError(f"{p}: cannot read: {e}", "data.file") from None
     if not rows:
-        raise FitError(f"{p}: empty data file (expected a header 'time, cell, chemical, value')",
-                       "data.file")
+        raise FitError(f"{p}: empty data file (expected a header '{header}')", "data.file")
     head = [h.strip().lower() for h in rows[0]]
-    unknown = [h for h in head if h not in DATA_COLUMNS]
+    unknown = [h for h in head if h not in allowed]
     if unknown:
-        raise FitError(f"{p}: unknown column {unknown[0]!r}; allowed: {', '.join(DATA_COLUMNS)}",
+        raise FitError(f"{p}: unknown column {unknown[0]!r}; allowed: {', '.join(allowed)}",
                        "data.file")
     cols: dict[str, list] = {h: [] for h in head}
     for i, r in enumerate(rows[1:], start=2):
@@ -321,7 +329,7 @@ def read_data(source) -> dict:
                            "data.file")
         for h, v in zip(head, r):
             v = v.strip()
-            if h == "chemical":
+            if h == text_column:
                 cols[h].append(v)
                 continue
             try:
@@ -329,8 +337,7 @@ def read_data(source) -> dict:
             except ValueError:
                 raise FitError(f"{p}: line {i}: column {h!r}: {v!r} is not a number",
                                "data.file") from None
-    out = {h: np.asarray(v, object if h == "chemical" else float) for h, v in cols.items()}
-    return _check_columns(out, p)
+    return cols
 
 
 def _dense_to_columns(raw, p) -> dict:

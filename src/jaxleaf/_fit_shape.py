@@ -21,7 +21,6 @@ are held at the scene's ``[mechanics]`` values and the tissue's per-cell fields.
 from __future__ import annotations
 
 import csv
-import math
 from pathlib import Path
 
 import equinox as eqx
@@ -40,6 +39,7 @@ from ._fit import (
     centroids,
     loss_weights,
     param_specs,
+    read_csv_columns,
     run_options,
 )
 from ._shape import CELL_OBSERVABLES, cell_observables
@@ -108,34 +108,7 @@ def read_shape_data(source) -> dict:
         p = Path(source)
         if not p.is_file():
             raise FitError(f"no such data file: {p}", "data.file")
-        try:
-            with open(p, newline="") as f:
-                rows = [r for r in csv.reader(f) if r and not r[0].lstrip().startswith("#")]
-        except (OSError, UnicodeDecodeError) as e:
-            raise FitError(f"{p}: cannot read: {e}", "data.file") from None
-        if not rows:
-            raise FitError(f"{p}: empty data file (expected a header 'cell, observable, value')",
-                           "data.file")
-        head = [h.strip().lower() for h in rows[0]]
-        bad = [h for h in head if h not in SHAPE_COLUMNS]
-        if bad:
-            raise FitError(f"{p}: unknown column {bad[0]!r}; allowed: {', '.join(SHAPE_COLUMNS)}",
-                           "data.file")
-        cols = {h: [] for h in head}
-        for i, r in enumerate(rows[1:], start=2):
-            if len(r) != len(head):
-                raise FitError(f"{p}: line {i}: {len(r)} fields, the header has {len(head)}",
-                               "data.file")
-            for h, v in zip(head, r):
-                v = v.strip()
-                if h == "observable":
-                    cols[h].append(v)
-                    continue
-                try:
-                    cols[h].append(float(v) if v else math.nan)
-                except ValueError:
-                    raise FitError(f"{p}: line {i}: column {h!r}: {v!r} is not a number",
-                                   "data.file") from None
+        cols = read_csv_columns(p, SHAPE_COLUMNS, "observable", "cell, observable, value")
     for need in ("observable", "value"):
         if need not in cols:
             raise FitError(f"{p}: missing column {need!r} (need cell or x/y, observable, value)",

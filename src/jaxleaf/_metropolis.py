@@ -82,14 +82,6 @@ def _segment_hits(a_pos, b_pos, skip1, skip2, eu, ev, pu, pv, emask):
     return jnp.any(hit, axis=-1)
 
 
-def _take(v, idx):
-    """``v[idx]`` for ``v`` ``(M, 2)``, as one gather per coordinate. Used for the big pair
-    tables of the exact test, where it measured faster on the CPU (the exact test without the
-    screen 7.6 -> 4.9 ms per sweep, 1024 cells); the colour step's small gathers measured slower
-    this way and stay row gathers (benchmarks/sweep.py)."""
-    return jnp.stack([v[:, 0][idx], v[:, 1][idx]], axis=-1)
-
-
 def max_step(stepsize, proposal: str):
     """The longest move :func:`_propose` can make: half the square's diagonal, or the disk's
     radius (with a little slack for round-off in the proposal itself)."""
@@ -114,34 +106,34 @@ def _simple_bad(state: TissueState, pos, nodes, x_new, g):
     # ... no new element may cross another element of the same cell ...
     prank = state.col_pair_rank[g]  # (P,)
     pmask = prank < S
-    xa = _take(x_new, jnp.minimum(prank, S - 1))
-    pu, pv = _take(pos, state.col_pair_u[g]), _take(pos, state.col_pair_v[g])
-    hit = (_crosses(_take(pos, state.col_pair_a1[g]), xa, pu, pv) & state.col_pair_free1[g]) | (
-        _crosses(xa, _take(pos, state.col_pair_a2[g]), pu, pv) & state.col_pair_free2[g])
+    xa = x_new[jnp.minimum(prank, S - 1)]
+    pu, pv = pos[state.col_pair_u[g]], pos[state.col_pair_v[g]]
+    hit = (_crosses(pos[state.col_pair_a1[g]], xa, pu, pv) & state.col_pair_free1[g]) | (
+        _crosses(xa, pos[state.col_pair_a2[g]], pu, pv) & state.col_pair_free2[g])
     bad = jax.ops.segment_max(hit & pmask, prank, S) > 0
     # ... and (margin nodes) no new outline element may cross another outline element.
     mrank = state.colour_margin[g]  # (Sm,) rank into nodes, sentinel S
     mvalid = mrank < S
     mr = jnp.minimum(mrank, S - 1)
     mnode = nodes[mr]
-    mx = _take(x_new, mr)
+    mx = x_new[mr]
     op, on = state.out_prev[mnode], state.out_next[mnode]
     B = state.margin_hes
     bmask = (B < E)[None, :]
     bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
-    pbu, pbv = _take(pos, bu), _take(pos, bv)
-    hits = _segment_hits(_take(pos, op), mx, op, mnode, bu, bv, pbu, pbv, bmask)
-    hits = hits | _segment_hits(mx, _take(pos, on), mnode, on, bu, bv, pbu, pbv, bmask)
+    pbu, pbv = pos[bu], pos[bv]
+    hits = _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
+    hits = hits | _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
     # Same-coloured margin nodes share the outline polygon: also test against the proposed
     # outline elements of the other margin nodes of this colour (whichever of those moves is
     # accepted, the new elements cannot cross it; conservative).
     qu = jnp.concatenate([op, mnode])[None, :]
     qv = jnp.concatenate([mnode, on])[None, :]
     qmask = jnp.concatenate([mvalid, mvalid])[None, :]
-    pq_u = jnp.concatenate([_take(pos, op), mx])[None, :]
-    pq_v = jnp.concatenate([mx, _take(pos, on)])[None, :]
-    hits = hits | _segment_hits(_take(pos, op), mx, op, mnode, qu, qv, pq_u, pq_v, qmask)
-    hits = hits | _segment_hits(mx, _take(pos, on), mnode, on, qu, qv, pq_u, pq_v, qmask)
+    pq_u = jnp.concatenate([pos[op], mx])[None, :]
+    pq_v = jnp.concatenate([mx, pos[on]])[None, :]
+    hits = hits | _segment_hits(pos[op], mx, op, mnode, qu, qv, pq_u, pq_v, qmask)
+    hits = hits | _segment_hits(mx, pos[on], mnode, on, qu, qv, pq_u, pq_v, qmask)
     return bad | jnp.zeros(S, bool).at[mrank].max(hits & mvalid, mode="drop")
 
 
@@ -275,7 +267,7 @@ def safe_cache(state: TissueState, pos, stepsize) -> SafeCache:
     inf = jnp.asarray(jnp.inf, dt)
     B = state.margin_hes
     bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
-    pbu, pbv = _take(pos, bu[0])[None], _take(pos, bv[0])[None]
+    pbu, pbv = pos[bu], pos[bv]
 
     def to_outline(a, b, ia, ib):  # (Sm, 2) segments with end nodes ia, ib (Sm,)
         ok = (B < E)[None, :] & (bu != ia[:, None]) & (bv != ia[:, None]) & (
@@ -286,23 +278,23 @@ def safe_cache(state: TissueState, pos, stepsize) -> SafeCache:
     def colour(g, c):
         d_pair, d_margin = c
         nodes = state.colour_nodes[g]
-        x = _take(pos, nodes)
+        x = pos[nodes]
         prank = state.col_pair_rank[g]
         pmask = prank < S
-        xa = _take(x, jnp.minimum(prank, S - 1))
-        pu, pv = _take(pos, state.col_pair_u[g]), _take(pos, state.col_pair_v[g])
+        xa = x[jnp.minimum(prank, S - 1)]
+        pu, pv = pos[state.col_pair_u[g]], pos[state.col_pair_v[g]]
         d1 = jnp.where(state.col_pair_free1[g],
-                       _seg_dist2(_take(pos, state.col_pair_a1[g]), xa, pu, pv), inf)
+                       _seg_dist2(pos[state.col_pair_a1[g]], xa, pu, pv), inf)
         d2 = jnp.where(state.col_pair_free2[g],
-                       _seg_dist2(xa, _take(pos, state.col_pair_a2[g]), pu, pv), inf)
+                       _seg_dist2(xa, pos[state.col_pair_a2[g]], pu, pv), inf)
         dp = jax.ops.segment_min(jnp.where(pmask, jnp.minimum(d1, d2), inf), prank, S)
         dp = jnp.where(nodes < N, dp, inf)
         mrank = state.colour_margin[g]
         mnode = nodes[jnp.minimum(mrank, S - 1)]
         op, on = state.out_prev[mnode], state.out_next[mnode]
-        xm = _take(pos, mnode)
-        dm = jnp.minimum(to_outline(_take(pos, op), xm, op, mnode),
-                         to_outline(xm, _take(pos, on), mnode, on))
+        xm = pos[mnode]
+        dm = jnp.minimum(to_outline(pos[op], xm, op, mnode),
+                         to_outline(xm, pos[on], mnode, on))
         dm = jnp.full((S,), inf).at[mrank].min(jnp.where(mrank < S, dm, inf), mode="drop")
         return d_pair.at[g].set(dp), d_margin.at[g].set(dm)
 
@@ -377,17 +369,16 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
         cache = jax.lax.cond(stale, lambda: safe_cache(state, pos, r), lambda: cache)
         m_node = jnp.where(stale, 0.0, m_node)
         m_out = jnp.where(stale, 0.0, m_out)
+        # (G, S): the bounds are the sweep's start's, so one table serves every colour
+        risky = valid & _risky(cache.d_pair, cache.d_margin, m_node[state.colour_nodes], m_out,
+                               r)
 
     def body(i, carry):
         pos, sums, dh, na, npr = carry
         g = order[i]
-        risky = None
-        if screen:
-            risky = (state.colour_nodes[g] < N) & _risky(
-                cache.d_pair[g], cache.d_margin[g], m_node[state.colour_nodes[g]], m_out, r)
         pos, sums, d, a, p = colour_batch(
             state, ham, params, pos, ref, sums, g, None, proposal, check_simple,
-            draws=(dxs[g], us[g]), risky=risky)
+            draws=(dxs[g], us[g]), risky=risky[g] if screen else None)
         return pos, sums, dh + d, na + a, npr + p
 
     z = jnp.zeros((), jnp.int32)

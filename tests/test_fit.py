@@ -4,8 +4,6 @@ rates, padding, growth-history replay, data matching, one-line errors, the noteb
 float64 throughout. Compiles are shared through module-scoped problems of equal shapes.
 """
 
-import os
-import sys
 from pathlib import Path
 
 import jax
@@ -347,30 +345,6 @@ def test_multistart_batch_finds_the_truth(morph):
     assert all(r.converged for r in res)
     assert best.n_at_best == 3
     assert "3 starts, 3 converged, 3 reached the best optimum" in best.summary()
-
-
-@pytest.mark.slow
-def test_notebook_runs():
-    """notebooks/fit_chemistry.ipynb end to end at a small size (nbclient, python3 kernel of the
-    test's interpreter)."""
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    from jupyter_client.kernelspec import KernelSpecManager
-
-    nb = nbformat.read(REPO / "notebooks" / "fit_chemistry.ipynb", as_version=4)
-    spec = KernelSpecManager().get_kernel_spec("python3")
-    if Path(spec.argv[0]).resolve() != Path(sys.executable).resolve() and \
-            spec.argv[0] not in ("python", "python3"):
-        pytest.skip(f"kernel python3 runs {spec.argv[0]}, not {sys.executable}")
-    env_path = str(Path(sys.executable).parent) + os.pathsep + os.environ.get("PATH", "")
-    os.environ["PATH"] = env_path
-    os.environ["JAXLEAF_NOTEBOOK_SMALL"] = "1"
-    client = nbclient.NotebookClient(nb, timeout=300, kernel_name="python3",
-                                     resources={"metadata": {"path": str(REPO / "notebooks")}})
-    client.execute()
-    outs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
-                   for o in c.get("outputs", []))
-    assert "recovered" in outs, outs[-2000:]
 
 
 # ---------------------------------------------------------------------- issue 17: convergence

@@ -116,26 +116,3 @@ def test_cli_shape_fit_of_the_shipped_config(tmp_path):
         assert abs(float(rows[k]["value"]) - v) < 4 * float(rows[k]["stderr"]), rows[k]
     head = (out / "predictions.csv").read_text().splitlines()[0]
     assert head == "time,cell,observable,observed,predicted"
-
-
-@pytest.mark.slow
-def test_notebook_runs():
-    """notebooks/fit_shape.ipynb end to end (nbclient, python3 kernel of this interpreter;
-    JAXLEAF_NOTEBOOK_SMALL=1: fewer slice points); it asserts convergence and 4 s.e. itself."""
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    from jupyter_client.kernelspec import KernelSpecManager
-
-    nb = nbformat.read(REPO / "notebooks" / "fit_shape.ipynb", as_version=4)
-    spec = KernelSpecManager().get_kernel_spec("python3")
-    if Path(spec.argv[0]).resolve() != Path(sys.executable).resolve() and \
-            spec.argv[0] not in ("python", "python3"):
-        pytest.skip(f"kernel python3 runs {spec.argv[0]}, not {sys.executable}")
-    os.environ["PATH"] = str(Path(sys.executable).parent) + os.pathsep + os.environ["PATH"]
-    os.environ["JAXLEAF_NOTEBOOK_SMALL"] = "1"
-    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
-                                     resources={"metadata": {"path": str(REPO / "notebooks")}})
-    client.execute()
-    outs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
-                   for o in c.get("outputs", []))
-    assert "stopped: converged" in outs, outs[-2000:]

@@ -60,8 +60,9 @@ def test_notebooks_committed_without_outputs():
                 assert cell.outputs == [] and cell.execution_count is None, name
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_notebook_runs(name, kernel_env):
+def _execute(name, timeout=240):
+    """Run notebook ``name`` in the test kernel (after a cell checking the interpreter and the
+    small size); returns the executed notebook."""
     nb = nbformat.read(NOTEBOOKS / name, as_version=4)
     check = nbformat.v4.new_code_cell(
         "import os, sys\n"
@@ -71,12 +72,33 @@ def test_notebook_runs(name, kernel_env):
         "from jaxleaf._cli import enable_compilation_cache\n"
         "enable_compilation_cache()")
     nb.cells.insert(0, check)
-    client = nbclient.NotebookClient(nb, kernel_name=KERNEL, timeout=240,
+    client = nbclient.NotebookClient(nb, kernel_name=KERNEL, timeout=timeout,
                                      resources={"metadata": {"path": str(NOTEBOOKS)}})
     client.execute()
+    return nb
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_notebook_runs(name, kernel_env):
+    nb = _execute(name)
     images = sum(1 for c in nb.cells if c.cell_type == "code" for o in c.outputs
                  if "image/png" in o.get("data", {}) or "image/gif" in o.get("data", {}))
     assert images >= NAMES[name], f"{name}: only {images} pictures shown"
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if o.output_type == "error"]
     assert not errors
+
+
+#: the fitting notebooks (slow) -> text their outputs must contain, kernel timeout per cell (s)
+FITS = {"fit_chemistry.ipynb": ("recovered", 300), "fit_shape.ipynb": ("stopped: converged", 600)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", FITS)
+def test_fit_notebook_runs(name, kernel_env):
+    """The fitting notebooks end to end at their small size; each asserts its own recovery."""
+    text, timeout = FITS[name]
+    nb = _execute(name, timeout)
+    outs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                   for o in c.get("outputs", []))
+    assert text in outs, outs[-2000:]

@@ -1919,26 +1919,34 @@ def synthetic_columns(model: AbstractModel, tissue_or_history, times, *, chemica
     return out
 
 
-def write_data_csv(cols: dict, path) -> Path:
-    """Write data columns as a CSV (``time, cell|x,y, chemical, value[, sigma]``)."""
+def write_columns_csv(cols: dict, path, keys, text_column: str) -> Path:
+    """Write the columns ``keys`` of ``cols`` as a CSV (atomically: a temporary file renamed over
+    ``path``): ``text_column`` as text, ``cell`` as integers, other values ``%.12g`` (empty for
+    a non-finite one)."""
+    from ._atomic import atomic_write
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    keys = [k for k in DATA_COLUMNS if k in cols]
-    with open(path, "w", newline="") as f:
+
+    def cell(k, v):
+        if k == text_column:
+            return str(v)
+        if k == "cell":
+            return str(int(v))
+        return "" if not np.isfinite(v) else f"{float(v):.12g}"
+
+    def write(f):
         w = csv.writer(f)
         w.writerow(keys)
         for i in range(len(cols["value"])):
-            row = []
-            for k in keys:
-                v = cols[k][i]
-                if k == "chemical":
-                    row.append(str(v))
-                elif k == "cell":
-                    row.append(str(int(v)))
-                else:
-                    row.append("" if not np.isfinite(v) else f"{float(v):.12g}")
-            w.writerow(row)
-    return path
+            w.writerow([cell(k, cols[k][i]) for k in keys])
+
+    return atomic_write(path, write)
+
+
+def write_data_csv(cols: dict, path) -> Path:
+    """Write data columns as a CSV (``time, cell|x,y, chemical, value[, sigma]``)."""
+    return write_columns_csv(cols, path, [k for k in DATA_COLUMNS if k in cols], "chemical")
 
 
 def _main(argv=None) -> int:

@@ -20,7 +20,6 @@ are held at the scene's ``[mechanics]`` values and the tissue's per-cell fields.
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import equinox as eqx
@@ -41,6 +40,7 @@ from ._fit import (
     param_specs,
     read_csv_columns,
     run_options,
+    write_columns_csv,
 )
 from ._shape import CELL_OBSERVABLES, cell_observables
 from ._state import TissueState, pack
@@ -228,20 +228,6 @@ def synthetic_shape_columns(tissue, truth: MechParams, observables, *, ham=None,
 
 
 def write_shape_csv(cols: dict, path) -> Path:
-    """Write shape observation columns as CSV (atomically enough: a new file then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write shape observation columns as CSV (atomically: a temporary file renamed over it)."""
     keys = [k for k in ("cell", "x", "y", "observable", "value", "sigma") if k in cols]
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(keys)
-        for i in range(len(cols["value"])):
-            row = []
-            for k in keys:
-                v = cols[k][i]
-                row.append(v if k == "observable" else (str(int(v)) if k == "cell" else
-                                                        f"{float(v):.12g}"))
-            w.writerow(row)
-    tmp.replace(path)
-    return path
+    return write_columns_csv(cols, path, keys, "observable")

@@ -159,21 +159,20 @@ def test_pictures_growth_curve_and_scale_options(run_dir, commands):
 def test_convert_run_to_pvd_time_series(run_dir, commands):
     d = run_dir[0]
     frames = [read_snapshot(p) for p in list_frames(d)]
-    # A mechanics-only run from a LeafML file starts at the file's time, then counts steps:
-    # said, and the series uses the step numbers (times: the in-process test below).
-    assert frames[0].time > frames[1].time
+    # A mechanics-only run from a LeafML file starts at the file's time and counts one time unit
+    # per growth step from there (it once reset the time to the step count: times went back).
+    assert [t.time for t in frames] == [frames[0].time + t.step for t in frames]
+    assert frames[0].time == 11660.0 and frames[0].step == 0
     for r in commands[3:5]:  # the second conversion replaces the first
         assert r["rc"] == 0, r["err"]
         assert r["out"] == (f"wrote {d.parent / 'series.pvd'}\n"
                             f"wrote {d.parent / 'series_vtu'}\n")
-        assert r["err"] == (f"jaxleaf: warning: {d}: snapshot times are not increasing "
-                            f"({frames[0].time!r}, 10.0, 20.0, 30.0, ...); the series uses the "
-                            "step numbers as its times\n")
+        assert r["err"] == ""
     root = ET.parse(d.parent / "series.pvd").getroot()
     assert root.get("type") == "Collection"
     ds = root.find("Collection").findall("DataSet")
     assert len(ds) == 2 * len(frames) == 10
-    assert [float(x.get("timestep")) for x in ds] == [t.step for t in frames for _ in (0, 1)]
+    assert [float(x.get("timestep")) for x in ds] == [t.time for t in frames for _ in (0, 1)]
     assert [x.get("part") for x in ds] == ["0", "1"] * len(frames)
     assert [x.get("file") for x in ds] == [f"series_vtu/{t.step:06d}_{k}.vtu" for t in frames
                                            for k in ("cells", "walls")]
@@ -203,6 +202,23 @@ def test_pvd_times_are_the_snapshot_times(tmp_path, capsys):
     assert capsys.readouterr().err == ""
     ds = ET.parse(tmp_path / "s.pvd").getroot().find("Collection").findall("DataSet")
     assert [float(x.get("timestep")) for x in ds] == [0.0, 0.0, 2.5, 2.5, 7.25, 7.25]
+
+
+def test_pvd_uses_step_numbers_when_times_go_back(tmp_path, capsys):
+    from jaxleaf import grid, write_snapshot
+    from jaxleaf._leafml_cli import main
+
+    t = grid(2, 2)
+    (tmp_path / "run" / "frames").mkdir(parents=True)
+    for step, time in ((0, 50.0), (5, 2.5), (9, 7.25)):
+        t.step, t.time = step, time
+        write_snapshot(tmp_path / "run" / "frames" / f"{step:06d}.npz", t)
+    assert main([str(tmp_path / "run"), str(tmp_path / "s.pvd"), "-q"]) == 0
+    err = capsys.readouterr().err
+    assert err == (f"jaxleaf: warning: {tmp_path / 'run'}: snapshot times are not increasing "
+                   "(50.0, 2.5, 7.25); the series uses the step numbers as its times\n")
+    ds = ET.parse(tmp_path / "s.pvd").getroot().find("Collection").findall("DataSet")
+    assert [float(x.get("timestep")) for x in ds] == [0.0, 0.0, 5.0, 5.0, 9.0, 9.0]
 
 
 def test_pvd_refuses_a_folder_of_other_files(tmp_path, run_dir, capsys):

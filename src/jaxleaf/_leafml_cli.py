@@ -188,7 +188,7 @@ def write_series(src: Path, dst: Path) -> list:
         tissues.append((p, t))
     times = [float(t.time) for _, t in tissues]
     if any(b <= a for a, b in zip(times, times[1:])):
-        # e.g. a mechanics-only run from a LeafML file: the file's time, then step counts
+        # e.g. snapshots gathered from several runs into one folder
         warnings.warn(f"{src}: snapshot times are not increasing ({', '.join(map(repr, times[:4]))}"
                       f"{', ...' if len(times) > 4 else ''}); the series uses the step numbers "
                       "as its times")

@@ -206,7 +206,7 @@ class Simulation:
                              "energy": float(st[4][i])})
                 if in_loop:
                     t.step += 1
-                    t.time = float(t.step)
+                    t.time += 1.0  # mechanics only: time counts growth steps from the start
                     if i < ns - 1 or reason != DIVIDE:
                         recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
                                         divisions=0)
@@ -257,7 +257,7 @@ class Simulation:
         changed, divisions = self.update_topology(divide, yielding=yield_too)
         t.step = step + 1
         if self.chemistry is None:
-            t.time = float(t.step)  # mechanics only: time counts growth steps
+            t.time += 1.0  # mechanics only: one time unit per growth step, from the file's time
         if changed:
             self._repack()
         else:

@@ -187,6 +187,7 @@ print(json.dumps(out))
 """
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_batch_sharded_over_two_devices_equals_one_device(tmp_path):
     """Several local devices: the batch axis is sharded over a 1-D mesh (two forced host
     devices here, in a subprocess since the device count is fixed at start-up), in both modes

@@ -88,6 +88,7 @@ def test_conservation_over_growth_and_divisions():
     assert np.ptp(t.chem[:, 0]) > 0  # not trivially uniform
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_conservation_from_a_leafml_file():
     """A tissue read from VirtualLeaf's LeafML file (auxin_growth.xml: 4 cells, its stored auxin
     concentrations as the one chemical of a closed diffusion model) grown through divisions:
@@ -332,6 +333,7 @@ def test_changing_a_rate_or_stepping_does_not_recompile():
     assert TRACE_COUNT["solve"] == n0
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_stiff_solver_selectable():
     """Strong diffusion on tiny cells: Tsit5 runs out of steps, Kvaerno5 solves it and agrees
     with the exact steady state."""

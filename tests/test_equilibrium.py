@@ -47,6 +47,7 @@ def setup():
     return dict(ham=ham, p=p, t=t, s=s, solver=solver, fwd=eqx.filter_jit(solver))
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_polish_is_a_minimum_below_the_metropolis_start(setup):
     """Converged (largest gradient component <= GTOL), lower in energy than the Metropolis-
     relaxed start, every cell still simple, and 20 T = 0 Metropolis sweeps from it (proposals of

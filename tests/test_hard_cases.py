@@ -270,6 +270,7 @@ def test_huge_production_rates_stay_finite_and_non_negative():
 # ----------------------------------------------------------------------------- float32 scenes
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_float32_fig2a_scene_stays_valid():
     scene = jl.load_scene(CONFIGS / "fig2a_stiff_margin.toml",
                           run={"dtype": "float32", "max_cells": 24, "steps": 400})
@@ -347,6 +348,7 @@ def _fig5_scene(**run):
     })
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_float32_fig5_scene_stays_valid():
     res = jl.run(_fig5_scene(max_cells=8, steps=80), progress=False)
     assert res.tissue.n_cells >= 8
@@ -403,7 +405,7 @@ def _fuzz(seed, n_ops):
     return counts
 
 
-@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("seed", [0, *(pytest.param(k, marks=pytest.mark.slow) for k in (1, 2, 3))])
 def test_fuzz_random_moves_divisions_insertions(seed):
     counts = _fuzz(seed, 40)
     assert counts["divide"] > 0 and counts["split"] > 0 and counts["move"] > 0

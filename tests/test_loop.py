@@ -20,6 +20,7 @@ def _sim(seed=2, rate=40.0, **kw):
                       housekeeping=ConstantGrowth(cell_expansion_rate=rate), **kw)
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_trajectory_does_not_depend_on_how_steps_are_cut_into_calls():
     """advance(n) runs up to 32 steps per device program; the same run stepped one growth step
     per call (and the batch of one) is bit-identical: the keys are per (step, sweep)."""

@@ -113,6 +113,7 @@ def test_relaxed_single_cell_matches_analytic_balance():
     assert a == pytest.approx(expect, rel=2e-3)
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_checkerboard_and_sequential_agree_in_distribution():
     """Mean energy and area after relaxation at T > 0 agree between colour-batched sweeps and
     one-node-at-a-time sweeps (each node its own colour) over many seeds."""
@@ -365,7 +366,8 @@ def _screen_cases():
     }
 
 
-@pytest.mark.parametrize("case", ["huge_steps", "tiny_cells", "elongated", "tutorial_1b"])
+@pytest.mark.parametrize("case", [pytest.param("huge_steps", marks=pytest.mark.slow), "tiny_cells",
+                                  pytest.param("elongated", marks=pytest.mark.slow), "tutorial_1b"])
 def test_screened_admissibility_makes_the_exact_tests_decisions(case):
     """The screen (a cached distance per node) skips the exact simple-polygon test only where
     it cannot fail: 40 sweeps with and without it make the same accept/reject decisions, so the

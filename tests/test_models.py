@@ -62,6 +62,7 @@ def test_morphogen_source_stays_with_the_margin_daughter():
     assert not margin[other]  # the cut was vertical: the inner daughter lost the source
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_morphogen_growth_run_keeps_one_source_on_the_margin():
     t = hex_tissue(2, 2, radius=10.0)
     m = Morphogen(D=(0.05,), leaf_tip_source=0.2, aux_breakdown=0.01, theta1=0.05, theta2=0.01,
@@ -508,6 +509,7 @@ def test_auxin_growth_initial_pin_stock_and_division_modes(mode):
     assert np.all(t.chem[1:r.daughter, 0] == 2.0)  # the other cells are untouched
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_auxin_growth_early_central_maximum_and_auxin_driven_growth():
     """Fig. 5, the small cluster (seed 1): auxin accumulates in its centre (the inner cells hold
     more than 1.5x their share; measured 1.58) and cells grow where auxin is. Which cell holds

@@ -78,6 +78,7 @@ def _execute(name, timeout=240):
     return nb
 
 
+@pytest.mark.slow  # default tier under 10 min (~30 s for the three); make test-slow runs them
 @pytest.mark.parametrize("name", NAMES)
 def test_notebook_runs(name, kernel_env):
     nb = _execute(name)

@@ -193,6 +193,7 @@ def _fig4_channel(t):
     return source_polar_file(t), depth, membrane_polarity(t)[2]
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_fig4_auxin_collects_at_the_margin_then_one_peak_enters_the_blade(fig4_frames):
     """Fig. 4A-B: AUX1 keeps the entering auxin in the epidermis (to step 400 the margin cells
     hold > 90 % of it and the maximum is a margin cell; measured >= 94 %); then it converges into
@@ -211,6 +212,7 @@ def test_fig4_auxin_collects_at_the_margin_then_one_peak_enters_the_blade(fig4_f
         assert a.max() > 0.2 * a.sum(), t.step
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_fig4_channel_of_polarised_cells_from_the_tip(fig4_frames):
     """Fig. 4C: the travelling peak leaves a trail of polarised cells. From a source-wall cell,
     following each cell's most PIN-loaded membrane gives a connected file that ends at the auxin

@@ -1,7 +1,7 @@
 """Grow VirtualLeaf's Tutorial 1B from the one-cell start to N cells; report speed and statistics.
 
     python benchmarks/grow.py --cells 1024 --json [--criterion virtualleaf|per_node] [--out DIR]
-                              [--repeat K] [--cache DIR]
+                              [--repeat K] [--cache DIR] [--dtype float64|float32] [--seed S]
 
 Tutorial 1B parameters: lambda_length 100, T 1, mc_stepsize 0.4, yielding_threshold 4,
 rel_perimeter_stiffness 2, cell_expansion_rate 5 per step, division at 2x base area. Prints one JSON
@@ -30,6 +30,10 @@ _SRC = os.path.join(os.path.dirname(__file__), "..", "src")
 if "--src" in sys.argv:  # another checkout's engine (side-by-side baselines)
     _SRC = sys.argv[sys.argv.index("--src") + 1]
 sys.path.insert(0, _SRC)
+
+# jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
+# in the child processes), whichever jaxleaf --src points at
+os.environ.setdefault("JAX_ENABLE_X64", "1")
 
 
 def tissue_stats(t):
@@ -80,6 +84,8 @@ def main(argv=None):
     ap.add_argument("--energy-threshold", type=float, default=None,
                     help="default: 1000 (virtualleaf) or 0.5 per node (per_node)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--dtype", default="float64", choices=["float64", "float32"],
+                    help="float dtype of the device state (mechanics)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--validate", action="store_true", help="validate() after every step")
     ap.add_argument("--out", default=None)
@@ -94,6 +100,7 @@ def main(argv=None):
 
     import jax
 
+    jax.config.update("jax_enable_x64", True)  # float64 state (jaxleaf needs it; older engines set it)
     if a.cache:
         jax.config.update("jax_compilation_cache_dir", a.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -136,8 +143,9 @@ def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
     t = jl.one_cell()
     params = jl.MechParams(lambda_length=100.0, T=1.0, mc_stepsize=0.4,
                            rel_perimeter_stiffness=2.0, energy_threshold=thr)
+    kw = {} if a.dtype == "float64" else {"dtype": getattr(jax.numpy, a.dtype)}
     sim = Simulation(t, params=params, mechanics=MechanicsOptions(criterion=a.criterion),
-                     seed=a.seed)
+                     seed=a.seed, **kw)
     advance = getattr(sim, "advance", None)  # engines before the device loop step one by one
     t0, c0 = time.perf_counter(), time.process_time()
     sweeps = proposals = steps = caps = 0
@@ -166,7 +174,7 @@ def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
         # (every compilation happens inside those device calls: take it out)
         "device_s": round(getattr(sim, "device_s", float("nan")) - compile_s[0], 3),
         "sweep_cap_hits": caps, "repacks": sim.n_packs, "criterion": a.criterion,
-        "energy_threshold": thr, "capacity": sim.capacity._asdict(),
+        "energy_threshold": thr, "dtype": a.dtype, "seed": a.seed, "capacity": sim.capacity._asdict(),
         "needed": needed_capacity(t)._asdict(),
         "backend": jax.default_backend(), "device": str(jax.devices()[0]),
         "engine": os.path.abspath(_SRC),

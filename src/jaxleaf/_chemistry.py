@@ -70,11 +70,21 @@ class ChemistryError(SimulationError):
     """The chemistry solve failed; the message names the step, the cells and the chemical."""
 
 
+def make_solver(solver) -> diffrax.AbstractSolver:
+    """The diffrax solver for ``solver``: a name of :data:`SOLVERS` (what scene and fit files
+    give) or a ``diffrax.AbstractSolver`` instance (used as it is)."""
+    return solver if isinstance(solver, diffrax.AbstractSolver) else SOLVERS[solver]()
+
+
 @dataclasses.dataclass(frozen=True)
 class SolverConfig:
-    """Static solver configuration (changing any of it recompiles)."""
+    """Static solver configuration (changing any of it recompiles).
 
-    solver: str = "tsit5"
+    ``solver``: a name of :data:`SOLVERS` or a ``diffrax.AbstractSolver`` instance, e.g.
+    ``diffrax.Kvaerno5(root_finder=...)`` (equinox modules compare by value, so an equal
+    instance reuses the compiled solve)."""
+
+    solver: str | diffrax.AbstractSolver = "tsit5"
     rtol: float = 1e-6
     atol: float = 1e-8
     max_steps: int = 4096
@@ -82,12 +92,17 @@ class SolverConfig:
     fixed: bool = False  # constant step size ``dt0`` (no error control), e.g. order tests
 
     def __post_init__(self):
-        if self.solver not in SOLVERS:
+        if isinstance(self.solver, diffrax.AbstractSolver):
+            pass
+        elif not isinstance(self.solver, str):
+            raise ValueError(f"solver must be a name ({', '.join(SOLVERS)}) or a "
+                             f"diffrax.AbstractSolver instance, got {type(self.solver).__name__}")
+        elif self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
         if self.convention not in CONVENTIONS:
             raise ValueError(f"unknown convention {self.convention!r}; choose one of "
                              f"{', '.join(CONVENTIONS)}")
-        if self.solver == "euler" and not self.fixed:
+        if (self.solver == "euler" or isinstance(self.solver, diffrax.Euler)) and not self.fixed:
             raise ValueError("solver 'euler' has no error estimate: give a fixed step (fixed_dt)")
 
 
@@ -208,7 +223,7 @@ def solve_raw(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None, saveat=None, 
     ``RecursiveCheckpointAdjoint`` (the fits pass others). Returns ``(solution, ok)``, ``ok``
     meaning: the solver succeeded and every live saved value is finite."""
     field = VectorField(cfg.convention)
-    solver = SOLVERS[cfg.solver]()
+    solver = make_solver(cfg.solver)
     if cfg.fixed:
         controller = diffrax.ConstantStepSize()
     else:
@@ -271,17 +286,19 @@ def _integrate_jit(model, state, fields, chem, wall_chem, t0, t1, dt0, cfg):
 
 
 def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
-              fields: dict | None = None, solver: str = "tsit5", rtol: float = 1e-6,
-              atol: float = 1e-8, max_steps: int = 4096, convention: str = "physical",
-              dt0: float | None = None, fixed_dt: float | None = None) -> ChemSolution:
+              fields: dict | None = None, solver: str | diffrax.AbstractSolver = "tsit5",
+              rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
+              convention: str = "physical", dt0: float | None = None,
+              fixed_dt: float | None = None) -> ChemSolution:
     """Solve the reaction-transport ODE of ``model`` on the fixed tissue ``state`` from ``t0`` to
     ``t1``; pure and differentiable (``jax.grad`` / ``eqx.filter_grad`` w.r.t. the model's
     parameters, ``chem``, ``wall_chem``; ``jax.vmap`` over stacked models).
 
     ``chem`` ``(C, n_chem)`` / ``wall_chem`` ``(W, 2, nw)`` default to the state's. ``fields``: the
     model's ``cell_fields`` as padded ``(C,)`` arrays. The tissue's geometry is frozen. Solver
-    options as in :class:`SolverConfig`; no error is raised here: check ``ok`` (under ``vmap`` it
-    is elementwise). Gradients use diffrax's ``RecursiveCheckpointAdjoint``.
+    options as in :class:`SolverConfig` (``solver``: a name or a ``diffrax.AbstractSolver``);
+    no error is raised here: check ``ok`` (under ``vmap`` it is elementwise). Gradients use
+    diffrax's ``RecursiveCheckpointAdjoint``.
     """
     cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol), max_steps=int(max_steps),
                        convention=convention, fixed=fixed_dt is not None)
@@ -357,7 +374,8 @@ class Chemistry:
         model: a model (:mod:`jaxleaf.models`).
         rd_dt: time integrated per growth step (VirtualLeaf ``rd_dt``).
         rtol, atol: PID controller tolerances (masked RMS norm over live entries).
-        solver: "tsit5" (default), "dopri5", "dopri8", "kvaerno5" (stiff), ...
+        solver: "tsit5" (default), "dopri5", "dopri8", "kvaerno5" (stiff), ... (:data:`SOLVERS`,
+            the names a scene file takes), or a ``diffrax.AbstractSolver`` instance.
         max_steps: bound on solver steps per growth step; exceeding it raises ChemistryError.
         convention: "physical" (concentrations, flux / area) or "virtualleaf" (no division by area).
         dilution: rescale concentrations by growth (amounts carried); default on for "physical".
@@ -373,9 +391,9 @@ class Chemistry:
                     "convention", "dilution")
 
     def __init__(self, model: AbstractModel, rd_dt: float = 1.0, rtol: float = 1e-6,
-                 atol: float = 1e-8, solver: str = "tsit5", max_steps: int = 4096,
-                 convention: str = "physical", dilution: bool | None = None,
-                 dt0: float | None = None):
+                 atol: float = 1e-8, solver: str | diffrax.AbstractSolver = "tsit5",
+                 max_steps: int = 4096, convention: str = "physical",
+                 dilution: bool | None = None, dt0: float | None = None):
         self.model = model
         self.rd_dt = float(rd_dt)
         self.cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol),

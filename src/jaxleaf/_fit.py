@@ -505,11 +505,19 @@ def loss_weights(tg: Targets, loss: str) -> Targets:
 
 
 # ====================================================================== forward models
-def _solve(model, ctx, y0, t0, ts, cfg: SolverConfig, adjoint: str):
+def make_adjoint(adjoint) -> diffrax.AbstractAdjoint:
+    """The diffrax adjoint for ``adjoint``: a name of :data:`ADJOINTS` (what fit files give) or a
+    ``diffrax.AbstractAdjoint`` instance (used as it is)."""
+    if isinstance(adjoint, diffrax.AbstractAdjoint):
+        return adjoint
+    return ADJOINTS[adjoint]()
+
+
+def _solve(model, ctx, y0, t0, ts, cfg: SolverConfig, adjoint):
     """The engine's solve (:func:`jaxleaf._chemistry.solve_raw`) saving at ``ts`` with a
     selectable adjoint. Returns ``((chem (T, C, n), wall (T, W, 2, nw)), ok)``."""
     sol, ok = solve_raw(model, ctx, y0, t0, ts[-1], cfg, saveat=diffrax.SaveAt(ts=ts),
-                        adjoint=ADJOINTS[adjoint]())
+                        adjoint=make_adjoint(adjoint))
     return sol.ys, ok
 
 
@@ -523,7 +531,7 @@ class FixedTissue(eqx.Module):
     t0: jnp.ndarray
     ts: jnp.ndarray
 
-    def predict(self, model, cfg: SolverConfig, adjoint: str):
+    def predict(self, model, cfg: SolverConfig, adjoint):
         """``(chem (T, C, n), ok)``."""
         state = jax.lax.stop_gradient(self.state)
         with jax.named_scope("fit.fixed_solve"):
@@ -549,7 +557,7 @@ class Replay(eqx.Module):
     chem0: jnp.ndarray  # (C, n)
     wall0: jnp.ndarray  # (W, 2, nw)
 
-    def predict(self, model, cfg: SolverConfig, adjoint: str):
+    def predict(self, model, cfg: SolverConfig, adjoint):
         C, n = self.chem0.shape
 
         def body(carry, x):
@@ -791,7 +799,7 @@ def _build_history(records, post, cap, chem: Chemistry) -> GrowthHistory:
 
 
 def replay(model: AbstractModel, history: GrowthHistory, cfg: SolverConfig | None = None,
-           adjoint: str = "recursive"):
+           adjoint: str | diffrax.AbstractAdjoint = "recursive"):
     """The chemistry replayed over a recorded history: ``(chem (K + 1, C, n), ok)``."""
     cfg = cfg or SolverConfig()
     return _predict_jit(canonical_model(model), history.replay, cfg, adjoint)
@@ -812,7 +820,7 @@ class Problem(eqx.Module):
     specs: tuple = eqx.field(static=True)
     cfg: SolverConfig = eqx.field(static=True)
     loss: str = eqx.field(static=True, default="mse")
-    adjoint: str = eqx.field(static=True, default="recursive")
+    adjoint: str | diffrax.AbstractAdjoint = eqx.field(static=True, default="recursive")
     huber_delta: float = eqx.field(static=True, default=1.0)
     log_eps: float = eqx.field(static=True, default=1e-12)
 
@@ -1247,8 +1255,10 @@ def setup(model: AbstractModel, tissue_or_history, data, params, bounds=None, *,
     """Validate everything and build ``(problem, targets)`` (see :func:`fit` for the args)."""
     if loss not in LOSSES:
         raise FitError(f"unknown loss {loss!r}; allowed: {', '.join(LOSSES)}", "fit.loss")
-    if adjoint not in ("recursive", "direct"):
-        raise FitError(f"unknown adjoint {adjoint!r}; allowed: recursive, direct", "fit.adjoint")
+    if not isinstance(adjoint, diffrax.AbstractAdjoint) and adjoint not in ("recursive",
+                                                                           "direct"):
+        raise FitError(f"unknown adjoint {adjoint!r}; allowed: recursive, direct or a "
+                       "diffrax.AbstractAdjoint instance", "fit.adjoint")
     model = canonical_model(model)
     specs = param_specs(model, params, bounds)
     try:
@@ -1492,10 +1502,12 @@ def fit(model: AbstractModel, tissue_or_history, data, params, bounds: dict | No
         gtol: float = GTOL, xtol: float = XTOL, learning_rate: float | Callable = 0.05,
         schedule: str | None = "warmup_cosine", warmup_steps: int | None = None,
         end_fraction: float = 0.01, clip: float | None = 1.0, tol: float | None = 1e-8,
-        patience: int | None = None, loss_tol: float | None = None, adjoint: str = "recursive",
+        patience: int | None = None, loss_tol: float | None = None,
+        adjoint: str | diffrax.AbstractAdjoint = "recursive",
         chemistry: Chemistry | None = None, fields: dict | None = None, t0: float | None = None,
-        solver: str | None = None, rtol: float | None = None, atol: float | None = None,
-        max_steps: int | None = None, convention: str | None = None, huber_delta: float = 1.0,
+        solver: str | diffrax.AbstractSolver | None = None, rtol: float | None = None,
+        atol: float | None = None, max_steps: int | None = None, convention: str | None = None,
+        huber_delta: float = 1.0,
         uncertainty: bool = True, profile=(), profile_points: int = 13,
         progress: bool = False, stream=None, capacity=None) -> FitResult:
     """Fit ``params`` of ``model`` to ``data`` through the chemistry solve.
@@ -1527,10 +1539,12 @@ def fit(model: AbstractModel, tissue_or_history, data, params, bounds: dict | No
             "stalled" when the best loss improved by less than ``tol`` (relative) over
             ``patience`` steps (default ``max(50, steps // 5)``); ``loss_tol``: stop once the
             loss is below it. Neither counts as converged: the convergence test decides.
-        adjoint: "recursive" (diffrax RecursiveCheckpointAdjoint, default) or "direct", for the
-            reverse-mode gradients of BFGS and optax (LM and the uncertainty use forward mode).
+        adjoint: "recursive" (diffrax RecursiveCheckpointAdjoint, default), "direct" or a
+            ``diffrax.AbstractAdjoint`` instance, for the reverse-mode gradients of BFGS and
+            optax (LM and the uncertainty use forward mode).
         chemistry: a :class:`Chemistry` for solver options and fields (else solver, rtol, atol,
-            max_steps, convention or the defaults); fields: padded ``cell_fields`` instead.
+            max_steps, convention or the defaults; ``solver`` a name or a
+            ``diffrax.AbstractSolver``); fields: padded ``cell_fields`` instead.
         uncertainty: compute the Gauss-Newton standard errors and correlations (flagged
             unreliable unless converged).
         profile: names of fitted parameters to profile (:func:`jaxleaf._fit_profile.profile`,

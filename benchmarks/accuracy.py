@@ -53,6 +53,10 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 
 import numpy as np  # noqa: E402
 
+# jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
+# in the child processes), whichever jaxleaf --src points at
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
 HERE = Path(__file__).resolve().parent
 
 

@@ -22,6 +22,10 @@ import subprocess
 import sys
 import time
 
+# jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
+# in the child processes), whichever jaxleaf --src points at
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
 
 def one(adjoint: str, n: int, repeats: int) -> dict:
     import equinox as eqx

@@ -26,6 +26,10 @@ import subprocess
 import sys
 import time
 
+# jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
+# in the child processes), whichever jaxleaf --src points at
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
 
 def one(cells: int, repeats: int) -> dict:
     import equinox as eqx

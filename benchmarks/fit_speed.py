@@ -25,6 +25,10 @@ import sys
 import time
 from pathlib import Path
 
+# jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
+# in the child processes), whichever jaxleaf --src points at
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
 REPO = Path(__file__).resolve().parents[1]
 
 SOLVERS = {

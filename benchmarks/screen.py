@@ -52,6 +52,10 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 
+# jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
+# in the child processes), whichever jaxleaf --src points at
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 LEAF = None
 for cand in (os.path.join(ROOT, "..", "shared", "virtualleaf-leaves", "tutorial3_init.xml"),

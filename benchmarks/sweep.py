@@ -28,6 +28,10 @@ if "--src" in sys.argv:  # another checkout's engine (side-by-side baselines)
     _SRC = sys.argv[sys.argv.index("--src") + 1]
 sys.path.insert(0, _SRC)
 
+# jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
+# in the child processes), whichever jaxleaf --src points at
+os.environ.setdefault("JAX_ENABLE_X64", "1")
+
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -265,6 +265,9 @@ def _write_lines(lines: list[str]) -> None:
 
 
 def main(argv: list[str]) -> int:
+    import jaxleaf
+
+    jaxleaf.enable_x64()  # the scenes run in float64, as `jaxleaf run` does
     if "--values" in argv:
         names = [a for a in argv if a != "--values"] or list(VALUES)
         unknown = [n for n in names if n not in VALUES]

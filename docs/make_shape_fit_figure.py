@@ -50,6 +50,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--points", type=int, default=15)
     a = ap.parse_args(argv)
+    import jaxleaf
+
+    jaxleaf.enable_x64()  # the fit is float64 only, as with `jaxleaf fit`
     import equinox as eqx
     import jax.numpy as jnp
     import matplotlib

@@ -7,9 +7,9 @@ import jax
 import numpy as np
 import pytest
 
-import jaxleaf  # noqa: F401  (enables x64)
+import jaxleaf
 
-jax.config.update("jax_enable_x64", True)
+jaxleaf.enable_x64()  # before any array: importing jaxleaf leaves JAX's precision alone
 
 # No persistent compilation cache in the test process: in-process `jaxleaf ... main()` calls would
 # otherwise switch on the user's (~/.cache/jaxleaf/jax) for every later test, which then wrote

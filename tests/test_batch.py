@@ -153,6 +153,7 @@ import json, sys
 import numpy as np
 import jax
 import jaxleaf
+jaxleaf.enable_x64()
 from jaxleaf._batch import BatchSimulation, integrate_batch
 sys.path.insert(0, sys.argv[1])
 from test_batch import CAP, GROW, chem_members, scene

@@ -424,6 +424,7 @@ def test_mechanics_only_never_imports_chemistry(tmp_path):
     code = textwrap.dedent(f"""
         import sys
         import jaxleaf
+        jaxleaf.enable_x64()
         def chem_modules():
             return {{m for m in sys.modules if m in ("jaxleaf._chemistry", "diffrax")
                     or m.startswith("jaxleaf.models")}}

@@ -1,25 +1,39 @@
 """jaxleaf: a JAX-vectorised, differentiable re-implementation of VirtualLeaf (Merks et al. 2011).
 
-Importing jaxleaf enables 64-bit floats in JAX (``jax_enable_x64``): the chemistry, fitting and the
-energy tests need them. Scenes can still run in float32 (``[run] dtype = "float32"``).
+64-bit floats: jaxleaf's default precision is float64, which JAX has off by default. Call
+``jaxleaf.enable_x64()`` once, right after ``import jaxleaf`` and before any JAX array is created
+(importing jaxleaf changes no JAX setting); without it, anything that needs float64 (a float64
+scene or Simulation, ``pack``, the fits, ``equilibrium``) raises :class:`SimulationError` saying
+so. A float32 scene (``[run] dtype = "float32"``) runs without it. The ``jaxleaf`` command calls
+it itself::
 
-Public surface (everything else is private and may change):
+    import jaxleaf as jl
+    jl.enable_x64()
+    result = jl.run(jl.load_scene("configs/demo.toml"))
+
+Public surface (everything else is private and may change; ``jaxleaf.__all__`` lists it):
+- precision: ``enable_x64``;
 - tissues: :class:`Tissue` (host, numpy), :class:`TissueState` (padded device pytree), ``pack``,
   ``unpack_into``, constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``,
   ``random_tissue``;
-- mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`;
-- chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry``, ``models``;
+- scenes: ``load_scene``, :class:`Scene`, ``run``, :class:`Result`, ``stats``;
+- mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`,
+  :class:`ConstantGrowth`, :class:`Housekeeping`;
+- chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry`` (``solver``: a name or a
+  ``diffrax.AbstractSolver``), ``models`` (``MODELS``, ``get_model``; model-writing helpers in
+  :mod:`jaxleaf.models`);
 - screening: ``screen``, ``load_screen``, :class:`BatchSimulation`, ``integrate_batch``,
   ``use_host_devices``;
-- fitting: ``fit``, ``fit_batch``, ``record_history``, :class:`FitResult`; mechanical
-  equilibrium with implicit gradients: ``equilibrium``, :class:`EquilibriumSolver`;
-- files: ``read_snapshot``/``write_snapshot``, ``read_leafml``/``write_leafml``, ``write_vtu``,
-  ``write_pvd``, ``write_cell_csv``, ``write_wall_csv``.
+- fitting: ``fit``, ``fit_batch`` (``adjoint``: a name or a ``diffrax.AbstractAdjoint``),
+  ``record_history``, :class:`FitResult`, ``read_data``, ``synthetic_columns``,
+  ``write_data_csv``; cell shapes: ``fit_shape``, ``synthetic_shape_columns``,
+  ``read_shape_data``; mechanical equilibrium with implicit gradients: ``equilibrium``,
+  :class:`EquilibriumSolver`;
+- files and pictures: ``read_snapshot``/``write_snapshot``, ``read_leafml``/``write_leafml``,
+  ``convert``, ``write_vtu``, ``write_pvd``, ``write_cell_csv``, ``write_wall_csv``, ``render``,
+  ``write_movie``.
 """
 
-import jax as _jax
-
-_jax.config.update("jax_enable_x64", True)
 
 from ._batch import BatchSimulation as BatchSimulation, integrate_batch as integrate_batch
 from ._construct import grid as grid, hex_tissue as hex_tissue, one_cell as one_cell
@@ -29,9 +43,13 @@ from ._export import cell_table as cell_table, wall_table as wall_table
 from ._export import write_cell_csv as write_cell_csv, write_pvd as write_pvd
 from ._export import write_vtu as write_vtu, write_wall_csv as write_wall_csv
 from ._export import write_wall_vtu as write_wall_vtu
+from ._growth import ConstantGrowth as ConstantGrowth, Housekeeping as Housekeeping
 from ._leafml import LeafMLError as LeafMLError, map_parameters as map_parameters
 from ._leafml import read_leafml as read_leafml, write_leafml as write_leafml
+from ._leafml_cli import ConvertError as ConvertError, convert as convert
 from ._metropolis import relax as relax
+from ._precision import enable_x64 as enable_x64
+from ._render import render as render, write_movie as write_movie
 from ._simulate import MechanicsOptions as MechanicsOptions, Simulation as Simulation
 from ._simulate import SimulationError as SimulationError, TopologyOptions as TopologyOptions
 from ._snapshot import SnapshotError as SnapshotError
@@ -49,6 +67,9 @@ _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate
          "solve_chemistry": "._chemistry", "models": ".models", "MODELS": ".models",
          "get_model": ".models", "fit": "._fit", "fit_batch": "._fit", "FitError": "._fit",
          "FitResult": "._fit", "GrowthHistory": "._fit", "record_history": "._fit",
+         "read_data": "._fit", "synthetic_columns": "._fit", "write_data_csv": "._fit",
+         "fit_shape": "._fit_shape", "synthetic_shape_columns": "._fit_shape",
+         "read_shape_data": "._fit_shape",
          "screen": "._screen", "load_screen": "._screen", "ScreenError": "._screen",
          "ScreenSpec": "._screen", "ScreenResult": "._screen",
          "use_host_devices": "._screen", "equilibrium": "._equilibrium",
@@ -63,4 +84,15 @@ def __getattr__(name):
         return mod if name == "models" else getattr(mod, name)
     raise AttributeError(f"module 'jaxleaf' has no attribute {name!r}")
 
+
 __version__ = "0.1.0"
+
+#: Every public name, eager and lazy (``from jaxleaf import *`` imports the lazy ones too, and so
+#: loads diffrax).
+__all__ = sorted(
+    [n for n in globals() if not n.startswith("_") and n != "annotations"] + list(_LAZY))
+
+
+def __dir__():
+    # the lazy names are not module globals until first use: list them for dir() and IDEs
+    return sorted(set(globals()) | set(_LAZY))

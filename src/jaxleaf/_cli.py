@@ -351,6 +351,9 @@ def main(argv: list | None = None) -> int:
 
     Ctrl-C anywhere (also inside the subcommands of :data:`EXTERNAL`, which may say what they
     saved themselves) ends with one line and status 130; a closed stdout with status 141."""
+    from ._precision import enable_x64
+
+    enable_x64()  # a command runs in float64, as every scene's default dtype needs
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
         code = _dispatch(argv)

@@ -50,6 +50,7 @@ import numpy as np
 from ._energy import Hamiltonian, MechParams
 from ._geometry import cell_sums
 from ._metropolis import _orient
+from ._precision import require_x64
 from ._state import TissueState
 
 #: Per-cell state fields that enter H and are differentiated.
@@ -407,6 +408,8 @@ class EquilibriumSolver(eqx.Module):
 
     @classmethod
     def for_state(cls, state: TissueState, ham: Hamiltonian | None = None, **opts):
+        # gtol 1e-9 and cg_rtol 1e-11 are below float32 round-off: no float32 equilibrium
+        require_x64("jaxleaf.equilibrium (Newton-CG to gtol 1e-9)")
         ham = ham or Hamiltonian.from_names(["area", "wall_springs"])
         return cls(ham=ham, opts=Options(**opts), gauge=gauge_of(state),
                    tables=simple_tables(state))

@@ -77,6 +77,7 @@ import optax
 
 from ._chemistry import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
 from ._fit_solve import GTOL, XTOL, Convergence
+from ._precision import require_x64
 from ._state import TissueState, pack
 from ._tissue import Tissue, polygon_moments
 from .models._base import AbstractModel
@@ -1253,6 +1254,7 @@ def setup(model: AbstractModel, tissue_or_history, data, params, bounds=None, *,
           solver=None, rtol=None, atol=None, max_steps=None, convention=None, capacity=None,
           huber_delta=1.0):
     """Validate everything and build ``(problem, targets)`` (see :func:`fit` for the args)."""
+    require_x64("jaxleaf.fit")  # before the model's parameters are cast: fits are float64 only
     if loss not in LOSSES:
         raise FitError(f"unknown loss {loss!r}; allowed: {', '.join(LOSSES)}", "fit.loss")
     if not isinstance(adjoint, diffrax.AbstractAdjoint) and adjoint not in ("recursive",
@@ -1971,6 +1973,9 @@ def _main(argv=None) -> int:
     p.add_argument("--make-synthetic", metavar="FIT.toml", required=True,
                    help="write the data file of FIT.toml from its [synthetic] section")
     a = p.parse_args(argv)
+    from jaxleaf import enable_x64
+
+    enable_x64()  # the synthetic data are made by float64 solves
     # Run as ``python -m jaxleaf._fit`` this module is ``__main__``: use the package's classes.
     from jaxleaf._fit import FitError as _FitError
     from jaxleaf._fit_cli import make_synthetic

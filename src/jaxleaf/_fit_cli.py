@@ -460,6 +460,9 @@ def _err(msg: str, code: int = 2) -> int:
 
 def main(argv=None) -> int:
     """``jaxleaf fit FIT.toml [--out DIR] [--set section.key=value] [--quiet]``."""
+    from ._precision import enable_x64
+
+    enable_x64()  # a command runs in float64, as every scene's default dtype needs
     ap = argparse.ArgumentParser(prog="jaxleaf fit",
                                  description="Fit model parameters to measured concentrations.")
     ap.add_argument("fitfile", help="fit file (configs/fit_*.toml)")

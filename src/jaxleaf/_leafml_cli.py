@@ -318,6 +318,9 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list | None = None) -> int:
     """``jaxleaf convert`` entry point (see the module docstring); returns the exit status."""
+    from ._precision import enable_x64
+
+    enable_x64()  # a command runs in float64, as every scene's default dtype needs
     argv = list(sys.argv[1:] if argv is None else argv)
     p = _parser()
     try:

@@ -563,8 +563,12 @@ class Scene:
         """Build the :class:`jaxleaf._simulate.Simulation` (only the enabled effects)."""
         import jax.numpy as jnp
 
+        from ._precision import require_x64
         from ._simulate import Simulation
 
+        dtype = jnp.float32 if self.data["run"]["dtype"] == "float32" else jnp.float64
+        # before the model's parameter arrays are made (they would be float32)
+        require_x64(f"{self.path or 'the scene'} (run.dtype = \"float64\")", dtype)
         tissue = self.initial_tissue() if tissue is None else tissue
         chem = self.chemistry(tissue)
         return Simulation(
@@ -575,7 +579,7 @@ class Scene:
             housekeeping=self.housekeeping(chem),
             chemistry=chem,
             seed=self.seed,
-            dtype=jnp.float32 if self.data["run"]["dtype"] == "float32" else jnp.float64,
+            dtype=dtype,
         )
 
 

@@ -983,6 +983,17 @@ def local_workers(scheduler: str) -> int | None:
     return int(n)
 
 
+def _run_batch_on_worker(x64: bool, spec: ScreenSpec, members: list, out: str | None) -> list:
+    """:func:`run_batch` on a Dask worker, in the client's precision (``x64``): a worker process
+    never ran ``jaxleaf``'s entry point nor the user's :func:`jaxleaf.enable_x64`, and its rows
+    must equal the ones the client would compute."""
+    if x64:
+        from ._precision import enable_x64
+
+        enable_x64()
+    return run_batch(spec, members, out)
+
+
 def _client_for(scheduler, pin: bool = True, cache_dir: str | None = None):
     """``(client, cluster)`` for ``scheduler`` (``cluster`` only when started here, to close).
     Local workers are pinned (``pin``) and use ``cache_dir`` (default: this process's JAX
@@ -1066,8 +1077,11 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
         else:
             from dask.distributed import as_completed
 
-            futs = [client.submit(run_batch, spec, b, None if out is None else str(out),
-                                  pure=False) for b in batches]
+            from ._precision import x64_enabled
+
+            futs = [client.submit(_run_batch_on_worker, x64_enabled(), spec, b,
+                                  None if out is None else str(out), pure=False)
+                    for b in batches]
             for fut in as_completed(futs):
                 for row in fut.result():
                     on_row(row)

@@ -21,6 +21,9 @@ def _err(msg: str, code: int = 2) -> int:
 
 
 def main(argv: list | None = None) -> int:
+    from ._precision import enable_x64
+
+    enable_x64()  # a command runs in float64, as every scene's default dtype needs
     p = argparse.ArgumentParser(prog="jaxleaf screen",
                                 description="Run a scene over a sample of parameters and seeds.")
     p.add_argument("screen", help="screen file (configs/screen_*.toml)")

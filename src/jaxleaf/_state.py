@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._colouring import assign_colours
+from ._precision import require_x64
 from ._tissue import Tissue
 
 
@@ -178,6 +179,8 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
     """
     if headroom < 1.0:
         raise ValueError(f"headroom must be >= 1, got {headroom}")
+    # float64 state with x64 off would become float32 arrays without a word
+    require_x64(f"a {np.dtype(dtype)} TissueState (pack)", dtype)
     need = needed_capacity(t)
     if cap is None or any(n > c for n, c in zip(need, cap)):
         # Overflow (or first pack): grow every capacity together with headroom, so a growing

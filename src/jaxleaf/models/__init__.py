@@ -1,16 +1,31 @@
 """Chemistry/growth models, one file each, registered by name.
 
 ``MODELS = {name: class}``; :func:`get_model` looks one up (a clear error for an unknown name) and
-:func:`model_from_params` builds one from VirtualLeaf-named parameters. The interface is in
-:mod:`jaxleaf.models._base`.
+:func:`model_from_params` builds one from VirtualLeaf-named parameters.
+
+Writing a model (README "Writing a model", ``notebooks/write_a_model.ipynb``): subclass
+:class:`AbstractModel` (fields made with :func:`param`; device code sees :class:`CellView`,
+:class:`WallView` and returns :class:`WallRates` / :class:`Housekeeping`), with the host helpers
+:func:`set_chemicals`, :func:`margin_cells`, :func:`cell_centroids_host`,
+:func:`set_tip_source_walls`, :func:`wall_neighbours` and the wall types ``WALL_NORMAL``,
+``WALL_SOURCE``, ``WALL_SINK``; a PIN model can subclass :class:`PinModel`.
 """
 
 from .._growth import Housekeeping as Housekeeping
+from ._base import WALL_NORMAL as WALL_NORMAL
+from ._base import WALL_SINK as WALL_SINK
+from ._base import WALL_SOURCE as WALL_SOURCE
 from ._base import AbstractModel as AbstractModel
 from ._base import CellView as CellView
 from ._base import WallRates as WallRates
 from ._base import WallView as WallView
+from ._base import cell_centroids_host as cell_centroids_host
+from ._base import margin_cells as margin_cells
 from ._base import param as param
+from ._base import set_chemicals as set_chemicals
+from ._base import set_tip_source_walls as set_tip_source_walls
+from ._base import wall_neighbours as wall_neighbours
+from ._pin import PinModel as PinModel
 from .auxin_growth import AuxinGrowth as AuxinGrowth
 from .cell_types import CellTypes as CellTypes
 from .diffusion import Diffusion as Diffusion
@@ -38,3 +53,10 @@ def get_model(name: str) -> type[AbstractModel]:
 def model_from_params(name: str, params: dict | None = None) -> AbstractModel:
     """``get_model(name).from_params(params)``."""
     return get_model(name).from_params(dict(params or {}))
+
+
+
+__all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "Housekeeping", "param",
+           "PinModel", "set_chemicals", "margin_cells", "cell_centroids_host",
+           "set_tip_source_walls", "wall_neighbours", "WALL_NORMAL", "WALL_SOURCE", "WALL_SINK",
+           "MODELS", "get_model", "model_from_params", *sorted(c.__name__ for c in MODELS.values())]

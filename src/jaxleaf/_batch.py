@@ -265,9 +265,10 @@ def _signature(sim) -> tuple:
 class _HostView:
     """The dynamic arrays of one member as numpy (what :func:`unpack_into` reads)."""
 
-    def __init__(self, pos, chem, target_area, wall_chem, time):
+    def __init__(self, pos, chem, target_area, wall_chem, time, he_stiffness, he_base_length):
         self.pos, self.chem, self.target_area = pos, chem, target_area
         self.wall_chem, self.time = wall_chem, time
+        self.he_stiffness, self.he_base_length = he_stiffness, he_base_length
 
 
 class BatchSimulation:
@@ -425,18 +426,20 @@ class BatchSimulation:
             batch, divide = _housekeep_batch(put(rules), put(batch), put(bases))
             divide = np.asarray(divide)
         self._batch = batch
-        fetch = [batch.pos, batch.chem, batch.target_area, batch.time, batch.cell_type]
+        fetch = [batch.pos, batch.chem, batch.target_area, batch.time, batch.cell_type,
+                 batch.he_stiffness, batch.he_base_length]
         if self.sims[run[0]].tissue.n_wall_chem:
             fetch.append(batch.wall_chem)
         host = jax.device_get(fetch)
-        wall_chem = host[5] if len(host) > 5 else np.zeros((len(slots), 0))
+        wall_chem = host[7] if len(host) > 7 else np.zeros((len(slots), 0))
         out, changed_rows = {}, {}
         regrow = False
         for m in run:
             if m in bad:
                 continue
             j = first[m]
-            view = _HostView(host[0][j], host[1][j], host[2][j], wall_chem[j], host[3][j])
+            view = _HostView(host[0][j], host[1][j], host[2][j], wall_chem[j], host[3][j],
+                             host[5][j], host[6][j])
             try:
                 n_done = len(stats[m]) if stats is not None else 1
                 recs, new_state = self._host_step(m, view, host[4][j],
@@ -518,6 +521,8 @@ class BatchSimulation:
                                   tuple(sorted(opts.items())), self.mode, self._mesh.mesh)
             batch = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), batch,
                                 (out.pos, out.target_area, out.cell_type))
+            if out.base_length is not None:  # wall elements grew plastically
+                batch = eqx.tree_at(lambda s: s.he_base_length, batch, out.base_length)
             h = jax.device_get((out.reason, out.n_steps, out.sweeps, out.proposals,
                                 out.accepted, out.hit_cap, out.partial))
             reason, nst, sw, pr, ac, cap, part_h = h

@@ -36,6 +36,13 @@ Per-cell attributes kept in ``tissue.cell``: ``target_area``, ``target_length``,
 ``fixed``, ``pin_fixed``, ``dead``, ``source`` (int32 0/1), ``div_counter`` (int32),
 ``boundary_type`` (int32 index into :data:`BOUNDARY_TYPES`, VirtualLeaf's cell ``boundary``); any
 other numeric or boolean attribute under its own name. ``area`` and ``at_boundary`` are derived.
+
+Wall elements (VirtualLeaf2021): a cell's ``<node n stiffness base_length>`` holds the values of
+the element from that node to the next node of the ring; they go to ``tissue.elements`` and are
+written back the same way (``nan`` = unset). VirtualLeaf2021 itself does not read them back: its
+``Cell::XMLRead`` (src/GUI/qtxmlwrite.cpp) applies a value only when it is NaN
+(``if (std::isnan(tmp_stiffness[i]))``), so a loaded element is always unset there; jaxleaf reads
+the values. :func:`mechanics_terms` maps ``compatibility_level`` to jaxleaf's energy effects.
 """
 
 from __future__ import annotations
@@ -211,6 +218,24 @@ def map_parameters(params: dict, source=None, warn: bool = True):
     return known, unknown
 
 
+#: VirtualLeaf2021's ``compatibility_level`` bit that switches on its wall-element mechanics
+#: (src/GUI/mesh.h ``WALL_STIFFNESS_HAMILTONIAN``); its default is 0xFFFF
+#: (src/Library/parameter.cpp), so a file without the parameter asks for it.
+WALL_STIFFNESS_HAMILTONIAN = 1
+
+
+def mechanics_terms(params: dict) -> tuple:
+    """The energy effects a VirtualLeaf file's parameters ask for: ``("area",
+    "wall_elements")`` when its ``compatibility_level`` (default 0xFFFF) has the
+    ``WALL_STIFFNESS_HAMILTONIAN`` bit, else the classic ``("area", "wall_springs")``
+    (``compatibility_level`` 0). A tissue without element values has the same energy either way
+    (:class:`jaxleaf._energy.WallElements`). VirtualLeaf's other bit (2, wall sliding) is not
+    in jaxleaf. Add ``"cell_length"`` yourself where the file's ``lambda_celllength`` is set."""
+    level = int(params.get("compatibility_level", 0xFFFF))
+    spring = "wall_elements" if level & WALL_STIFFNESS_HAMILTONIAN else "wall_springs"
+    return ("area", spring)
+
+
 def _cyclic_equal(a: list, b: list) -> bool:
     if len(a) != len(b) or not a:
         return len(a) == len(b)
@@ -276,6 +301,23 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
     cell_els = by_index
     rings = [[r.ref(n, "n", f"cell {ci}", N, "node") for n in c.findall("node")]
              for ci, c in enumerate(cell_els)]
+    # Per-element values (VirtualLeaf2021): <node n stiffness base_length> of a cell is the
+    # element from that node to the next one of the ring (src/GUI/qtxmlwrite.cpp
+    # Cell::XMLAddCore); "nan" is VirtualLeaf's "unset".
+    elements = {}
+    for ci, c in enumerate(cell_els):
+        ring = rings[ci]
+        for i, n in enumerate(c.findall("node")):
+            if n.get("stiffness") is None and n.get("base_length") is None:
+                continue
+            vals = []
+            for a in ("stiffness", "base_length"):
+                x = n.get(a)
+                try:
+                    vals.append(float(x) if x is not None else np.nan)
+                except ValueError:
+                    raise r.err(f"cell {ci} node {i}: {a}={x!r} is not a number") from None
+            elements[(ring[i], ring[(i + 1) % len(ring)])] = tuple(vals)
     bp_el = cells_el.find("boundary_polygon")
     bp = None
     if bp_el is not None:
@@ -291,6 +333,7 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
         warn_once("cw", "cell rings are stored clockwise; reversed to counter-clockwise")
         rings = [g[::-1] for g in rings]
         bp = bp[::-1] if bp is not None else None
+        elements = {(b, a): v for (a, b), v in elements.items()}
     elif np.any(areas < 0) and np.any(areas > 0):
         bad = int(np.nonzero(areas < 0)[0][0]) if np.sum(areas < 0) <= np.sum(areas > 0) else int(
             np.nonzero(areas > 0)[0][0])
@@ -392,7 +435,7 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
     base_area = r.float(cells_el, "base_area", "<cells>", default=0.0)
     t = Tissue(pos=pos, cells=rings, node_fixed=fixed, node_sam=sam, cell=cell, chem=chem,
                chem_names=names, wall_chem_names=wnames, base_area=base_area,
-               time=r.float(root, "simtime", "<leaf>", default=0.0))
+               time=r.float(root, "simtime", "<leaf>", default=0.0), elements=elements)
     try:
         t.validate()
     except TissueError as e:
@@ -559,8 +602,14 @@ def write_leafml(path, tissue: Tissue, params: dict | None = None) -> Path:
             v = cf[k][c]
             a[k] = str(int(v)) if np.asarray(v).dtype.kind in "iub" else _fmt(v)
         el = ET.SubElement(cells_el, "cell", a)
-        for n in tissue.cells[c]:
-            ET.SubElement(el, "node", n=str(n))
+        ring = tissue.cells[c]
+        for i, n in enumerate(ring):
+            ev = tissue.elements.get((n, ring[(i + 1) % len(ring)]))
+            if ev is None:
+                ET.SubElement(el, "node", n=str(n))
+            else:  # as VirtualLeaf2021 writes a node with a WallElement ("nan" when unset)
+                ET.SubElement(el, "node", n=str(n), stiffness=_fmt(ev[0]),
+                              base_length=_fmt(ev[1]))
         o = topo.offsets
         for v in ring_walls(range(o[c], o[c + 1])):
             ET.SubElement(el, "wall", w=str(v))

@@ -37,6 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._geometry import cell_areas
+from ._energy import plastic_base_length
 from ._metropolis import SafeCache, converged, sweep
 
 #: Exit reasons of :func:`grow_loop`.
@@ -76,6 +77,7 @@ class LoopOut(NamedTuple):
     reason: jnp.ndarray  # () int32: DONE | YIELD | DIVIDE | NONFINITE
     divide: jnp.ndarray  # (C,) bool cells to divide (reason DIVIDE)
     partial: Partial  # the unfinished step (reason YIELD)
+    base_length: jnp.ndarray | None = None  # (E,) wall-element base lengths (ham.needs_elements)
 
 
 def long_elements(state, pos, threshold):
@@ -134,10 +136,16 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
         ac: jnp.ndarray
         cap: jnp.ndarray
         en: jnp.ndarray
+        bl: jnp.ndarray | None  # wall-element base lengths, carried only when a term reads them
 
-    def with_dyn(c, pos):
-        return eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), state,
-                           (pos, c.ta, c.ct))
+    plastic = ham.needs_elements
+
+    def with_dyn(c, pos, bl=None):
+        st = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), state,
+                         (pos, c.ta, c.ct))
+        if plastic:
+            st = eqx.tree_at(lambda s: s.he_base_length, st, c.bl if bl is None else bl)
+        return st
 
     def cond(c):
         return (c.reason == DONE) & (c.k < max_steps)
@@ -147,13 +155,18 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
         do_sweep = ~part.pending
         skey = jax.random.fold_in(jax.random.fold_in(key, step0 + c.k), part.sweeps)
 
-        def run_sweep(pos, cache):
-            return sweep(with_dyn(c, pos), ham, params, pos, skey, proposal, check_simple, cache)
+        def run_sweep(pos, cache, bl):
+            st = with_dyn(c, pos)
+            if plastic:  # VirtualLeaf2021: Mesh::WallRelaxation before every DisplaceNodes
+                bl = plastic_base_length(st, params, pos)
+                st = with_dyn(c, pos, bl)
+            return sweep(st, ham, params, pos, skey, proposal, check_simple, cache) + (bl,)
 
-        def no_sweep(pos, cache):
-            return pos, cache, jnp.zeros((), dt), jnp.zeros((), i32), jnp.zeros((), i32)
+        def no_sweep(pos, cache, bl):
+            return pos, cache, jnp.zeros((), dt), jnp.zeros((), i32), jnp.zeros((), i32), bl
 
-        pos, cache, d, a, p = jax.lax.cond(do_sweep, run_sweep, no_sweep, c.pos, c.cache)
+        pos, cache, d, a, p, bl = jax.lax.cond(do_sweep, run_sweep, no_sweep, c.pos, c.cache,
+                                               c.bl)
         s = part.sweeps + do_sweep.astype(i32)
         conv = converged(criterion, d, n_mov, params.energy_threshold) & (s >= min_sweeps)
         capped = s >= max_sweeps
@@ -168,7 +181,7 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
         finish = ended & ~need_yield
 
         def end_step(c):
-            st = with_dyn(c, pos)
+            st = with_dyn(c, pos, bl)
             energy = ham.energy(st, params)
             finite = jnp.isfinite(energy) & jnp.all(
                 jnp.where(state.node_mask[:, None], jnp.isfinite(pos), True))
@@ -192,7 +205,7 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
             return c._replace(part=part,
                               reason=jnp.where(need_yield, YIELD, DONE).astype(i32))
 
-        return jax.lax.cond(finish, end_step, mid_step, c._replace(pos=pos, cache=cache))
+        return jax.lax.cond(finish, end_step, mid_step, c._replace(pos=pos, cache=cache, bl=bl))
 
     zk = jnp.zeros(K, i32)
     cache = SafeCache.unmeasured(state) if screen and check_simple else None
@@ -200,8 +213,9 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
              k=jnp.zeros((), i32),
              part=Partial(*[jnp.asarray(x) for x in partial]), reason=jnp.zeros((), i32),
              divide=jnp.zeros_like(state.cell_mask), sw=zk, pr=zk, ac=zk,
-             cap=jnp.zeros(K, bool), en=jnp.zeros(K, dt))
+             cap=jnp.zeros(K, bool), en=jnp.zeros(K, dt),
+             bl=state.he_base_length if plastic else None)
     c = jax.lax.while_loop(cond, body, init)
     return LoopOut(pos=c.pos, target_area=c.ta, cell_type=c.ct, n_steps=c.k, sweeps=c.sw,
                    proposals=c.pr, accepted=c.ac, hit_cap=c.cap, energy=c.en, reason=c.reason,
-                   divide=c.divide, partial=c.part)
+                   divide=c.divide, partial=c.part, base_length=c.bl)

@@ -46,7 +46,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._energy import Corner, Hamiltonian, MechParams
+from ._energy import Corner, Hamiltonian, MechParams, plastic_base_length
 from ._geometry import CellSums, cell_sums, edge_sums, reference_points
 from ._state import TissueState
 
@@ -178,10 +178,16 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     )
     csums = CellSums(*[None if v is None else v[cell] for v in sums])
     rps = params.rel_perimeter_stiffness
+    elem = {}
+    if ham.needs_elements:  # the per-element values of the corner's two elements
+        hcc = jnp.minimum(hc, E - 1)
+        hpc = jnp.minimum(state.he_previ[hcc], E - 1)
+        elem = dict(s_prev=state.he_stiffness[hpc], s_next=state.he_stiffness[hcc],
+                    bl_prev=state.he_base_length[hpc], bl_next=state.he_base_length[hcc])
     k = Corner(
         x=xr, x_new=xnr, xp=xpr, xn=xnnr, cell=cell, sums=csums, dsums=dsums,
         w_prev=jnp.where(state.col_corner_mprev[g], rps, 1.0),
-        w_next=jnp.where(state.col_corner_mnext[g], rps, 1.0),
+        w_next=jnp.where(state.col_corner_mnext[g], rps, 1.0), **elem,
     )
     dH = jax.ops.segment_sum(jnp.where(cmask, ham.corner_dH(state, params, k), 0.0), rank, S)
     # Geometric admissibility: no cell area may become non-positive ...
@@ -418,30 +424,43 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
         screen: skip that test where a :class:`SafeCache` shows it cannot fail (same decisions;
             off: the test in every colour, the reference the screen is tested against).
     Returns:
-        ``(state, RelaxStats)``.
+        ``(state, RelaxStats)``; with a term that ``needs_elements`` (``wall_elements``) the
+        state's ``he_base_length`` has grown plastically before every sweep.
     """
     # Work in the state's precision (a float32 state is not silently promoted by float64 params).
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.pos.dtype), params)
     n_mov = jnp.maximum(jnp.sum(state.node_mask & ~state.node_fixed), 1)
 
     cache = SafeCache.unmeasured(state) if screen and check_simple else None
+    # Wall-element mechanics: base lengths grow plastically before every sweep, as VirtualLeaf2021
+    # runs Mesh::WallRelaxation before every Mesh::DisplaceNodes (src/GUI/VirtualLeaf.cpp
+    # TIMESTEP); carried only when a term reads them.
+    plastic = ham.needs_elements
 
     def cond(c):
-        pos, cache, s, dh, last, na, npr, done = c
+        pos, cache, s, dh, last, na, npr, done = c[:8]
         return (s < max_sweeps) & ~done
 
     def body(c):
-        pos, cache, s, dh, last, na, npr, done = c
-        pos, cache, d, a, p = sweep(state, ham, params, pos, jax.random.fold_in(key, s),
+        pos, cache, s, dh, last, na, npr, done = c[:8]
+        st = state
+        if plastic:
+            st = eqx.tree_at(lambda t: t.he_base_length, state, c[8])
+            st = eqx.tree_at(lambda t: t.he_base_length, st, plastic_base_length(st, params, pos))
+        pos, cache, d, a, p = sweep(st, ham, params, pos, jax.random.fold_in(key, s),
                                     proposal, check_simple, cache)
         done = converged(criterion, d, n_mov, params.energy_threshold) & (s + 1 >= min_sweeps)
-        return pos, cache, s + 1, dh + d, d, na + a, npr + p, done
+        out = (pos, cache, s + 1, dh + d, d, na + a, npr + p, done)
+        return out + ((st.he_base_length,) if plastic else ())
 
     z = jnp.zeros((), jnp.int32)
     zf = jnp.zeros((), state.pos.dtype)
-    pos, _, s, dh, last, na, npr, done = jax.lax.while_loop(
-        cond, body, (state.pos, cache, z, zf, zf, z, z, jnp.zeros((), bool))
-    )
+    init = (state.pos, cache, z, zf, zf, z, z, jnp.zeros((), bool))
+    out = jax.lax.while_loop(cond, body, init + ((state.he_base_length,) if plastic else ()))
+    pos, _, s, dh, last, na, npr, done = out[:8]
     stats = RelaxStats(sweeps=s, proposals=npr, accepted=na, dH=dh, last_dH=last,
                        hit_cap=~done & (criterion != "fixed"))
-    return eqx.tree_at(lambda t: t.pos, state, pos), stats
+    state = eqx.tree_at(lambda t: t.pos, state, pos)
+    if plastic:
+        state = eqx.tree_at(lambda t: t.he_base_length, state, out[8])
+    return state, stats

@@ -198,6 +198,8 @@ class Simulation:
                 st = jax.device_get((r.sweeps, r.proposals, r.accepted, r.hit_cap, r.energy))
             state = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), state,
                                 (r.pos, r.target_area, r.cell_type))
+            if r.base_length is not None:  # wall elements grew plastically
+                state = eqx.tree_at(lambda s: s.he_base_length, state, r.base_length)
             self.state = state
             for i in range(ns):
                 sw, pr, ac = int(st[0][i]), int(st[1][i]), int(st[2][i])

@@ -23,6 +23,10 @@ array                    shape / dtype           meaning
 ``wall_type``            (W,) int32              0 normal, 1 aux_source, 2 aux_sink
 ``wall_has_state``       (W,) bool               the wall has an entry in ``tissue.wall_state``
 ``wall_has_type``        (W,) bool               the wall has an entry in ``tissue.wall_type``
+``element_stiffness``    (M,) float64            per directed wall element (the order of
+``element_base_length``  (M,) float64            ``cell_nodes``: node -> next node of the ring),
+                                                 ``tissue.elements``, NaN = unset; optional (a
+                                                 snapshot without them reads as all unset)
 ``base_area``, ``time``  () float64
 ``step``                 () int64
 ``format_version``       () int64
@@ -45,14 +49,14 @@ from pathlib import Path
 import numpy as np
 
 from ._atomic import atomic_write
-from ._tissue import Tissue, derive_topology
+from ._tissue import Tissue, derive_topology, element_values
 
 FORMAT_VERSION = 1
 
 # Tissue dataclass fields this format stores; a new public field must be added here (a test checks).
 STORED_FIELDS = frozenset(
     {"pos", "cells", "node_fixed", "node_sam", "cell", "chem", "chem_names", "wall_chem_names",
-     "wall_state", "wall_type", "base_area", "time", "step", "colour"}
+     "wall_state", "wall_type", "base_area", "time", "step", "colour", "elements"}
 )
 
 _REQUIRED = (
@@ -120,6 +124,9 @@ def _snapshot_arrays(tissue: Tissue, extra: dict | None) -> dict:
         "time": np.float64(tissue.time),
         "step": np.int64(tissue.step),
     }
+    if tissue.elements:
+        arrays["element_stiffness"], arrays["element_base_length"] = element_values(
+            tissue.elements, topo, tissue.n_nodes)
     for name, v in tissue.cell.items():
         if name in ("type", "offsets", "nodes"):
             raise ValueError(f"write_snapshot: a per-cell field may not be called {name!r} "
@@ -243,6 +250,14 @@ def read_snapshot(path, with_extra: bool = False):
         colour=z["node_colour"].astype(np.int32),
     )
     t._topo = topo
+    if "element_stiffness" in z or "element_base_length" in z:
+        M = len(flat)
+        es = z.get("element_stiffness", np.full(M, np.nan))
+        eb = z.get("element_base_length", np.full(M, np.nan))
+        if es.shape != (M,) or eb.shape != (M,):
+            raise bad(f"element_stiffness/element_base_length have shapes {es.shape}/{eb.shape}, "
+                      f"expected ({M},)")
+        t.set_element_arrays(es.astype(np.float64), eb.astype(np.float64))
     if with_extra:
         return t, {k[6:]: v for k, v in z.items() if k.startswith("extra_")}
     return t
@@ -286,6 +301,12 @@ def tissue_diff(a: Tissue, b: Tissue, atol: float = 0.0) -> list:
         out.append("wall_state values differ")
     if a.wall_type != b.wall_type:
         out.append("wall types differ")
+    if set(a.elements) != set(b.elements):
+        out.append("wall element keys differ")
+    elif any(not close(np.array(a.elements[k]), np.array(b.elements[k]))
+             and not np.array_equal(a.elements[k], b.elements[k], equal_nan=True)
+             for k in a.elements):
+        out.append("wall element values differ")
     for name in ("base_area", "time", "step"):
         if not close(getattr(a, name), getattr(b, name)):
             out.append(f"{name} differs: {getattr(a, name)} vs {getattr(b, name)}")

@@ -81,6 +81,11 @@ class Tissue:
         wall_type: dict wall key -> wall type (WALL_NORMAL, WALL_SOURCE, WALL_SINK).
         base_area: VirtualLeaf's base area; division at ``rel_cell_div_threshold * base_area``.
         time, step: simulated time and growth step.
+        elements: dict directed wall element ``(a, b)`` (consecutive nodes of one cell's ring)
+            -> ``(stiffness, base_length)``, VirtualLeaf2021's per-element ``WallElement``
+            (src/Library/wallelement.h: both start as NaN, "unset"); a missing element is
+            ``(nan, nan)``. Used by the ``wall_elements`` energy term (:mod:`jaxleaf._energy`);
+            :meth:`element_arrays` gives them in half-edge order.
     """
 
     pos: np.ndarray
@@ -97,6 +102,7 @@ class Tissue:
     time: float = 0.0
     step: int = 0
     colour: np.ndarray = None  # (N,) node colours for the checkerboard sweep (-1 = none yet)
+    elements: dict = None  # (a, b) -> (stiffness, base_length) per directed wall element
     _topo: Topology = dataclasses.field(default=None, repr=False, compare=False)
     _edges: dict = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -137,6 +143,8 @@ class Tissue:
             self.base_area = float(np.mean(self.areas()))
         if self.colour is None or len(self.colour) != n:
             self.colour = np.full(n, -1, np.int32)
+        self.elements = {(int(a), int(b)): (float(v[0]), float(v[1]))
+                         for (a, b), v in (self.elements or {}).items()}
 
     # ----------------------------------------------------------------- basic sizes
     @property
@@ -171,6 +179,7 @@ class Tissue:
             time=self.time,
             step=self.step,
             colour=self.colour.copy(),
+            elements=dict(self.elements),
         )
 
     def touch(self, edges: bool = False) -> None:
@@ -216,6 +225,22 @@ class Tissue:
                 out[w] = v
         return out
 
+    def element_arrays(self):
+        """``(stiffness, base_length)``, each ``(M,)`` float64 in half-edge order (element
+        ``he_node -> he_next`` of ``he_cell``); NaN where unset (see ``elements``)."""
+        return element_values(self.elements, self.topology, self.n_nodes)
+
+    def set_element_arrays(self, stiffness, base_length) -> None:
+        """Set ``elements`` from ``(M,)`` arrays in half-edge order (elements with both values
+        NaN are left out: they are the default)."""
+        topo = self.topology
+        stiffness = np.asarray(stiffness, np.float64)
+        base_length = np.asarray(base_length, np.float64)
+        keep = ~(np.isnan(stiffness) & np.isnan(base_length))
+        self.elements = {(a, b): (s, bl) for a, b, s, bl in zip(
+            topo.he_node[keep].tolist(), topo.he_next[keep].tolist(),
+            stiffness[keep].tolist(), base_length[keep].tolist())}
+
     def wall_type_array(self) -> np.ndarray:
         keys = self.topology.wall_keys
         return np.array([self.wall_type.get(k, WALL_NORMAL) for k in keys], np.int32)
@@ -225,6 +250,24 @@ class Tissue:
         from ._validate import validate
 
         validate(self)
+
+
+def element_values(elements: dict, topo: Topology, n_nodes: int):
+    """``(stiffness, base_length)`` ``(M,)`` of ``Tissue.elements`` in ``topo``'s half-edge
+    order, NaN where an element has no entry."""
+    M = len(topo.he_node)
+    stiff, base = np.full(M, np.nan), np.full(M, np.nan)
+    if elements and M:
+        N = max(n_nodes, 1)
+        keys = np.fromiter((a * N + b for a, b in elements), np.int64, len(elements))
+        vals = np.array(list(elements.values()), np.float64).reshape(-1, 2)
+        o = np.argsort(keys)
+        keys, vals = keys[o], vals[o]
+        hk = topo.he_node * N + topo.he_next
+        i = np.minimum(np.searchsorted(keys, hk), len(keys) - 1)
+        hit = keys[i] == hk
+        stiff[hit], base[hit] = vals[i[hit], 0], vals[i[hit], 1]
+    return stiff, base
 
 
 def derive_topology(cells: list, n_nodes: int) -> Topology:

@@ -7,7 +7,9 @@ packed state).
 Differences from VirtualLeaf, on purpose (see ../shared/MODEL.md, "defects"):
 - a refused division changes nothing (VirtualLeaf still halves the target area);
 - daughters keep every per-cell property (target length, length weight, type, model fields);
-- transporter amounts of a split wall are shared by length, so they are conserved.
+- transporter amounts of a split wall are shared by length, so they are conserved;
+- a wall element split at a division's cut point gets the parent element's stiffness and
+  base length shared by length, as at yielding (:func:`_split_element_values`).
 """
 
 from __future__ import annotations
@@ -74,6 +76,34 @@ def _element_owner_across(t: Tissue, topo, c: int, a: int, b: int):
     return edge_owners(t).get((b, a), -1)
 
 
+def _split_element_values(t: Tissue, a: int, b: int, v: int) -> None:
+    """Node ``v`` now splits the elements ``a -> b`` and ``b -> a``: carry their per-element
+    values (``Tissue.elements``) to the halves. As VirtualLeaf2021 does at node insertion
+    (src/GUI/node.cpp ``Node::splittWallElementsBetween`` / ``splitWallElements``,
+    src/Library/wallelementinfo.cpp ``WallElementInfo::divide``): both halves keep the stiffness
+    and share the base length in proportion to their lengths (NaN stays NaN).
+
+    VirtualLeaf2021 does otherwise at a division's cut point (src/GUI/cell.cpp
+    ``Cell::splittWallElementsBetween`` via ``WallElementInfo::updateFrom``): there the halves'
+    base length is read from the parent element's *stiffness* (``base_length =
+    original->stiffness()``, a slip) and an unset stiffness becomes the cell's wall stiffness;
+    jaxleaf splits cut-point elements like yielding ones. The new wall's elements start unset
+    (VirtualLeaf sets their base length to ``length / elastic_limit``, the value the next plastic
+    update gives them before any move)."""
+    e = t.elements
+    if not e:
+        return
+    la = float(np.hypot(*(t.pos[v] - t.pos[a])))
+    lb = float(np.hypot(*(t.pos[b] - t.pos[v])))
+    r = la / (la + lb) if la + lb > 0 else 0.5
+    for p, q, f in ((a, b, r), (b, a, 1.0 - r)):
+        val = e.pop((p, q), None)
+        if val is not None:
+            st, bl = val
+            e[(p, v)] = (st, bl * f)
+            e[(v, q)] = (st, bl * (1.0 - f))
+
+
 def _insert_after_cell(t: Tissue, c: int, a: int, b: int, new: int) -> None:
     ring = list(t.cells[c])
     _insert_after(ring, a, b, new)
@@ -89,6 +119,7 @@ def split_element(t: Tissue, c: int, a: int, b: int, xy, topo: Topology | None =
     _insert_after_cell(t, c, a, b, v)
     if nb >= 0:
         _insert_after_cell(t, nb, b, a, v)
+    _split_element_values(t, a, b, v)
     t.touch()
     return v
 
@@ -112,6 +143,7 @@ def yield_walls(t: Tissue, threshold_length: float) -> list:
           }
 
     (the device loop's yield test, :func:`jaxleaf._loop.long_elements`, uses the same rule).
+    Per-element values are carried to the halves (:func:`_split_element_values`).
     """
     topo = t.topology
     d = t.pos[topo.he_next] - t.pos[topo.he_node]
@@ -128,6 +160,7 @@ def yield_walls(t: Tissue, threshold_length: float) -> list:
         _insert_after_cell(t, c, a, b, v)
         if nb >= 0:
             _insert_after_cell(t, nb, b, a, v)
+        _split_element_values(t, a, b, v)
         new.append(v)
     if new:
         t.touch()
@@ -264,6 +297,7 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
             _insert_after_cell(t, c, a, b, v)
             if nb >= 0:
                 _insert_after_cell(t, nb, b, a, v)
+            _split_element_values(t, a, b, v)
             ends[j] = v
             new_nodes.append(v)
     A, B = ends

@@ -1,0 +1,278 @@
+"""VirtualLeaf2021's wall-element mechanics: the ``wall_elements`` energy term, per-element state,
+the plastic update, and the element values through division, yielding, snapshots and LeafML."""
+
+import jax
+import numpy as np
+import pytest
+
+import jaxleaf as jl
+from jaxleaf._energy import plastic_base_length
+from jaxleaf._geometry import cell_areas, cell_sums, element_lengths, reference_points
+from jaxleaf._leafml import read_leafml, write_leafml
+from jaxleaf._metropolis import colour_batch, relax
+from jaxleaf._snapshot import read_snapshot, tissue_diff, write_snapshot
+from jaxleaf._state import Capacity, pack, unpack_into
+from jaxleaf._topology import divide_cell, yield_walls
+
+
+def _params(**kw):
+    base = dict(lambda_length=100.0, T=1.0, mc_stepsize=0.4, rel_perimeter_stiffness=2.0,
+                elastic_modulus=50.0, elastic_limit=1.15)
+    base.update(kw)
+    return jl.MechParams(**base)
+
+
+def _with_elements(t, seed=0, frac=0.6):
+    """Give a random ``frac`` of the elements a stiffness and a base length near their length;
+    some get only one of the two (those stay classic springs)."""
+    rng = np.random.default_rng(seed)
+    topo = t.topology
+    M = len(topo.he_node)
+    ln = np.hypot(*(t.pos[topo.he_next] - t.pos[topo.he_node]).T)
+    stiff = np.where(rng.random(M) < frac, rng.uniform(0.2, 3.0, M), np.nan)
+    base = np.where(rng.random(M) < 0.8, ln * rng.uniform(0.7, 1.2, M), np.nan)
+    t.set_element_arrays(stiff, base)
+    return t
+
+
+@pytest.mark.parametrize("terms", [("wall_elements",), ("area", "wall_elements", "cell_length")])
+def test_colour_batch_dH_equals_full_energy_difference(terms):
+    t = jl.random_tissue(11, 25)
+    t.cell["lambda_length"] = np.full(t.n_cells, 3.0)
+    t.cell["target_length"] = np.full(t.n_cells, 25.0)
+    _with_elements(t)
+    s = pack(t)
+    assert np.isfinite(np.asarray(s.he_stiffness)).sum() > 10
+    ham = jl.Hamiltonian.from_names(terms)
+    p = _params(T=1e12, mc_stepsize=1.0)
+    ref = reference_points(s)
+    sums = cell_sums(s, s.pos, ref, moments=ham.needs_moments)
+    e0 = ham.energy(s, p)
+    for g in range(int(s.n_colours)):
+        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.pos, ref, sums, g, jax.random.PRNGKey(g))
+        assert int(nacc) > 0
+        e1 = ham.energy(s, p, pos)
+        np.testing.assert_allclose(float(dh), float(e1 - e0), rtol=1e-9,
+                                   atol=1e-9 * abs(float(e0)))
+
+
+def test_single_node_dH_for_random_moves(rng):
+    t = _with_elements(jl.random_tissue(3, 20), seed=1)
+    ham = jl.Hamiltonian.from_names(("area", "wall_elements"))
+    p = _params(T=1e12, mc_stepsize=2.0)
+    for trial in range(6):
+        v = int(rng.integers(t.n_nodes))
+        t2 = t.copy()
+        t2.node_fixed[:] = True
+        t2.node_fixed[v] = False
+        s = pack(t2)
+        ref = reference_points(s)
+        sums = cell_sums(s, s.pos, ref)
+        pos, _, dh, _, nprop = colour_batch(s, ham, p, s.pos, ref, sums, int(t2.colour[v]),
+                                            jax.random.PRNGKey(trial))
+        assert int(nprop) == 1
+        diff = ham.energy(s, p, pos) - ham.energy(s, p)
+        assert float(dh) == pytest.approx(float(diff), rel=1e-9, abs=1e-7)
+
+
+def test_without_element_values_it_is_the_classic_springs():
+    """VirtualLeaf's WallElement starts with NaN stiffness and base length: classic springs."""
+    t = jl.random_tissue(5, 20)
+    s = pack(t)
+    p = _params()
+    e_cl = jl.Hamiltonian.from_names(("area", "wall_springs")).energy(s, p)
+    e_we = jl.Hamiltonian.from_names(("area", "wall_elements")).energy(s, p)
+    assert float(e_we) == pytest.approx(float(e_cl), rel=1e-14)
+    with pytest.raises(ValueError, match="twice"):
+        jl.Hamiltonian.from_names(("wall_springs", "wall_elements"))
+
+
+def test_element_energy_formula_by_hand():
+    t = jl.one_cell()
+    topo = t.topology
+    M = len(topo.he_node)
+    stiff = np.full(M, np.nan)
+    base = np.full(M, np.nan)
+    stiff[0], base[0] = 2.0, 5.0  # the wall-element spring
+    base[1] = 5.0  # no stiffness: classic
+    t.set_element_arrays(stiff, base)
+    s = pack(t)
+    p = _params(lambda_length=3.0)
+    ln = np.hypot(*(t.pos[topo.he_next] - t.pos[topo.he_node]).T)
+    L, w = 3.09017, 2.0  # every element of a lone cell is on the margin
+    expect = 3.0 * (50.0 * (1 + 2.0) * 5.0 * (ln[0] / 5.0 - 1) ** 2
+                    + w * np.sum((ln[1:] - L) ** 2))
+    e = jl.Hamiltonian.from_names(("wall_elements",)).energy(s, p)
+    assert float(e) == pytest.approx(expect, rel=1e-12)
+
+
+def _analytic_area(n, target, lam_a, lam_m, k, stiff, b):
+    """Minimise lam_a (a(R) - A_T)^2 + lam_m n k (1 + s) b (l(R) / b - 1)^2 (regular n-gon)."""
+    ka = 0.5 * n * np.sin(2 * np.pi / n)
+    kl = 2 * np.sin(np.pi / n)
+
+    def dH(R):
+        return (lam_a * 2 * (ka * R * R - target) * 2 * ka * R
+                + lam_m * n * k * (1 + stiff) * 2 * (kl * R / b - 1) * kl)
+
+    lo, hi = 1e-3, 1e3
+    for _ in range(200):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if dH(mid) < 0 else (lo, mid)
+    return ka * lo * lo, kl * lo
+
+
+def test_relaxed_single_cell_matches_analytic_balance():
+    t = jl.one_cell()
+    target = 400.0
+    t.cell["target_area"][:] = target
+    M = len(t.topology.he_node)
+    t.set_element_arrays(np.full(M, 1.0), np.full(M, 6.0))
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_elements"))
+    p = _params(T=0.0, mc_stepsize=0.05, lambda_length=50.0)
+    s, _ = relax(s, ham, p, jax.random.PRNGKey(3), 2000, "fixed")
+    a = float(cell_areas(s)[0])
+    expect, l_eq = _analytic_area(10, target, 1.0, 50.0, 50.0, 1.0, 6.0)
+    assert l_eq < 1.15 * 6.0  # no plastic growth at the balance
+    assert 300 < expect < target
+    assert a == pytest.approx(expect, rel=2e-3)
+    np.testing.assert_array_equal(np.asarray(s.he_base_length)[:M], 6.0)
+
+
+def test_plastic_update():
+    """Mesh::WallRelaxation: stretched past the elastic limit or unset -> l / elastic_limit."""
+    t = jl.one_cell()
+    M = len(t.topology.he_node)
+    ln = np.hypot(*(t.pos[t.topology.he_next] - t.pos[t.topology.he_node]).T)
+    base = ln / np.array([1.0, 1.1, 1.2, 1.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+    base[4] = np.nan
+    t.set_element_arrays(np.full(M, 1.0), base)
+    s = pack(t)
+    p = _params()
+    new = np.asarray(plastic_base_length(s, p))[:M]
+    expect = base.copy()
+    expect[[2, 3, 4]] = ln[[2, 3, 4]] / 1.15
+    np.testing.assert_allclose(new, expect, rtol=1e-14)
+    # relax applies it before every sweep: with (almost) no moves, after one sweep
+    s1, _ = relax(s, jl.Hamiltonian.from_names(("area", "wall_elements")), _params(T=0.0,
+                  mc_stepsize=1e-9), jax.random.PRNGKey(0), 1, "fixed")
+    np.testing.assert_allclose(np.asarray(s1.he_base_length)[:M], expect, rtol=1e-9)
+    # not carried where no term reads the elements
+    s2, _ = relax(s, jl.Hamiltonian.from_names(("area", "wall_springs")), p,
+                  jax.random.PRNGKey(0), 1, "fixed")
+    np.testing.assert_array_equal(np.asarray(s2.he_base_length), np.asarray(s.he_base_length))
+    # and back to the host
+    t1 = t.copy()
+    unpack_into(s1, t1)
+    np.testing.assert_allclose(t1.element_arrays()[1], expect, rtol=1e-9)
+
+
+def test_padding_does_not_change_energy_or_plastic_update():
+    t = _with_elements(jl.random_tissue(7, 20), seed=2)
+    p = _params()
+    ham = jl.Hamiltonian.from_names(("area", "wall_elements"))
+    s1 = pack(t)
+    s2 = pack(t, Capacity(*[2 * c for c in s1.capacity]))
+    assert float(ham.energy(s1, p)) == pytest.approx(float(ham.energy(s2, p)), rel=1e-13)
+    m = len(t.topology.he_node)
+    np.testing.assert_array_equal(np.asarray(plastic_base_length(s1, p))[:m],
+                                  np.asarray(plastic_base_length(s2, p))[:m])
+    g = jax.grad(lambda x: ham.energy(s2, p, x))(s2.pos)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_yielding_and_division_carry_element_values():
+    t = jl.one_cell()
+    M = len(t.topology.he_node)
+    t.set_element_arrays(np.arange(M, dtype=float) + 1.0, np.full(M, 4.0))
+    # yielding: a stretched element splits at its midpoint, halves keep the stiffness and share
+    # the base length (VirtualLeaf2021 Node::splittWallElementsBetween)
+    t.pos[1] += (t.pos[1] - t.pos[0]) * 0.8
+    a, b = t.cells[0][0], t.cells[0][1]
+    new = yield_walls(t, 1.3 * 6.18034)
+    assert len(new) == 1
+    v = new[0]
+    assert (a, b) not in t.elements
+    assert t.elements[(a, v)] == (1.0, 2.0) and t.elements[(v, b)] == (1.0, 2.0)
+    # division: cut-point halves share by length; the new wall's elements are unset
+    t2 = jl.grid(2, 1, 10.0)
+    topo = t2.topology
+    M2 = len(topo.he_node)
+    t2.set_element_arrays(np.full(M2, 2.0), np.full(M2, 10.0))
+    before = dict(t2.elements)
+    r = divide_cell(t2, 0, 3.09017)
+    assert r is not None
+    total = {}
+    for (p_, q_), (st, bl) in t2.elements.items():
+        assert st == 2.0
+        total[(p_, q_)] = bl
+    # every old element's base length is conserved over its pieces
+    assert sum(total.values()) == pytest.approx(sum(v[1] for v in before.values()))
+    topo2 = t2.topology
+    stiff, base = t2.element_arrays()
+    assert np.isnan(stiff).sum() >= 2  # the new wall, both sides
+    t2.validate()
+
+
+def test_snapshot_round_trip_and_old_snapshots(tmp_path):
+    t = _with_elements(jl.random_tissue(4, 12), seed=3)
+    p = write_snapshot(tmp_path / "a.npz", t)
+    t2 = read_snapshot(p)
+    assert tissue_diff(t, t2) == []
+    assert t2.elements.keys() == t.elements.keys()
+    # a snapshot without the arrays (older jaxleaf) reads with every element unset
+    z = dict(np.load(p))
+    del z["element_stiffness"], z["element_base_length"]
+    np.savez(tmp_path / "old.npz", **z)
+    t3 = read_snapshot(tmp_path / "old.npz")
+    assert t3.elements == {}
+
+
+def test_leafml_round_trip_of_element_values(tmp_path):
+    t = _with_elements(jl.random_tissue(4, 12), seed=4)
+    f = write_leafml(tmp_path / "a.xml", t)
+    text = f.read_text()
+    assert 'stiffness="nan"' in text or 'base_length="nan"' in text
+    t2 = read_leafml(f)
+    s1, b1 = t.element_arrays()
+    s2, b2 = t2.element_arrays()
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(b1, b2)
+    # a file without element attributes: every element unset
+    t0 = jl.random_tissue(4, 12)
+    t4 = read_leafml(write_leafml(tmp_path / "b.xml", t0))
+    assert t4.elements == {}
+
+
+def test_compatibility_level_maps_to_effects():
+    from jaxleaf._leafml import mechanics_terms
+
+    assert mechanics_terms({"compatibility_level": 0}) == ("area", "wall_springs")
+    assert mechanics_terms({"compatibility_level": 65535}) == ("area", "wall_elements")
+    assert mechanics_terms({"compatibility_level": 2}) == ("area", "wall_springs")
+    assert mechanics_terms({}) == ("area", "wall_elements")  # VirtualLeaf2021's default 0xFFFF
+
+
+def test_scene_with_wall_elements_grows_with_plastic_base_lengths(tmp_path):
+    """A scene enables the term; its device loop applies the plastic update (every element of a
+    tissue without values gets ``l / elastic_limit`` before the first sweep, as VirtualLeaf's
+    first WallRelaxation)."""
+    from jaxleaf._scene import SceneError
+
+    f = tmp_path / "s.toml"
+    f.write_text('[effects]\nenabled = ["area", "wall_elements", "growth", "division", '
+                 '"yielding"]\n[mechanics]\nelastic_limit = 1.2\n[growth]\ncell_expansion_rate = 40.0\n[run]\nsteps = 3\n')
+    sim = jl.load_scene(f).simulation()
+    assert float(sim.params.elastic_limit) == 1.2
+    sim.run(6)
+    t = sim.tissue
+    stiff, base = t.element_arrays()
+    assert np.isnan(stiff).all()
+    assert np.isfinite(base).sum() > len(base) // 2
+    ln = np.hypot(*(t.pos[t.topology.he_next] - t.pos[t.topology.he_node]).T)
+    ok = np.isfinite(base)
+    assert np.all(base[ok] > 0) and np.all(ln[ok] < 5 * 1.2 * base[ok])
+    f.write_text('[effects]\nenabled = ["area", "wall_springs", "wall_elements"]\n')
+    with pytest.raises(SceneError, match="twice"):
+        jl.load_scene(f)

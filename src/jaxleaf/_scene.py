@@ -18,13 +18,16 @@ Layout (VirtualLeaf parameter names and defaults where they exist)::
 
     [effects]                            # what is simulated; an effect not listed is not compiled
     enabled = ["area", "wall_springs", "growth", "division", "yielding"]
-                                         # also "cell_length", "chemistry"
+                                         # also "cell_length", "chemistry", and
+                                         # "wall_elements" in place of "wall_springs"
 
     [mechanics]                          # energy terms and Metropolis relaxation
     lambda_area = 1.0                    # lambda_A (VirtualLeaf fixes it to 1)
     lambda_length = 100.0                # lambda_M, wall springs
     edge_rest_length = 3.09017           # L_T
     rel_perimeter_stiffness = 2.0        # w_e of margin elements (Fig. 2A: 2, Fig. 2B: 1)
+    elastic_modulus = 50.0               # effect "wall_elements" (VirtualLeaf2021)
+    elastic_limit = 1.15                 # effect "wall_elements": plastic above limit * base
     T = 1.0
     mc_stepsize = 0.4
     energy_threshold = 1000.0
@@ -122,8 +125,9 @@ def _suggest(name: str, allowed) -> str:
 
 # ----------------------------------------------------------------------------- schema
 
-EFFECTS = ("area", "wall_springs", "cell_length", "growth", "division", "yielding", "chemistry")
-ENERGY_EFFECTS = ("area", "wall_springs", "cell_length")
+EFFECTS = ("area", "wall_springs", "wall_elements", "cell_length", "growth", "division",
+           "yielding", "chemistry")
+ENERGY_EFFECTS = ("area", "wall_springs", "wall_elements", "cell_length")
 DEFAULT_EFFECTS = ["area", "wall_springs", "growth", "division", "yielding"]
 
 START_PARAMS = {
@@ -177,6 +181,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "lambda_length": Key("float", 100.0, lo=0.0),
         "edge_rest_length": Key("float", 3.09017, lo=0.0, lo_open=True),
         "rel_perimeter_stiffness": Key("float", 2.0, lo=0.0),
+        "elastic_modulus": Key("float", 50.0, lo=0.0),
+        "elastic_limit": Key("float", 1.15, lo=0.0, lo_open=True),
         "T": Key("float", 1.0, lo=0.0),
         "mc_stepsize": Key("float", 0.4, lo=0.0, lo_open=True),
         "energy_threshold": Key("float", 1000.0, lo=0.0),
@@ -480,6 +486,7 @@ class Scene:
             edge_rest_length=m["edge_rest_length"],
             rel_perimeter_stiffness=m["rel_perimeter_stiffness"], T=m["T"],
             mc_stepsize=m["mc_stepsize"], energy_threshold=m["energy_threshold"],
+            elastic_modulus=m["elastic_modulus"], elastic_limit=m["elastic_limit"],
         )
 
     def mechanics_options(self):
@@ -785,6 +792,11 @@ def resolve(raw: dict, file, base: Path) -> dict:
     data["model"] = dict(raw.get("model", {}))
     # Contradictions between keys.
     m = data["mechanics"]
+    if "wall_springs" in effects and "wall_elements" in effects:
+        raise SceneError(file, "effects.enabled",
+                         "\"wall_springs\" and \"wall_elements\" together count the wall springs "
+                         "twice; \"wall_elements\" holds the classic springs of elements without "
+                         "a stiffness: enable one of them")
     if m["min_sweeps"] > m["max_sweeps"]:
         raise SceneError(file, "mechanics.min_sweeps",
                          f"({m['min_sweeps']}) must not exceed mechanics.max_sweeps "

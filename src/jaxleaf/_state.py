@@ -85,6 +85,10 @@ class TissueState(eqx.Module):
     he_wall: jnp.ndarray  # (E,) int32 wall id, sentinel W
     he_side: jnp.ndarray  # (E,) int32 0/1 side of the wall the cell is on
     he_mask: jnp.ndarray  # (E,) bool
+    # VirtualLeaf2021's per-element WallElement values (Tissue.elements; NaN = unset, and in
+    # padding), read only by the ``wall_elements`` energy term:
+    he_stiffness: jnp.ndarray  # (E,)
+    he_base_length: jnp.ndarray  # (E,)
     cell_mask: jnp.ndarray  # (C,) bool
     cell_ref: jnp.ndarray  # (C,) int32 reference node (first ring node), for round-off
     target_area: jnp.ndarray  # (C,)
@@ -294,6 +298,7 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
     wc[:w] = wall_cells
     wchem = np.zeros((W, 2, t.n_wall_chem), fdt)
     wchem[:w] = t.wall_chem_array()
+    he_stiff, he_base = t.element_arrays()
     host = dict(
         pos=pos,
         node_mask=node_mask,
@@ -308,6 +313,8 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
         he_wall=padi(topo.he_wall, E, W),
         he_side=padi(topo.he_side, E, 0),
         he_mask=padb(np.ones(m, bool), E),
+        he_stiffness=padf(he_stiff, E, np.nan),
+        he_base_length=padf(he_base, E, np.nan),
         cell_mask=padb(np.ones(c, bool), C),
         cell_ref=padi(topo.he_node[topo.offsets[:-1]], C, N),
         target_area=padf(t.cell["target_area"], C, 1.0),
@@ -348,8 +355,9 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
 
 
 def unpack_into(state: TissueState, t: Tissue) -> Tissue:
-    """Copy the dynamic parts of a state (positions, chemicals, target areas, transporters, time)
-    back into the host tissue it was packed from (same topology)."""
+    """Copy the dynamic parts of a state (positions, chemicals, target areas, transporters, wall
+    element base lengths and stiffnesses, time) back into the host tissue it was packed from
+    (same topology)."""
     n, c = t.n_nodes, t.n_cells
     # Convert whole arrays, then slice in numpy: slicing a jax array to a new length would
     # compile a new slice program for every tissue size.
@@ -360,5 +368,10 @@ def unpack_into(state: TissueState, t: Tissue) -> Tissue:
         wchem = np.asarray(state.wall_chem, np.float64)
         for w, k in enumerate(t.topology.wall_keys):
             t.wall_state[k] = wchem[w].copy()
+    m = len(t.topology.he_node)
+    stiff = np.asarray(state.he_stiffness, np.float64)[:m]
+    base = np.asarray(state.he_base_length, np.float64)[:m]
+    if t.elements or not (np.isnan(stiff).all() and np.isnan(base).all()):
+        t.set_element_arrays(stiff, base)
     t.time = float(state.time)
     return t

@@ -100,7 +100,7 @@ def main(argv=None):
 
     import jax
 
-    jax.config.update("jax_enable_x64", True)  # float64 state (jaxleaf needs it; older engines set it)
+    jax.config.update("jax_enable_x64", True)  # float64 state (older engines set it on import)
     if a.cache:
         jax.config.update("jax_compilation_cache_dir", a.cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
@@ -174,7 +174,8 @@ def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
         # (every compilation happens inside those device calls: take it out)
         "device_s": round(getattr(sim, "device_s", float("nan")) - compile_s[0], 3),
         "sweep_cap_hits": caps, "repacks": sim.n_packs, "criterion": a.criterion,
-        "energy_threshold": thr, "dtype": a.dtype, "seed": a.seed, "capacity": sim.capacity._asdict(),
+        "energy_threshold": thr, "dtype": a.dtype, "seed": a.seed,
+        "capacity": sim.capacity._asdict(),
         "needed": needed_capacity(t)._asdict(),
         "backend": jax.default_backend(), "device": str(jax.devices()[0]),
         "engine": os.path.abspath(_SRC),

@@ -82,9 +82,7 @@ def main(argv=None):
                     return (out[0], out[1]) if screened else (out[0], None)
                 cache = None
                 if scr:
-                    from jaxleaf._metropolis import safe_cache
-
-                    from jaxleaf._metropolis import max_step
+                    from jaxleaf._metropolis import max_step, safe_cache
 
                     cache = safe_cache(state, state.pos, max_step(params.mc_stepsize, "square"))
                 return jax.lax.fori_loop(0, a.sweeps, body, (state.pos, cache))[0]

@@ -7,7 +7,7 @@ import pytest
 
 import jaxleaf as jl
 from jaxleaf._energy import plastic_base_length
-from jaxleaf._geometry import cell_areas, cell_sums, element_lengths, reference_points
+from jaxleaf._geometry import cell_areas, cell_sums, reference_points
 from jaxleaf._leafml import read_leafml, write_leafml
 from jaxleaf._metropolis import colour_batch, relax
 from jaxleaf._snapshot import read_snapshot, tissue_diff, write_snapshot
@@ -209,7 +209,6 @@ def test_yielding_and_division_carry_element_values():
         total[(p_, q_)] = bl
     # every old element's base length is conserved over its pieces
     assert sum(total.values()) == pytest.approx(sum(v[1] for v in before.values()))
-    topo2 = t2.topology
     stiff, base = t2.element_arrays()
     assert np.isnan(stiff).sum() >= 2  # the new wall, both sides
     t2.validate()
@@ -262,7 +261,8 @@ def test_scene_with_wall_elements_grows_with_plastic_base_lengths(tmp_path):
 
     f = tmp_path / "s.toml"
     f.write_text('[effects]\nenabled = ["area", "wall_elements", "growth", "division", '
-                 '"yielding"]\n[mechanics]\nelastic_limit = 1.2\n[growth]\ncell_expansion_rate = 40.0\n[run]\nsteps = 3\n')
+                 '"yielding"]\n[mechanics]\nelastic_limit = 1.2\n[growth]\n'
+                 'cell_expansion_rate = 40.0\n[run]\nsteps = 3\n')
     sim = jl.load_scene(f).simulation()
     assert float(sim.params.elastic_limit) == 1.2
     sim.run(6)

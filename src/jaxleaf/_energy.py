@@ -142,7 +142,8 @@ def _element_energy(params, ln, stiffness, base, w):
     """Energy (without lambda_M) of directed elements of lengths ``ln``, per-element
     ``stiffness`` and ``base`` length and margin weight ``w`` (broadcast shapes).
 
-    VirtualLeaf2021, src/GUI/mesh.cpp ``Mesh::DisplaceNodes`` with ``activateWallStiffnessHamiltonian``:
+    VirtualLeaf2021, src/GUI/mesh.cpp ``Mesh::DisplaceNodes`` with
+    ``activateWallStiffnessHamiltonian``:
     ``calculateWallStiffness``/``extractWallData`` add an element's stiffness to a weight that
     starts at 1 and its base length to a sum that starts at 0, both only when the stiffness is
     not NaN; where the base length is then positive the element's energy is

@@ -24,9 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._energy import Hamiltonian, MechParams
+from ._export_cache import grow_loop  # the engine's, or its exported program (cache on)
 from ._geometry import cell_areas
 from ._growth import ConstantGrowth
-from ._loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial, grow_loop
+from ._loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
 from ._state import DEFAULT_HEADROOM, Capacity, pack, unpack_into
 from ._tissue import Tissue
 from ._topology import divide_cell, remap_wall_state, yield_walls

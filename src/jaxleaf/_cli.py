@@ -41,7 +41,7 @@ from pathlib import Path
 EXTERNAL = {
     "convert": "jaxleaf._leafml_cli:main",
     "fit": "jaxleaf._fit_cli:main",
-    "screen": "jaxleaf._screen_cli:main",
+    "screen": "jaxleaf.screening.cli:main",
     "view": "jaxleaf._view:main",
 }
 EXTERNAL_HELP = {

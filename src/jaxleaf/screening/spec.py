@@ -69,7 +69,7 @@ from typing import Any
 
 import numpy as np
 
-from ._atomic import atomic_write, atomic_write_text
+from .._atomic import atomic_write, atomic_write_text
 
 #: Metrics computed from the final tissue by name (``chem_*`` give one column per chemical).
 BUILTIN_METRICS = ("cells", "tissue_area", "convexity", "isoperimetric_ratio",
@@ -291,7 +291,7 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
     except (OSError, UnicodeDecodeError) as e:
         raise ScreenError(file, None, f"cannot read: {e}") from None
     if "screen" not in raw:
-        from ._scene import SCHEMA
+        from .._scene import SCHEMA
 
         kind = "fit" if "fit" in raw else ("scene" if any(
             k in SCHEMA or k in ("tissue", "model") for k in raw) else None)
@@ -369,7 +369,7 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
         if "." not in k:
             raise ScreenError(file, f"set.{k}", "an override must name \"section.key\"")
     cli = []
-    from ._scene import PATH_KEYS, parse_set
+    from .._scene import PATH_KEYS, parse_set
 
     for item in sets_cli:
         try:
@@ -427,7 +427,7 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
 def _validate_scenes(spec: ScreenSpec) -> ScreenSpec:
     """Load the base scene with the overrides, then with each parameter's extreme values, so a
     value the scene rejects is reported before anything runs."""
-    from ._scene import SceneError, load_scene
+    from .._scene import SceneError, load_scene
 
     try:
         base = load_scene(spec.scene, **dict(spec.sets))
@@ -478,7 +478,7 @@ def tissue_metrics(tissue, names=BUILTIN_METRICS, user=(), search_path: str = ""
     """The screen's metrics of a tissue: built-ins by name (see :data:`BUILTIN_METRICS`;
     ``chem_mean``/``chem_max``/``chem_spread`` give ``<chemical>_mean`` etc., spread = max - min
     over cells) and user functions ``"module:function"`` (tissue -> float or {name: float})."""
-    from ._stats import stats
+    from .._stats import stats
 
     s = stats(tissue)
     out: dict[str, Any] = {}
@@ -516,8 +516,8 @@ def run_batch(spec: ScreenSpec, members: list, out: str | None = None, on_row=No
     """Run ``members`` (one batch) and return their result rows (dicts). ``on_row(row)`` is
     called as each member finishes; with ``out``, final snapshots go to ``out/snapshots`` when
     ``spec.snapshots``. Works the same in the client and on a Dask worker."""
-    from ._batch import BatchSimulation
-    from ._scene import load_scene
+    from .._batch import BatchSimulation
+    from .._scene import load_scene
 
     t0 = time.perf_counter()
     mode = spec.mode
@@ -593,8 +593,8 @@ def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
     dilution). ``chemistry.max_steps`` then bounds the steps of the whole solve."""
     import jax.numpy as jnp
 
-    from ._batch import integrate_batch
-    from ._state import pack, unpack_into
+    from .._batch import integrate_batch
+    from .._state import pack, unpack_into
 
     t_start = time.perf_counter()
     tissues = [sc.initial_tissue() for sc in scenes]
@@ -716,7 +716,7 @@ def stopped_warning(rows: list) -> str | None:
 
 
 def _write_snapshot(out, m: Member, tissue) -> None:
-    from ._snapshot import write_snapshot
+    from .._snapshot import write_snapshot
 
     d = Path(out) / "snapshots"
     d.mkdir(parents=True, exist_ok=True)
@@ -887,7 +887,7 @@ class MemberProgress:
         self.total, self.skipped, self.done = total, skipped, skipped
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
-        from ._runner import _notebook_stream  # a Jupyter cell redraws on "\r" too
+        from .._runner import _notebook_stream  # a Jupyter cell redraws on "\r" too
 
         self.tty = enabled and ((hasattr(self.stream, "isatty") and self.stream.isatty())
                                 or _notebook_stream(self.stream))
@@ -988,7 +988,7 @@ def _run_batch_on_worker(x64: bool, spec: ScreenSpec, members: list, out: str | 
     never ran ``jaxleaf``'s entry point nor the user's :func:`jaxleaf.enable_x64`, and its rows
     must equal the ones the client would compute."""
     if x64:
-        from ._precision import enable_x64
+        from .._precision import enable_x64
 
         enable_x64()
     return run_batch(spec, members, out)
@@ -1010,7 +1010,7 @@ def _client_for(scheduler, pin: bool = True, cache_dir: str | None = None):
         cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                host="127.0.0.1", dashboard_address=None)
         client = Client(cluster)
-        from ._workers import WorkerSetup, cache_setting
+        from .workers import WorkerSetup, cache_setting
 
         # one worker per core: more workers than cores would share cores anyway
         pinned = pin and n <= len(cores) and hasattr(os, "sched_setaffinity")
@@ -1034,8 +1034,8 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
             snapshots, the output directory on a shared file system; rows come back to this
             process, which stores them.
         pin: with ``"local:N"`` and N at most the cores this process may use, pin worker ``k``
-            to the ``k``-th of them (:func:`jaxleaf._workers.pin_process`; measured faster on
-            a CPU).
+            to the ``k``-th of them (:func:`jaxleaf.screening.workers.pin_process`; measured
+            faster on a CPU).
     """
     if not isinstance(spec, ScreenSpec):
         spec = load_screen(spec)
@@ -1077,7 +1077,7 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
         else:
             from dask.distributed import as_completed
 
-            from ._precision import x64_enabled
+            from .._precision import x64_enabled
 
             futs = [client.submit(_run_batch_on_worker, x64_enabled(), spec, b,
                                   None if out is None else str(out), pure=False)

@@ -1,7 +1,7 @@
 """``jaxleaf screen SCREEN.toml --out DIR [--set section.key=value ...] [--scheduler ADDR|local:N]
 [--batch-size N]``.
 
-Runs a parameter screen (:mod:`jaxleaf._screen`); rerunning into the same ``--out`` resumes.
+Runs a parameter screen (:mod:`jaxleaf.screening.spec`); rerunning into the same ``--out`` resumes.
 Bad input prints ``jaxleaf: error: FILE: KEY: message`` and exits 2; a screen whose members all
 fail exits 1; Ctrl-C exits 130 with one line saying how many members are kept (a rerun of the
 same command continues).
@@ -21,7 +21,7 @@ def _err(msg: str, code: int = 2) -> int:
 
 
 def main(argv: list | None = None) -> int:
-    from ._precision import enable_x64
+    from .._precision import enable_x64
 
     enable_x64()  # a command runs in float64, as every scene's default dtype needs
     p = argparse.ArgumentParser(prog="jaxleaf screen",
@@ -41,7 +41,7 @@ def main(argv: list | None = None) -> int:
         a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:
         return int(e.code or 0)
-    from ._screen import ScreenError, load_screen, local_workers, screen, use_host_devices
+    from .spec import ScreenError, load_screen, local_workers, screen, use_host_devices
 
     if a.scheduler is None:
         # Batches run here: one XLA CPU device per core, each mapping over its share of the
@@ -62,7 +62,7 @@ def main(argv: list | None = None) -> int:
         spec = load_screen(a.screen, sets=a.sets, **ov)
     except ScreenError as e:
         return _err(str(e))
-    from ._cli import enable_compilation_cache
+    from .._cli import enable_compilation_cache
 
     enable_compilation_cache()
     try:

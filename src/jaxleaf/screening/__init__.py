@@ -1,0 +1,1 @@
+"""Parameter screens (``jaxleaf.screen``, ``jaxleaf screen``); being split into modules."""

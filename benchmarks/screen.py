@@ -395,7 +395,8 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
 
     import numpy as np
 
-    from jaxleaf.screening.spec import load_screen, screen
+    from jaxleaf.screening.run import screen
+    from jaxleaf.screening.spec import load_screen
 
     tmp = tempfile.mkdtemp(prefix="jaxleaf-bench-")
     if workload == "growth":
@@ -459,7 +460,7 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
         exe = os.path.join(os.path.dirname(sys.executable), "jaxleaf")
         # `jaxleaf screen` itself, one batch: the CLI asks XLA for one CPU device per core and
         # shards the batch over them (this process keeps one device for the rows above).
-        from jaxleaf.screening.spec import _usable_cores
+        from jaxleaf.screening.devices import _usable_cores
 
         ncores = len(_usable_cores())
         for rnd in rounds:
@@ -579,7 +580,7 @@ def main(argv=None) -> int:
     modes = a.modes.split(",")
     whats = a.what.split(",")
     if "host-devices" in whats:
-        from jaxleaf.screening.spec import use_host_devices
+        from jaxleaf.screening.devices import use_host_devices
 
         use_host_devices()  # before anything starts JAX's backends (machine() below does)
     clock = CompileClock()

@@ -1,4 +1,4 @@
-"""Parameter screens (jaxleaf.screening.spec, ``jaxleaf screen``): sampling, bad files, a local run,
+"""Parameter screens (jaxleaf.screening, ``jaxleaf screen``): sampling, bad files, a local run,
 resume, the Dask path (same table), a failing member (the screen notebook: test_notebooks.py)."""
 
 import csv
@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxleaf.screening.spec import ScreenError, load_screen, screen
+from jaxleaf.screening.run import screen
+from jaxleaf.screening.spec import ScreenError, load_screen
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -127,7 +128,7 @@ import json, os
 import jaxleaf, jaxleaf._cli, jaxleaf.screening.cli
 from jax._src import xla_bridge
 started_at_import = bool(xla_bridge._backends)
-from jaxleaf.screening.spec import use_host_devices
+from jaxleaf.screening.devices import use_host_devices
 n = use_host_devices(2)
 import jax
 print(json.dumps({"import": started_at_import, "n": n, "devices": len(jax.devices()),
@@ -147,7 +148,7 @@ def test_use_host_devices(preset, tmp_path, monkeypatch):
 
     import jax
 
-    from jaxleaf.screening.spec import use_host_devices
+    from jaxleaf.screening.devices import use_host_devices
 
     jax.devices()  # this process's backend runs: too late to change anything
     monkeypatch.delenv("XLA_FLAGS", raising=False)
@@ -171,7 +172,7 @@ def test_use_host_devices(preset, tmp_path, monkeypatch):
 
 
 def test_local_workers_parsing():
-    from jaxleaf.screening.spec import local_workers
+    from jaxleaf.screening.devices import local_workers
 
     assert local_workers("local:3") == 3
     assert local_workers("local") == local_workers("local:") >= 1
@@ -222,7 +223,7 @@ def test_cli_process_over_host_devices_same_table(files, names):
     import subprocess
     import sys
 
-    from jaxleaf.screening.spec import _usable_cores
+    from jaxleaf.screening.devices import _usable_cores
 
     chem_scene = ('[tissue]\nstart = "grid"\nnx = 3\nny = 3\n[effects]\nenabled = '
                   '["chemistry"]\n[chemistry]\nmodel = "venation"\nrd_dt = 10.0\n'
@@ -356,8 +357,8 @@ def test_local_workers_pinned_to_distinct_cores(pin, tmp_path):
     """``local:2`` starts two worker processes; pinned, each may run on one core, a different one
     (benchmarks/README.md: measured faster); unpinned, each keeps this process's cores. Both use
     the given persistent compilation cache."""
-    from jaxleaf.screening.spec import _client_for, _usable_cores
-    from jaxleaf.screening.workers import cache_setting
+    from jaxleaf.screening.devices import _usable_cores
+    from jaxleaf.screening.workers import _client_for, cache_setting
 
     mine = sorted(os.sched_getaffinity(0))
     client, cluster = _client_for("local:2", pin=pin, cache_dir=str(tmp_path))

@@ -70,9 +70,9 @@ _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate
          "read_data": "._fit", "synthetic_columns": "._fit", "write_data_csv": "._fit",
          "fit_shape": "._fit_shape", "synthetic_shape_columns": "._fit_shape",
          "read_shape_data": "._fit_shape",
-         "screen": ".screening.spec", "load_screen": ".screening.spec",
-         "ScreenError": ".screening.spec", "ScreenSpec": ".screening.spec",
-         "ScreenResult": ".screening.spec", "use_host_devices": ".screening.spec",
+         "screen": ".screening.run", "ScreenResult": ".screening.run",
+         "load_screen": ".screening.spec", "ScreenError": ".screening.spec",
+         "ScreenSpec": ".screening.spec", "use_host_devices": ".screening.devices",
          "equilibrium": "._equilibrium",
          "EquilibriumSolver": "._equilibrium"}
 

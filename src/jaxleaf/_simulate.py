@@ -116,7 +116,8 @@ class Simulation:
         self.mechanics = mechanics
         self.topology = topology
         # (the default is built here, not in the signature: building it at import would start
-        # JAX's backends before a caller could set XLA flags, see screening.spec.use_host_devices)
+        # JAX's backends before a caller could set XLA flags, see
+        # screening.devices.use_host_devices)
         constant = isinstance(housekeeping, str) and housekeeping == "constant"
         self.housekeeping = ConstantGrowth() if constant else housekeeping
         self.chemistry = chemistry

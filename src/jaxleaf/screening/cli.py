@@ -1,7 +1,7 @@
 """``jaxleaf screen SCREEN.toml --out DIR [--set section.key=value ...] [--scheduler ADDR|local:N]
 [--batch-size N]``.
 
-Runs a parameter screen (:mod:`jaxleaf.screening.spec`); rerunning into the same ``--out`` resumes.
+Runs a parameter screen (:mod:`jaxleaf.screening`); rerunning into the same ``--out`` resumes.
 Bad input prints ``jaxleaf: error: FILE: KEY: message`` and exits 2; a screen whose members all
 fail exits 1; Ctrl-C exits 130 with one line saying how many members are kept (a rerun of the
 same command continues).
@@ -41,7 +41,9 @@ def main(argv: list | None = None) -> int:
         a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:
         return int(e.code or 0)
-    from .spec import ScreenError, load_screen, local_workers, screen, use_host_devices
+    from .devices import local_workers, use_host_devices
+    from .run import screen
+    from .spec import ScreenError, load_screen
 
     if a.scheduler is None:
         # Batches run here: one XLA CPU device per core, each mapping over its share of the

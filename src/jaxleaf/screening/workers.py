@@ -1,4 +1,6 @@
-"""Local Dask workers pinned to CPU cores (``jaxleaf screen --scheduler local:N``).
+"""The Dask side of a screen: the client for ``--scheduler`` (:func:`_client_for`), and local
+workers pinned to CPU cores (``jaxleaf screen --scheduler local:N``) sharing the persistent
+compilation cache.
 
 Why pin: on the 2-core CPU of benchmarks/README.md a map batch of 8 Fig. 2A members grown to
 128 cells ran in 29.4 s pinned to one core (``taskset``) against 38.6 s free to use both, and two
@@ -15,6 +17,8 @@ from __future__ import annotations
 import os
 
 from distributed.diagnostics.plugin import WorkerPlugin
+
+from .devices import _usable_cores, local_workers
 
 
 def pin_process(cores) -> set | None:
@@ -66,3 +70,31 @@ class WorkerSetup(WorkerPlugin):
 
             jax.config.update("jax_compilation_cache_dir", self.cache_dir)
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def _client_for(scheduler, pin: bool = True, cache_dir: str | None = None):
+    """``(client, cluster)`` for ``scheduler`` (``cluster`` only when started here, to close).
+    Local workers are pinned (``pin``) and use ``cache_dir`` (default: this process's JAX
+    persistent cache, which the CLI switches on) for compiled programs."""
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler is None:
+        return None, None
+    if not isinstance(scheduler, str):
+        return scheduler, None  # a Client
+    n = local_workers(scheduler)
+    if n is not None:
+        cores = _usable_cores()
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                               host="127.0.0.1", dashboard_address=None)
+        client = Client(cluster)
+        # one worker per core: more workers than cores would share cores anyway
+        pinned = pin and n <= len(cores) and hasattr(os, "sched_setaffinity")
+        cache = cache_dir or cache_setting()  # the CLI's cache, if on
+        if pinned or cache:
+            client.register_plugin(WorkerSetup(cores if pinned else None, cache or None))
+        return client, cluster
+    return Client(scheduler), None
+
+
+__all__ = ["WorkerSetup", "cache_setting", "pin_process"]

@@ -40,6 +40,7 @@ from . import _loop
 _SAFE = {"jaxleaf", "jax", "jaxlib", "equinox", "numpy", "builtins"}
 _FLAGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
           "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion", "jax_default_matmul_precision")
+_keys: dict = {}  # (treedef, avals, ham, static) -> program_key(...)
 _programs: dict = {}  # (key, device) -> jitted call of the exported module, or None (use jit)
 #: counters (tests, benchmarks): programs exported, read from files, run by plain jit
 stats = {"exported": 0, "loaded": 0, "jit": 0}
@@ -142,12 +143,17 @@ def grow_loop(state, ham, rule, params, key, *rest, **static):
     if d is not None:
         leaves, treedef = jax.tree_util.tree_flatten((state, rule, params, key) + tuple(rest))
         avals = [jax.typeof(x) for x in leaves]
-        k = program_key(ham, static, treedef, avals)
-    # the program's inputs are placed on the state's device: a fixed input sharding, so that
-    # committed and uncommitted leaves (outputs of an earlier call, a new pack) share one compile
-    dev = next(iter(state.pos.devices())) if isinstance(state.pos, jax.Array) else None
-    dev = dev or jax.devices()[0]
-    prog = _programs.get((k, dev), 0) if k is not None else None
+        memo = (treedef, tuple(avals), ham, tuple(sorted(static.items())))
+        if memo not in _keys:  # (the key's strings and hash cost ~1 ms a call)
+            _keys[memo] = program_key(ham, static, treedef, avals)
+        k = _keys[memo]
+    prog = None
+    if k is not None:
+        # the program's inputs are placed on the state's device: a fixed input sharding, so that
+        # committed and uncommitted leaves (an earlier call's outputs, a new pack) share a compile
+        dev = next(iter(state.pos.devices())) if isinstance(state.pos, jax.Array) else None
+        dev = dev or jax.devices()[0]
+        prog = _programs.get((k, dev), 0)
     if prog is None:
         stats["jit"] += 1
         return _loop.grow_loop(state, ham, rule, params, key, *rest, **static)

@@ -1,5 +1,5 @@
 """Time and memory of the fit gradient on a ~1000-cell tissue, RecursiveCheckpointAdjoint vs
-DirectAdjoint (jaxleaf._fit).
+DirectAdjoint (jaxleaf.fitting.optimise).
 
     .venv/bin/python benchmarks/fit_memory.py [--n 32] [--repeats 5] [--adjoints recursive direct]
 
@@ -35,7 +35,13 @@ def one(adjoint: str, n: int, repeats: int) -> dict:
 
     import jaxleaf  # noqa: F401
     from jaxleaf import hex_tissue
-    from jaxleaf._fit import _device_targets, _starts, get_values, setup, synthetic_columns
+    from jaxleaf.fitting.optimise import (
+        _device_targets,
+        _starts,
+        get_values,
+        setup,
+        synthetic_columns,
+    )
     from jaxleaf.models import Morphogen
 
     t = hex_tissue(n, n, radius=10.0)

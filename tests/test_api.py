@@ -180,7 +180,13 @@ def test_diffrax_adjoint_object_is_the_one_used(small):
     reverse-mode gradient fail where the default adjoint gives one (tests/test_fit.py checks
     those gradients against central differences); a bad adjoint is one FitError line. (A
     compiled gradient comparison would take ~15 s here.)"""
-    from jaxleaf._fit import _device_targets, _starts, _value_and_grad, get_values, setup
+    from jaxleaf.fitting.optimise import (
+        _device_targets,
+        _starts,
+        _value_and_grad,
+        get_values,
+        setup,
+    )
 
     t, model = small
     C = t.n_cells

@@ -1,4 +1,4 @@
-"""Fitting (jaxleaf._fit, jaxleaf._fit_cli): gradients vs finite differences, recovery of known
+"""Fitting (jaxleaf.fitting.optimise, jaxleaf.fitting.cli): gradients vs finite differences, recovery of known
 rates, padding, growth-history replay, data matching, one-line errors, the notebook.
 
 float64 throughout. Compiles are shared through module-scoped problems of equal shapes.
@@ -14,7 +14,9 @@ import pytest
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, Simulation, TopologyOptions, grid, hex_tissue, pack
 from jaxleaf._chemistry import Chemistry
-from jaxleaf._fit import (
+from jaxleaf._growth import ConstantGrowth
+from jaxleaf.fitting.cli import main as fit_main
+from jaxleaf.fitting.optimise import (
     FitError,
     _device_targets,
     _starts,
@@ -31,8 +33,6 @@ from jaxleaf._fit import (
     synthetic_columns,
     write_data_csv,
 )
-from jaxleaf._fit_cli import main as fit_main
-from jaxleaf._growth import ConstantGrowth
 from jaxleaf.models import AuxinGrowth, Morphogen
 
 REPO = Path(__file__).resolve().parents[1]
@@ -335,7 +335,7 @@ def test_cli_recovers_shipped_configs(tmp_path, name, true):
 def test_multistart_batch_finds_the_truth(morph):
     """Multi-start (vmapped LM): every start converges to the exact-data optimum, and the
     summary counts them."""
-    from jaxleaf._fit import best_of
+    from jaxleaf.fitting.optimise import best_of
 
     t, truth, start, clean, _ = morph
     res = fit_batch(start, t, clean, ["D", "aux_breakdown"], n_starts=3, spread=3.0,
@@ -351,7 +351,7 @@ def test_multistart_batch_finds_the_truth(morph):
 # Data made without the fit module: jaxleaf.integrate at the truth, one leg per data time, then
 # multiplicative Gaussian noise with a seed and its standard deviation as a sigma column.
 def _config(name):
-    from jaxleaf._fit_cli import load_fit, prepare
+    from jaxleaf.fitting.cli import load_fit, prepare
 
     cfg = load_fit(REPO / "configs" / f"{name}.toml")
     model, tissue, chem = prepare(cfg)

@@ -1,4 +1,4 @@
-"""Fitting mechanical parameters to cell shapes (jaxleaf._fit_shape, issue #20): recovery of
+"""Fitting mechanical parameters to cell shapes (jaxleaf.fitting.shape, issue #20): recovery of
 lambda_length and rel_perimeter_stiffness from noisy areas and aspect ratios, through the polished
 equilibrium, with the chemistry fits' solver, convergence test and standard errors."""
 
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf._fit import FitError
-from jaxleaf._fit_shape import fit_shape, read_shape_data, synthetic_shape_columns
+from jaxleaf.fitting.optimise import FitError
+from jaxleaf.fitting.shape import fit_shape, read_shape_data, synthetic_shape_columns
 
 REPO = Path(__file__).resolve().parents[1]
 _CODE = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
@@ -85,7 +85,7 @@ def test_shipped_shape_fit_recovery_over_10_noise_seeds():
     """The shipped 219-cell tissue (configs/fit_shape.toml), 10 data sets of 2 % noise on areas
     and aspect ratios (seeds 100-109, not the shipped file's): every fit from the config's
     factor-3 start converges, and both parameters are within 4 standard errors of the truth."""
-    from jaxleaf._fit_cli import _shape_inputs, load_fit
+    from jaxleaf.fitting.cli import _shape_inputs, load_fit
 
     cfg = load_fit(REPO / "configs" / "fit_shape.toml")
     tissue, mech, ham = _shape_inputs(cfg)

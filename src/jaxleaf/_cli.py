@@ -40,7 +40,7 @@ from pathlib import Path
 #: Subcommands implemented elsewhere: name -> "module:function(argv) -> int" (imported lazily).
 EXTERNAL = {
     "convert": "jaxleaf._leafml_cli:main",
-    "fit": "jaxleaf._fit_cli:main",
+    "fit": "jaxleaf.fitting.cli:main",
     "screen": "jaxleaf._screen_cli:main",
     "view": "jaxleaf._view:main",
 }

@@ -33,8 +33,8 @@ def profile(res, names, *, points: int = 13, span: float = 4.0, max_u_span: floa
     """
     import jax.numpy as jnp
 
-    from ._fit import FitError, _theta
-    from ._fit_solve import GTOL, XTOL, lm
+    from .optimise import FitError, _theta
+    from .solve import GTOL, XTOL, lm
 
     if res.problem is None or res.uncertainty is None:
         raise FitError("profiles need a fit result with its problem and uncertainty",

@@ -75,12 +75,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from ._chemistry import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
-from ._fit_solve import GTOL, XTOL, Convergence
-from ._precision import require_x64
-from ._state import TissueState, pack
-from ._tissue import Tissue, polygon_moments
-from .models._base import AbstractModel
+from .._chemistry import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
+from .._precision import require_x64
+from .._state import TissueState, pack
+from .._tissue import Tissue, polygon_moments
+from ..models._base import AbstractModel
+from .solve import GTOL, XTOL, Convergence
 
 ADJOINTS = {
     "recursive": diffrax.RecursiveCheckpointAdjoint,
@@ -1383,7 +1383,7 @@ def _run(problem, tgs, dev, batched, u0, thetas, *, optimizer, steps, gtol, xtol
          clip, tol, patience, loss_tol, with_uncertainty, progress, stream, t_start, label):
     """Fit members ``u0 (S, P)`` with the resolved solver, test convergence at each result and
     build one :class:`FitResult` per member."""
-    from ._fit_solve import Convergence, at_bound, bfgs, gn_eval, lm, scaled_gradient
+    from .solve import Convergence, at_bound, bfgs, gn_eval, lm, scaled_gradient
 
     name, factory = resolve_solver(optimizer, problem.loss, len(problem.specs))
     S = u0.shape[0]
@@ -1692,7 +1692,7 @@ def _fit_members(problem, tgs, dev, batched, u0, thetas, *, t_start, unc, progre
                progress=progress, stream=stream, t_start=t_start,
                label="fit" if S == 1 else f"fit x{S}")
     if prof:
-        from ._fit_profile import profile as _profile
+        from .profile import profile as _profile
 
         for r in out if S == 1 else [best_of(out)]:
             if r.converged and r.uncertainty is not None:
@@ -1721,7 +1721,7 @@ def uncertainty(problem: Problem, u, targets, sigma_given: bool = False) -> Unce
     """Gauss-Newton standard errors and correlations at transformed parameters ``u`` (see the
     module docstring for the assumptions). ``targets``: the device ``(obs, mask, weight)``;
     ``sigma_given``: the weights are ``1 / sigma`` of the noise (else it is estimated)."""
-    from ._fit_solve import gn_eval
+    from .solve import gn_eval
 
     ssr, _, H, _, _ = gn_eval(jnp.asarray(u)[None], targets, problem, False)
     return _gauss_newton(problem, u, np.asarray(H[0]), float(ssr[0]),
@@ -1820,7 +1820,7 @@ def write_outputs(res: FitResult, out) -> dict:
     paths["summary"] = p
     paths.update(_plots(res, out))
     if res.profiles:
-        from ._fit_profile import write_profiles
+        from .profile import write_profiles
 
         paths.update(write_profiles(res.profiles, out))
     return paths
@@ -1939,7 +1939,7 @@ def write_columns_csv(cols: dict, path, keys, text_column: str) -> Path:
     """Write the columns ``keys`` of ``cols`` as a CSV (atomically: a temporary file renamed over
     ``path``): ``text_column`` as text, ``cell`` as integers, other values ``%.12g`` (empty for
     a non-finite one)."""
-    from ._atomic import atomic_write
+    from .._atomic import atomic_write
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -1977,8 +1977,8 @@ def _main(argv=None) -> int:
 
     enable_x64()  # the synthetic data are made by float64 solves
     # Run as ``python -m jaxleaf._fit`` this module is ``__main__``: use the package's classes.
-    from jaxleaf._fit import FitError as _FitError
-    from jaxleaf._fit_cli import make_synthetic
+    from jaxleaf.fitting.cli import make_synthetic
+    from jaxleaf.fitting.optimise import FitError as _FitError
 
     try:
         path = make_synthetic(a.make_synthetic)

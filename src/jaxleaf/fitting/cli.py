@@ -82,7 +82,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._fit import (
+from .optimise import (
     LOSSES,
     SCHEDULES,
     SOLVERS,
@@ -137,7 +137,7 @@ class FitConfig:
 
     def blame(self, e: FitError) -> FitError:
         """``e`` naming ``--set KEY`` when it is about a key given with ``--set``."""
-        from ._scene import _blame_set
+        from .._scene import _blame_set
 
         k = _blame_set(e, set(self.from_set), self.file_raw)
         return e if k is None else FitError(e.message, f"--set {k}", self.path)
@@ -178,7 +178,7 @@ def _choice(file, key, v, allowed):
 def load_fit(path, sets=()) -> FitConfig:
     """Read and validate a fit file (and build its scene and tissue). Raises :class:`FitError`
     (one line, naming the file and key)."""
-    from ._scene import PATH_KEYS, SceneError, _blame_set, apply_overrides, parse_set
+    from .._scene import PATH_KEYS, SceneError, _blame_set, apply_overrides, parse_set
 
     p = Path(path)
     if not p.is_file():
@@ -217,7 +217,7 @@ def load_fit(path, sets=()) -> FitConfig:
 
 
 def _load_fit(p: Path, raw: dict) -> FitConfig:
-    from ._scene import ENERGY_EFFECTS, SceneError, load_scene
+    from .._scene import ENERGY_EFFECTS, SceneError, load_scene
 
     base = p.resolve().parent
     fit_raw = raw.pop("fit", None)
@@ -354,7 +354,7 @@ def run_fit(cfg: FitConfig, progress: bool = True, stream=None) -> FitResult | l
 
 def _shape_inputs(cfg: FitConfig):
     """Tissue, mechanical parameters (the starting values) and Hamiltonian of a shape fit."""
-    from ._energy import Hamiltonian
+    from .._energy import Hamiltonian
 
     sc = cfg.scene
     opts = sc.mechanics_options()
@@ -362,7 +362,7 @@ def _shape_inputs(cfg: FitConfig):
 
 
 def _run_shape(cfg: FitConfig, progress: bool, stream):
-    from ._fit_shape import fit_shape
+    from .shape import fit_shape
 
     f = cfg.fit
     tissue, mech, ham = _shape_inputs(cfg)
@@ -383,7 +383,7 @@ def _run_shape(cfg: FitConfig, progress: bool, stream):
 
 
 def _make_synthetic_shape(cfg: FitConfig, out) -> Path:
-    from ._fit_shape import synthetic_shape_columns, write_shape_csv
+    from .shape import synthetic_shape_columns, write_shape_csv
 
     syn, p = cfg.synthetic, cfg.path
     if "truth" not in syn:
@@ -391,7 +391,7 @@ def _make_synthetic_shape(cfg: FitConfig, out) -> Path:
     tissue, mech, ham = _shape_inputs(cfg)
     import equinox as eqx
 
-    from ._fit_shape import ShapeModel
+    from .shape import ShapeModel
 
     names = ShapeModel.param_names()
     for k, v in syn["truth"].items():
@@ -425,7 +425,7 @@ def make_synthetic(path, out=None) -> Path:
     for k, v in syn["truth"].items():
         params[k] = v
     try:
-        from .models import get_model
+        from ..models import get_model
 
         merged = dict(cfg.scene.data.get("model", {}))
         merged.update(params)
@@ -460,7 +460,7 @@ def _err(msg: str, code: int = 2) -> int:
 
 def main(argv=None) -> int:
     """``jaxleaf fit FIT.toml [--out DIR] [--set section.key=value] [--quiet]``."""
-    from ._precision import enable_x64
+    from .._precision import enable_x64
 
     enable_x64()  # a command runs in float64, as every scene's default dtype needs
     ap = argparse.ArgumentParser(prog="jaxleaf fit",
@@ -478,7 +478,7 @@ def main(argv=None) -> int:
         cfg = load_fit(a.fitfile, a.sets)
     except FitError as e:
         return _err(str(e))
-    from ._cli import enable_compilation_cache
+    from .._cli import enable_compilation_cache
 
     enable_compilation_cache()
     out = Path(a.out) if a.out else Path("runs") / Path(a.fitfile).stem

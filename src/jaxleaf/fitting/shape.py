@@ -26,9 +26,12 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ._energy import Hamiltonian, MechParams
-from ._equilibrium import EquilibriumSolver
-from ._fit import (
+from .._energy import Hamiltonian, MechParams
+from .._equilibrium import EquilibriumSolver
+from .._shape import CELL_OBSERVABLES, cell_observables
+from .._state import TissueState, pack
+from .._tissue import Tissue
+from .optimise import (
     FitError,
     Problem,
     _check_columns,
@@ -42,9 +45,6 @@ from ._fit import (
     run_options,
     write_columns_csv,
 )
-from ._shape import CELL_OBSERVABLES, cell_observables
-from ._state import TissueState, pack
-from ._tissue import Tissue
 
 SHAPE_COLUMNS = ("cell", "x", "y", "observable", "value", "sigma")
 #: Fit precision of the polish: largest gradient component relative to the start's.
@@ -143,8 +143,8 @@ def shape_setup(tissue, data, params, bounds=None, *, mech: MechParams | None = 
         gtol: the polish's gradient tolerance (default ``EQUILIBRIUM_RTOL`` x the start's
             largest gradient component).
     """
-    from ._chemistry import SolverConfig
-    from ._fit import LOSSES
+    from .._chemistry import SolverConfig
+    from .optimise import LOSSES
 
     if not isinstance(tissue, Tissue):
         raise FitError(f"expected a Tissue, got {type(tissue).__name__}", "tissue")
@@ -165,7 +165,7 @@ def shape_setup(tissue, data, params, bounds=None, *, mech: MechParams | None = 
     tg = build_targets(cols, observables, np.zeros(1), [tissue.n_cells], C,
                        lambda k: centroids(tissue))
     if gtol is None:
-        from ._equilibrium import _grad, split_theta
+        from .._equilibrium import _grad, split_theta
 
         g0 = float(jnp.max(jnp.abs(_grad(ham, state, split_theta(state, mech), state.pos))))
         gtol = EQUILIBRIUM_RTOL * max(g0, 1.0)

@@ -1,0 +1,1 @@
+"""Fitting model parameters to data (the layer being split into modules)."""

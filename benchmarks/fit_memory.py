@@ -1,5 +1,5 @@
 """Time and memory of the fit gradient on a ~1000-cell tissue, RecursiveCheckpointAdjoint vs
-DirectAdjoint (jaxleaf.fitting.optimise).
+DirectAdjoint (jaxleaf.fitting).
 
     .venv/bin/python benchmarks/fit_memory.py [--n 32] [--repeats 5] [--adjoints recursive direct]
 
@@ -35,13 +35,10 @@ def one(adjoint: str, n: int, repeats: int) -> dict:
 
     import jaxleaf  # noqa: F401
     from jaxleaf import hex_tissue
-    from jaxleaf.fitting.optimise import (
-        _device_targets,
-        _starts,
-        get_values,
-        setup,
-        synthetic_columns,
-    )
+    from jaxleaf.fitting.data import _device_targets
+    from jaxleaf.fitting.params import _starts, get_values
+    from jaxleaf.fitting.problem import setup
+    from jaxleaf.fitting.synthetic import synthetic_columns
     from jaxleaf.models import Morphogen
 
     t = hex_tissue(n, n, radius=10.0)

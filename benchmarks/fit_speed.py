@@ -39,7 +39,7 @@ SOLVERS = {
 
 
 def _load(name):
-    from jaxleaf.fitting.cli import load_fit, prepare
+    from jaxleaf.fitting.config import load_fit, prepare
 
     cfg = load_fit(REPO / "configs" / f"{name}.toml")
     model, source, chem = prepare(cfg)
@@ -47,7 +47,7 @@ def _load(name):
 
 
 def speed(repeats: int) -> list:
-    from jaxleaf.fitting.optimise import fit
+    from jaxleaf.fitting import fit
 
     rows = []
     for fig, name in (("Fig. 3 morphogen", "fit_morphogen"),
@@ -94,7 +94,9 @@ def optx_lm(repeats: int) -> list:
     import numpy as np
     import optimistix as optx
 
-    from jaxleaf.fitting.optimise import _device_targets, _starts, _theta, get_values, setup
+    from jaxleaf.fitting.data import _device_targets
+    from jaxleaf.fitting.params import _starts, _theta, get_values
+    from jaxleaf.fitting.problem import setup
 
     @eqx.filter_jit
     def solve(u0, dev, fwd):
@@ -137,7 +139,8 @@ def optx_lm(repeats: int) -> list:
 
 def configs() -> list:
     """Default fit of each shipped config vs a 10x-longer, 1000x tighter run."""
-    from jaxleaf.fitting.cli import load_fit, run_fit
+    from jaxleaf.fitting.cli import run_fit
+    from jaxleaf.fitting.config import load_fit
 
     rows = []
     for path in sorted((REPO / "configs").glob("fit_*.toml")):
@@ -176,7 +179,7 @@ def coverage(n_seeds: int = 20) -> list:
     import jaxleaf
     from jaxleaf import pack
     from jaxleaf._chemistry import Chemistry
-    from jaxleaf.fitting.optimise import fit_batch
+    from jaxleaf.fitting import fit_batch
     from jaxleaf.models import get_model
 
     rows = []
@@ -237,7 +240,8 @@ def identifiability() -> dict:
     true value 0.01), from transport 0.5, with both profiled."""
     import math
 
-    from jaxleaf.fitting.cli import load_fit, run_fit
+    from jaxleaf.fitting.cli import run_fit
+    from jaxleaf.fitting.config import load_fit
 
     sets = ["model.transport=0.5", "model.D=[0.01, 0.0]", 'fit.params=["transport", "k1"]',
             'fit.profile=["transport", "k1"]']

@@ -62,7 +62,8 @@ def main(argv=None) -> int:
     import numpy as np
     from matplotlib.collections import PolyCollection
 
-    from jaxleaf.fitting.cli import _shape_inputs, load_fit, run_fit
+    from jaxleaf.fitting.cli import run_fit
+    from jaxleaf.fitting.config import _shape_inputs, load_fit
 
     cfg = load_fit(REPO / "configs" / "fit_shape.toml")
     truth = cfg.synthetic["truth"]

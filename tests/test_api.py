@@ -180,13 +180,9 @@ def test_diffrax_adjoint_object_is_the_one_used(small):
     reverse-mode gradient fail where the default adjoint gives one (tests/test_fit.py checks
     those gradients against central differences); a bad adjoint is one FitError line. (A
     compiled gradient comparison would take ~15 s here.)"""
-    from jaxleaf.fitting.optimise import (
-        _device_targets,
-        _starts,
-        _value_and_grad,
-        get_values,
-        setup,
-    )
+    from jaxleaf.fitting.data import _device_targets
+    from jaxleaf.fitting.params import _starts, get_values
+    from jaxleaf.fitting.problem import _value_and_grad, setup
 
     t, model = small
     C = t.n_cells

@@ -1,4 +1,4 @@
-"""Fitting (jaxleaf.fitting.optimise, jaxleaf.fitting.cli): gradients vs finite differences, recovery of known
+"""Fitting (jaxleaf.fitting, jaxleaf fit): gradients vs finite differences, recovery of known
 rates, padding, growth-history replay, data matching, one-line errors, the notebook.
 
 float64 throughout. Compiles are shared through module-scoped problems of equal shapes.
@@ -15,17 +15,11 @@ import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, Simulation, TopologyOptions, grid, hex_tissue, pack
 from jaxleaf._chemistry import Chemistry
 from jaxleaf._growth import ConstantGrowth
-from jaxleaf.fitting.cli import main as fit_main
-from jaxleaf.fitting.optimise import (
+from jaxleaf.fitting import (
     FitError,
-    _device_targets,
-    _starts,
-    _value_and_grad,
     build_targets,
-    centroids,
     fit,
     fit_batch,
-    get_values,
     read_data,
     record_history,
     replay,
@@ -33,6 +27,10 @@ from jaxleaf.fitting.optimise import (
     synthetic_columns,
     write_data_csv,
 )
+from jaxleaf.fitting.cli import main as fit_main
+from jaxleaf.fitting.data import _device_targets, centroids
+from jaxleaf.fitting.params import _starts, get_values
+from jaxleaf.fitting.problem import _value_and_grad
 from jaxleaf.models import AuxinGrowth, Morphogen
 
 REPO = Path(__file__).resolve().parents[1]
@@ -335,7 +333,7 @@ def test_cli_recovers_shipped_configs(tmp_path, name, true):
 def test_multistart_batch_finds_the_truth(morph):
     """Multi-start (vmapped LM): every start converges to the exact-data optimum, and the
     summary counts them."""
-    from jaxleaf.fitting.optimise import best_of
+    from jaxleaf.fitting import best_of
 
     t, truth, start, clean, _ = morph
     res = fit_batch(start, t, clean, ["D", "aux_breakdown"], n_starts=3, spread=3.0,
@@ -351,7 +349,7 @@ def test_multistart_batch_finds_the_truth(morph):
 # Data made without the fit module: jaxleaf.integrate at the truth, one leg per data time, then
 # multiplicative Gaussian noise with a seed and its standard deviation as a sigma column.
 def _config(name):
-    from jaxleaf.fitting.cli import load_fit, prepare
+    from jaxleaf.fitting.config import load_fit, prepare
 
     cfg = load_fit(REPO / "configs" / f"{name}.toml")
     model, tissue, chem = prepare(cfg)

@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf.fitting.optimise import FitError
-from jaxleaf.fitting.shape import fit_shape, read_shape_data, synthetic_shape_columns
+from jaxleaf.fitting import FitError, fit_shape, read_shape_data, synthetic_shape_columns
 
 REPO = Path(__file__).resolve().parents[1]
 _CODE = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
@@ -85,7 +84,7 @@ def test_shipped_shape_fit_recovery_over_10_noise_seeds():
     """The shipped 219-cell tissue (configs/fit_shape.toml), 10 data sets of 2 % noise on areas
     and aspect ratios (seeds 100-109, not the shipped file's): every fit from the config's
     factor-3 start converges, and both parameters are within 4 standard errors of the truth."""
-    from jaxleaf.fitting.cli import _shape_inputs, load_fit
+    from jaxleaf.fitting.config import _shape_inputs, load_fit
 
     cfg = load_fit(REPO / "configs" / "fit_shape.toml")
     tissue, mech, ham = _shape_inputs(cfg)

@@ -1,5 +1,5 @@
 """Profile-likelihood intervals of fitted parameters (:func:`profile`), beside the Gauss-Newton
-ones of :class:`jaxleaf._fit.Uncertainty`.
+ones of :class:`jaxleaf.fitting.uncertainty.Uncertainty`.
 
 For a parameter ``p`` the profile is, on a grid of fixed values of ``p``, the smallest weighted
 sum of squares over the other parameters (Levenberg-Marquardt with ``p`` held, all grid points
@@ -17,6 +17,10 @@ import math
 
 import numpy as np
 
+from .errors import FitError
+from .params import _theta
+from .solve import GTOL, XTOL, lm
+
 CHI2_95 = 3.841458820694124  # chi-square quantile, 1 degree of freedom, 0.95
 
 
@@ -32,9 +36,6 @@ def profile(res, names, *, points: int = 13, span: float = 4.0, max_u_span: floa
     inside the grid), "gn_interval" (lo, hi), "value", "stderr"}}``.
     """
     import jax.numpy as jnp
-
-    from .optimise import FitError, _theta
-    from .solve import GTOL, XTOL, lm
 
     if res.problem is None or res.uncertainty is None:
         raise FitError("profiles need a fit result with its problem and uncertainty",

@@ -6,7 +6,7 @@ minimum of VirtualLeaf's Hamiltonian at the trial parameters, and per-cell shape
 (:mod:`jaxleaf._shape`: area, perimeter, aspect ratio, cell length) are compared with the data.
 Gradients and Jacobians come from the implicit adjoint (forward mode for Levenberg-Marquardt
 and the uncertainty, reverse mode for BFGS and optax), so the fit uses the same solvers,
-convergence test, standard errors and profiles as the chemistry fits (:mod:`jaxleaf._fit`).
+convergence test, standard errors and profiles as the chemistry fits (:mod:`jaxleaf.fitting`).
 
 Data (:func:`read_shape_data`): a CSV with columns ``cell`` (or ``x, y``: matched to the nearest
 cell centroid), ``observable`` (one of :data:`jaxleaf._shape.CELL_OBSERVABLES`), ``value`` and
@@ -31,20 +31,18 @@ from .._equilibrium import EquilibriumSolver
 from .._shape import CELL_OBSERVABLES, cell_observables
 from .._state import TissueState, pack
 from .._tissue import Tissue
-from .optimise import (
-    FitError,
-    Problem,
+from .data import (
     _check_columns,
-    _fit_members,
-    _one_dataset_members,
     build_targets,
     centroids,
     loss_weights,
-    param_specs,
     read_csv_columns,
-    run_options,
     write_columns_csv,
 )
+from .errors import FitError
+from .optimise import _fit_members, _one_dataset_members, run_options
+from .params import param_specs
+from .problem import LOSSES, Problem
 
 SHAPE_COLUMNS = ("cell", "x", "y", "observable", "value", "sigma")
 #: Fit precision of the polish: largest gradient component relative to the start's.
@@ -100,7 +98,7 @@ class ShapeSource(eqx.Module):
 
 def read_shape_data(source) -> dict:
     """Shape observations as columns (see the module docstring); a CSV path or a dict of
-    columns. Returns the columns in :func:`jaxleaf._fit.read_data`'s layout (``time`` 0, the
+    columns. Returns the columns in :func:`jaxleaf.fitting.data.read_data`'s layout (``time`` 0, the
     observable in ``chemical``). Raises :class:`FitError` naming the file and row."""
     if isinstance(source, dict):
         cols, p = {k: np.asarray(v) for k, v in source.items()}, "<data>"
@@ -144,8 +142,6 @@ def shape_setup(tissue, data, params, bounds=None, *, mech: MechParams | None = 
             largest gradient component).
     """
     from .._chemistry import SolverConfig
-    from .optimise import LOSSES
-
     if not isinstance(tissue, Tissue):
         raise FitError(f"expected a Tissue, got {type(tissue).__name__}", "tissue")
     if loss not in LOSSES:

@@ -1,5 +1,6 @@
 """Solvers for :func:`jaxleaf.fit`: Levenberg-Marquardt on the Gauss-Newton system, BFGS
-(optimistix) and the optax first-order loop, with one convergence test for all of them.
+(optimistix) and, for the optax first-order loop (:mod:`jaxleaf.fitting.optax_loop`), one
+convergence test for all of them.
 
 Convergence (:class:`Convergence`) means the two conditions of a smooth local minimum, both
 measured in the transformed space ``u`` (log rates: a change of 1e-6 in ``u`` is a relative change

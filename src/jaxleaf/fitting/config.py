@@ -1,4 +1,6 @@
-"""``jaxleaf fit FIT.toml --out DIR``: fit model rates to data from a fit file.
+"""Fit files: reading and validating one (:func:`load_fit`) and building the model, tissue or
+recorded growth history it describes (:func:`prepare`); run one with ``jaxleaf fit``
+(:mod:`jaxleaf.fitting.cli`).
 
 A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[effects]``,
 ``[chemistry]``, ``[model]``, ``[mechanics]``, ``[growth]``, ``[run]`` ...) plus::
@@ -8,7 +10,7 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
     setting = "auto"                     # "fixed" tissue | "growth" (replay a recorded growth run)
                                          # | "auto": growth when any mechanics/growth effect is on
                                          # | "shape": mechanical parameters from cell shapes
-                                         #   (jaxleaf._fit_shape; data: cell, observable, value)
+                                         #   (jaxleaf.fitting.shape; data: cell, observable, value)
     loss = "mse"                         # "mse" | "sse" | "log_mse" | "huber" (huber_delta);
                                          # log_mse for multiplicative (relative) noise
     optimizer = "auto"                   # "auto": "lm" (Levenberg-Marquardt) for mse/sse/log_mse
@@ -45,7 +47,7 @@ A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[e
     file = "data/fit_morphogen.csv"      # CSV (time, cell | x, y, chemical, value[, sigma]) or .npz
                                          # shape fits: CSV (cell | x, y, observable, value[, sigma])
 
-    [synthetic]                          # only read by `python -m jaxleaf._fit --make-synthetic`
+    [synthetic]                          # only read by `python -m jaxleaf.fitting --make-synthetic`
     truth = { D = 2.0, aux_breakdown = 0.05 }
     times = [10.0, 25.0, 50.0]
     chemicals = ["morphogen"]            # default: all
@@ -61,41 +63,23 @@ Paths in the file are relative to the fit file; paths given with ``--set`` (``da
 ``tissue.snapshot``, ``tissue.leafml``) are relative to the working directory, and errors
 in ``--set`` values name ``--set``. The growth setting runs the scene's simulation for
 ``run.steps`` steps (with the ``[model]`` values) once, records it and replays the chemistry.
-Outputs in DIR: ``params.csv``, ``correlation.csv``, ``loss.csv``, ``loss.png``,
-``predictions.csv``, ``predicted_vs_observed.png``, ``summary.txt``, ``fit.toml`` (the input),
-``profile.csv`` and ``profile.png`` (with ``profile``).
-Errors print ``jaxleaf: error: FILE: KEY: message`` and return 2; a fit that did not converge
-(stopped "max_steps" or "stalled": the summary says so in a WARNING line) or whose solve failed
-returns 1, its outputs written.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import difflib
 import math
-import shutil
-import sys
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-from ._fit import (
-    LOSSES,
-    SCHEDULES,
-    SOLVERS,
-    FitError,
-    FitResult,
-    GrowthHistory,
-    best_of,
-    fit,
-    fit_batch,
-    record_history,
-    synthetic_columns,
-    write_data_csv,
-)
+from .errors import FitError
+from .forward import record_history
+from .optax_loop import SCHEDULES
+from .optimise import SOLVERS
+from .problem import LOSSES
 
 FIT_KEYS = {
     "params": list, "setting": str, "loss": str, "optimizer": str, "learning_rate": float,
@@ -137,7 +121,7 @@ class FitConfig:
 
     def blame(self, e: FitError) -> FitError:
         """``e`` naming ``--set KEY`` when it is about a key given with ``--set``."""
-        from ._scene import _blame_set
+        from .._scene import _blame_set
 
         k = _blame_set(e, set(self.from_set), self.file_raw)
         return e if k is None else FitError(e.message, f"--set {k}", self.path)
@@ -178,7 +162,7 @@ def _choice(file, key, v, allowed):
 def load_fit(path, sets=()) -> FitConfig:
     """Read and validate a fit file (and build its scene and tissue). Raises :class:`FitError`
     (one line, naming the file and key)."""
-    from ._scene import PATH_KEYS, SceneError, _blame_set, apply_overrides, parse_set
+    from .._scene import PATH_KEYS, SceneError, _blame_set, apply_overrides, parse_set
 
     p = Path(path)
     if not p.is_file():
@@ -217,7 +201,7 @@ def load_fit(path, sets=()) -> FitConfig:
 
 
 def _load_fit(p: Path, raw: dict) -> FitConfig:
-    from ._scene import ENERGY_EFFECTS, SceneError, load_scene
+    from .._scene import ENERGY_EFFECTS, SceneError, load_scene
 
     base = p.resolve().parent
     fit_raw = raw.pop("fit", None)
@@ -326,194 +310,10 @@ def prepare(cfg: FitConfig, progress: bool = False):
     return sim.chemistry.model, history, sim.chemistry
 
 
-def run_fit(cfg: FitConfig, progress: bool = True, stream=None) -> FitResult | list:
-    """Run the fit of a loaded fit file; returns the :class:`FitResult` (the best of a
-    multi-start, the others in ``result.members``)."""
-    f = cfg.fit
-    if _setting(cfg) == "shape":
-        return _run_shape(cfg, progress, stream)
-    model, source, chem = prepare(cfg, progress)
-    kw = dict(bounds=f.get("bounds"), start=f.get("start"), loss=f["loss"],
-              optimizer=f["optimizer"], gtol=f["gtol"], xtol=f["xtol"],
-              profile=f["profile"], profile_points=f["profile_points"],
-              learning_rate=f["learning_rate"],
-              schedule=f["schedule"], steps=f["steps"], warmup_steps=f["warmup_steps"],
-              end_fraction=f["end_fraction"], clip=f["clip"] or None, tol=f["tol"],
-              patience=f["patience"], loss_tol=f["loss_tol"] or None, adjoint=f["adjoint"],
-              chemistry=chem, uncertainty=f["uncertainty"], huber_delta=f["huber_delta"],
-              progress=progress, stream=stream)
-    try:
-        if f["starts"] > 1:
-            res = fit_batch(model, source, cfg.data_file, f["params"], n_starts=f["starts"],
-                            spread=f["spread"], seed=f["seed"], **kw)
-            return best_of(res)
-        return fit(model, source, cfg.data_file, f["params"], **kw)
-    except FitError as e:
-        raise e.located(cfg.path) from None
-
-
 def _shape_inputs(cfg: FitConfig):
     """Tissue, mechanical parameters (the starting values) and Hamiltonian of a shape fit."""
-    from ._energy import Hamiltonian
+    from .._energy import Hamiltonian
 
     sc = cfg.scene
     opts = sc.mechanics_options()
     return sc.initial_tissue(), sc.mech_params(), Hamiltonian.from_names(opts.terms)
-
-
-def _run_shape(cfg: FitConfig, progress: bool, stream):
-    from ._fit_shape import fit_shape
-
-    f = cfg.fit
-    tissue, mech, ham = _shape_inputs(cfg)
-    try:
-        res = fit_shape(tissue, cfg.data_file, f["params"], f.get("bounds"), mech=mech, ham=ham,
-                        loss=f["loss"], start=f.get("start"), n_starts=f["starts"],
-                        spread=f["spread"], seed=f["seed"], optimizer=f["optimizer"],
-                        gtol=f["gtol"], xtol=f["xtol"], profile=f["profile"],
-                        profile_points=f["profile_points"], learning_rate=f["learning_rate"],
-                        schedule=f["schedule"], steps=f["steps"],
-                        warmup_steps=f["warmup_steps"], end_fraction=f["end_fraction"],
-                        clip=f["clip"] or None, tol=f["tol"], patience=f["patience"],
-                        loss_tol=f["loss_tol"] or None, uncertainty=f["uncertainty"],
-                        progress=progress, stream=stream)
-    except FitError as e:
-        raise e.located(cfg.path) from None
-    return best_of(res) if len(res) > 1 else res[0]
-
-
-def _make_synthetic_shape(cfg: FitConfig, out) -> Path:
-    from ._fit_shape import synthetic_shape_columns, write_shape_csv
-
-    syn, p = cfg.synthetic, cfg.path
-    if "truth" not in syn:
-        raise FitError("[synthetic] needs truth = {...} (mechanical parameters)", "synthetic", p)
-    tissue, mech, ham = _shape_inputs(cfg)
-    import equinox as eqx
-
-    from ._fit_shape import ShapeModel
-
-    names = ShapeModel.param_names()
-    for k, v in syn["truth"].items():
-        if k not in names:
-            raise FitError(f"unknown parameter {k!r}; allowed: {', '.join(names)}",
-                           "synthetic.truth", p)
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not v > 0:
-            raise FitError(f"{k}: expected a positive number, got {v!r}", "synthetic.truth", p)
-        mech = eqx.tree_at(lambda q, k=k: getattr(q, k), mech, float(v))
-    try:
-        cols = synthetic_shape_columns(tissue, mech, syn.get("observables", ["area"]), ham=ham,
-                                       noise=syn.get("noise", 0.0), seed=syn.get("seed", 0),
-                                       sigma=syn.get("sigma", False), cells=syn.get("cells"))
-    except FitError as e:
-        raise e.located(p) from None
-    return write_shape_csv(cols, out or cfg.data_file)
-
-
-def make_synthetic(path, out=None) -> Path:
-    """Write the data file of a fit file from its ``[synthetic]`` section (true values in
-    ``truth``; the rest of the scene as for the fit). Returns the path written."""
-    cfg = load_fit(path)
-    syn = cfg.synthetic
-    p = cfg.path
-    if _setting(cfg) == "shape":
-        return _make_synthetic_shape(cfg, out)
-    if "truth" not in syn or "times" not in syn:
-        raise FitError("[synthetic] needs truth = {...} and times = [...]", "synthetic", p)
-    model, source, chem = prepare(cfg)
-    params = {}
-    for k, v in syn["truth"].items():
-        params[k] = v
-    try:
-        from .models import get_model
-
-        merged = dict(cfg.scene.data.get("model", {}))
-        merged.update(params)
-        truth = get_model(model.name).from_params(merged)
-    except ValueError as e:
-        raise FitError(str(e), "synthetic.truth", p) from None
-    times = [float(x) for x in syn["times"]]
-    if isinstance(source, GrowthHistory):
-        avail = source.times
-        for t in times:
-            if np.min(np.abs(avail - t)) > 1e-9 * max(1.0, abs(t)):
-                raise FitError(f"time {t:g} is not a step end of the growth run (step ends: "
-                               f"{', '.join(f'{x:g}' for x in avail[:8])} ...)",
-                               "synthetic.times", p)
-    try:
-        cols = synthetic_columns(truth, source, times, chemicals=syn.get("chemicals"),
-                                 cells=syn.get("cells"), noise=syn.get("noise", 0.0),
-                                 seed=syn.get("seed", 0), by_position=syn.get("by_position",
-                                                                              False),
-                                 missing=syn.get("missing", 0.0), chemistry=chem, cfg=chem.cfg,
-                                 sigma=syn.get("sigma", False))
-    except FitError as e:
-        raise e.located(p) from None
-    return write_data_csv(cols, out or cfg.data_file)
-
-
-def _err(msg: str, code: int = 2) -> int:
-    sys.stderr.write(f"jaxleaf: error: {msg}\n")
-    sys.stderr.flush()
-    return code
-
-
-def main(argv=None) -> int:
-    """``jaxleaf fit FIT.toml [--out DIR] [--set section.key=value] [--quiet]``."""
-    from ._precision import enable_x64
-
-    enable_x64()  # a command runs in float64, as every scene's default dtype needs
-    ap = argparse.ArgumentParser(prog="jaxleaf fit",
-                                 description="Fit model parameters to measured concentrations.")
-    ap.add_argument("fitfile", help="fit file (configs/fit_*.toml)")
-    ap.add_argument("--out", help="output directory (default runs/<fit file name>)")
-    ap.add_argument("--set", dest="sets", action="append", default=[],
-                    metavar="SECTION.KEY=VALUE", help="override a key (value parsed as TOML)")
-    ap.add_argument("--quiet", "-q", action="store_true", help="no progress output")
-    try:
-        a = ap.parse_args(list(sys.argv[1:] if argv is None else argv))
-    except SystemExit as e:
-        return int(e.code or 0)
-    try:
-        cfg = load_fit(a.fitfile, a.sets)
-    except FitError as e:
-        return _err(str(e))
-    from ._cli import enable_compilation_cache
-
-    enable_compilation_cache()
-    out = Path(a.out) if a.out else Path("runs") / Path(a.fitfile).stem
-    if out.exists() and not out.is_dir():
-        return _err(f"{out}: exists and is not a directory")
-    try:
-        res = run_fit(cfg, progress=not a.quiet)
-    except FitError as e:
-        return _err(str(cfg.blame(e)))
-    except (RuntimeError, ValueError) as e:  # SimulationError/ChemistryError in the growth run
-        return _err(f"{cfg.path}: fit failed: {str(e).splitlines()[0]}", 1)
-    except KeyboardInterrupt:  # before the solver's first iteration (compiling, recording)
-        sys.stdout.flush()
-        sys.stderr.write("jaxleaf: interrupted before the first fit iteration: nothing saved\n")
-        sys.stderr.flush()
-        return 130
-    out.mkdir(parents=True, exist_ok=True)
-    paths = res.write(out)
-    shutil.copyfile(cfg.path, out / "fit.toml")
-    print(res.summary())
-    shown = [k for k in ("params", "loss_png", "predicted_png", "profile_png") if k in paths]
-    width = max(len("output:"), *(len(k) + 1 for k in shown)) + 1
-    print(f"{'output:':{width}s}{out}")
-    for k in shown:
-        print(f"{k + ':':{width}s}{paths[k]}")
-    if res.interrupted:
-        what = ("the best parameters so far (params.csv, not converged), the loss trace "
-                "(loss.csv) and the predictions" if res.stopped == "interrupted" else
-                "the converged fit without its profiles")
-        sys.stdout.flush()
-        sys.stderr.write(f"jaxleaf: interrupted: saved {what} in {out}\n")
-        sys.stderr.flush()
-        return 130
-    return 0 if res.ok else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -2,6 +2,7 @@
 time? Plain jit against exported programs, each in fresh processes with a warm persistent cache.
 
     python benchmarks/export_cache.py [--cells 256] [--repeat 2] [--out results/export_cache.jsonl]
+                                      [--cli]
 
 A new ``jaxleaf run`` process traces and lowers every capacity level's
 :func:`jaxleaf._loop.grow_loop` before the persistent compilation cache can answer
@@ -27,6 +28,7 @@ exports), then ``--repeat`` rounds of every mode warm. One JSON line per process
 JAX start-up), JAX's compile events (trace, lower, backend compile or cache load), the time spent
 exporting/serialising and reading/deserialising (prototype), the final cell count and a hash of
 the final positions (bit-identity of the modes), the load average and the machine.
+``--cli`` times the whole ``jaxleaf run`` instead (:func:`cli_rounds`).
 """
 
 from __future__ import annotations
@@ -182,6 +184,51 @@ def child(a):
     print(json.dumps(rec), flush=True)
 
 
+def cli_rounds(a, work, git, rounds):
+    """``--cli``: the whole ``jaxleaf run configs/demo.toml --set run.max_cells=N`` (outputs and
+    pictures included) as a new process, the engine of HEAD ("engine") against the same tree with
+    ``_simulate`` importing the jitted loop ("plain"); each cold once, then warm, interleaved."""
+    trees = {}
+    for mode in ("plain", "engine"):
+        root = os.path.join(work, "cli-" + mode)
+        os.makedirs(root, exist_ok=True)
+        arc = subprocess.run(["git", "-C", os.path.join(HERE, ".."), "archive", git, "src",
+                              "configs/demo.toml"], capture_output=True, check=True).stdout
+        subprocess.run(["tar", "-x", "-C", root], input=arc, check=True)
+        if mode == "plain":
+            f = os.path.join(root, "src", "jaxleaf", "_simulate.py")
+            with open(f) as fh:
+                text = fh.read()
+            text = text.replace("from ._export_cache import grow_loop", "from ._loop import "
+                                "grow_loop")
+            with open(f, "w") as fh:
+                fh.write(text)
+        trees[mode] = root
+    order = [(m, "cold") for m in trees] + [(m, f"warm {i + 1}") for i in range(rounds)
+                                            for m in trees]
+    for mode, label in order:
+        root = trees[mode]
+        env = dict(os.environ, PYTHONPATH=os.path.join(root, "src"),
+                   JAXLEAF_CACHE_DIR=os.path.join(root, "cache"))
+        cmd = [sys.executable, "-c", "import sys; from jaxleaf._cli import main; "
+               "sys.exit(main(sys.argv[1:]))", "run", os.path.join(root, "configs", "demo.toml"),
+               "--set", f"run.max_cells={a.cells}", "--out", os.path.join(root, "out"),
+               "--overwrite", "--quiet"]
+        load0 = os.getloadavg()[0]
+        t0 = time.perf_counter()
+        p = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        _, status, ru = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        if status:
+            raise SystemExit(f"cli {mode} {label} failed: {p.stderr.read().decode()[-2000:]}")
+        n_exp = len(os.listdir(os.path.join(root, "cache", "jaxleaf-exports"))) if os.path.isdir(
+            os.path.join(root, "cache", "jaxleaf-exports")) else 0
+        yield {"mode": "cli " + mode, "cache": label, "process_wall_s": round(wall, 3),
+               "cpu_s": round(ru.ru_utime + ru.ru_stime, 3), "exports_on_disk": n_exp,
+               "cells": a.cells, "load_before": round(load0, 2),
+               "load_after": round(os.getloadavg()[0], 2)}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cells", type=int, default=256)
@@ -194,6 +241,8 @@ def main(argv=None):
                     help="engine source folder (default: this checkout's src; the source hash "
                          "of the export key changes whenever a file under it does)")
     ap.add_argument("--exports", default=None)
+    ap.add_argument("--cli", action="store_true",
+                    help="time the whole `jaxleaf run` instead (cli_rounds)")
     a = ap.parse_args(argv)
     if a.mode:
         return child(a)
@@ -219,6 +268,13 @@ def main(argv=None):
     order = [(m, "cold" if m == "plain" else "cold (writes exports)") for m in modes]
     order += [(m, f"warm {i + 1}") for i in range(a.repeat) for m in modes]
     run_id = time.strftime("%Y-%m-%dT%H:%M:%S")
+    if a.cli:
+        with open(a.out, "a") as f:
+            for rec in cli_rounds(a, work, git, a.repeat):
+                rec = {"run": run_id, "commit": git, **rec, "machine": machine()}
+                print(json.dumps(rec), flush=True)
+                f.write(json.dumps(rec) + "\n")
+        return
     with open(a.out, "a") as f:
         for mode, label in order:
             cmd = [sys.executable, __file__, "--child", mode, "--cells", str(a.cells),

@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._geometry import cell_areas
 from ._energy import plastic_base_length
+from ._geometry import cell_areas
 from ._metropolis import SafeCache, converged, sweep
 
 #: Exit reasons of :func:`grow_loop`.

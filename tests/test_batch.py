@@ -99,6 +99,7 @@ def test_diverged_member_is_frozen_and_others_finish():
     np.testing.assert_array_equal(b.sims[0].tissue.pos, alone(scenes[0], CAP).tissue.pos)
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_failed_chemistry_member_reported_others_equal_alone():
     Ds = ([0.01, 0.0], [1e7, 0.0], [0.1, 0.0])  # the middle one is far too stiff for Tsit5
     scenes = [scene(CHEM, **{"model.D": d}) for d in Ds]

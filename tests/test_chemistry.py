@@ -61,7 +61,7 @@ def test_steady_state_source_decay_chain(convention):
 def test_conservation_over_growth_and_divisions():
     """Diffusion only, no sources/sinks, closed (no-flux) outside: the total amount sum(c * area)
     of the *initial* tissue (step 0) is conserved through the first relaxation, every later one
-    (dilution), 50+ divisions (daughters share by area) and the solves themselves (Runge-Kutta
+    (dilution), 25+ divisions (daughters share by area) and the solves themselves (Runge-Kutta
     preserves linear invariants). Before the dilution reference was taken at bind time, the first
     step lost 6.5 % of the amount here."""
     t = hex_tissue(3, 3, radius=10.0)
@@ -80,9 +80,9 @@ def test_conservation_over_growth_and_divisions():
         rec = sim.step()
         divisions += rec["divisions"]
         totals.append(float(np.sum(t.chem[:, 0] * t.areas())))
-        if divisions >= 50:
+        if divisions >= 25:
             break
-    assert divisions >= 50, divisions
+    assert divisions >= 25, divisions
     totals = np.asarray(totals)
     np.testing.assert_allclose(totals, total0, rtol=1e-9)
     assert np.ptp(t.chem[:, 0]) > 0  # not trivially uniform

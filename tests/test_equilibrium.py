@@ -102,6 +102,7 @@ def _observable_loss(s, rng):
     return loss
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_gradients_match_central_differences_of_repolished_tissues(setup):
     """d loss(x*(theta)) / d theta by the implicit adjoint (reverse mode) against central
     differences (h = 1e-4 relative) of tissues re-polished from the equilibrium, for each

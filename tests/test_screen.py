@@ -212,9 +212,8 @@ _CLI_DEVICES = (
     "    print('RC', rc, 'DEVICES', len(jax.devices()), flush=True)\n")
 
 
-@pytest.mark.parametrize("names", [
-    ("screen.toml",),
-    pytest.param(("screen.toml", "chem_screen.toml"), marks=pytest.mark.slow)])
+@pytest.mark.slow  # default tier under 10 min (~11 s); make test-slow runs both
+@pytest.mark.parametrize("names", [("screen.toml",), ("screen.toml", "chem_screen.toml")])
 def test_cli_process_over_host_devices_same_table(files, names):
     """``jaxleaf screen`` as its own process asks XLA for one CPU device per core and shards each
     batch over them (``map``: one ``lax.map`` per device): the table equals the one this

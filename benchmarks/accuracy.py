@@ -17,8 +17,8 @@ time is excluded and reported apart where it matters):
    over ``t = 0 .. 10``. Error: max over live entries of ``|y - ref| / (|ref| + 1e-8)`` against a
    float64 Dopri8 reference at ``rtol = 1e-13``, ``atol = 1e-15``. ``rtol`` swept 1e-2 .. 1e-10
    (``atol = 1e-3 * rtol``). The solve uses the engine's own vector field, masked RMS error norm
-   and PID controller (``jaxleaf._chemistry``), with the tolerances passed as traced values so a
-   sweep compiles once per solver (the engine's ``Chemistry`` makes them static). Tsit5 against
+   and PID controller (``jaxleaf.chemistry.solver``), with the tolerances passed as traced values so
+   a sweep compiles once per solver (the engine's ``Chemistry`` makes them static). Tsit5 against
    Dopri5 and float32 (Tsit5), all on the 196-cell tissue; Kvaerno5 (implicit, dense Jacobian,
    cost ~ n^2 per step) against Tsit5 on a small tissue (36 cells).
 2. Mechanics: a Tutorial 1B tissue grown from one cell to 200 cells (cached in ``DIR``) gets one
@@ -116,7 +116,7 @@ def chemistry_bench(quick: bool, log) -> list:
     import jax.numpy as jnp
 
     import jaxleaf as jl
-    from jaxleaf._chemistry import SOLVERS, MaskedRMSNorm, VectorField, _masks, make_context
+    from jaxleaf.chemistry.solver import SOLVERS, MaskedRMSNorm, VectorField, _masks, make_context
     from jaxleaf.models import AuxinGrowth, Morphogen, Venation
 
     T1 = 10.0
@@ -256,7 +256,7 @@ def plot_chemistry(rows, out: Path):
 # ----------------------------------------------------------------------------- mechanics
 def grown_tissue(out: Path, log, cells: int = 200):
     import jaxleaf as jl
-    from jaxleaf._simulate import Simulation
+    from jaxleaf.mechanics.simulate import Simulation
 
     p = out / f"grown_{cells}.npz"
     if p.exists():
@@ -275,7 +275,7 @@ def grown_tissue(out: Path, log, cells: int = 200):
 
 
 def _stats(t):
-    from jaxleaf._stats import aspect_ratios
+    from jaxleaf.io.stats import aspect_ratios
 
     a = t.areas()
     return dict(mean_area=float(a.mean()), area_cv=float(a.std() / a.mean()),
@@ -286,9 +286,9 @@ def mechanics_bench(quick: bool, out: Path, log) -> list:
     import jax
 
     import jaxleaf as jl
-    from jaxleaf._energy import Hamiltonian, MechParams
-    from jaxleaf._metropolis import relax
-    from jaxleaf._simulate import _energy
+    from jaxleaf.mechanics.energy import Hamiltonian, MechParams
+    from jaxleaf.mechanics.metropolis import relax
+    from jaxleaf.mechanics.simulate import _energy
 
     base = grown_tissue(out, log)
     start = base.copy()
@@ -364,9 +364,9 @@ def growth_lag_bench(quick: bool, out: Path, log) -> list:
     import jax
 
     import jaxleaf as jl
-    from jaxleaf._energy import Hamiltonian, MechParams
-    from jaxleaf._metropolis import relax
-    from jaxleaf._simulate import _energy
+    from jaxleaf.mechanics.energy import Hamiltonian, MechParams
+    from jaxleaf.mechanics.metropolis import relax
+    from jaxleaf.mechanics.simulate import _energy
 
     base = grown_tissue(out, log)
     ham = Hamiltonian.from_names(("area", "wall_springs"))
@@ -430,9 +430,9 @@ def checkerboard_bench(quick: bool, out: Path, log) -> list:
     import jax
 
     import jaxleaf as jl
-    from jaxleaf._energy import Hamiltonian, MechParams
-    from jaxleaf._metropolis import relax
-    from jaxleaf._simulate import _energy
+    from jaxleaf.mechanics.energy import Hamiltonian, MechParams
+    from jaxleaf.mechanics.metropolis import relax
+    from jaxleaf.mechanics.simulate import _energy
 
     base = grown_tissue(out, log)
     start = base.copy()
@@ -507,8 +507,8 @@ def plot_mechanics(rows, meta, out: Path):
 
 # ----------------------------------------------------------------------------- effects
 def effects_bench(quick: bool, out: Path, log) -> list:
-    from jaxleaf._chemistry import Chemistry
-    from jaxleaf._simulate import MechanicsOptions, Simulation
+    from jaxleaf.chemistry.solver import Chemistry
+    from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation
     from jaxleaf.models import AuxinGrowth
 
     base = grown_tissue(out, log)

@@ -27,7 +27,7 @@ def main():
     jax.config.update("jax_compilation_cache_dir", sys.argv[2])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     import jaxleaf as jl
-    from jaxleaf._simulate import MechanicsOptions, Simulation
+    from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation
 
     durs, cnt, names = collections.defaultdict(float), collections.Counter(), collections.Counter()
 

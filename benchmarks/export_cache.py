@@ -5,19 +5,19 @@ time? Plain jit against exported programs, each in fresh processes with a warm p
                                       [--cli]
 
 A new ``jaxleaf run`` process traces and lowers every capacity level's
-:func:`jaxleaf._loop.grow_loop` before the persistent compilation cache can answer
+:func:`jaxleaf.mechanics.loop.grow_loop` before the persistent compilation cache can answer
 (``compile_levels.py``). Modes, each growth in a new process:
 
 - ``plain``: the engine's jitted ``_loop.grow_loop`` (forced, also on an engine that has the
   export path);
-- ``export``: the prototype measured before the engine had it: ``jaxleaf._simulate.grow_loop``
-  monkeypatched by a wrapper that flattens the traced arguments to a leaf list, looks up a
-  serialised ``jax.export`` module keyed by everything that decides the program (source hash, JAX
-  version, backend, x64 and PRNG flags, the static arguments' reprs, the argument tree structure
-  and leaf avals), and calls ``jax.jit(exported.call)`` on the (committed) leaves; a missing
-  module is exported (traced once) and written; the output pytree is rebuilt from a treedef
-  computed on the host;
-- ``engine``: the engine's own call site (``jaxleaf._export_cache``), where it exists.
+- ``export``: the prototype measured before the engine had it:
+  ``jaxleaf.mechanics.simulate.grow_loop`` monkeypatched by a wrapper that flattens the traced
+  arguments to a leaf list, looks up a serialised ``jax.export`` module keyed by everything that
+  decides the program (source hash, JAX version, backend, x64 and PRNG flags, the static arguments'
+  reprs, the argument tree structure and leaf avals), and calls ``jax.jit(exported.call)`` on the
+  (committed) leaves; a missing module is exported (traced once) and written; the output pytree is
+  rebuilt from a treedef computed on the host;
+- ``engine``: the engine's own call site (``jaxleaf.mechanics.export_cache``), where it exists.
 
 Export modes always call the exported module, so the process that writes the exports also writes
 the XLA cache entries its readers hit. The engine is a frozen copy of this checkout's HEAD (``git
@@ -52,6 +52,10 @@ sys.path.insert(0, SRC)
 _GROW = os.path.join(SRC, "..", "benchmarks")
 sys.path.insert(0, _GROW if os.path.exists(os.path.join(_GROW, "grow.py")) else HERE)
 
+import _layout  # noqa: E402
+
+_layout.install()  # an engine from before the layer subpackages keeps its flat modules
+
 
 def machine() -> str:
     model = platform.processor() or platform.machine()
@@ -67,12 +71,12 @@ def machine() -> str:
 
 
 def install_export_path(export_dir: str, timing: dict):
-    """Monkeypatch ``jaxleaf._simulate.grow_loop`` with the exported-module wrapper."""
+    """Monkeypatch ``jaxleaf.mechanics.simulate.grow_loop`` with the exported-module wrapper."""
     import jax
     import jax.export
 
-    import jaxleaf._simulate as sim_mod
-    from jaxleaf._loop import LoopOut, Partial, grow_loop
+    import jaxleaf.mechanics.simulate as sim_mod
+    from jaxleaf.mechanics.loop import LoopOut, Partial, grow_loop
 
     h = hashlib.sha256()
     for root, _, files in sorted(os.walk(os.path.join(SRC, "jaxleaf"))):
@@ -145,8 +149,8 @@ def child(a):
     from grow import _grow
 
     import jaxleaf as jl
-    from jaxleaf._simulate import MechanicsOptions, Simulation
-    from jaxleaf._state import needed_capacity
+    from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation
+    from jaxleaf.tissue.packing import needed_capacity
 
     ev = {"trace": 0.0, "lower": 0.0, "backend": 0.0, "n_backend": 0}
     names = {"/jax/core/compile/jaxpr_trace_duration": "trace",
@@ -163,11 +167,11 @@ def child(a):
 
     jax.monitoring.register_event_duration_secs_listener(listener)
     timing = {"write_s": 0.0, "written": 0, "read_s": 0.0, "read": 0}
-    import jaxleaf._loop
-    import jaxleaf._simulate
+    import jaxleaf.mechanics.loop
+    import jaxleaf.mechanics.simulate
 
     if a.mode == "plain":
-        jaxleaf._simulate.grow_loop = jaxleaf._loop.grow_loop
+        jaxleaf.mechanics.simulate.grow_loop = jaxleaf.mechanics.loop.grow_loop
     elif a.mode == "export":
         install_export_path(a.exports, timing)
     g = argparse.Namespace(cells=a.cells, criterion="virtualleaf", seed=1, validate=False,
@@ -177,7 +181,7 @@ def child(a):
                                "run_s", "cpu_s", "host_s", "device_s", "repacks")}
     rec.update({k: round(v, 3) if isinstance(v, float) else v for k, v in ev.items()})
     rec.update({k: round(v, 3) if isinstance(v, float) else v for k, v in timing.items()})
-    ec = sys.modules.get("jaxleaf._export_cache")
+    ec = sys.modules.get("jaxleaf.mechanics.export_cache")
     if a.mode == "engine" and ec is not None:
         rec["engine_stats"] = dict(ec.stats)
     rec["pos_sha256"] = hashlib.sha256(np.ascontiguousarray(t.pos).tobytes()).hexdigest()[:16]
@@ -196,11 +200,14 @@ def cli_rounds(a, work, git, rounds):
                               "configs/demo.toml"], capture_output=True, check=True).stdout
         subprocess.run(["tar", "-x", "-C", root], input=arc, check=True)
         if mode == "plain":
-            f = os.path.join(root, "src", "jaxleaf", "_simulate.py")
+            f = os.path.join(root, "src", "jaxleaf", "mechanics", "simulate.py")
+            if not os.path.exists(f):  # an engine before the layer subpackages
+                f = os.path.join(root, "src", "jaxleaf", "_simulate.py")
             with open(f) as fh:
                 text = fh.read()
-            text = text.replace("from ._export_cache import grow_loop", "from ._loop import "
-                                "grow_loop")
+            text = text.replace("from .export_cache import grow_loop", "from .loop import "
+                                "grow_loop").replace("from ._export_cache import grow_loop",
+                                                     "from ._loop import grow_loop")
             with open(f, "w") as fh:
                 fh.write(text)
         trees[mode] = root
@@ -210,8 +217,8 @@ def cli_rounds(a, work, git, rounds):
         root = trees[mode]
         env = dict(os.environ, PYTHONPATH=os.path.join(root, "src"),
                    JAXLEAF_CACHE_DIR=os.path.join(root, "cache"))
-        cmd = [sys.executable, "-c", "import sys; from jaxleaf._cli import main; "
-               "sys.exit(main(sys.argv[1:]))", "run", os.path.join(root, "configs", "demo.toml"),
+        cmd = [sys.executable, "-c", _layout.CLI_MAIN, "run",
+               os.path.join(root, "configs", "demo.toml"),
                "--set", f"run.max_cells={a.cells}", "--out", os.path.join(root, "out"),
                "--overwrite", "--quiet"]
         load0 = os.getloadavg()[0]
@@ -260,6 +267,7 @@ def main(argv=None):
     else:
         git += " (--src " + os.path.abspath(src) + ")"
     modes = ["plain", "export"] + (["engine"] if os.path.exists(
+        os.path.join(src, "jaxleaf", "mechanics", "export_cache.py")) or os.path.exists(
         os.path.join(src, "jaxleaf", "_export_cache.py")) else [])
     dirs = {m: os.path.join(work, m) for m in modes}
     exports = os.path.join(work, "exports")

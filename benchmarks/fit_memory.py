@@ -74,7 +74,7 @@ def one(adjoint: str, n: int, repeats: int) -> dict:
         t0 = time.perf_counter()
         jax.block_until_ready(val_j(u, dev, problem))
         f_times.append(time.perf_counter() - t0)
-    from jaxleaf._chemistry import integrate
+    from jaxleaf.chemistry.solver import integrate
 
     sol = integrate(start, problem.source.state, times[-1], fields=problem.source.fields)
     out = {

@@ -1,5 +1,5 @@
-"""Time and memory of one gradient through the polished equilibrium (jaxleaf._equilibrium) at
-256 and 1024 cells.
+"""Time and memory of one gradient through the polished equilibrium (jaxleaf.mechanics.equilibrium)
+at 256 and 1024 cells.
 
     .venv/bin/python benchmarks/fit_shape_gradient.py [--cells 256 1024] [--repeats 3] [--json OUT]
 
@@ -38,8 +38,8 @@ def one(cells: int, repeats: int) -> dict:
     import numpy as np
 
     import jaxleaf as jl
-    from jaxleaf import _shape
-    from jaxleaf._equilibrium import EquilibriumSolver
+    from jaxleaf.mechanics import shape as _shape
+    from jaxleaf.mechanics.equilibrium import EquilibriumSolver
 
     side = int(np.ceil(np.sqrt(cells)))
     t = jl.random_tissue(0, cells, radius=5.0 * side)

@@ -178,7 +178,7 @@ def coverage(n_seeds: int = 20) -> list:
 
     import jaxleaf
     from jaxleaf import pack
-    from jaxleaf._chemistry import Chemistry
+    from jaxleaf.chemistry.solver import Chemistry
     from jaxleaf.fitting import fit_batch
     from jaxleaf.models import get_model
 

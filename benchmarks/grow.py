@@ -31,6 +31,10 @@ if "--src" in sys.argv:  # another checkout's engine (side-by-side baselines)
     _SRC = sys.argv[sys.argv.index("--src") + 1]
 sys.path.insert(0, _SRC)
 
+import _layout  # noqa: E402
+
+_layout.install()  # an engine from before the layer subpackages keeps its flat modules
+
 # jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
 # in the child processes), whichever jaxleaf --src points at
 os.environ.setdefault("JAX_ENABLE_X64", "1")
@@ -92,7 +96,7 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--src", default=None, help="engine source folder (default: this checkout)")
     ap.add_argument("--capacity-steps", type=int, default=None,
-                    help="capacity sizes per octave (jaxleaf._state.CAPACITY_STEPS)")
+                    help="capacity sizes per octave (jaxleaf.tissue.packing.CAPACITY_STEPS)")
     ap.add_argument("--cache", default=None,
                     help="JAX persistent compilation cache dir (a second run then compiles "
                          "~nothing)")
@@ -106,12 +110,12 @@ def main(argv=None):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
     import jaxleaf as jl
-    import jaxleaf._state
-    from jaxleaf._simulate import MechanicsOptions, Simulation
+    import jaxleaf.tissue.packing
+    from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation
 
     if a.capacity_steps is not None:
-        jaxleaf._state.CAPACITY_STEPS = a.capacity_steps
-    from jaxleaf._state import needed_capacity
+        jaxleaf.tissue.packing.CAPACITY_STEPS = a.capacity_steps
+    from jaxleaf.tissue.packing import needed_capacity
 
     compile_s = [0.0]
 
@@ -132,7 +136,7 @@ def main(argv=None):
         print(json.dumps(out) if a.json else out, flush=True)
     if a.out:
         os.makedirs(a.out, exist_ok=True)
-        from jaxleaf._snapshot import write_snapshot
+        from jaxleaf.io.snapshot import write_snapshot
 
         write_snapshot(os.path.join(a.out, "final.npz"), t)
 
@@ -168,7 +172,7 @@ def _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s):
         "run_s": round(wall - compile_s[0], 3),
         # process CPU time (all threads): steadier than wall clock on a shared machine
         "cpu_s": round(cpu, 3), "load": round(os.getloadavg()[0], 2),
-        "capacity_steps": getattr(sys.modules.get("jaxleaf._state"), "CAPACITY_STEPS", 1),
+        "capacity_steps": getattr(sys.modules.get("jaxleaf.tissue.packing"), "CAPACITY_STEPS", 1),
         "proposals_per_s": round(proposals / max(wall - compile_s[0], 1e-9)),
         "host_s": round(getattr(sim, "host_s", float("nan")), 3),
         # (every compilation happens inside those device calls: take it out)

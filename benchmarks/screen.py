@@ -52,6 +52,8 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "src"))
 
+import _layout  # noqa: E402  (the command line of an engine before the layer subpackages)
+
 # jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
 # in the child processes), whichever jaxleaf --src points at
 os.environ.setdefault("JAX_ENABLE_X64", "1")
@@ -95,7 +97,7 @@ def machine() -> str:
 
 def growth(sizes, cells, modes, clock, emit):
     import jaxleaf
-    from jaxleaf._batch import BatchSimulation
+    from jaxleaf.mechanics.batch import BatchSimulation
 
     cfg = os.path.join(ROOT, "configs", "fig2a_stiff_margin.toml")
 
@@ -165,8 +167,8 @@ def chemistry(sizes, modes, t1, clock, emit):
     import jax
     import numpy as np
 
-    from jaxleaf._batch import integrate_batch
-    from jaxleaf._chemistry import integrate
+    from jaxleaf.chemistry.solver import integrate
+    from jaxleaf.mechanics.batch import integrate_batch
 
     if LEAF is None:
         emit({"workload": "chemistry", "skipped": "tutorial3_init.xml not found"})
@@ -223,8 +225,7 @@ def chem_designs(sizes, t1, emit):
     import jax.numpy as jnp
     import numpy as np
 
-    from jaxleaf._batch import integrate_batch, stack_trees
-    from jaxleaf._chemistry import (
+    from jaxleaf.chemistry.solver import (
         MaskedRMSNorm,
         VectorField,
         _masks,
@@ -232,6 +233,7 @@ def chem_designs(sizes, t1, emit):
         integrate,
         make_context,
     )
+    from jaxleaf.mechanics.batch import integrate_batch, stack_trees
 
     t, state, ms = leaf_members(max(sizes))
     ms = [canonical_model(m) for m in ms]
@@ -339,7 +341,7 @@ def host_devices(sizes, cells, t1, emit):
     import jax
 
     import jaxleaf
-    from jaxleaf._batch import BatchSimulation, integrate_batch
+    from jaxleaf.mechanics.batch import BatchSimulation, integrate_batch
 
     devs = jax.devices()
     cfg = os.path.join(ROOT, "configs", "fig2a_stiff_margin.toml")
@@ -438,7 +440,7 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
                    (f"{workers} Dask workers, pinned", per, f"local:{workers}", True)]
         if cache:
             os.environ["JAXLEAF_CACHE_DIR"] = cache
-            from jaxleaf._cli import enable_compilation_cache
+            from jaxleaf.cli.main import enable_compilation_cache
 
             enable_compilation_cache()
             configs = [c for c in configs if "unpinned" not in c[0]]  # measured cold already
@@ -537,8 +539,7 @@ def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2):
                                PYTHONPATH=os.path.abspath(src))
                     env.pop("XLA_FLAGS", None)
                     out = os.path.join(tmp, f"out{k}-{sched}-{rnd[0]}")
-                    cmd = [sys.executable, "-c", "import sys; from jaxleaf._cli import main; "
-                           "sys.exit(main(sys.argv[1:]))", "screen", path, "--out", out,
+                    cmd = [sys.executable, "-c", _layout.CLI_MAIN, "screen", path, "--out", out,
                            "--quiet", "--no-plot"] + (["--scheduler", sched] if sched else [])
                     t0 = time.perf_counter()
                     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)

@@ -28,6 +28,10 @@ if "--src" in sys.argv:  # another checkout's engine (side-by-side baselines)
     _SRC = sys.argv[sys.argv.index("--src") + 1]
 sys.path.insert(0, _SRC)
 
+import _layout  # noqa: E402
+
+_layout.install()  # an engine from before the layer subpackages keeps its flat modules
+
 # jaxleaf leaves float64 off at import now: JAX reads this when it is first imported (here and
 # in the child processes), whichever jaxleaf --src points at
 os.environ.setdefault("JAX_ENABLE_X64", "1")
@@ -50,11 +54,11 @@ def main(argv=None):
     import jax.numpy as jnp
 
     import jaxleaf as jl
-    from jaxleaf._energy import Hamiltonian
-    from jaxleaf._metropolis import sweep
-    from jaxleaf._simulate import MechanicsOptions
-    from jaxleaf._snapshot import read_snapshot
-    from jaxleaf._state import Capacity, needed_capacity, pack
+    from jaxleaf.io.snapshot import read_snapshot
+    from jaxleaf.mechanics.energy import Hamiltonian
+    from jaxleaf.mechanics.metropolis import sweep
+    from jaxleaf.mechanics.simulate import MechanicsOptions
+    from jaxleaf.tissue.packing import Capacity, needed_capacity, pack
 
     t = read_snapshot(a.snapshot)
     if isinstance(t, tuple):
@@ -82,7 +86,7 @@ def main(argv=None):
                     return (out[0], out[1]) if screened else (out[0], None)
                 cache = None
                 if scr:
-                    from jaxleaf._metropolis import max_step, safe_cache
+                    from jaxleaf.mechanics.metropolis import max_step, safe_cache
 
                     cache = safe_cache(state, state.pos, max_step(params.mc_stepsize, "square"))
                 return jax.lax.fori_loop(0, a.sweeps, body, (state.pos, cache))[0]

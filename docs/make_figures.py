@@ -30,7 +30,7 @@ it ran on (``+`` when the working tree had changes):
 Where one or two source cells would take the whole colour scale (Fig. 3), the scale is capped
 at a quantile of the cell values (said in the picture's title); cells above it saturate. Fig. 4
 also draws its measured PIN channel, the longest polar file from a source-wall cell
-(:func:`jaxleaf._stats.source_polar_file`, the file the Fig. 4 test checks), as a white line
+(:func:`jaxleaf.io.stats.source_polar_file`, the file the Fig. 4 test checks), as a white line
 through the cell centres. Meinhardt's line adds the shape of its vessel cells
 (:func:`jaxleaf.models.meinhardt.vessel_pattern`, what its slow test checks). LateralRoot's
 line counts the founder lineage by the plugin's colours
@@ -54,7 +54,7 @@ CACHE = REPO / "runs" / "figures"
 CAP = {"fig3_morphogen": 0.97}
 
 
-#: picture name -> the jaxleaf._stats function giving the cells to draw as a line over it
+#: picture name -> the jaxleaf.io.stats function giving the cells to draw as a line over it
 FILES = {"fig4_venation": "source_polar_file"}
 #: picture name -> (scene, overrides, title)
 FIGURES = {
@@ -76,8 +76,9 @@ FIGURES = {
 
 
 def make(name: str, dpi: int = 80, cached: bool = False) -> str:
-    from jaxleaf import _stats, load_scene, read_snapshot, run, write_snapshot
-    from jaxleaf._render import cell_values, render
+    from jaxleaf import load_scene, read_snapshot, run, write_snapshot
+    from jaxleaf.io import stats as _stats
+    from jaxleaf.io.render import cell_values, render
 
     scene_name, sets, title = FIGURES[name]
     with warnings.catch_warnings():
@@ -172,7 +173,7 @@ def values_fig2() -> list[str]:
 
 
 def _fig4_measure(t):
-    from jaxleaf._stats import margin_cells, source_polar_file
+    from jaxleaf.io.stats import margin_cells, source_polar_file
 
     f = source_polar_file(t)
     y = np.array([t.pos[r].mean(axis=0)[1] for r in t.cells])
@@ -211,7 +212,7 @@ def values_fig4() -> list[str]:
 
 def values_fig5(seeds=(1, 2, 3, 4, 5)) -> list[str]:
     """The Fig. 5 scene's early phase (9-20 cells) for several seeds."""
-    from jaxleaf._stats import margin_cells
+    from jaxleaf.io.stats import margin_cells
 
     enrich, interior = [], []
     for seed in seeds:

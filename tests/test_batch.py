@@ -1,4 +1,5 @@
-"""Batched simulation (jaxleaf._batch): members run together equal the same members run alone.
+"""Batched simulation (jaxleaf.mechanics.batch): members run together equal the same members run
+alone.
 
 Equality is bit for bit and needs the *same capacity*: the Metropolis kernel's random draws are
 shaped by the capacity (colour and node tables), so every single-member reference run below is a
@@ -11,7 +12,7 @@ import pytest
 
 import jaxleaf
 from jaxleaf import Capacity, Simulation
-from jaxleaf._batch import BatchSimulation, integrate_batch, stack_trees
+from jaxleaf.mechanics.batch import BatchSimulation, integrate_batch, stack_trees
 
 CAP = Capacity(N=128, E=256, C=16, W=64, G=32, S=32, Sc=64, P=512, B=64, Sm=8)
 
@@ -128,7 +129,7 @@ def test_member_without_dilution_reference_fails_not_silently_undiluted():
 
 @pytest.mark.parametrize("mode", ["vmap", pytest.param("map", marks=pytest.mark.slow)])
 def test_integrate_batch_equals_integrate(mode):
-    from jaxleaf._chemistry import integrate
+    from jaxleaf.chemistry.solver import integrate
 
     state, models = chem_members()
     sol = integrate_batch(models, state, 20.0, mode=mode, max_steps=64)
@@ -155,7 +156,7 @@ import numpy as np
 import jax
 import jaxleaf
 jaxleaf.enable_x64()
-from jaxleaf._batch import BatchSimulation, integrate_batch
+from jaxleaf.mechanics.batch import BatchSimulation, integrate_batch
 sys.path.insert(0, sys.argv[1])
 from test_batch import CAP, GROW, chem_members, scene
 

@@ -1,4 +1,4 @@
-"""The reaction-transport solver (jaxleaf._chemistry): physics, numerics, errors, transforms.
+"""The reaction-transport solver (jaxleaf.chemistry.solver): physics, numerics, errors, transforms.
 
 All in float64 (``import jaxleaf`` enables it); tissues are small so each test stays fast.
 """
@@ -11,9 +11,20 @@ import pytest
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
-from jaxleaf._chemistry import TRACE_COUNT, Chemistry, ChemistryError, integrate, solve_chemistry
-from jaxleaf._growth import ConstantGrowth
-from jaxleaf._simulate import MechanicsOptions, Simulation, SimulationError, TopologyOptions
+from jaxleaf.chemistry.solver import (
+    TRACE_COUNT,
+    Chemistry,
+    ChemistryError,
+    integrate,
+    solve_chemistry,
+)
+from jaxleaf.mechanics.growth import ConstantGrowth
+from jaxleaf.mechanics.simulate import (
+    MechanicsOptions,
+    Simulation,
+    SimulationError,
+    TopologyOptions,
+)
 from jaxleaf.models import MODELS, AbstractModel, Diffusion, Morphogen, Venation, get_model, param
 
 

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 from _proc_cache import process_env
 
-from jaxleaf import _cli
-from jaxleaf._runner import Progress, run
-from jaxleaf._scene import SceneError, load_scene
+from jaxleaf.cli import main as _cli
+from jaxleaf.scene.runner import Progress, run
+from jaxleaf.scene.scene import SceneError, load_scene
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "configs" / "demo.toml"
@@ -43,7 +43,7 @@ def cache_env():
 
 
 def jaxleaf_cmd(args, env, cwd=REPO, timeout=300):
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True,
                           text=True, env=env, cwd=cwd, timeout=timeout)
 
@@ -127,7 +127,7 @@ def test_output_directory_contents(tiny_run):
     assert sc["run"]["seed"] == 5 and sc["output"]["color_by"] == "cell_type"
     frames = sorted(p.name for p in (out / "frames").glob("*.npz"))
     assert frames[0] == "000000.npz" and frames[-1] == "000006.npz"
-    from jaxleaf._snapshot import read_snapshot
+    from jaxleaf.io.snapshot import read_snapshot
 
     t = read_snapshot(out / "frames" / "000006.npz")
     assert t.step == 6 and t.n_cells > 4  # the big cells divided
@@ -201,7 +201,7 @@ def test_rerun_refused_without_overwrite_and_outputs_get_the_umask_subprocess(ti
     into its directory (here the default runs/<scene>) is refused with one line naming the
     directory and --overwrite."""
     umask = 0o027
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     args = ["sh", "-c", f"umask {umask:03o}; exec \"$@\"", "sh", sys.executable, "-c", code,
             "run", str(tiny), "-q", "--set", "run.steps=2", "--set", "output.movie=true"]
     r = subprocess.run(args, capture_output=True, text=True, env=cache_env, cwd=tmp_path,
@@ -399,7 +399,7 @@ def _live_ctrl_c():
 
 
 def _popen(args, env, cwd):
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.Popen([sys.executable, "-c", code, *map(str, args)], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=_live_ctrl_c)

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxleaf import _cli, read_leafml, read_snapshot
-from jaxleaf._leafml_cli import main
-from jaxleaf._snapshot import tissue_diff
+from jaxleaf import read_leafml, read_snapshot
+from jaxleaf.cli import main as _cli
+from jaxleaf.io.convert import main
+from jaxleaf.io.snapshot import tissue_diff
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((REPO / "configs" / "leaves").glob("*.xml.gz"))
@@ -189,7 +190,7 @@ def test_usage_errors_exit_2(capsys):
 
 def test_failed_write_leaves_no_partial_file(capsys, tmp_path, monkeypatch):
     """A writer failing half-way (after another output was written) leaves no output at all."""
-    from jaxleaf import _export
+    from jaxleaf.io import export as _export
 
     def boom(path, tissue):
         Path(path).write_text("partial")

@@ -1,4 +1,4 @@
-"""The polished equilibrium (jaxleaf._equilibrium) and its implicit gradients (issue #20).
+"""The polished equilibrium (jaxleaf.mechanics.equilibrium) and its implicit gradients (issue #20).
 
 References: the equilibrium is a minimum of the same Hamiltonian the Metropolis kernel samples
 (gradient below tolerance, no higher than its Metropolis-relaxed start, T = 0 Metropolis finds
@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf import _shape
-from jaxleaf._equilibrium import EquilibriumSolver, admissible, max_downhill_move
+from jaxleaf.mechanics import shape as _shape
+from jaxleaf.mechanics.equilibrium import EquilibriumSolver, admissible, max_downhill_move
 
 ALL = ("area", "wall_springs", "cell_length")
 GTOL = 1e-10  # largest gradient component at the polished minimum (energy / length)
@@ -185,7 +185,7 @@ def test_collinear_elements_are_not_crossings():
     """Yielding puts nodes on straight walls: two disjoint collinear elements of one cell are
     admissible (the plain sign test reads their round-off as a crossing), a proper crossing is
     not."""
-    from jaxleaf._equilibrium import _crosses_strict
+    from jaxleaf.mechanics.equilibrium import _crosses_strict
 
     a, b = jnp.array([-17.99307075, -135.52277807]), jnp.array([6.18613965, -139.62013165])
     third = a + (b - a) / 3  # the grown tissue's cell 72 had such a ring

@@ -5,8 +5,7 @@ import meshio
 import numpy as np
 import pytest
 
-from jaxleaf._construct import grid, hex_tissue, one_cell, random_tissue
-from jaxleaf._export import (
+from jaxleaf.io.export import (
     cell_shape,
     cell_table,
     wall_table,
@@ -16,7 +15,8 @@ from jaxleaf._export import (
     write_wall_csv,
     write_wall_vtu,
 )
-from jaxleaf._tissue import WALL_SOURCE, Tissue
+from jaxleaf.tissue.construct import grid, hex_tissue, one_cell, random_tissue
+from jaxleaf.tissue.tissue import WALL_SOURCE, Tissue
 
 
 def _tissue() -> Tissue:

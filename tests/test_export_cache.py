@@ -1,6 +1,6 @@
-"""Exported grow loops (``jaxleaf._export_cache``): with the persistent cache on, a process calls
-the serialised program of each capacity level instead of tracing ``grow_loop``; the trajectory is
-the jitted loop's bit for bit, a second process reads the export and traces no grow loop, and a
+"""Exported grow loops (``jaxleaf.mechanics.export_cache``): with the persistent cache on, a process
+calls the serialised program of each capacity level instead of tracing ``grow_loop``; the trajectory
+is the jitted loop's bit for bit, a second process reads the export and traces no grow loop, and a
 corrupt file is replaced (never a wrong program).
 """
 
@@ -11,14 +11,15 @@ import sys
 
 import numpy as np
 
-from jaxleaf import _export_cache, _loop
+from jaxleaf.mechanics import export_cache as _export_cache
+from jaxleaf.mechanics import loop as _loop
 
 #: Counts the traces of ``_loop.grow_loop`` (patched into the module, which the export path and
 #: its fallback call); then a tiny growth (a few steps, one division), its final positions hashed.
 COUNT = r"""
 import functools
 import jax
-from jaxleaf import _loop
+from jaxleaf.mechanics import loop as _loop
 _orig = _loop.grow_loop.__wrapped__
 traces = []
 @functools.wraps(_orig)
@@ -47,7 +48,7 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_compilation_cache_dir", sys.argv[1])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 """ + COUNT + "_loop.grow_loop = counted\n" + GROW + r"""
-from jaxleaf import _export_cache
+from jaxleaf.mechanics import export_cache as _export_cache
 print(json.dumps({"result": result, "stats": _export_cache.stats, "traced": len(traces)}))
 """
 

@@ -13,8 +13,7 @@ import pytest
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, Simulation, TopologyOptions, grid, hex_tissue, pack
-from jaxleaf._chemistry import Chemistry
-from jaxleaf._growth import ConstantGrowth
+from jaxleaf.chemistry.solver import Chemistry
 from jaxleaf.fitting import (
     FitError,
     build_targets,
@@ -31,6 +30,7 @@ from jaxleaf.fitting.cli import main as fit_main
 from jaxleaf.fitting.data import _device_targets, centroids
 from jaxleaf.fitting.params import _starts, get_values
 from jaxleaf.fitting.problem import _value_and_grad
+from jaxleaf.mechanics.growth import ConstantGrowth
 from jaxleaf.models import AuxinGrowth, Morphogen
 
 REPO = Path(__file__).resolve().parents[1]

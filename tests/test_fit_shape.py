@@ -16,7 +16,7 @@ import jaxleaf as jl
 from jaxleaf.fitting import FitError, fit_shape, read_shape_data, synthetic_shape_columns
 
 REPO = Path(__file__).resolve().parents[1]
-_CODE = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+_CODE = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
 
 
 def jaxleaf_process(args, cwd=REPO, timeout=300, popen=False):

@@ -15,11 +15,11 @@ import pytest
 
 import jaxleaf as jl
 from jaxleaf import MechParams, pack, relax, unpack_into
-from jaxleaf._chemistry import Chemistry, ChemistryError
-from jaxleaf._growth import ConstantGrowth
-from jaxleaf._simulate import MechanicsOptions, Simulation, TopologyOptions
-from jaxleaf._stats import aspect_ratios
-from jaxleaf._topology import divide_cell, split_element, yield_walls
+from jaxleaf.chemistry.solver import Chemistry, ChemistryError
+from jaxleaf.io.stats import aspect_ratios
+from jaxleaf.mechanics.growth import ConstantGrowth
+from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation, TopologyOptions
+from jaxleaf.mechanics.topology import divide_cell, split_element, yield_walls
 from jaxleaf.models import AuxinGrowth, Morphogen, Venation
 
 REPO = Path(__file__).resolve().parents[1]
@@ -285,7 +285,7 @@ def test_float32_chemistry_and_energy_match_float64():
     1e-5 of each chemical's largest value (measured 1-3e-7, also for Tutorial 5 on a hex patch in
     the physical convention), with the same number of solver steps within 10 %; the energy of
     the same positions agrees to 1e-6."""
-    from jaxleaf._chemistry import integrate
+    from jaxleaf.chemistry.solver import integrate
 
     t = jl.read_leafml(CONFIGS / "leaves" / "auxin_growth.xml.gz")
     m = AuxinGrowth(leaf_tip_source=0.01, D=(0.001, 0.0))
@@ -443,7 +443,7 @@ def test_division_reusing_an_off_line_node_keeps_daughters_simple():
     np.testing.assert_array_equal(t.pos, exact.pos)
     assert t.cells == exact.cells
     # the cut's two end nodes are new nodes on the cut line (no node was reused)
-    from jaxleaf._topology import division_plan
+    from jaxleaf.mechanics.topology import division_plan
     _, cen, axis = division_plan(np.array(DIV_POLY))
     assert len(r.new_nodes) >= 2
     for v in r.new_nodes[:2]:
@@ -459,7 +459,7 @@ def test_refused_division_changes_nothing():
     """A division that cannot be made (the C cell's cut crosses four elements) is refused and
     leaves every array of the tissue as it was (VirtualLeaf would still halve the target
     area); the same call on the C's convex hull does divide, so the check can fail."""
-    from jaxleaf._topology import division_plan
+    from jaxleaf.mechanics.topology import division_plan
 
     def tissue(poly):
         t = jl.Tissue(pos=np.array(poly, float), cells=[list(range(len(poly)))])

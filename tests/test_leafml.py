@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxleaf._construct import grid, hex_tissue, random_tissue
-from jaxleaf._leafml import LeafMLError, map_parameters, read_leafml, write_leafml
-from jaxleaf._snapshot import tissue_diff
-from jaxleaf._tissue import WALL_SINK, WALL_SOURCE, Tissue
+from jaxleaf.io.leafml import LeafMLError, map_parameters, read_leafml, write_leafml
+from jaxleaf.io.snapshot import tissue_diff
+from jaxleaf.tissue.construct import grid, hex_tissue, random_tissue
+from jaxleaf.tissue.tissue import WALL_SINK, WALL_SOURCE, Tissue
 
 
 def _shared() -> Path | None:
@@ -241,7 +241,7 @@ def test_name_chemicals_reads_the_files_values_in_the_models_order():
     """LeafML names no chemicals: name_chemicals gives a file's ``c0..`` / ``tr0..`` a model's
     names when the counts fit; all-zero transporters go when the model has none (VirtualLeaf
     stores one per chemical on every wall); non-zero ones, or other counts, are errors."""
-    from jaxleaf._leafml import name_chemicals
+    from jaxleaf.io.leafml import name_chemicals
 
     src = Path(__file__).resolve().parents[1] / "configs" / "leaves" / "meinhardt_init.xml.gz"
     t = read_leafml(src)

@@ -1,16 +1,16 @@
-"""The device-resident growth loop (jaxleaf._loop): VirtualLeaf's step order, trajectories that do
-not depend on how steps are cut into device calls, and errors with a location."""
+"""The device-resident growth loop (jaxleaf.mechanics.loop): VirtualLeaf's step order, trajectories
+that do not depend on how steps are cut into device calls, and errors with a location."""
 
 import jax
 import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf._energy import Hamiltonian
-from jaxleaf._growth import ConstantGrowth
-from jaxleaf._loop import CHUNK, DONE, YIELD, Partial, grow_loop
-from jaxleaf._simulate import Simulation, SimulationError
-from jaxleaf._state import pack
+from jaxleaf.mechanics.energy import Hamiltonian
+from jaxleaf.mechanics.growth import ConstantGrowth
+from jaxleaf.mechanics.loop import CHUNK, DONE, YIELD, Partial, grow_loop
+from jaxleaf.mechanics.simulate import Simulation, SimulationError
+from jaxleaf.tissue.packing import pack
 
 L_T = 3.09017
 

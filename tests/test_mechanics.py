@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf._geometry import cell_areas, cell_sums, reference_points
-from jaxleaf._metropolis import colour_batch, relax
-from jaxleaf._state import pack
+from jaxleaf.mechanics.geometry import cell_areas, cell_sums, reference_points
+from jaxleaf.mechanics.metropolis import colour_batch, relax
+from jaxleaf.tissue.packing import pack
 
 ALL = ("area", "wall_springs", "cell_length")
 
@@ -174,7 +174,7 @@ def test_relaxation_criteria_and_cap():
 
 
 def test_same_seed_bit_identical_different_seed_differs():
-    from jaxleaf._simulate import Simulation
+    from jaxleaf.mechanics.simulate import Simulation
 
     def grow(seed):
         t = jl.one_cell()
@@ -372,7 +372,7 @@ def test_screened_admissibility_makes_the_exact_tests_decisions(case):
     """The screen (a cached distance per node) skips the exact simple-polygon test only where
     it cannot fail: 40 sweeps with and without it make the same accept/reject decisions, so the
     same positions bit for bit; and the cases exercise both sides of the screen."""
-    from jaxleaf._metropolis import max_step, safe_cache
+    from jaxleaf.mechanics.metropolis import max_step, safe_cache
 
     t, p = _screen_cases()[case]
     s = pack(t)
@@ -395,7 +395,7 @@ def test_screened_admissibility_makes_the_exact_tests_decisions(case):
 def test_segment_distance_against_dense_sampling(rng):
     """The screen's squared segment distance (0 for crossing segments) against the minimum over
     densely sampled point pairs (an upper bound that converges from above)."""
-    from jaxleaf._metropolis import _seg_dist2
+    from jaxleaf.mechanics.metropolis import _seg_dist2
 
     seg = rng.normal(size=(200, 4, 2)) * rng.uniform(0.1, 5.0, size=(200, 1, 1))
     seg[:20, 2:] = seg[:20, :2] + 1e-3 * rng.normal(size=(20, 2, 2))  # nearly touching

@@ -8,13 +8,13 @@ import pytest
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
-from jaxleaf._chemistry import Chemistry, ChemistryError, make_context, rates
-from jaxleaf._simulate import MechanicsOptions, Simulation
-from jaxleaf._stats import cell_neighbours
-from jaxleaf._tissue import WALL_SINK, WALL_SOURCE
-from jaxleaf._topology import divide_cell
+from jaxleaf.chemistry.solver import Chemistry, ChemistryError, make_context, rates
+from jaxleaf.io.stats import cell_neighbours
+from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation
+from jaxleaf.mechanics.topology import divide_cell
 from jaxleaf.models import AuxinGrowth, LeafVenation, Meinhardt, Morphogen, Turing, Venation
 from jaxleaf.models._base import cell_centroids_host, margin_cells
+from jaxleaf.tissue.tissue import WALL_SINK, WALL_SOURCE
 
 
 # ---------------------------------------------------------------------- morphogen (Fig. 3)
@@ -663,8 +663,8 @@ def test_meinhardt_rhs_in_virtualleafs_convention_by_hand():
 
 def _meinhardt_file_course(convention, t_end=1000.0, dt=10.0, homogeneous=False):
     """A, Y every ``dt`` on VirtualLeaf's static 16-cell meinhardt_init.xml tissue."""
-    from jaxleaf._chemistry import integrate
-    from jaxleaf._leafml import name_chemicals, read_leafml
+    from jaxleaf.chemistry.solver import integrate
+    from jaxleaf.io.leafml import name_chemicals, read_leafml
 
     t = read_leafml(Path(__file__).resolve().parents[1] / "configs" / "leaves"
                     / "meinhardt_init.xml.gz")

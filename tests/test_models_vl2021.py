@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from jaxleaf import MechParams, grid, pack
-from jaxleaf._chemistry import Chemistry
-from jaxleaf._simulate import MechanicsOptions, Simulation
-from jaxleaf._topology import divide_cell
+from jaxleaf.chemistry.solver import Chemistry
+from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation
+from jaxleaf.mechanics.topology import divide_cell
 from jaxleaf.models import CellTypes, LateralRoot, get_model
 from jaxleaf.models._base import set_chemicals
 from jaxleaf.models.cell_types import CELL_TYPE_RGB, cell_type_colours, cell_type_rgb

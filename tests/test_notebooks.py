@@ -69,7 +69,7 @@ def _execute(name, timeout=240):
         f"assert os.path.realpath(sys.executable) == os.path.realpath({sys.executable!r}), "
         "sys.executable\n"
         "assert os.environ.get('JAXLEAF_NOTEBOOK_SMALL') == '1'\n"
-        "from jaxleaf._cli import enable_compilation_cache\n"
+        "from jaxleaf.cli.main import enable_compilation_cache\n"
         "enable_compilation_cache()")
     nb.cells.insert(0, check)
     client = nbclient.NotebookClient(nb, kernel_name=KERNEL, timeout=timeout,

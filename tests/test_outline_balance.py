@@ -2,7 +2,7 @@
 
 Within a colour, a margin node's move is also rejected when one of its new outline elements
 crosses the *proposed* outline element of another margin node of the same colour
-(``jaxleaf._metropolis``: conservative, so the outline stays simple whichever moves are
+(``jaxleaf.mechanics.metropolis``: conservative, so the outline stays simple whichever moves are
 accepted). That makes a node's acceptance depend on another node's proposal, which breaks the
 factorisation into single-node Metropolis kernels that checkerboard sweeps rely on, but only
 where it can fire: a new element lies within ``dmax`` (the largest proposal displacement:
@@ -28,7 +28,7 @@ import pytest
 
 import jaxleaf as jl
 from jaxleaf import pack, read_snapshot
-from jaxleaf._energy import MechParams
+from jaxleaf.mechanics.energy import MechParams
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -85,7 +85,7 @@ def same_colour_outline_gap(tissue, pos=None) -> float:
 
 
 def _crosses(a, b, c, d):
-    """Proper crossing of segments ab and cd ``(..., 2)`` (as ``jaxleaf._metropolis``)."""
+    """Proper crossing of segments ab and cd ``(..., 2)`` (as ``jaxleaf.mechanics.metropolis``)."""
 
     def orient(a, b, c):
         return ((b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
@@ -95,15 +95,15 @@ def _crosses(a, b, c, d):
 
 
 def _walk(tissue, T, step, sweeps, seeds, lambda_length, gap_seeds=None):
-    """Checkerboard sweeps as ``jaxleaf._metropolis.sweep`` runs them (colours in a random
+    """Checkerboard sweeps as ``jaxleaf.mechanics.metropolis.sweep`` runs them (colours in a random
     order, each colour's moves at once, fixed topology), with the proposals drawn here so that
     they can be inspected. Per colour step, in the state its moves start from: the gap among
     that colour's margin nodes, and the number of its margin nodes whose proposed outline
     elements properly cross a proposed outline element of another of them (the proposal-
     dependent rejection fires). Gaps of the first ``gap_seeds`` runs only (default all: the
     gap costs more than the crossing test). Returns ``(gaps, fires, margin_proposals)``."""
-    from jaxleaf._geometry import cell_sums, reference_points
-    from jaxleaf._metropolis import colour_batch
+    from jaxleaf.mechanics.geometry import cell_sums, reference_points
+    from jaxleaf.mechanics.metropolis import colour_batch
 
     s = pack(tissue)
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))

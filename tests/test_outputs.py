@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from _proc_cache import process_env
 
-from jaxleaf._runner import list_frames
-from jaxleaf._snapshot import read_snapshot
+from jaxleaf.io.snapshot import read_snapshot
+from jaxleaf.scene.runner import list_frames
 
 REPO = Path(__file__).resolve().parents[1]
 LEAF = REPO / "configs" / "leaves" / "auxin_growth.xml.gz"  # 4 cells, 2 chemicals, 2 transporters
@@ -40,7 +40,7 @@ RUN_ARGS = ["run", REPO / "configs" / "demo.toml", "--set", f"tissue.leafml={LEA
 #: between markers.
 DRIVER = """\
 import contextlib, io, json, sys
-from jaxleaf._cli import main
+from jaxleaf.cli.main import main
 out = []
 for argv in json.loads(sys.argv[1]):
     o, e = io.StringIO(), io.StringIO()
@@ -52,7 +52,7 @@ print("RESULTS" + json.dumps(out))
 
 
 def jaxleaf(args, env, cwd):
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.run([sys.executable, "-c", code, *map(str, args)], capture_output=True,
                           text=True, env=env, cwd=cwd, timeout=600)
 
@@ -191,7 +191,7 @@ def test_convert_run_to_pvd_time_series(run_dir, commands):
 
 def test_pvd_times_are_the_snapshot_times(tmp_path, capsys):
     from jaxleaf import grid, write_snapshot
-    from jaxleaf._leafml_cli import main
+    from jaxleaf.io.convert import main
 
     t = grid(2, 2)
     for step, time in ((0, 0.0), (5, 2.5), (9, 7.25)):
@@ -206,7 +206,7 @@ def test_pvd_times_are_the_snapshot_times(tmp_path, capsys):
 
 def test_pvd_uses_step_numbers_when_times_go_back(tmp_path, capsys):
     from jaxleaf import grid, write_snapshot
-    from jaxleaf._leafml_cli import main
+    from jaxleaf.io.convert import main
 
     t = grid(2, 2)
     (tmp_path / "run" / "frames").mkdir(parents=True)
@@ -222,7 +222,7 @@ def test_pvd_uses_step_numbers_when_times_go_back(tmp_path, capsys):
 
 
 def test_pvd_refuses_a_folder_of_other_files(tmp_path, run_dir, capsys):
-    from jaxleaf._leafml_cli import main
+    from jaxleaf.io.convert import main
 
     (tmp_path / "x_vtu").mkdir()
     (tmp_path / "x_vtu" / "notes.txt").write_text("mine")

@@ -5,8 +5,7 @@ import pytest
 from matplotlib.path import Path as MplPath
 from PIL import Image
 
-from jaxleaf._construct import grid, hex_tissue
-from jaxleaf._render import (
+from jaxleaf.io.render import (
     _wall_segments,
     cell_values,
     check_quantity,
@@ -14,6 +13,7 @@ from jaxleaf._render import (
     render_frames,
     write_movie,
 )
+from jaxleaf.tissue.construct import grid, hex_tissue
 
 
 def pin_tissue():
@@ -98,7 +98,7 @@ def test_frames_share_size_and_movie(tmp_path):
 def test_walls_by_any_case_and_colour_range_options(tmp_path):
     """``PIN`` and ``pin`` name the same transporter; the colour scale's ends: vmin/vmax, a
     quantile cap, log (positive values only; others grey), per frame or over the run."""
-    from jaxleaf._render import check_scale, color_range, resolve_wall_name
+    from jaxleaf.io.render import check_scale, color_range, resolve_wall_name
 
     t = pin_tissue()  # its transporter is "PIN"
     assert resolve_wall_name(t, "pin") == resolve_wall_name(t, "PIN") == "PIN"

@@ -18,10 +18,10 @@ import numpy as np
 import pytest
 from _proc_cache import process_env
 
-from jaxleaf import _cli
-from jaxleaf._runner import ResumeError, list_frames, render_outputs, resume, run
-from jaxleaf._scene import load_scene
-from jaxleaf._snapshot import read_snapshot, write_snapshot
+from jaxleaf.cli import main as _cli
+from jaxleaf.io.snapshot import read_snapshot, write_snapshot
+from jaxleaf.scene.runner import ResumeError, list_frames, render_outputs, resume, run
+from jaxleaf.scene.scene import load_scene
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -89,7 +89,7 @@ def reference(grow_scene, tmp_path_factory):
 
 
 def start_run(scene, out, env):
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.Popen([sys.executable, "-c", code, "run", str(scene), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                             cwd=REPO)
@@ -167,7 +167,7 @@ def test_sigkill_then_resume_is_bit_identical(grow_scene, reference, tmp_path, e
     assert 12 <= killed_at < STEPS, "the run must be killed mid-way"
     assert_only_complete_files(out)
     # Resume in a fresh process, as a user would.
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     r = subprocess.run([sys.executable, "-c", code, "run", "--resume", str(out), "-q"],
                        capture_output=True, text=True, env=env, cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -323,7 +323,7 @@ def test_failed_render_leaves_previous_pictures_intact(reference, tmp_path, monk
     assert pngs[-1] == out / "growth.png" and pngs[-1].is_file()
     before = {p.name: p.read_bytes() for p in (out / "pictures").iterdir()}
     gif = (out / "movie.gif").read_bytes()
-    from jaxleaf import _render
+    from jaxleaf.io import render as _render
 
     real = _render.render
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxleaf._scene import (
+from jaxleaf.scene.scene import (
     DEFAULT_EFFECTS,
     SceneError,
     dumps_toml,
@@ -142,7 +142,7 @@ def test_missing_leafml_file(tmp_path):
 
 
 def test_corrupt_snapshot(tmp_path):
-    pytest.importorskip("jaxleaf._snapshot")
+    pytest.importorskip("jaxleaf.io.snapshot")
     (tmp_path / "junk.npz").write_bytes(b"not a zip file at all")
     bad(tmp_path, '[tissue]\nsnapshot = "junk.npz"\n', "tissue.snapshot", "junk.npz")
 
@@ -231,7 +231,7 @@ def test_bad_model_parameter(tmp_path):
 
 
 def test_bad_chemistry_solver(tmp_path):
-    pytest.importorskip("jaxleaf._chemistry")
+    pytest.importorskip("jaxleaf.chemistry.solver")
     bad(tmp_path, '[effects]\nenabled = ["chemistry"]\n[chemistry]\nmodel = "morphogen"\n'
         'solver = "rk99"\n', "chemistry.solver", "rk99")
 
@@ -322,8 +322,8 @@ def test_overrides_every_form(tmp_path):
 
 
 def test_set_tissue_source_replaces_the_files(tmp_path):
-    snap = pytest.importorskip("jaxleaf._snapshot")
-    from jaxleaf._construct import hex_tissue
+    snap = pytest.importorskip("jaxleaf.io.snapshot")
+    from jaxleaf.tissue.construct import hex_tissue
 
     snap.write_snapshot(tmp_path / "s.npz", hex_tissue(2, 2))
     p = scene_file(tmp_path, '[tissue]\nstart = "grid"\nnx = 5\n')
@@ -386,8 +386,8 @@ def test_shipped_configs_load():
 
 
 def test_snapshot_start_relative_to_scene(tmp_path):
-    snap = pytest.importorskip("jaxleaf._snapshot")
-    from jaxleaf._construct import hex_tissue
+    snap = pytest.importorskip("jaxleaf.io.snapshot")
+    from jaxleaf.tissue.construct import hex_tissue
 
     (tmp_path / "sub").mkdir()
     snap.write_snapshot(tmp_path / "sub" / "start.npz", hex_tissue(2, 2))
@@ -397,7 +397,7 @@ def test_snapshot_start_relative_to_scene(tmp_path):
 
 
 def test_chemistry_scene_builds_model(tmp_path):
-    pytest.importorskip("jaxleaf._chemistry")
+    pytest.importorskip("jaxleaf.chemistry.solver")
     sc = load_scene(scene_file(tmp_path, """\
         [effects]
         enabled = ["area", "wall_springs", "growth", "division", "chemistry"]
@@ -426,17 +426,17 @@ def test_mechanics_only_never_imports_chemistry(tmp_path):
         import jaxleaf
         jaxleaf.enable_x64()
         def chem_modules():
-            return {{m for m in sys.modules if m in ("jaxleaf._chemistry", "diffrax")
+            return {{m for m in sys.modules if m in ("jaxleaf.chemistry.solver", "diffrax")
                     or m.startswith("jaxleaf.models")}}
         before = chem_modules()
         print("BEFORE", sorted(before))
-        from jaxleaf._scene import load_scene
+        from jaxleaf.scene.scene import load_scene
         sc = load_scene({str(CONFIGS / 'demo.toml')!r}, sets=["run.steps=2"])
         sim = sc.simulation()
         sim.run(2)
         assert sim.chemistry is None
         print("NEW", sorted(chem_modules() - before))
-        ch = sys.modules.get("jaxleaf._chemistry")
+        ch = sys.modules.get("jaxleaf.chemistry.solver")
         print("TRACES", dict(ch.TRACE_COUNT) if ch is not None else None)
     """)
     env = dict(os.environ, JAXLEAF_CACHE_DIR="")
@@ -454,7 +454,7 @@ def test_leafml_parsed_once_per_file_version(tmp_path):
     (path, size, mtime) and every scene gets its own copy of the tissue."""
     import gzip
 
-    from jaxleaf import _scene
+    from jaxleaf.scene import scene as _scene
 
     root = Path(__file__).parent.parent / "configs" / "leaves" / "tutorial3_init.xml.gz"
     leaf = tmp_path / "leaf.xml"

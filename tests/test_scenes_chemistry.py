@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from jaxleaf import load_scene, read_snapshot, run
-from jaxleaf._cli import main as cli_main
-from jaxleaf._scene import SceneError
-from jaxleaf._stats import cell_neighbours, membrane_polarity, source_polar_file
-from jaxleaf._tissue import WALL_SOURCE
+from jaxleaf.cli.main import main as cli_main
+from jaxleaf.io.stats import cell_neighbours, membrane_polarity, source_polar_file
 from jaxleaf.models._base import margin_cells
+from jaxleaf.scene.scene import SceneError
+from jaxleaf.tissue.tissue import WALL_SOURCE
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
@@ -153,7 +153,7 @@ def test_turing_full_grid():
 def test_cli_subprocess_smoke(tmp_path):
     """``jaxleaf run`` as a separate process (the installed entry point's code path)."""
     env = dict(os.environ, JAXLEAF_CACHE_DIR="")
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     r = subprocess.run([sys.executable, "-c", code, "run", str(CONFIGS / "turing.toml"),
                         "--out", str(tmp_path / "t"), "--set", "run.steps=1", "--set",
                         "tissue.nx=6", "--set", "tissue.ny=6", "--no-pictures", "-q"],
@@ -186,7 +186,7 @@ def fig4_frames(tmp_path_factory):
 
 
 def _fig4_channel(t):
-    """The longest polar PIN file from a source-wall cell (:func:`jaxleaf._stats.
+    """The longest polar PIN file from a source-wall cell (:func:`jaxleaf.io.stats.
     source_polar_file`), each cell's depth (0 at the tip, 1 at the base) and membrane PIN total."""
     y = np.array([t.pos[r].mean(axis=0)[1] for r in t.cells])
     depth = (y.max() - y) / (y.max() - y.min())

@@ -112,7 +112,7 @@ def test_bad_screen_one_line_error(files, text, msg):
 
 
 def test_cli_bad_screen_exit_2(files, capsys):
-    from jaxleaf._cli import main
+    from jaxleaf.cli.main import main
 
     p = files / "bad.toml"
     p.write_text(BAD[2][0])
@@ -125,7 +125,7 @@ def test_cli_bad_screen_exit_2(files, capsys):
 
 _HOST_DEVICES = r"""
 import json, os
-import jaxleaf, jaxleaf._cli, jaxleaf.screening.cli
+import jaxleaf, jaxleaf.cli.main, jaxleaf.screening.cli
 from jax._src import xla_bridge
 started_at_import = bool(xla_bridge._backends)
 from jaxleaf.screening.devices import use_host_devices
@@ -185,7 +185,7 @@ def test_local_workers_parsing():
 
 @pytest.mark.parametrize("sched", ["local:0", "local:two"])
 def test_cli_bad_scheduler_exit_2(files, capsys, sched):
-    from jaxleaf._cli import main
+    from jaxleaf.cli.main import main
 
     assert main(["screen", str(files / "screen.toml"), "--out", str(files / "o"),
                  "--scheduler", sched]) == 2
@@ -199,7 +199,7 @@ def test_cli_bad_scheduler_exit_2(files, capsys, sched):
 #: arguments of each call separated by "--next"; its status and the device count printed.
 _CLI_DEVICES = (
     "import sys\n"
-    "from jaxleaf._cli import main\n"
+    "from jaxleaf.cli.main import main\n"
     "import jax\n"
     "calls = [[]]\n"
     "for a in sys.argv[1:]:\n"
@@ -466,7 +466,7 @@ def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
     (tmp_path / "s.toml").write_text(
         '[screen]\nscene = "scene.toml"\nseeds = [1, 2, 3]\nbatch_size = 1\n[parameters]\n'
         '"growth.rel_cell_div_threshold" = [1.0, 10.0]\n[metrics]\nbuiltin = ["cells"]\n')
-    code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
+    code = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
     env = dict(os.environ, JAXLEAF_CACHE_DIR=str(tmp_path / "cache"), PYTHONUNBUFFERED="1")
     args = [sys.executable, "-c", code, "screen", "s.toml", "--out", "out", "--no-plot",
             "--set", "run.steps=3", "--set", "run.max_cells=5"]
@@ -500,7 +500,7 @@ def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
         assert (n >= 5 and k <= 3) if row["stopped"] == "max_cells" else (n < 5 and k == 3), row
     assert ("jaxleaf screen: warning: members stopped for different reasons (3 at "
             "run.max_cells, 3 after run.steps)") in r.stderr
-    from jaxleaf._atomic import file_mode
+    from jaxleaf.io.atomic import file_mode
 
     for f in ("results.csv", "screen.toml", "members/000000.json"):  # the umask, not 0600
         assert (out / f).stat().st_mode & 0o777 == file_mode(), f

@@ -4,15 +4,15 @@ import os
 import numpy as np
 import pytest
 
-from jaxleaf._construct import grid, hex_tissue, one_cell, random_tissue
-from jaxleaf._snapshot import (
+from jaxleaf.io.snapshot import (
     STORED_FIELDS,
     SnapshotError,
     read_snapshot,
     tissue_diff,
     write_snapshot,
 )
-from jaxleaf._tissue import WALL_SINK, WALL_SOURCE, Tissue
+from jaxleaf.tissue.construct import grid, hex_tissue, one_cell, random_tissue
+from jaxleaf.tissue.tissue import WALL_SINK, WALL_SOURCE, Tissue
 
 
 def _decorate(t: Tissue, seed: int) -> Tissue:

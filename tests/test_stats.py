@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from jaxleaf._construct import grid, hex_tissue, one_cell, rectangle
-from jaxleaf._stats import convex_hull, format_stats, neighbour_counts, stats
-from jaxleaf._tissue import Tissue
+from jaxleaf.io.stats import convex_hull, format_stats, neighbour_counts, stats
+from jaxleaf.tissue.construct import grid, hex_tissue, one_cell, rectangle
+from jaxleaf.tissue.tissue import Tissue
 
 
 def test_grid_3x3():
@@ -114,8 +114,8 @@ CONFIGS = __import__("pathlib").Path(__file__).resolve().parents[1] / "configs"
 
 
 def _grow(name, cells=200, seed=1):
-    from jaxleaf._runner import run
-    from jaxleaf._scene import load_scene
+    from jaxleaf.scene.runner import run
+    from jaxleaf.scene.scene import load_scene
 
     res = run(load_scene(CONFIGS / f"{name}.toml", run={"max_cells": cells, "seed": seed}),
               progress=False)
@@ -148,9 +148,9 @@ def test_polar_file_follows_the_most_loaded_membranes():
     """A hand-set PIN pattern on a 4x1 row: cells 0 -> 1 -> 2 carry most of their PIN on the
     wall to the next cell, cell 2 on a wall to the outside, where the file stops; cell 3 has no
     PIN (no polarity)."""
-    from jaxleaf._stats import membrane_polarity, polar_file, source_polar_file
-    from jaxleaf._tissue import WALL_SOURCE
+    from jaxleaf.io.stats import membrane_polarity, polar_file, source_polar_file
     from jaxleaf.models._base import set_chemicals
+    from jaxleaf.tissue.tissue import WALL_SOURCE
 
     t = grid(4, 1, size=1.0)
     set_chemicals(t, ("auxin",), ("pin",))

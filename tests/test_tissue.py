@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf._colouring import colouring_conflicts
-from jaxleaf._geometry import cell_areas, cell_centroids, cell_lengths, wall_lengths
-from jaxleaf._state import pack
-from jaxleaf._tissue import TissueError, long_axis, polygon_moments
+from jaxleaf.mechanics.geometry import cell_areas, cell_centroids, cell_lengths, wall_lengths
+from jaxleaf.tissue.colouring import colouring_conflicts
+from jaxleaf.tissue.packing import pack
+from jaxleaf.tissue.tissue import TissueError, long_axis, polygon_moments
 
 
 def test_one_cell_start_matches_virtualleaf():
@@ -161,7 +161,7 @@ def test_capacity_grows_by_powers_of_two_and_never_shrinks():
 def test_fixed_topology_is_packed_without_headroom():
     """A tissue that cannot divide or yield gets power-of-two capacities with no headroom
     (padding is pure cost there); a growing one keeps the headroom."""
-    from jaxleaf._state import MIN_CAPACITY, needed_capacity
+    from jaxleaf.tissue.packing import MIN_CAPACITY, needed_capacity
 
     t = jl.grid(12, 12)  # 144 cells
     need = needed_capacity(t)

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf._metropolis import relax
-from jaxleaf._simulate import Simulation
-from jaxleaf._state import pack
-from jaxleaf._topology import divide_cell, remap_wall_state, yield_walls
+from jaxleaf.mechanics.metropolis import relax
+from jaxleaf.mechanics.simulate import Simulation
+from jaxleaf.mechanics.topology import divide_cell, remap_wall_state, yield_walls
+from jaxleaf.tissue.packing import pack
 
 L_T = 3.09017
 

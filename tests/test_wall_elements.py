@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 import jaxleaf as jl
-from jaxleaf._energy import plastic_base_length
-from jaxleaf._geometry import cell_areas, cell_sums, reference_points
-from jaxleaf._leafml import read_leafml, write_leafml
-from jaxleaf._metropolis import colour_batch, relax
-from jaxleaf._snapshot import read_snapshot, tissue_diff, write_snapshot
-from jaxleaf._state import Capacity, pack, unpack_into
-from jaxleaf._topology import divide_cell, yield_walls
+from jaxleaf.io.leafml import read_leafml, write_leafml
+from jaxleaf.io.snapshot import read_snapshot, tissue_diff, write_snapshot
+from jaxleaf.mechanics.energy import plastic_base_length
+from jaxleaf.mechanics.geometry import cell_areas, cell_sums, reference_points
+from jaxleaf.mechanics.metropolis import colour_batch, relax
+from jaxleaf.mechanics.topology import divide_cell, yield_walls
+from jaxleaf.tissue.packing import Capacity, pack, unpack_into
 
 
 def _params(**kw):
@@ -245,7 +245,7 @@ def test_leafml_round_trip_of_element_values(tmp_path):
 
 
 def test_compatibility_level_maps_to_effects():
-    from jaxleaf._leafml import mechanics_terms
+    from jaxleaf.io.leafml import mechanics_terms
 
     assert mechanics_terms({"compatibility_level": 0}) == ("area", "wall_springs")
     assert mechanics_terms({"compatibility_level": 65535}) == ("area", "wall_elements")
@@ -257,7 +257,7 @@ def test_scene_with_wall_elements_grows_with_plastic_base_lengths(tmp_path):
     """A scene enables the term; its device loop applies the plastic update (every element of a
     tissue without values gets ``l / elastic_limit`` before the first sweep, as VirtualLeaf's
     first WallRelaxation)."""
-    from jaxleaf._scene import SceneError
+    from jaxleaf.scene.scene import SceneError
 
     f = tmp_path / "s.toml"
     f.write_text('[effects]\nenabled = ["area", "wall_elements", "growth", "division", '

@@ -34,38 +34,42 @@ Public surface (everything else is private and may change; ``jaxleaf.__all__`` l
   ``write_movie``.
 """
 
+from types import ModuleType as _ModuleType
 
-from ._batch import BatchSimulation as BatchSimulation, integrate_batch as integrate_batch
-from ._construct import grid as grid, hex_tissue as hex_tissue, one_cell as one_cell
-from ._construct import random_tissue as random_tissue, rectangle as rectangle
-from ._energy import Hamiltonian as Hamiltonian, MechParams as MechParams
-from ._export import cell_table as cell_table, wall_table as wall_table
-from ._export import write_cell_csv as write_cell_csv, write_pvd as write_pvd
-from ._export import write_vtu as write_vtu, write_wall_csv as write_wall_csv
-from ._export import write_wall_vtu as write_wall_vtu
-from ._growth import ConstantGrowth as ConstantGrowth, Housekeeping as Housekeeping
-from ._leafml import LeafMLError as LeafMLError, map_parameters as map_parameters
-from ._leafml import read_leafml as read_leafml, write_leafml as write_leafml
-from ._leafml_cli import ConvertError as ConvertError, convert as convert
-from ._metropolis import relax as relax
-from ._precision import enable_x64 as enable_x64
-from ._render import render as render, write_movie as write_movie
-from ._simulate import MechanicsOptions as MechanicsOptions, Simulation as Simulation
-from ._simulate import SimulationError as SimulationError, TopologyOptions as TopologyOptions
-from ._snapshot import SnapshotError as SnapshotError
-from ._snapshot import read_snapshot as read_snapshot, write_snapshot as write_snapshot
-from ._state import Capacity as Capacity, TissueState as TissueState, pack as pack
-from ._state import unpack_into as unpack_into
-from ._tissue import Tissue as Tissue, TissueError as TissueError
-from ._runner import Result as Result, run as run
-from ._scene import Scene as Scene, SceneError as SceneError, load_scene as load_scene
-from ._stats import stats as stats
+from .mechanics.batch import BatchSimulation as BatchSimulation
+from .mechanics.batch import integrate_batch as integrate_batch
+from .tissue.construct import grid as grid, hex_tissue as hex_tissue, one_cell as one_cell
+from .tissue.construct import random_tissue as random_tissue, rectangle as rectangle
+from .mechanics.energy import Hamiltonian as Hamiltonian, MechParams as MechParams
+from .io.export import cell_table as cell_table, wall_table as wall_table
+from .io.export import write_cell_csv as write_cell_csv, write_pvd as write_pvd
+from .io.export import write_vtu as write_vtu, write_wall_csv as write_wall_csv
+from .io.export import write_wall_vtu as write_wall_vtu
+from .mechanics.growth import ConstantGrowth as ConstantGrowth, Housekeeping as Housekeeping
+from .io.leafml import LeafMLError as LeafMLError, map_parameters as map_parameters
+from .io.leafml import read_leafml as read_leafml, write_leafml as write_leafml
+from .io.convert import ConvertError as ConvertError, convert as convert
+from .mechanics.metropolis import relax as relax
+from .precision import enable_x64 as enable_x64
+from .io.render import render as render, write_movie as write_movie
+from .mechanics.simulate import MechanicsOptions as MechanicsOptions
+from .mechanics.simulate import Simulation as Simulation, SimulationError as SimulationError
+from .mechanics.simulate import TopologyOptions as TopologyOptions
+from .io.snapshot import SnapshotError as SnapshotError
+from .io.snapshot import read_snapshot as read_snapshot, write_snapshot as write_snapshot
+from .tissue.packing import Capacity as Capacity, TissueState as TissueState, pack as pack
+from .tissue.packing import unpack_into as unpack_into
+from .tissue.tissue import Tissue as Tissue, TissueError as TissueError
+from .scene.runner import Result as Result, run as run
+from .scene.scene import Scene as Scene, SceneError as SceneError, load_scene as load_scene
+from .io.stats import stats as stats
 
 # Chemistry and fitting (and so diffrax) are imported on first use: a mechanics-only scene never
 # loads it.
-_LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate": "._chemistry",
-         "solve_chemistry": "._chemistry", "models": ".models", "MODELS": ".models",
-         "get_model": ".models", "fit": ".fitting", "fit_batch": ".fitting",
+_LAZY = {"Chemistry": ".chemistry.solver", "ChemistryError": ".chemistry.solver",
+         "integrate": ".chemistry.solver", "solve_chemistry": ".chemistry.solver",
+         "models": ".models", "MODELS": ".models", "get_model": ".models", "fit": ".fitting",
+         "fit_batch": ".fitting",
          "FitError": ".fitting", "FitResult": ".fitting", "GrowthHistory": ".fitting",
          "record_history": ".fitting", "read_data": ".fitting", "synthetic_columns": ".fitting",
          "write_data_csv": ".fitting", "fit_shape": ".fitting",
@@ -73,8 +77,8 @@ _LAZY = {"Chemistry": "._chemistry", "ChemistryError": "._chemistry", "integrate
          "screen": ".screening.run", "ScreenResult": ".screening.run",
          "load_screen": ".screening.spec", "ScreenError": ".screening.spec",
          "ScreenSpec": ".screening.spec", "use_host_devices": ".screening.devices",
-         "equilibrium": "._equilibrium",
-         "EquilibriumSolver": "._equilibrium"}
+         "equilibrium": ".mechanics.equilibrium",
+         "EquilibriumSolver": ".mechanics.equilibrium"}
 
 
 def __getattr__(name):
@@ -89,9 +93,10 @@ def __getattr__(name):
 __version__ = "0.1.0"
 
 #: Every public name, eager and lazy (``from jaxleaf import *`` imports the lazy ones too, and so
-#: loads diffrax).
+#: loads diffrax); the layer subpackages (``tissue``, ``mechanics``, ...) are not public names.
 __all__ = sorted(
-    [n for n in globals() if not n.startswith("_") and n != "annotations"] + list(_LAZY))
+    [n for n, v in globals().items() if not n.startswith("_") and n != "annotations"
+     and not isinstance(v, _ModuleType)] + list(_LAZY))
 
 
 def __dir__():

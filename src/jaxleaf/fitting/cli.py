@@ -76,7 +76,7 @@ def _err(msg: str, code: int = 2) -> int:
 
 def main(argv=None) -> int:
     """``jaxleaf fit FIT.toml [--out DIR] [--set section.key=value] [--quiet]``."""
-    from .._precision import enable_x64
+    from ..precision import enable_x64
 
     enable_x64()  # a command runs in float64, as every scene's default dtype needs
     ap = argparse.ArgumentParser(prog="jaxleaf fit",
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
         cfg = load_fit(a.fitfile, a.sets)
     except FitError as e:
         return _err(str(e))
-    from .._cli import enable_compilation_cache
+    from ..cli.main import enable_compilation_cache
 
     enable_compilation_cache()
     out = Path(a.out) if a.out else Path("runs") / Path(a.fitfile).stem

@@ -2,7 +2,7 @@
 recorded growth history it describes (:func:`prepare`); run one with ``jaxleaf fit``
 (:mod:`jaxleaf.fitting.cli`).
 
-A fit file is a scene (the sections of :mod:`jaxleaf._scene`: ``[tissue]``, ``[effects]``,
+A fit file is a scene (the sections of :mod:`jaxleaf.scene.scene`: ``[tissue]``, ``[effects]``,
 ``[chemistry]``, ``[model]``, ``[mechanics]``, ``[growth]``, ``[run]`` ...) plus::
 
     [fit]
@@ -121,7 +121,7 @@ class FitConfig:
 
     def blame(self, e: FitError) -> FitError:
         """``e`` naming ``--set KEY`` when it is about a key given with ``--set``."""
-        from .._scene import _blame_set
+        from ..scene.scene import _blame_set
 
         k = _blame_set(e, set(self.from_set), self.file_raw)
         return e if k is None else FitError(e.message, f"--set {k}", self.path)
@@ -162,7 +162,7 @@ def _choice(file, key, v, allowed):
 def load_fit(path, sets=()) -> FitConfig:
     """Read and validate a fit file (and build its scene and tissue). Raises :class:`FitError`
     (one line, naming the file and key)."""
-    from .._scene import PATH_KEYS, SceneError, _blame_set, apply_overrides, parse_set
+    from ..scene.scene import PATH_KEYS, SceneError, _blame_set, apply_overrides, parse_set
 
     p = Path(path)
     if not p.is_file():
@@ -201,7 +201,7 @@ def load_fit(path, sets=()) -> FitConfig:
 
 
 def _load_fit(p: Path, raw: dict) -> FitConfig:
-    from .._scene import ENERGY_EFFECTS, SceneError, load_scene
+    from ..scene.scene import ENERGY_EFFECTS, SceneError, load_scene
 
     base = p.resolve().parent
     fit_raw = raw.pop("fit", None)
@@ -312,7 +312,7 @@ def prepare(cfg: FitConfig, progress: bool = False):
 
 def _shape_inputs(cfg: FitConfig):
     """Tissue, mechanical parameters (the starting values) and Hamiltonian of a shape fit."""
-    from .._energy import Hamiltonian
+    from ..mechanics.energy import Hamiltonian
 
     sc = cfg.scene
     opts = sc.mechanics_options()

@@ -18,7 +18,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 import numpy as np
 
-from .._tissue import Tissue, polygon_moments
+from ..tissue.tissue import Tissue, polygon_moments
 from .errors import FitError
 
 DATA_COLUMNS = ("time", "cell", "x", "y", "chemical", "value", "sigma")
@@ -258,7 +258,7 @@ def write_columns_csv(cols: dict, path, keys, text_column: str) -> Path:
     """Write the columns ``keys`` of ``cols`` as a CSV (atomically: a temporary file renamed over
     ``path``): ``text_column`` as text, ``cell`` as integers, other values ``%.12g`` (empty for
     a non-finite one)."""
-    from .._atomic import atomic_write
+    from ..io.atomic import atomic_write
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

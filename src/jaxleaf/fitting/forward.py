@@ -13,8 +13,8 @@ Two settings:
    over ``rd_dt`` on that step's geometry, then carry the chemicals to the next step's cells with
    the division map (daughters inherit the parent's concentration: a gather with a precomputed
    parent index; wall amounts: a weighted gather reproducing
-   :func:`jaxleaf._topology.remap_wall_state`) and the dilution factor of
-   :class:`jaxleaf._chemistry.Chemistry`. Gradients flow through the chemistry of the growing
+   :func:`jaxleaf.mechanics.topology.remap_wall_state`) and the dilution factor of
+   :class:`jaxleaf.chemistry.solver.Chemistry`. Gradients flow through the chemistry of the growing
    tissue, not through the mechanics. With a model's own housekeeping (growth decided by the
    chemistry) the recorded history is the one of the parameters it was recorded with;
    :class:`jaxleaf.ConstantGrowth` histories do not depend on the chemistry at all.
@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._chemistry import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
-from .._state import TissueState, pack
+from ..chemistry.solver import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
 from ..models._base import AbstractModel
+from ..tissue.packing import TissueState, pack
 from .errors import FitError
 
 ADJOINTS = {
@@ -52,7 +52,7 @@ def make_adjoint(adjoint) -> diffrax.AbstractAdjoint:
 
 
 def _solve(model, ctx, y0, t0, ts, cfg: SolverConfig, adjoint):
-    """The engine's solve (:func:`jaxleaf._chemistry.solve_raw`) saving at ``ts`` with a
+    """The engine's solve (:func:`jaxleaf.chemistry.solver.solve_raw`) saving at ``ts`` with a
     selectable adjoint. Returns ``((chem (T, C, n), wall (T, W, 2, nw)), ok)``."""
     sol, ok = solve_raw(model, ctx, y0, t0, ts[-1], cfg, saveat=diffrax.SaveAt(ts=ts),
                         adjoint=make_adjoint(adjoint))
@@ -192,7 +192,7 @@ def _wall_lengths_host(topo, pos) -> np.ndarray:
 
 
 def _wall_map(old_topo, new_topo, new_pos, parent_of):
-    """The linear map of :func:`jaxleaf._topology.remap_wall_state` as lists of
+    """The linear map of :func:`jaxleaf.mechanics.topology.remap_wall_state` as lists of
     ``(new wall, new side) -> [(old wall * 2 + old side, weight)]``: old walls between a pair of
     parent cells pool (oriented to the pair), new walls of that pair share by length; a new wall
     between two daughters of one parent starts empty."""

@@ -4,7 +4,7 @@
 A biologist has concentrations (or reporter intensities) in the cells of a tissue at a few times
 and wants the model rates that explain them. :func:`fit` minimises a loss between the model's
 predicted concentrations (:mod:`jaxleaf.fitting.forward`) and the data over named model
-parameters, differentiating through the reaction-transport solve of :mod:`jaxleaf._chemistry`.
+parameters, differentiating through the reaction-transport solve of :mod:`jaxleaf.chemistry.solver`.
 Solvers (:mod:`jaxleaf.fitting.solve`): Levenberg-Marquardt on forward-mode Jacobians (the default
 for least-squares losses with few parameters), BFGS from optimistix (other losses; reverse-mode
 gradients, diffrax ``RecursiveCheckpointAdjoint`` by default, ``DirectAdjoint`` on request), or an
@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._chemistry import Chemistry
+from ..chemistry.solver import Chemistry
 from ..models._base import AbstractModel
 from .data import _device_targets, build_targets, centroids, loss_weights, read_data
 from .errors import FitError

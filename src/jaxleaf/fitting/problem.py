@@ -12,11 +12,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._chemistry import Chemistry, SolverConfig, canonical_model
-from .._precision import require_x64
-from .._state import TissueState, pack
-from .._tissue import Tissue
+from ..chemistry.solver import Chemistry, SolverConfig, canonical_model
 from ..models._base import AbstractModel
+from ..precision import require_x64
+from ..tissue.packing import TissueState, pack
+from ..tissue.tissue import Tissue
 from .data import build_targets, centroids, loss_weights, read_data
 from .errors import FitError
 from .forward import FixedTissue, GrowthHistory

@@ -1,16 +1,16 @@
 """Fitting mechanical parameters to observed cell shapes of a fixed topology (issue #20).
 
-The forward model is the polished equilibrium of :mod:`jaxleaf._equilibrium`: from the tissue's
-positions (a snapshot or LeafML file: a Metropolis-relaxed tissue) the tissue is polished to the
-minimum of VirtualLeaf's Hamiltonian at the trial parameters, and per-cell shape observables
-(:mod:`jaxleaf._shape`: area, perimeter, aspect ratio, cell length) are compared with the data.
-Gradients and Jacobians come from the implicit adjoint (forward mode for Levenberg-Marquardt
-and the uncertainty, reverse mode for BFGS and optax), so the fit uses the same solvers,
-convergence test, standard errors and profiles as the chemistry fits (:mod:`jaxleaf.fitting`).
+The forward model is the polished equilibrium of :mod:`jaxleaf.mechanics.equilibrium`: from the
+tissue's positions (a snapshot or LeafML file: a Metropolis-relaxed tissue) the tissue is polished
+to the minimum of VirtualLeaf's Hamiltonian at the trial parameters, and per-cell shape observables
+(:mod:`jaxleaf.mechanics.shape`: area, perimeter, aspect ratio, cell length) are compared with the
+data. Gradients and Jacobians come from the implicit adjoint (forward mode for Levenberg-Marquardt
+and the uncertainty, reverse mode for BFGS and optax), so the fit uses the same solvers, convergence
+test, standard errors and profiles as the chemistry fits (:mod:`jaxleaf.fitting`).
 
 Data (:func:`read_shape_data`): a CSV with columns ``cell`` (or ``x, y``: matched to the nearest
-cell centroid), ``observable`` (one of :data:`jaxleaf._shape.CELL_OBSERVABLES`), ``value`` and
-optionally ``sigma`` (then residuals are divided by it and the summary reports chi-square;
+cell centroid), ``observable`` (one of :data:`jaxleaf.mechanics.shape.CELL_OBSERVABLES`), ``value``
+and optionally ``sigma`` (then residuals are divided by it and the summary reports chi-square;
 observables of different units need it, or a relative loss: ``loss = "log_mse"``).
 
 Fitted parameters: the scalar mechanical parameters of :class:`ShapeModel` (``lambda_length``
@@ -26,11 +26,11 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._energy import Hamiltonian, MechParams
-from .._equilibrium import EquilibriumSolver
-from .._shape import CELL_OBSERVABLES, cell_observables
-from .._state import TissueState, pack
-from .._tissue import Tissue
+from ..mechanics.energy import Hamiltonian, MechParams
+from ..mechanics.equilibrium import EquilibriumSolver
+from ..mechanics.shape import CELL_OBSERVABLES, cell_observables
+from ..tissue.packing import TissueState, pack
+from ..tissue.tissue import Tissue
 from .data import (
     _check_columns,
     build_targets,
@@ -141,7 +141,7 @@ def shape_setup(tissue, data, params, bounds=None, *, mech: MechParams | None = 
         gtol: the polish's gradient tolerance (default ``EQUILIBRIUM_RTOL`` x the start's
             largest gradient component).
     """
-    from .._chemistry import SolverConfig
+    from ..chemistry.solver import SolverConfig
     if not isinstance(tissue, Tissue):
         raise FitError(f"expected a Tissue, got {type(tissue).__name__}", "tissue")
     if loss not in LOSSES:
@@ -161,7 +161,7 @@ def shape_setup(tissue, data, params, bounds=None, *, mech: MechParams | None = 
     tg = build_targets(cols, observables, np.zeros(1), [tissue.n_cells], C,
                        lambda k: centroids(tissue))
     if gtol is None:
-        from .._equilibrium import _grad, split_theta
+        from ..mechanics.equilibrium import _grad, split_theta
 
         g0 = float(jnp.max(jnp.abs(_grad(ham, state, split_theta(state, mech), state.pos))))
         gtol = EQUILIBRIUM_RTOL * max(g0, 1.0)

@@ -13,9 +13,9 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from .._chemistry import Chemistry, SolverConfig, canonical_model
-from .._state import pack
+from ..chemistry.solver import Chemistry, SolverConfig, canonical_model
 from ..models._base import AbstractModel
+from ..tissue.packing import pack
 from .config import FitConfig, _setting, _shape_inputs, load_fit, prepare
 from .data import centroids, write_data_csv
 from .errors import FitError
@@ -169,7 +169,7 @@ def main(argv=None) -> int:
     p.add_argument("--make-synthetic", metavar="FIT.toml", required=True,
                    help="write the data file of FIT.toml from its [synthetic] section")
     a = p.parse_args(argv)
-    from .._precision import enable_x64
+    from ..precision import enable_x64
 
     enable_x64()  # the synthetic data are made by float64 solves
     try:

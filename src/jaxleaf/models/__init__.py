@@ -11,7 +11,7 @@ Writing a model (README "Writing a model", ``notebooks/write_a_model.ipynb``): s
 ``WALL_SOURCE``, ``WALL_SINK``; a PIN model can subclass :class:`PinModel`.
 """
 
-from .._growth import Housekeeping as Housekeeping
+from ..mechanics.growth import Housekeeping as Housekeeping
 from ._base import WALL_NORMAL as WALL_NORMAL
 from ._base import WALL_SINK as WALL_SINK
 from ._base import WALL_SOURCE as WALL_SOURCE

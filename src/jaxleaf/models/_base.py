@@ -30,13 +30,13 @@ never loops over cells or looks at padding:
 - :meth:`AbstractModel.housekeeping` ``(state, areas, base_area) -> Housekeeping`` growth of the
   target area, division decision and type changes (vectorised, padded cells masked by the caller);
 - :meth:`AbstractModel.on_divide` ``(tissue, divisions)`` host hook after divisions (default:
-  concentrations copied, i.e. amounts split by area, which :func:`jaxleaf._topology.divide_cell`
-  already did);
+  concentrations copied, i.e. amounts split by area, which
+  :func:`jaxleaf.mechanics.topology.divide_cell` already did);
 - :meth:`AbstractModel.initial_conditions` ``(tissue)`` host: names, initial values, wall types.
 
-Units. In the physical convention (:class:`jaxleaf._chemistry.Chemistry`, default), a flux across
-a wall is an amount per time, ``L_wall * transport(...)``, and the cells' concentrations change by
-``flux / area``; in VirtualLeaf's convention the flux is added to the cell value directly.
+Units. In the physical convention (:class:`jaxleaf.chemistry.solver.Chemistry`, default), a flux
+across a wall is an amount per time, ``L_wall * transport(...)``, and the cells' concentrations
+change by ``flux / area``; in VirtualLeaf's convention the flux is added to the cell value directly.
 """
 
 from __future__ import annotations
@@ -48,10 +48,10 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._growth import Housekeeping
-from .._state import TissueState
-from .._stats import cell_neighbours, margin_cells
-from .._tissue import WALL_NORMAL, WALL_SINK, WALL_SOURCE, Tissue
+from ..io.stats import cell_neighbours, margin_cells
+from ..mechanics.growth import Housekeeping
+from ..tissue.packing import TissueState
+from ..tissue.tissue import WALL_NORMAL, WALL_SINK, WALL_SOURCE, Tissue
 
 
 class CellView(NamedTuple):
@@ -235,7 +235,7 @@ def set_tip_source_walls(tissue: Tissue, n_walls: int = 1, direction=(0.0, 1.0),
 
 def wall_neighbours(tissue: Tissue, c: int) -> list:
     """Indices of the cells sharing a wall with cell ``c``, increasing
-    (:func:`jaxleaf._stats.cell_neighbours` gives them for every cell at once)."""
+    (:func:`jaxleaf.io.stats.cell_neighbours` gives them for every cell at once)."""
     return sorted(cell_neighbours(tissue)[c])
 
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._tissue import WALL_SINK, WALL_SOURCE
+from ..tissue.tissue import WALL_SINK, WALL_SOURCE
 from ._base import AbstractModel, WallRates, WallView, set_chemicals, set_tip_source_walls
 
 

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .._growth import Housekeeping
-from .._tissue import WALL_SOURCE
+from ..mechanics.growth import Housekeeping
+from ..tissue.tissue import WALL_SOURCE
 from ._base import param, set_chemicals
 from ._pin import PinModel
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._growth import Housekeeping
+from ..mechanics.growth import Housekeeping
 from ._base import AbstractModel, param, set_chemicals
 
 #: the founder (lateral-root) cell type, ``c->CellType()==3`` in the plugin

@@ -36,7 +36,7 @@ generated tissues: the homogeneous steady state without Y, ``initval``, perturbe
 ``perturbation``; it has no Y seed and its A decays to 0 (tests/test_models.py).
 
 ``A^2 S / H`` is divided as written: a live cell with ``H = 0`` is an error of the solve
-(:class:`jaxleaf._chemistry.ChemistryError` naming the step and the cell), never a zero rate.
+(:class:`jaxleaf.chemistry.solver.ChemistryError` naming the step and the cell), never a zero rate.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._growth import Housekeeping
+from ..mechanics.growth import Housekeeping
 from ._base import AbstractModel, param, set_chemicals
 
 
@@ -135,7 +135,7 @@ def vessel_pattern(tissue, threshold: float = 0.5) -> dict:
     """
     from collections import deque
 
-    from .._stats import cell_neighbours
+    from ..io.stats import cell_neighbours
 
     ves = np.asarray(tissue.chem[:, 0]) >= threshold
     nb = cell_neighbours(tissue)

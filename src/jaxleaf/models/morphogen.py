@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .._growth import Housekeeping
+from ..mechanics.growth import Housekeeping
 from ._base import AbstractModel, cell_centroids_host, margin_cells, param, set_chemicals
 
 

@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .._growth import Housekeeping
+from ..mechanics.growth import Housekeeping
 from ._base import WallRates, param, set_chemicals
 from ._pin import PinModel, pin_rates
 

@@ -19,8 +19,8 @@ def run_batch(spec: ScreenSpec, members: list, out: str | None = None, on_row=No
     """Run ``members`` (one batch) and return their result rows (dicts). ``on_row(row)`` is
     called as each member finishes; with ``out``, final snapshots go to ``out/snapshots`` when
     ``spec.snapshots``. Works the same in the client and on a Dask worker."""
-    from .._batch import BatchSimulation
-    from .._scene import load_scene
+    from ..mechanics.batch import BatchSimulation
+    from ..scene.scene import load_scene
 
     t0 = time.perf_counter()
     mode = spec.mode
@@ -96,8 +96,8 @@ def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
     dilution). ``chemistry.max_steps`` then bounds the steps of the whole solve."""
     import jax.numpy as jnp
 
-    from .._batch import integrate_batch
-    from .._state import pack, unpack_into
+    from ..mechanics.batch import integrate_batch
+    from ..tissue.packing import pack, unpack_into
 
     t_start = time.perf_counter()
     tissues = [sc.initial_tissue() for sc in scenes]
@@ -219,7 +219,7 @@ def stopped_warning(rows: list) -> str | None:
 
 
 def _write_snapshot(out, m: Member, tissue) -> None:
-    from .._snapshot import write_snapshot
+    from ..io.snapshot import write_snapshot
 
     d = Path(out) / "snapshots"
     d.mkdir(parents=True, exist_ok=True)
@@ -232,7 +232,7 @@ def _run_batch_on_worker(x64: bool, spec: ScreenSpec, members: list, out: str | 
     never ran ``jaxleaf``'s entry point nor the user's :func:`jaxleaf.enable_x64`, and its rows
     must equal the ones the client would compute."""
     if x64:
-        from .._precision import enable_x64
+        from ..precision import enable_x64
 
         enable_x64()
     return run_batch(spec, members, out)

@@ -21,7 +21,7 @@ def _err(msg: str, code: int = 2) -> int:
 
 
 def main(argv: list | None = None) -> int:
-    from .._precision import enable_x64
+    from ..precision import enable_x64
 
     enable_x64()  # a command runs in float64, as every scene's default dtype needs
     p = argparse.ArgumentParser(prog="jaxleaf screen",
@@ -64,7 +64,7 @@ def main(argv: list | None = None) -> int:
         spec = load_screen(a.screen, sets=a.sets, **ov)
     except ScreenError as e:
         return _err(str(e))
-    from .._cli import enable_compilation_cache
+    from ..cli.main import enable_compilation_cache
 
     enable_compilation_cache()
     try:

@@ -39,7 +39,7 @@ def tissue_metrics(tissue, names=BUILTIN_METRICS, user=(), search_path: str = ""
     """The screen's metrics of a tissue: built-ins by name (see :data:`BUILTIN_METRICS`;
     ``chem_mean``/``chem_max``/``chem_spread`` give ``<chemical>_mean`` etc., spread = max - min
     over cells) and user functions ``"module:function"`` (tissue -> float or {name: float})."""
-    from .._stats import stats
+    from ..io.stats import stats
 
     s = stats(tissue)
     out: dict[str, Any] = {}

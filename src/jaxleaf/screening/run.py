@@ -23,7 +23,7 @@ class MemberProgress:
         self.total, self.skipped, self.done = total, skipped, skipped
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = enabled
-        from .._runner import _notebook_stream  # a Jupyter cell redraws on "\r" too
+        from ..scene.runner import _notebook_stream  # a Jupyter cell redraws on "\r" too
 
         self.tty = enabled and ((hasattr(self.stream, "isatty") and self.stream.isatty())
                                 or _notebook_stream(self.stream))
@@ -135,7 +135,7 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
         else:
             from dask.distributed import as_completed
 
-            from .._precision import x64_enabled
+            from ..precision import x64_enabled
 
             futs = [client.submit(_run_batch_on_worker, x64_enabled(), spec, b,
                                   None if out is None else str(out), pure=False)

@@ -270,7 +270,7 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
     except (OSError, UnicodeDecodeError) as e:
         raise ScreenError(file, None, f"cannot read: {e}") from None
     if "screen" not in raw:
-        from .._scene import SCHEMA
+        from ..scene.scene import SCHEMA
 
         kind = "fit" if "fit" in raw else ("scene" if any(
             k in SCHEMA or k in ("tissue", "model") for k in raw) else None)
@@ -348,7 +348,7 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
         if "." not in k:
             raise ScreenError(file, f"set.{k}", "an override must name \"section.key\"")
     cli = []
-    from .._scene import PATH_KEYS, parse_set
+    from ..scene.scene import PATH_KEYS, parse_set
 
     for item in sets_cli:
         try:
@@ -406,7 +406,7 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
 def _validate_scenes(spec: ScreenSpec) -> ScreenSpec:
     """Load the base scene with the overrides, then with each parameter's extreme values, so a
     value the scene rejects is reported before anything runs."""
-    from .._scene import SceneError, load_scene
+    from ..scene.scene import SceneError, load_scene
 
     try:
         base = load_scene(spec.scene, **dict(spec.sets))

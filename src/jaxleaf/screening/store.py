@@ -19,7 +19,7 @@ import json
 import math
 from pathlib import Path
 
-from .._atomic import atomic_write, atomic_write_text
+from ..io.atomic import atomic_write, atomic_write_text
 from .metrics import _num
 from .spec import ScreenError, ScreenSpec
 

@@ -1,0 +1,15 @@
+"""The mechanics layer: node positions under the VirtualLeaf Hamiltonian, growth and topology.
+
+- ``geometry``: cell and wall geometry over padded states;
+- ``energy``: the Hamiltonian's terms (:class:`Hamiltonian`, :class:`MechParams`);
+- ``metropolis``: checkerboard Metropolis sweeps and :func:`relax`;
+- ``topology``: yielding and division on the host;
+- ``growth``: housekeeping rules (:class:`ConstantGrowth`, :class:`Housekeeping`);
+- ``loop``: the device growth loop (``grow_loop``); ``export_cache``: its stored
+  ``jax.export`` programs;
+- ``simulate``: :class:`Simulation`, the host side of a run;
+- ``batch``: :class:`BatchSimulation` and ``integrate_batch`` (the chemistry imported on use);
+- ``equilibrium``: the polished minimum and its implicit gradients; ``shape``: shape observables.
+
+The public names are re-exported by :mod:`jaxleaf`; this package imports nothing itself.
+"""

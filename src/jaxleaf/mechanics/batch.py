@@ -1,0 +1,828 @@
+"""Batched simulation: many members of one scene family run together as one vmapped program.
+
+A batch is a list of :class:`jaxleaf.mechanics.simulate.Simulation` objects that share their static
+configuration (energy terms, relaxation options, topology switches, chemistry model class and
+solver, dtype) but not their traced parameters (:class:`MechParams`, growth rates, model rates)
+nor their seeds. One :meth:`BatchSimulation.step` runs, for all running members at once:
+
+1. relaxation: :func:`jaxleaf.mechanics.metropolis.relax` vmapped over the stacked states, the
+   stacked ``MechParams`` and the per-member keys ``fold_in(PRNGKey(seed_m), step_m)`` (exactly the
+   key :class:`Simulation` uses), so the while loop runs until the slowest member has converged;
+2. chemistry: the growth-loop solve of :mod:`jaxleaf.chemistry.solver` vmapped over the stacked
+   models (per-member dilution references and per-cell fields, as :meth:`Chemistry.solve` computes
+   them);
+3. housekeeping (the growth rule) vmapped over the stacked rules;
+4. on the host, per member, only numpy work: the relaxed arrays are copied into the member's
+   tissue (``unpack_into``) and divisions, yielding and wall remapping are applied with the
+   :mod:`jaxleaf.mechanics.topology` functions exactly as ``Simulation.step`` applies them
+   (both call :meth:`Simulation.update_topology`); only members whose
+   topology changed are repacked, and their rows are scattered into the device batch.
+   Driving each member's own ``Simulation.step`` instead was measured to cost ~3-8 ms per member
+   and step in jit dispatches and transfers, more than the batched relaxation saves.
+
+All members share one padded :class:`Capacity`: when any member outgrows it, every member is
+repacked into the grown capacity. The random draws of the Metropolis kernel depend on the
+capacity's shapes, so *a member reproduces a single run bit for bit only at the same capacity*:
+compare with ``Simulation(..., capacity=batch.capacity)`` (or a batch of one at that capacity),
+and with a capacity that does not grow during the run (pass ``capacity=`` large enough).
+
+Members that finish (``steps`` done, ``max_cells`` reached), fail (an exception in their host step,
+a failed chemistry solve) or diverge (non-finite positions) are frozen: their slots at once repeat a
+running member (results dropped), so a diverged member cannot hold up the while loops, and the
+program shrinks to the next power of two of running members when that is narrower (few shapes,
+few compiles).
+
+Several local devices: the batch axis is sharded over a 1-D mesh of ``jax.devices()``
+(``jax.sharding.NamedSharding``); the batch width is then a multiple of the device count. In
+``"map"`` mode each device maps over its own members (``jax.shard_map``; the compiler's automatic
+partitioning of a ``lax.map`` over a sharded axis ran no faster than one device). On a CPU,
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` makes N host devices, so one process uses
+N cores this way (``jaxleaf screen`` sets it; benchmarks/README.md).
+
+Chemistry-only screens on a fixed tissue skip all of this: :func:`integrate_batch` is one
+:func:`jaxleaf.chemistry.solver.integrate`-style solve vmapped (or mapped in chunks) over
+parameter sets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time as _time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..tissue.packing import Capacity, TissueState, pack, unpack_into
+from .energy import Hamiltonian
+from .geometry import cell_areas
+from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial, grow_loop
+from .simulate import loop_args
+
+RUNNING, OK, FAILED, DIVERGED = "running", "ok", "failed", "diverged"
+
+
+# ----------------------------------------------------------------------------- helpers
+def _pow2(n: int) -> int:
+    return 1 << max(int(n) - 1, 0).bit_length()
+
+
+def stack_trees(trees: list):
+    """Stack pytrees of equal structure along a new leading axis (device arrays, weak types kept:
+    a weakly typed ``MechParams`` scalar must stay weak, or a float32 run would promote)."""
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+def _stack_states(states: list, sharding=None):
+    """Stack member states on the host (one transfer per leaf, not one per member and leaf)."""
+    leaves = [jax.tree.leaves(s) for s in states]
+    treedef = jax.tree.structure(states[0])
+    out = []
+    for k in range(len(leaves[0])):
+        a = np.stack([np.asarray(lv[k]) for lv in leaves])
+        out.append(jax.device_put(a, sharding))
+    return jax.tree.unflatten(treedef, out)
+
+
+def _member(tree, j):
+    return jax.tree.map(lambda x: x[j], tree)
+
+
+class _Mesh:
+    """A 1-D device mesh over ``jax.devices()`` sharding the batch axis (one device: a no-op)."""
+
+    def __init__(self, devices=None, members: int | None = None):
+        # By default no more devices than members (a spare slot per device would repeat work).
+        self.devices = list(devices if devices is not None
+                            else jax.devices()[: max(members or len(jax.devices()), 1)])
+        self.n = len(self.devices)
+        if self.n > 1:
+            from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+            self.mesh = Mesh(np.array(self.devices), ("batch",))
+            self.sharding = NamedSharding(self.mesh, PartitionSpec("batch"))
+        else:
+            self.mesh = self.sharding = None
+
+    def put(self, tree):
+        """Every batched array leaf of ``tree`` sharded over the mesh (one device: unchanged).
+        The kernels' outputs may come back with other shardings than their inputs; without
+        this, each new combination of input shardings recompiles the kernel."""
+        if self.sharding is None:
+            return tree
+        sh = self.sharding
+
+        def one(x):
+            if not isinstance(x, jax.Array) or not x.ndim or x.sharding.is_equivalent_to(
+                    sh, x.ndim):
+                return x
+            return jax.device_put(x, sh)
+
+        return jax.tree.map(one, tree)
+
+    def layout(self, items: list, width: int) -> list:
+        """``items`` padded to ``width`` (a multiple of the device count) by repeating the first
+        (spare slots), then dealt round the devices: device k, which holds the k-th contiguous
+        block, gets items k, k + n, k + 2n, ..., so neighbouring members of a screen (a grid's
+        neighbouring parameters, similar costs) go to different devices, whose ``lax.map``s then
+        take about equally long. One device: only padded."""
+        items = list(items) + [items[0]] * (width - len(items))
+        n = self.n
+        return items if n == 1 else [items[j] for k in range(n) for j in range(k, width, n)]
+
+    def width(self, n_active: int, current: int = 0) -> int:
+        """Batch width for ``n_active`` running members: all of them at first (``current`` 0),
+        later the next power of two once that is narrower than ``current``; a multiple of the
+        device count."""
+        # (a batch of two keeps its width: a new compile costs more than the spare slot)
+        w = n_active if not current or current <= 2 else min(current, _pow2(n_active))
+        return -(-max(w, 1) // self.n) * self.n
+
+
+# ----------------------------------------------------------------------------- kernels
+MODES = ("vmap", "map")
+
+
+def _shard_map(g, mesh):
+    from jax.sharding import PartitionSpec
+
+    spec = PartitionSpec("batch")
+    sm = getattr(jax, "shard_map", None)
+    if sm is not None:
+        # check_vma off: diffrax's and our while loops start from unvarying (replicated)
+        # constants and carry varying values; every leaf in and out is split by members.
+        return sm(g, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    from jax.experimental.shard_map import shard_map  # jax < 0.7
+
+    return shard_map(g, mesh=mesh, in_specs=spec, out_specs=spec, check_rep=False)
+
+
+def _over_members(f, xs, mode, mesh=None):
+    """``f`` over the leading axis of ``xs``: ``"vmap"`` (lock-step, the accelerator choice) or
+    ``"map"`` (one member after another inside one compiled program: no lock-step waste and no
+    batched gathers; on a CPU the two cost about the same per member, see benchmarks/screen.py).
+    ``mesh``: a 1-D ``("batch",)`` device mesh (static) over which the leading axis is sharded;
+    ``"map"`` then runs one ``lax.map`` per device over that device's members, in parallel."""
+    if mode == "vmap":
+        return jax.vmap(f)(*xs)
+    if mode == "map":
+        def mapped(*xs):
+            return jax.lax.map(lambda a: f(*a), xs)
+
+        return mapped(*xs) if mesh is None else _shard_map(mapped, mesh)(*xs)
+    raise ValueError(f"unknown batch mode {mode!r}; choose one of {', '.join(MODES)}")
+
+
+@functools.partial(jax.jit, static_argnames=("ham", "opts", "mode", "mesh"))
+def _loop_batch(states, ham, rules, params, base_keys, steps, base_areas, max_steps, max_sweeps,
+                min_sweeps, yield_thr, partials, opts, mode="vmap", mesh=None):
+    """:func:`jaxleaf.mechanics.loop.grow_loop` over the members (``opts``: its static keywords as a
+    tuple of pairs): each member runs until its own host event, a member with ``max_steps`` 0
+    does nothing."""
+    kw = dict(opts)
+
+    def one(state, rule, p, k, s, b, n, y, part):
+        return grow_loop(state, ham, rule, p, k, s, b, n, max_sweeps, min_sweeps, y, part, **kw)
+
+    return _over_members(one, (states, rules, params, base_keys, steps, base_areas, max_steps,
+                               yield_thr, partials), mode, mesh)
+
+
+@eqx.filter_jit
+def _solve_batch(models, states, fields, refs, cfg, rd_dt, dt0, mode="vmap", mesh=None):
+    from ..chemistry.solver import _solve_step
+
+    def one(m, s, f, r, rd):
+        return _solve_step(m, s, f, r, cfg, rd, dt0)
+
+    return _over_members(one, (models, states, fields, refs, rd_dt), mode, mesh)
+
+
+@eqx.filter_jit
+def _energy_batch(ham, states, params):
+    return jax.vmap(lambda s, p: ham.energy(s, p))(states, params)
+
+
+@eqx.filter_jit
+def _housekeep_batch(rules, states, base_areas):
+    def one(rule, state, base):
+        hk = rule(state, cell_areas(state), base)
+        state = eqx.tree_at(lambda s: (s.target_area, s.cell_type), state,
+                            (hk.target_area, hk.cell_type))
+        return state, hk.divide
+
+    return eqx.filter_vmap(one)(rules, states, base_areas)
+
+
+@jax.jit
+def _copy_rows(batch, dst, src):
+    """Rows ``dst`` of every leaf := rows ``src`` (spare slots repeat a running member)."""
+    return jax.tree.map(lambda x: x.at[dst].set(x[src]), batch)
+
+
+@jax.jit
+def _set_rows(batch, idx, rows):
+    return jax.tree.map(lambda x, r: x.at[idx].set(r), batch, rows)
+
+
+# ----------------------------------------------------------------------------- members
+@dataclasses.dataclass
+class MemberStatus:
+    """State of one member: ``status`` is "running", "ok", "failed" or "diverged"; ``message``
+    says why it stopped or failed; ``steps``: growth steps done; ``wall_s``: its share of the
+    batch's wall time."""
+
+    status: str = RUNNING
+    message: str = ""
+    steps: int = 0
+    wall_s: float = 0.0
+
+    @property
+    def label(self) -> str:
+        """``ok``, ``failed: <message>`` or ``diverged`` (the screen table's status column)."""
+        if self.status == FAILED:
+            return f"failed: {self.message}"
+        return self.status
+
+
+def _signature(sim) -> tuple:
+    """The static configuration the members of one batch must share."""
+    chem = sim.chemistry
+    csig = None
+    if chem is not None:
+        csig = (type(chem.model).__name__, chem.cfg, chem.dilution, chem.dt0,
+                jax.tree.structure(chem.model),
+                tuple(np.shape(x) for x in jax.tree.leaves(chem.model)))
+    hk = sim.housekeeping
+    hsig = None if hk is None else jax.tree.structure(hk)
+    topo = sim.topology
+    tsig = None if topo is None else (topo.division, topo.yielding)
+    return (sim.mechanics, tsig, hsig, csig, np.dtype(sim.dtype).name,
+            sim.tissue.n_chem, sim.tissue.n_wall_chem)
+
+
+class _HostView:
+    """The dynamic arrays of one member as numpy (what :func:`unpack_into` reads)."""
+
+    def __init__(self, pos, chem, target_area, wall_chem, time, he_stiffness, he_base_length):
+        self.pos, self.chem, self.target_area = pos, chem, target_area
+        self.wall_chem, self.time = wall_chem, time
+        self.he_stiffness, self.he_base_length = he_stiffness, he_base_length
+
+
+class BatchSimulation:
+    """Run several simulations of one scene family as one vmapped program (module docstring).
+
+    Args:
+        sims: the members, as :class:`Simulation` objects (e.g. ``load_scene(...).simulation()``)
+            sharing their static configuration. Their tissue, parameters, housekeeping rule,
+            chemistry, topology options and seed are used; their tissues are advanced in place;
+            their ``state`` is not (use :meth:`state`). Do not step them yourself meanwhile.
+        capacity: the shared starting capacity (grown to the members' needs, never shrunk).
+        devices: devices to shard the batch axis over (default ``jax.devices()``, at most one
+            per member).
+        mode: ``"vmap"`` (members in lock-step) or ``"map"`` (one after another in one program).
+
+    Attributes:
+        sims: the members (``sims[m].tissue`` is member ``m``'s tissue).
+        status: a :class:`MemberStatus` per member. records: per-member step records.
+        capacity: the shared capacity.
+    """
+
+    def __init__(self, sims: list, capacity: Capacity | None = None, devices=None,
+                 mode: str = "vmap"):
+        if mode not in MODES:
+            raise ValueError(f"unknown batch mode {mode!r}; choose one of {', '.join(MODES)}")
+        self.mode = mode
+        if not sims:
+            raise ValueError("a batch needs at least one member")
+        sig = _signature(sims[0])
+        for m, s in enumerate(sims[1:], 1):
+            if _signature(s) != sig:
+                raise ValueError(f"batch member {m} differs from member 0 in its static "
+                                 "configuration (effects, relaxation options, growth rule, "
+                                 "chemistry model or solver, dtype): run it in another batch")
+        self.sims = list(sims)
+        s0 = sims[0]
+        self.mechanics, self.topology, self.dtype = s0.mechanics, s0.topology, s0.dtype
+        self.ham = (Hamiltonian.from_names(self.mechanics.terms)
+                    if self.mechanics is not None else None)
+        self.has_chemistry = s0.chemistry is not None
+        self.has_housekeeping = s0.housekeeping is not None
+        self._base_keys = [jax.random.PRNGKey(s.seed) for s in sims]
+        self.status = [MemberStatus(steps=int(s.tissue.step)) for s in sims]
+        self.records: list[list] = [[] for _ in sims]
+        self._mesh = _Mesh(devices, len(sims))
+        cap = capacity
+        for s in sims:
+            cap = s.capacity if cap is None else cap.grow(s.capacity)
+        self.capacity = cap
+        self._slots: tuple = ()
+        self._batch = None
+        self._cache: dict = {}
+        self.n_rebuilds = 0
+        #: growth steps a member may run in one :meth:`step` (set by :meth:`run`; default one)
+        self._budget: dict = {}
+
+    # ------------------------------------------------------------------ bookkeeping
+    def __len__(self) -> int:
+        return len(self.sims)
+
+    @property
+    def running(self) -> list:
+        return [m for m, st in enumerate(self.status) if st.status == RUNNING]
+
+    def state(self, m: int) -> TissueState:
+        """Member ``m``'s current tissue packed at the batch capacity."""
+        s = self.sims[m]
+        return pack(s.tissue, self.capacity, s.dtype)
+
+    def freeze(self, m: int, status: str, message: str = "") -> None:
+        """Stop member ``m`` (``ok``/``failed``/``diverged``); its slot is reused."""
+        st = self.status[m]
+        if st.status == RUNNING:
+            st.status, st.message = status, message
+
+    def _stacked(self, what: str, build: Callable):
+        key = (what, self._slots)
+        if key not in self._cache:
+            if len(self._cache) > 32:
+                self._cache.clear()
+            self._cache[key] = self._mesh.put(build())
+        return self._cache[key]
+
+    def _rebuild(self) -> None:
+        """Pack every running member at the (grown) capacity into a fresh batch of the width
+        their number needs."""
+        run = self.running
+        states = {}
+        for m in run:
+            s = self.sims[m]
+            st = pack(s.tissue, self.capacity, s.dtype)
+            self.capacity = self.capacity.grow(st.capacity)
+            states[m] = st
+        for m in run:  # someone grew: repack the others into the grown capacity
+            if states[m].capacity != self.capacity:
+                states[m] = pack(self.sims[m].tissue, self.capacity, self.dtype)
+        w = self._mesh.width(len(run))
+        self._slots = tuple(self._mesh.layout(run, w))
+        self._batch = _stack_states([states[m] for m in self._slots], self._mesh.sharding)
+        self.n_rebuilds += 1
+
+    def _refill(self) -> None:
+        """After members stopped: shrink the batch (to the next power of two of the running
+        members) or let the stopped members' slots repeat a running member, so that a frozen,
+        perhaps diverged, member never holds the vmapped loops up."""
+        run = self.running
+        if not run:
+            return
+        if self._mesh.width(len(run), len(self._slots)) < len(self._slots):
+            self._rebuild()
+            return
+        stale = [j for j, m in enumerate(self._slots) if self.status[m].status != RUNNING]
+        if not stale:
+            return
+        src = self._slots.index(run[0])
+        slots = list(self._slots)
+        for j in stale:
+            slots[j] = run[0]
+        self._batch = _copy_rows(self._batch, jnp.asarray(stale), jnp.asarray([src] * len(stale)))
+        self._slots = tuple(slots)
+
+    # ------------------------------------------------------------------ one step
+    def step(self, on_finish: Callable | None = None) -> dict:
+        """One growth step of every running member. Returns ``{member: record}`` (the record
+        :meth:`Simulation.step` gives, without ``energy``); ``on_finish(batch, m)`` is called
+        for a member that fails or diverges in this step."""
+        t0 = _time.perf_counter()
+        if not self.running:
+            return {}
+        if self._batch is None:
+            self._rebuild()
+        else:
+            self._refill()
+        slots = self._slots
+        first: dict = {}
+        for j, m in enumerate(slots):
+            first.setdefault(m, j)
+        run = [m for m in first if self.status[m].status == RUNNING]
+        sims = [self.sims[m] for m in slots]
+        batch = self._batch
+        steps = np.array([s.tissue.step for s in sims], np.int32)
+        stats, bad = None, set()
+        put = self._mesh.put  # inputs sharded as the kernels were compiled for
+        divide = None
+        in_loop = self.has_housekeeping and not self.has_chemistry
+        if self.mechanics is not None:
+            batch, stats, divide, steps = self._relax(batch, slots, first, run, bad, steps,
+                                                      in_loop)
+        infos: dict = {}
+        if self.has_chemistry:
+            batch = self._chemistry(batch, slots, first, run, bad, infos)
+        if self.has_housekeeping and not (in_loop and self.mechanics is not None):
+            rules = self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
+            bases = jnp.asarray(np.array([s.tissue.base_area for s in sims], self.dtype))
+            batch, divide = _housekeep_batch(put(rules), put(batch), put(bases))
+            divide = np.asarray(divide)
+        self._batch = batch
+        fetch = [batch.pos, batch.chem, batch.target_area, batch.time, batch.cell_type,
+                 batch.he_stiffness, batch.he_base_length]
+        if self.sims[run[0]].tissue.n_wall_chem:
+            fetch.append(batch.wall_chem)
+        host = jax.device_get(fetch)
+        wall_chem = host[7] if len(host) > 7 else np.zeros((len(slots), 0))
+        out, changed_rows = {}, {}
+        regrow = False
+        for m in run:
+            if m in bad:
+                continue
+            j = first[m]
+            view = _HostView(host[0][j], host[1][j], host[2][j], wall_chem[j], host[3][j],
+                             host[5][j], host[6][j])
+            try:
+                n_done = len(stats[m]) if stats is not None else 1
+                recs, new_state = self._host_step(m, view, host[4][j],
+                                                  None if divide is None else divide[j], n_done)
+            except Exception as e:  # noqa: BLE001  (one member's failure freezes it only)
+                msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                self.freeze(m, FAILED, f"{type(e).__name__}: {msg}")
+                bad.add(m)
+                continue
+            if stats is not None:
+                for rec, st in zip(recs, stats[m]):
+                    rec.update(st)
+            rec = recs[-1]
+            rec.update(infos.get(m, {}))
+            if new_state is not None:
+                if new_state.capacity != self.capacity:
+                    self.capacity = self.capacity.grow(new_state.capacity)
+                    regrow = True
+                changed_rows[j] = new_state
+            self.records[m].extend(recs)
+            self.status[m].steps = int(self.sims[m].tissue.step)
+            out[m] = rec
+        # step and time of every row (a repacked row carries them already)
+        tt = np.array([self.sims[m].tissue.time for m in slots], np.dtype(self.dtype))
+        st_ = np.array([self.sims[m].tissue.step for m in slots], np.int32)
+        self._batch = eqx.tree_at(lambda s: (s.step, s.time), self._batch,
+                                  (jnp.asarray(st_), jnp.asarray(tt)))
+        if regrow:
+            self._rebuild()
+        elif changed_rows:
+            idx = list(changed_rows)
+            k = _pow2(len(idx))  # few distinct update sizes, few compiles
+            idx += [idx[0]] * (k - len(idx))
+            rows = _stack_states([changed_rows[j] for j in idx])
+            self._batch = _set_rows(self._batch, jnp.asarray(idx), rows)
+        for m in bad:
+            if on_finish is not None:
+                on_finish(self, m)
+        dt = _time.perf_counter() - t0
+        for m in run:
+            self.status[m].wall_s += dt / len(run)
+        return out
+
+    def _relax(self, batch, slots, first, run, bad, steps, in_loop):
+        """One growth step's relaxation of every running member: :func:`_loop_batch` with one
+        step per member, called again for the members that stopped to yield (their host
+        yielding, as :class:`Simulation`'s, then a repack of their row) until every member's
+        step has ended; with ``in_loop`` the housekeeping rule runs on the device at the end of
+        the step, as in :class:`Simulation`. Returns the batch, the per-member step statistics
+        and the division flags (``in_loop``) by slot."""
+        mo = self.mechanics
+        sims = [self.sims[m] for m in slots]
+        put = self._mesh.put
+        dt = np.dtype(self.dtype)
+        params = self._stacked("params", lambda: stack_trees([s.params for s in sims]))
+        keys = self._stacked("keys", lambda: jnp.stack([self._base_keys[m] for m in slots]))
+        rules = (self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
+                 if in_loop else None)
+        opts, thr = loop_args(sims[0])
+        yt = np.array([thr * float(s.params.edge_rest_length) for s in sims], dt)
+        bases = np.array([s.tissue.base_area for s in sims], dt)
+        B = len(slots)
+        parts = Partial(*[np.zeros(B, x.dtype) for x in Partial.zero()])
+        todo = {m for m in run if m not in bad}
+        stats, divide = {m: [] for m in todo}, np.zeros((B, self.capacity.C), bool)
+        # growth steps each member may run in this call: one, or with the housekeeping on the
+        # device up to its budget (BatchSimulation.run), returning at its first division
+        want = {m: (min(CHUNK, max(int(self._budget.get(m, 1)), 1)) if in_loop else 1)
+                for m in todo}
+        steps = np.array(steps, np.int32)
+        while todo:
+            n = np.array([want[m] - len(stats[m]) if (m in todo and first[m] == j) else 0
+                          for j, m in enumerate(slots)], np.int32)
+            with jax.named_scope("relax"):
+                out = _loop_batch(put(batch), self.ham, put(rules), put(params), put(keys),
+                                  put(jnp.asarray(steps)), put(jnp.asarray(bases)),
+                                  put(jnp.asarray(n)), np.int32(mo.max_sweeps),
+                                  np.int32(mo.min_sweeps), put(jnp.asarray(yt)), put(parts),
+                                  tuple(sorted(opts.items())), self.mode, self._mesh.mesh)
+            batch = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), batch,
+                                (out.pos, out.target_area, out.cell_type))
+            if out.base_length is not None:  # wall elements grew plastically
+                batch = eqx.tree_at(lambda s: s.he_base_length, batch, out.base_length)
+            h = jax.device_get((out.reason, out.n_steps, out.sweeps, out.proposals,
+                                out.accepted, out.hit_cap, out.partial))
+            reason, nst, sw, pr, ac, cap, part_h = h
+            parts = Partial(*[np.asarray(x) for x in part_h])
+            if in_loop and np.any(reason == DIVIDE):
+                dv = np.asarray(out.divide)
+                for m in todo:
+                    if reason[first[m]] == DIVIDE:
+                        divide[first[m]] = dv[first[m]]
+            changed, regrow = {}, False
+            for m in sorted(todo):
+                j = first[m]
+                for i in range(int(nst[j])):  # the member's completed steps
+                    p_ = int(pr[j, i])
+                    stats[m].append(dict(sweeps=int(sw[j, i]), proposals=p_,
+                                         accept_rate=int(ac[j, i]) / p_ if p_ else 0.0,
+                                         hit_cap=bool(cap[j, i])))
+                steps[j] += int(nst[j])
+                if reason[j] == NONFINITE:
+                    self.freeze(m, DIVERGED, f"non-finite node positions at step "
+                                f"{self.sims[m].tissue.step + 1}")
+                    bad.add(m)
+                    todo.discard(m)
+                elif reason[j] == YIELD:
+                    try:
+                        changed[j] = self._yield_member(m, batch, j)
+                        regrow = regrow or (changed[j] is not None
+                                            and changed[j].capacity != self.capacity)
+                    except Exception as e:  # noqa: BLE001  (one member's failure freezes it)
+                        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+                        self.freeze(m, FAILED, f"{type(e).__name__}: {msg}")
+                        bad.add(m)
+                        todo.discard(m)
+                elif reason[j] == DIVIDE or len(stats[m]) >= want[m]:
+                    todo.discard(m)
+            changed = {j: st for j, st in changed.items() if st is not None}
+            if regrow:
+                # a member outgrew the batch: every running member's mid-step arrays into its
+                # tissue (the yielded ones are there already), then all repacked at the grown
+                # capacity (same members, same slots)
+                for st in changed.values():
+                    self.capacity = self.capacity.grow(st.capacity)
+                for m in self.running:
+                    if first[m] not in changed:
+                        self._sync_member(m, batch, first[m])
+                self._rebuild()
+                batch = self._batch
+                divide = np.zeros((B, self.capacity.C), bool) if in_loop else divide
+            elif changed:
+                batch = self._set_member_rows(batch, changed)
+        return batch, stats, divide, steps
+
+    def _sync_member(self, m: int, batch, j: int) -> None:
+        """Row ``j``'s positions, target areas and cell types into member ``m``'s tissue."""
+        t = self.sims[m].tissue
+        pos, ta, ct = jax.device_get((batch.pos[j], batch.target_area[j], batch.cell_type[j]))
+        t.pos = np.array(pos, np.float64)[: t.n_nodes]
+        t.cell["target_area"] = np.array(ta, np.float64)[: t.n_cells]
+        t.cell["cell_type"] = np.array(ct, np.int32)[: t.n_cells]
+
+    def _yield_member(self, m: int, batch, j: int):
+        """Member ``m`` (row ``j``) stopped to yield: its arrays into its tissue, the host
+        yielding, and its repacked state (``None`` if nothing was inserted; a larger capacity
+        than the batch's if it outgrew it)."""
+        s = self.sims[m]
+        self._sync_member(m, batch, j)
+        if not s._yield_host():
+            return None
+        return pack(s.tissue, self.capacity, s.dtype)
+
+    def _set_member_rows(self, batch, rows: dict):
+        idx = list(rows)
+        k = _pow2(len(idx))  # few distinct update sizes, few compiles
+        idx += [idx[0]] * (k - len(idx))
+        return _set_rows(batch, jnp.asarray(idx), _stack_states([rows[j] for j in idx]))
+
+    def _host_step(self, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
+        """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into
+        its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
+        mechanics; with mechanics the device loop stopped for it) and a repack on a topology
+        change. Returns the steps' records and the repacked state (``None`` if the topology did
+        not change)."""
+        s = self.sims[m]
+        t = s.tissue
+        step = t.step
+        recs = [{"step": step + 1 + i} for i in range(n_done)]
+        if self.mechanics is None:
+            recs[0].update(sweeps=0, proposals=0, accept_rate=0.0, hit_cap=False)
+        for i, rec in enumerate(recs[:-1]):  # before the last step's divisions
+            rec.update(time=float(step + 1 + i) if s.chemistry is None else t.time,
+                       cells=t.n_cells, nodes=t.n_nodes, divisions=0)
+        unpack_into(view, t)
+        if self.has_housekeeping:
+            t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
+        changed, divisions = s.update_topology(divide if self.has_housekeeping else None,
+                                               yielding=self.mechanics is None)
+        t.step = step + n_done
+        if s.chemistry is None:
+            t.time = float(t.step)
+        new_state = pack(t, self.capacity, s.dtype) if changed else None
+        recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
+                        divisions=len(divisions))
+        return recs, new_state
+
+    def _chemistry(self, batch, slots, first, run, bad, infos):
+        from ..chemistry.solver import ChemistryError, canonical_model
+
+        chems = [self.sims[m].chemistry for m in slots]
+        c0 = chems[0]
+        C = self.capacity.C
+        dt = np.dtype(self.dtype)
+        models = self._stacked("models",
+                               lambda: stack_trees([canonical_model(c.model) for c in chems]))
+        n_live = [int(self.sims[m].tissue.n_cells) for m in slots]
+        refs, fields = [], []
+        for m, c, n in zip(slots, chems, n_live):  # as Chemistry.solve computes them
+            try:
+                ref = c.dilution_reference(C, n, self.sims[m].tissue.step)
+            except ChemistryError as e:  # no silent "no dilution": the member fails
+                if m in run and m not in bad:
+                    self.freeze(m, FAILED, f"ChemistryError: {e}")
+                    bad.add(m)
+                ref = np.zeros(C)
+            refs.append(ref.astype(dt))
+            fields.append({k: np.asarray(v) for k, v in c.fields(C).items()})
+        fields = {k: jnp.asarray(np.stack([f[k] for f in fields])) for k in fields[0]}
+        rd = jnp.asarray(np.array([c.rd_dt for c in chems], dt))
+        dt0 = None if c0.dt0 is None else jnp.asarray(c0.dt0, dt)
+        with jax.named_scope("chemistry"):
+            put = self._mesh.put
+            sol, chem0, areas = _solve_batch(put(models), put(batch), put(fields),
+                                             put(jnp.asarray(np.stack(refs))), c0.cfg, put(rd),
+                                             dt0, self.mode, self._mesh.mesh)
+        ok = np.asarray(sol.ok)
+        nsteps, nrej = np.asarray(sol.num_steps), np.asarray(sol.num_rejected)
+        areas_h = np.asarray(areas)
+        for m in run:
+            if m in bad:
+                continue
+            j = first[m]
+            c = self.sims[m].chemistry
+            if not ok[j]:
+                step = self.sims[m].tissue.step
+                try:
+                    s0 = eqx.tree_at(lambda s: s.chem, _member(batch, j), chem0[j])
+                    msg = c._diagnose(s0, {k: v[j] for k, v in fields.items()},
+                                      _member(sol, j), step)
+                except Exception as e:  # noqa: BLE001  (the diagnosis must not hide the failure)
+                    msg = f"chemistry solve failed at step {step} ({type(e).__name__}: {e})"
+                self.freeze(m, FAILED, f"ChemistryError: {msg}")
+                bad.add(m)
+                continue
+            if c.dilution:
+                c._ref_area = areas_h[j, : n_live[j]].astype(float).copy()
+            infos[m] = {"ode_steps": int(nsteps[j]), "ode_rejected": int(nrej[j])}
+        # Chemistry.solve adds rd_dt (a Python float) to the time in the state's dtype
+        return eqx.tree_at(lambda s: (s.chem, s.wall_chem, s.time), batch,
+                           (sol.chem, sol.wall_chem, batch.time + rd))
+
+    # ------------------------------------------------------------------ running
+    def run(self, steps, max_cells=None, on_finish: Callable | None = None,
+            callback: Callable | None = None) -> list:
+        """Run every member for up to ``steps`` growth steps (an int or one per member), stopping
+        a member once it has ``max_cells`` cells (``None``/0: no limit; an int or one per member).
+
+        ``on_finish(batch, m)`` is called once for each member when it stops (ok, failed or
+        diverged); ``callback(batch, records)`` after every step (returning ``False`` stops).
+        Returns :attr:`status`.
+        """
+        B = len(self.sims)
+        steps = [int(steps)] * B if np.ndim(steps) == 0 else [int(x) for x in steps]
+        if max_cells is None or np.ndim(max_cells) == 0:
+            max_cells = [max_cells] * B
+        start = [int(s.tissue.step) for s in self.sims]
+        for st in self.status:  # a member that stopped cleanly may run on; failures stay frozen
+            if st.status == OK:
+                st.status, st.message = RUNNING, ""
+        done = set()
+
+        def finish(b, m):
+            if m not in done:
+                done.add(m)
+                if on_finish is not None:
+                    on_finish(b, m)
+
+        def check():
+            for m in self.running:
+                s = self.sims[m]
+                if s.tissue.step - start[m] >= steps[m]:
+                    self.freeze(m, OK, "steps done")
+                elif max_cells[m] and s.tissue.n_cells >= max_cells[m]:
+                    self.freeze(m, OK, "max_cells reached")
+                if self.status[m].status != RUNNING:
+                    finish(self, m)
+
+        check()
+        while self.running:
+            # members without chemistry run up to their remaining steps per call (the device
+            # loop returns at each member's divisions, so max_cells is checked after them)
+            self._budget = {m: steps[m] - (self.sims[m].tissue.step - start[m])
+                            for m in self.running}
+            try:
+                recs = self.step(on_finish=finish)
+            finally:
+                self._budget = {}
+            check()
+            if callback is not None and callback(self, recs) is False:
+                break
+        return self.status
+
+    def energies(self) -> np.ndarray:
+        """``(members,)`` total energy of every member's current tissue (NaN without mechanics)."""
+        if self.ham is None:
+            return np.full(len(self.sims), np.nan)
+        states = [self.state(m) for m in range(len(self.sims))]
+        cap = states[0].capacity
+        for st in states:
+            cap = cap.grow(st.capacity)
+        states = [st if st.capacity == cap else pack(s.tissue, cap, s.dtype)
+                  for st, s in zip(states, self.sims)]
+        params = stack_trees([s.params for s in self.sims])
+        return np.asarray(_energy_batch(self.ham, _stack_states(states), params))
+
+
+# ----------------------------------------------------------------------------- chemistry only
+@eqx.filter_jit
+def _integrate_many(models, state, fields, chem, wall_chem, t0, t1, dt0, cfg, mode, shared,
+                    mesh=None):
+    from ..chemistry.solver import _diffeqsolve, make_context
+
+    def one(model, f, c, w):
+        ctx = make_context(model, state, fields if shared else f)
+        return _diffeqsolve(model, ctx, (c, w), t0, t1, cfg, dt0)
+
+    dummy = jnp.zeros(chem.shape[0])
+    return _over_members(one, (models, dummy if shared else fields, chem, wall_chem), mode, mesh)
+
+
+def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
+                    fields: dict | None = None, mode: str = "vmap", solver: str = "tsit5",
+                    rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
+                    convention: str = "physical", dt0=None, devices=None):
+    """:func:`jaxleaf.chemistry.solver.integrate` over many parameter sets of one model on one fixed
+    tissue, as a single compiled program.
+
+    Args:
+        models: a model whose parameter leaves have a leading batch axis (:func:`stack_trees`
+            of models), or a list of models (stacked here).
+        state: the shared tissue (geometry, walls); not batched.
+        chem, wall_chem: initial values, ``(B, C, n_chem)`` / ``(B, W, 2, nw)``, or unbatched
+            (shared; default the state's).
+        fields: the model's per-cell fields, ``(C,)`` shared or ``(B, C)`` per member.
+        mode: ``"vmap"`` (lock-step; the accelerator choice) or ``"map"`` (one solve after
+            another inside the program; on a CPU with spread rates often faster).
+        devices: devices to shard the members over (default ``jax.devices()``, at most one per
+            member); the batch is padded to a multiple of their number by repeating member 0.
+    Returns:
+        a :class:`ChemSolution` with a leading batch axis (``ok`` per member).
+    """
+    from ..chemistry.solver import SolverConfig, canonical_model
+
+    if isinstance(models, (list, tuple)):
+        models = stack_trees([canonical_model(m) for m in models])
+    else:
+        models = canonical_model(models)
+    B = int(jax.tree.leaves(models)[0].shape[0])
+    cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol),
+                       max_steps=int(max_steps), convention=convention)
+    dt = state.pos.dtype
+    chem = state.chem if chem is None else jnp.asarray(chem, dt)
+    wall_chem = state.wall_chem if wall_chem is None else jnp.asarray(wall_chem, dt)
+    if chem.ndim == 2:
+        chem = jnp.broadcast_to(chem, (B,) + chem.shape)
+    if wall_chem.ndim == 3:
+        wall_chem = jnp.broadcast_to(wall_chem, (B,) + wall_chem.shape)
+    fields = {k: jnp.asarray(v, dt) for k, v in (fields or {}).items()}
+    shared = all(v.ndim == 1 for v in fields.values())
+    if not shared:
+        fields = {k: (jnp.broadcast_to(v, (B,) + v.shape) if v.ndim == 1 else v)
+                  for k, v in fields.items()}
+    mesh = _Mesh(devices, B)
+    if mesh.n > 1:
+        # Slot j runs member order[j]; spare slots repeat member 0 (results dropped); back[m]:
+        # member m's (first) slot.
+        order = np.asarray(mesh.layout(range(B), mesh.width(B)))
+        back = jnp.asarray(np.unique(order, return_index=True)[1])
+        order = jnp.asarray(order)
+
+        def take(x):
+            return mesh.put(jnp.take(x, order, axis=0))
+
+        models, chem, wall_chem = jax.tree.map(take, (models, chem, wall_chem))
+        if not shared:
+            fields = jax.tree.map(take, fields)
+    sol = _integrate_many(models, state, fields, chem, wall_chem, jnp.asarray(t0, dt),
+                          jnp.asarray(t1, dt), None if dt0 is None else jnp.asarray(dt0, dt),
+                          cfg, mode, shared, mesh.mesh)
+    return jax.tree.map(lambda x: jnp.take(x, back, axis=0), sol) if mesh.n > 1 else sol
+
+
+__all__ = ["BatchSimulation", "MemberStatus", "integrate_batch", "stack_trees"]

@@ -1,0 +1,246 @@
+"""The VirtualLeaf Hamiltonian as small composable terms (Merks et al. 2011, Eq. 1).
+
+    H = lambda_A sum_c (a_c - A_T,c)^2                      (AreaTerm)
+      + lambda_M sum_c sum_{e in c} w_e (l_e - L_T)^2       (WallSprings; internal elements appear
+                                                             once per cell, i.e. twice in all)
+      + sum_c lambda_E,c (e_c - E_c)^2                      (CellLength; e = 4 sqrt(lambda_max / a))
+
+or, with VirtualLeaf2021's wall-element mechanics (``WallElements``, in place of WallSprings),
+per directed element e of stiffness s_e and base (rest) length b_e:
+
+      lambda_M sum_c sum_{e in c} k (1 + s_e) b_e (l_e / b_e - 1)^2   where s_e, b_e are set
+      lambda_M sum_c sum_{e in c} w_e (l_e - L_T)^2                    elsewhere (as WallSprings)
+
+with k = ``elastic_modulus``; base lengths grow plastically (:func:`plastic_base_length`).
+
+Each term gives its full energy over a padded state and the exact change ``dH`` of moving one
+corner of one cell (the Metropolis kernel sums corner changes per node). ``w_e`` is
+``rel_perimeter_stiffness`` for elements on the outline and 1 otherwise. A scene builds a
+:class:`Hamiltonian` holding only the terms it enables: a term not enabled is not traced, so it
+is not in the compiled program.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from ..tissue.packing import TissueState
+from .geometry import CellSums, cell_sums, element_lengths, length_from_sums, safe_norm
+
+
+class MechParams(eqx.Module):
+    """Mechanical parameters (traced scalars, so changing them never recompiles).
+
+    VirtualLeaf names: lambda_A is fixed to 1 there; ``lambda_length`` is lambda_M;
+    ``edge_rest_length`` is L_T (3.09017); ``T`` temperature; ``mc_stepsize`` the proposal size.
+    """
+
+    lambda_area: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.0)
+    lambda_length: jnp.ndarray = eqx.field(converter=jnp.asarray, default=100.0)
+    edge_rest_length: jnp.ndarray = eqx.field(converter=jnp.asarray, default=3.09017)
+    rel_perimeter_stiffness: jnp.ndarray = eqx.field(converter=jnp.asarray, default=2.0)
+    T: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.0)
+    mc_stepsize: jnp.ndarray = eqx.field(converter=jnp.asarray, default=0.4)
+    energy_threshold: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1000.0)
+    #: VirtualLeaf2021's wall-element mechanics (``wall_elements`` term): the modulus k and the
+    #: elastic limit (src/Library/parameter.cpp ``Parameter::Parameter``: 50 and
+    #: ``DEFAULT_ELASTIC_LIMIT`` = 1.15, src/Library/parameter.h).
+    elastic_modulus: jnp.ndarray = eqx.field(converter=jnp.asarray, default=50.0)
+    elastic_limit: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.15)
+
+
+class Corner(NamedTuple):
+    """One proposed corner move: node x -> x_new in cell ``cell`` between ``xp`` and ``xn``.
+
+    Shapes are broadcast batch shapes (e.g. ``(S, D)`` for S nodes of D corners each); points
+    ``(..., 2)`` are relative to the cell's reference point. ``sums`` are the cell's current sums,
+    ``dsums`` their change under the move, ``w_prev``/``w_next`` the stiffness weights of the
+    elements ``xp -> x`` and ``x -> xn``; ``s_prev``/``s_next`` and ``bl_prev``/``bl_next`` the
+    per-element stiffness and base length of those two elements (``TissueState.he_stiffness``,
+    ``he_base_length``), gathered only when a term ``needs_elements`` (else None).
+    """
+
+    x: jnp.ndarray
+    x_new: jnp.ndarray
+    xp: jnp.ndarray
+    xn: jnp.ndarray
+    cell: jnp.ndarray
+    sums: CellSums
+    dsums: CellSums
+    w_prev: jnp.ndarray
+    w_next: jnp.ndarray
+    s_prev: jnp.ndarray | None = None
+    s_next: jnp.ndarray | None = None
+    bl_prev: jnp.ndarray | None = None
+    bl_next: jnp.ndarray | None = None
+
+
+class AreaTerm(eqx.Module):
+    """``lambda_A (a - A_T)^2`` per cell."""
+
+    needs_moments = False
+    needs_elements = False
+
+    def full(self, state: TissueState, params: MechParams, sums: CellSums, pos) -> jnp.ndarray:
+        d = sums.a - state.target_area
+        return params.lambda_area * jnp.sum(jnp.where(state.cell_mask, d * d, 0.0))
+
+    def corner(self, state, params, k: Corner) -> jnp.ndarray:
+        at = state.target_area[k.cell]
+        d0 = k.sums.a - at
+        d1 = d0 + k.dsums.a
+        return params.lambda_area * (d1 * d1 - d0 * d0)
+
+
+class WallSprings(eqx.Module):
+    """``lambda_M w_e (l_e - L_T)^2`` per directed element."""
+
+    needs_moments = False
+    needs_elements = False
+
+    def full(self, state, params, sums, pos) -> jnp.ndarray:
+        ln = element_lengths(state, pos)
+        w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
+        d = ln - params.edge_rest_length
+        return params.lambda_length * jnp.sum(jnp.where(state.he_mask, w * d * d, 0.0))
+
+    def corner(self, state, params, k: Corner) -> jnp.ndarray:
+        L = params.edge_rest_length
+
+        def e(a, b):
+            d = safe_norm(b - a) - L
+            return d * d
+
+        dp = e(k.xp, k.x_new) - e(k.xp, k.x)
+        dn = e(k.x_new, k.xn) - e(k.x, k.xn)
+        return params.lambda_length * (k.w_prev * dp + k.w_next * dn)
+
+
+class CellLength(eqx.Module):
+    """``lambda_E (e - E)^2`` per cell, with per-cell ``lambda_length`` and ``target_length``."""
+
+    needs_moments = True
+    needs_elements = False
+
+    def full(self, state, params, sums, pos) -> jnp.ndarray:
+        e = length_from_sums(sums)
+        d = e - state.target_length
+        return jnp.sum(jnp.where(state.cell_mask, state.lambda_length * d * d, 0.0))
+
+    def corner(self, state, params, k: Corner) -> jnp.ndarray:
+        new = CellSums(*[s + ds for s, ds in zip(k.sums, k.dsums)])
+        E = state.target_length[k.cell]
+        d0 = length_from_sums(k.sums) - E
+        d1 = length_from_sums(new) - E
+        return state.lambda_length[k.cell] * (d1 * d1 - d0 * d0)
+
+
+def _element_energy(params, ln, stiffness, base, w):
+    """Energy (without lambda_M) of directed elements of lengths ``ln``, per-element
+    ``stiffness`` and ``base`` length and margin weight ``w`` (broadcast shapes).
+
+    VirtualLeaf2021, src/GUI/mesh.cpp ``Mesh::DisplaceNodes`` with
+    ``activateWallStiffnessHamiltonian``:
+    ``calculateWallStiffness``/``extractWallData`` add an element's stiffness to a weight that
+    starts at 1 and its base length to a sum that starts at 0, both only when the stiffness is
+    not NaN; where the base length is then positive the element's energy is
+    ``elastic_modulus * cell_w * (1 + s) * bl * (l / bl - 1)^2`` (no margin factor), else the
+    classic ``w (l - L_T)^2``. (jaxleaf has no per-cell wall stiffness: ``cell_w`` = 1, its
+    default in src/Library/cellbase.cpp.) VirtualLeaf decides per moved corner (both elements
+    at the node need a base length); jaxleaf decides per element, so that the corner changes
+    are exact differences of one energy.
+    """
+    active = jnp.isfinite(stiffness) & jnp.isfinite(base) & (base > 0)
+    b = jnp.where(active, base, 1.0)
+    k = jnp.where(active, stiffness, 0.0)
+    r = ln / b - 1.0
+    d = ln - params.edge_rest_length
+    return jnp.where(active, params.elastic_modulus * (1.0 + k) * b * r * r, w * d * d)
+
+
+class WallElements(eqx.Module):
+    """VirtualLeaf2021's wall-element springs (its ``compatibility_level`` bit 1,
+    ``WALL_STIFFNESS_HAMILTONIAN``, src/GUI/mesh.h): ``lambda_M k (1 + s_e) b_e (l_e / b_e - 1)^2``
+    per directed element with a stiffness ``s_e`` and a positive base length ``b_e``, the
+    classic ``lambda_M w_e (l_e - L_T)^2`` of :class:`WallSprings` on every other element (see
+    :func:`_element_energy`). It replaces ``wall_springs``: a tissue with no element values
+    set has exactly WallSprings' energy. Its base lengths grow plastically between sweeps
+    (:func:`plastic_base_length`, applied by :func:`jaxleaf.mechanics.metropolis.relax`)."""
+
+    needs_moments = False
+    needs_elements = True
+
+    def full(self, state, params, sums, pos) -> jnp.ndarray:
+        ln = element_lengths(state, pos)
+        w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
+        e = _element_energy(params, ln, state.he_stiffness, state.he_base_length, w)
+        return params.lambda_length * jnp.sum(jnp.where(state.he_mask, e, 0.0))
+
+    def corner(self, state, params, k: Corner) -> jnp.ndarray:
+        def e(a, b, s, bl, w):
+            return _element_energy(params, safe_norm(b - a), s, bl, w)
+
+        dp = (e(k.xp, k.x_new, k.s_prev, k.bl_prev, k.w_prev)
+              - e(k.xp, k.x, k.s_prev, k.bl_prev, k.w_prev))
+        dn = (e(k.x_new, k.xn, k.s_next, k.bl_next, k.w_next)
+              - e(k.x, k.xn, k.s_next, k.bl_next, k.w_next))
+        return params.lambda_length * (dp + dn)
+
+
+def plastic_base_length(state: TissueState, params: MechParams, pos=None) -> jnp.ndarray:
+    """``(E,)`` base lengths after VirtualLeaf2021's plastic update (src/GUI/mesh.cpp
+    ``Mesh::WallRelaxation``, with src/Library/wallelementinfo.cpp ``plasticStretch`` and
+    ``updateBaseLength``): an element stretched past the elastic limit, ``l > elastic_limit *
+    b``, gets ``b = l / elastic_limit``; an element whose base length is unset (NaN) gets the
+    same. VirtualLeaf does this for every element that has a ``WallElement`` (after reading a
+    LeafML file, every element: src/GUI/qtxmlwrite.cpp ``Cell::XMLRead``), at the start of every
+    time step, i.e. before every Monte Carlo sweep (src/GUI/VirtualLeaf.cpp ``TIMESTEP``); so does
+    :func:`jaxleaf.mechanics.metropolis.relax` when the ``wall_elements`` term is enabled."""
+    ln = element_lengths(state, pos)
+    lim = params.elastic_limit
+    bl = state.he_base_length
+    grow = jnp.isnan(bl) | (ln > lim * jnp.where(jnp.isnan(bl), 0.0, bl))
+    return jnp.where(state.he_mask & grow, ln / lim, bl)
+
+
+TERMS = {"area": AreaTerm, "wall_springs": WallSprings, "cell_length": CellLength,
+         "wall_elements": WallElements}
+
+
+class Hamiltonian(eqx.Module):
+    """The enabled energy terms (static structure: which terms exist is fixed at trace time)."""
+
+    terms: tuple = eqx.field(static=True)
+
+    @classmethod
+    def from_names(cls, names) -> Hamiltonian:
+        unknown = [n for n in names if n not in TERMS]
+        if unknown:
+            raise ValueError(f"unknown energy term {unknown[0]!r}; allowed: {sorted(TERMS)}")
+        if "wall_springs" in names and "wall_elements" in names:
+            raise ValueError("energy terms 'wall_springs' and 'wall_elements' together count the "
+                             "wall springs twice; 'wall_elements' includes the classic springs "
+                             "of elements without stiffness: enable one of them")
+        return cls(terms=tuple(TERMS[n]() for n in TERMS if n in names))
+
+    @property
+    def needs_moments(self) -> bool:
+        return any(t.needs_moments for t in self.terms)
+
+    @property
+    def needs_elements(self) -> bool:
+        """A term reads the per-element stiffness and base length (and base lengths grow
+        plastically during a relaxation)."""
+        return any(t.needs_elements for t in self.terms)
+
+    def energy(self, state: TissueState, params: MechParams, pos=None) -> jnp.ndarray:
+        """Total energy of the state (scalar)."""
+        pos = state.pos if pos is None else pos
+        sums = cell_sums(state, pos, moments=self.needs_moments)
+        return sum((t.full(state, params, sums, pos) for t in self.terms), jnp.zeros((), pos.dtype))
+
+    def corner_dH(self, state, params, k: Corner) -> jnp.ndarray:
+        return sum((t.corner(state, params, k) for t in self.terms), jnp.zeros_like(k.x[..., 0]))

@@ -1,0 +1,178 @@
+"""Exported grow loops: a new process calls each capacity level's serialised program instead of
+tracing and lowering :func:`jaxleaf.mechanics.loop.grow_loop` again.
+
+A new process traces and lowers the device growth loop once per capacity level before JAX's
+persistent compilation cache can answer (~1.2 s a level on a 2-core CPU, 7 levels to 256 cells;
+``benchmarks/README.md``, "Exported grow loops"). With the persistent cache on
+(``jax_compilation_cache_dir`` set, as ``jaxleaf run`` does), :func:`grow_loop` (the engine's
+signature) looks the level's program up in ``<cache dir>/jaxleaf-exports/<key>.jaxexp``, a
+``jax.export`` module (StableHLO), and calls it; a missing one is exported (traced once, as jit
+would) and written atomically. The called module's XLA compilation still goes through the
+persistent cache. Inputs are passed as a flat leaf list (jaxleaf's modules need no pytree
+serialisation); the output's NamedTuples are registered for serialisation.
+
+Key: sha256 of the jaxleaf source (every ``jaxleaf/**/*.py``, path and bytes), the jax, jaxlib
+and equinox versions, the device platform and kind, the JAX flags that change a trace, the static
+arguments (``ham`` and the keywords) by repr, the tree structure of the traced arguments (which
+holds the static fields of ``state``, ``rule`` and ``params``) and every leaf's shape, dtype and
+weak type.
+
+Never a wrong program: the export path is taken only when every node type of the arguments and of
+``ham`` comes from jaxleaf (hashed), equinox or jax (versioned) and no repr in the key shows an
+object address (a user's own rule class or a closure falls back to jit). A file that cannot be
+read, whose avals differ, or whose call fails to compile is replaced by a new export (or jit
+runs); the engine's jitted ``grow_loop`` runs whenever the cache is off.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.util
+import os
+from pathlib import Path
+
+import jax
+import jax.export
+
+from . import loop as _loop
+
+_SAFE = {"jaxleaf", "jax", "jaxlib", "equinox", "numpy", "builtins"}
+_FLAGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
+          "jax_numpy_rank_promotion", "jax_numpy_dtype_promotion", "jax_default_matmul_precision")
+_keys: dict = {}  # (treedef, avals, ham, static) -> program_key(...)
+_programs: dict = {}  # (key, device) -> jitted call of the exported module, or None (use jit)
+#: counters (tests, benchmarks): programs exported, read from files, run by plain jit
+stats = {"exported": 0, "loaded": 0, "jit": 0}
+
+for _t in (_loop.LoopOut, _loop.Partial):
+    try:
+        jax.export.register_namedtuple_serialization(_t, serialized_name=f"jaxleaf.{_t.__name__}")
+    except ValueError:  # already registered (a reloaded module)
+        pass
+
+
+@functools.cache
+def _can_serialise() -> bool:
+    return importlib.util.find_spec("flatbuffers") is not None
+
+
+def export_dir() -> Path | None:
+    """``<persistent cache dir>/jaxleaf-exports``, or ``None`` when the cache is off (or JAX
+    cannot serialise: without ``flatbuffers`` every process would export again, slower than jit)."""
+    d = jax.config.jax_compilation_cache_dir
+    if not d or not _can_serialise():
+        return None
+    return Path(d) / "jaxleaf-exports"
+
+
+_source: list = []
+
+
+def source_hash() -> str:
+    """sha256 over every ``.py`` file of the jaxleaf package (relative path and bytes)."""
+    if not _source:
+        root = Path(__file__).resolve().parents[1]  # the jaxleaf package, every layer
+        h = hashlib.sha256()
+        for p in sorted(root.rglob("*.py")):
+            h.update(p.relative_to(root).as_posix().encode() + b"\0" + p.read_bytes() + b"\0")
+        _source.append(h.hexdigest())
+    return _source[0]
+
+
+def _node_types(td) -> list:
+    nd = td.node_data()
+    out = [] if nd is None else [nd[0]]
+    for ch in td.children():
+        out += _node_types(ch)
+    return out
+
+
+def program_key(ham, static: dict, treedef, avals) -> str | None:
+    """The key of a program (module docstring), or ``None`` when it cannot be trusted."""
+    import equinox
+    import jaxlib
+
+    types = _node_types(treedef) + _node_types(jax.tree_util.tree_structure(ham)) + [type(ham)]
+    if any(t.__module__.split(".")[0] not in _SAFE for t in types):
+        return None
+    dev = jax.devices()[0]
+    parts = [source_hash(), jax.__version__, jaxlib.__version__, equinox.__version__,
+             dev.platform, dev.device_kind]
+    parts += [f"{f}={getattr(jax.config, f, None)}" for f in _FLAGS]
+    parts += [repr(ham), repr(sorted(static.items())), str(treedef)]
+    parts += [f"{a.str_short()}{'w' if a.weak_type else ''}" for a in avals]
+    text = "\n".join(parts)
+    if " at 0x" in text:  # an object's address: not the same object in another process
+        return None
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _read(path: Path, avals):
+    try:
+        exp = jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # missing, truncated, corrupt, another JAX's format
+        return None
+    same = len(exp.in_avals) == len(avals) and all(
+        (a.shape, a.dtype) == (b.shape, b.dtype) for a, b in zip(exp.in_avals, avals))
+    return exp if same else None
+
+
+def _export(path: Path, ham, static, treedef, avals):
+    def flat(*leaves):
+        state, rule, params, key, *rest = jax.tree_util.tree_unflatten(treedef, leaves)
+        return _loop.grow_loop(state, ham, rule, params, key, *rest, **static)
+
+    specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
+    exp = jax.export.export(jax.jit(flat))(*specs)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(exp.serialize())
+        os.replace(tmp, path)
+    except Exception:  # read-only or full cache dir, no flatbuffers: this process still uses it
+        pass
+    return exp
+
+
+def grow_loop(state, ham, rule, params, key, *rest, **static):
+    """:func:`jaxleaf.mechanics.loop.grow_loop`, through an exported program when the persistent
+    cache is on (module docstring); the same results bit for bit (tested)."""
+    d = export_dir()
+    k = None
+    if d is not None:
+        leaves, treedef = jax.tree_util.tree_flatten((state, rule, params, key) + tuple(rest))
+        avals = [jax.typeof(x) for x in leaves]
+        memo = (treedef, tuple(avals), ham, tuple(sorted(static.items())))
+        if memo not in _keys:  # (the key's strings and hash cost ~1 ms a call)
+            _keys[memo] = program_key(ham, static, treedef, avals)
+        k = _keys[memo]
+    prog = None
+    if k is not None:
+        # the program's inputs are placed on the state's device: a fixed input sharding, so that
+        # committed and uncommitted leaves (an earlier call's outputs, a new pack) share a compile
+        dev = next(iter(state.pos.devices())) if isinstance(state.pos, jax.Array) else None
+        dev = dev or jax.devices()[0]
+        prog = _programs.get((k, dev), 0)
+    if prog is None:
+        stats["jit"] += 1
+        return _loop.grow_loop(state, ham, rule, params, key, *rest, **static)
+    if prog:
+        return prog(*leaves)
+    path = d / f"{k}.jaxexp"
+    for attempt in ("read", "export"):
+        try:
+            exp = _read(path, avals) if attempt == "read" else _export(path, ham, static,
+                                                                       treedef, avals)
+            if exp is None:
+                continue
+            prog = jax.jit(exp.call, in_shardings=jax.sharding.SingleDeviceSharding(dev))
+            out = prog(*leaves)  # compiles (or loads from the persistent cache)
+        except Exception:
+            continue
+        stats["loaded" if attempt == "read" else "exported"] += 1
+        _programs[(k, dev)] = prog
+        return out
+    _programs[(k, dev)] = None
+    stats["jit"] += 1
+    return _loop.grow_loop(state, ham, rule, params, key, *rest, **static)

@@ -1,0 +1,387 @@
+"""Topology updates on the host (numpy): yielding, division over the short axis, wall remapping.
+
+These edit the rings of a :class:`Tissue` between relaxations. Each returns what it did so the
+caller can repack the device state (and only then: a step with no topology change reuses the
+packed state).
+
+Differences from VirtualLeaf, on purpose (see ../shared/MODEL.md, "defects"):
+- a refused division changes nothing (VirtualLeaf still halves the target area);
+- daughters keep every per-cell property (target length, length weight, type, model fields);
+- transporter amounts of a split wall are shared by length, so they are conserved;
+- a wall element split at a division's cut point gets the parent element's stiffness and
+  base length shared by length, as at yielding (:func:`_split_element_values`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ..tissue.tissue import Tissue, Topology, long_axis, polygon_moments
+
+
+class DivisionResult(NamedTuple):
+    parent: int
+    daughter: int  # index of the new cell; the parent index is reused for the other daughter
+    new_nodes: list
+
+
+def _insert_after(ring: list, a: int, b: int, new: int) -> None:
+    """Insert ``new`` between consecutive ring nodes ``a -> b``."""
+    i = ring.index(a)
+    if ring[(i + 1) % len(ring)] != b:
+        raise AssertionError(f"{a}->{b} is not an element of ring {ring}")
+    ring.insert(i + 1, new)
+
+
+def _add_node(t: Tissue, xy) -> int:
+    t.pos = np.vstack([t.pos, np.asarray(xy, float)[None]])
+    t.node_fixed = np.append(t.node_fixed, False)
+    t.node_sam = np.append(t.node_sam, False)
+    t.colour = np.append(t.colour, np.int32(-1)).astype(np.int32)
+    return len(t.pos) - 1
+
+
+def edge_owners(t: Tissue) -> dict:
+    """Directed element ``(a, b) -> cell`` map, built once and kept up to date by the edits here
+    (rebuilding the full topology after every single division would cost O(tissue) each)."""
+    if t._edges is None:
+        e = {}
+        for c, r in enumerate(t.cells):
+            for i in range(len(r)):
+                e[(r[i], r[(i + 1) % len(r)])] = c
+        t._edges = e
+    return t._edges
+
+
+def _set_ring(t: Tissue, c: int, ring: list) -> None:
+    """Replace (or append, for ``c == len(cells)``) ring ``c``, keeping the element map current."""
+    e = edge_owners(t)
+    if c < len(t.cells):
+        old = t.cells[c]
+        for i in range(len(old)):
+            k = (old[i], old[(i + 1) % len(old)])
+            if e.get(k) == c:
+                del e[k]
+        t.cells[c] = ring
+    else:
+        t.cells.append(ring)
+    for i in range(len(ring)):
+        e[(ring[i], ring[(i + 1) % len(ring)])] = c
+
+
+def _element_owner_across(t: Tissue, topo, c: int, a: int, b: int):
+    """Cell owning the element ``b -> a`` opposite to ``a -> b`` of cell ``c`` (-1 = outside)."""
+    return edge_owners(t).get((b, a), -1)
+
+
+def _split_element_values(t: Tissue, a: int, b: int, v: int) -> None:
+    """Node ``v`` now splits the elements ``a -> b`` and ``b -> a``: carry their per-element
+    values (``Tissue.elements``) to the halves. As VirtualLeaf2021 does at node insertion
+    (src/GUI/node.cpp ``Node::splittWallElementsBetween`` / ``splitWallElements``,
+    src/Library/wallelementinfo.cpp ``WallElementInfo::divide``): both halves keep the stiffness
+    and share the base length in proportion to their lengths (NaN stays NaN).
+
+    VirtualLeaf2021 does otherwise at a division's cut point (src/GUI/cell.cpp
+    ``Cell::splittWallElementsBetween`` via ``WallElementInfo::updateFrom``): there the halves'
+    base length is read from the parent element's *stiffness* (``base_length =
+    original->stiffness()``, a slip) and an unset stiffness becomes the cell's wall stiffness;
+    jaxleaf splits cut-point elements like yielding ones. The new wall's elements start unset
+    (VirtualLeaf sets their base length to ``length / elastic_limit``, the value the next plastic
+    update gives them before any move)."""
+    e = t.elements
+    if not e:
+        return
+    la = float(np.hypot(*(t.pos[v] - t.pos[a])))
+    lb = float(np.hypot(*(t.pos[b] - t.pos[v])))
+    r = la / (la + lb) if la + lb > 0 else 0.5
+    for p, q, f in ((a, b, r), (b, a, 1.0 - r)):
+        val = e.pop((p, q), None)
+        if val is not None:
+            st, bl = val
+            e[(p, v)] = (st, bl * f)
+            e[(v, q)] = (st, bl * (1.0 - f))
+
+
+def _insert_after_cell(t: Tissue, c: int, a: int, b: int, new: int) -> None:
+    ring = list(t.cells[c])
+    _insert_after(ring, a, b, new)
+    _set_ring(t, c, ring)
+
+
+def split_element(t: Tissue, c: int, a: int, b: int, xy, topo: Topology | None = None) -> int:
+    """Insert a new node at ``xy`` on the element ``a -> b`` of cell ``c`` and on the opposite
+    element of the neighbour (the outline follows automatically). Returns the new node index."""
+    topo = t.topology if topo is None else topo
+    nb = _element_owner_across(t, topo, c, a, b)
+    v = _add_node(t, xy)
+    _insert_after_cell(t, c, a, b, v)
+    if nb >= 0:
+        _insert_after_cell(t, nb, b, a, v)
+    _split_element_values(t, a, b, v)
+    t.touch()
+    return v
+
+
+def yield_walls(t: Tissue, threshold_length: float) -> list:
+    """Yielding: every element longer than ``threshold_length`` whose two nodes are both free
+    gets a midpoint node, inserted in every polygon owning it (both cells; the outline is
+    derived). Returns the new node indices.
+
+    An element touching a fixed node never yields, as in VirtualLeaf2021: the elements that
+    ``Mesh::InsertNodes`` (src/GUI/mesh.h) splits are those queued by ``Mesh::DisplaceNodes``
+    (src/GUI/mesh.cpp), which skips fixed nodes (``if (node.fixed) continue;``) and queues an
+    element of a moved node only if its neighbour is free::
+
+        if (!node.fixed) {
+          if (old_l1 > par.yielding_threshold*Node::target_length && !cit->nb1->fixed) {
+            node_insertion_queue.push( Edge(cit->nb1, &node) );
+          }
+          if (old_l2 > par.yielding_threshold*Node::target_length && !cit->nb2->fixed) {
+            node_insertion_queue.push( Edge(&node, cit->nb2 ) );
+          }
+
+    (the device loop's yield test, :func:`jaxleaf.mechanics.loop.long_elements`, uses the same
+    rule). Per-element values are carried to the halves (:func:`_split_element_values`).
+    """
+    topo = t.topology
+    d = t.pos[topo.he_next] - t.pos[topo.he_node]
+    free = ~t.node_fixed[topo.he_node] & ~t.node_fixed[topo.he_next]
+    long = (np.hypot(d[:, 0], d[:, 1]) > threshold_length) & free
+    once = (topo.he_twin < 0) | (np.arange(len(long)) < topo.he_twin)
+    hs = np.nonzero(long & once)[0]
+    new = []
+    for h in hs:
+        a, b, c = int(topo.he_node[h]), int(topo.he_next[h]), int(topo.he_cell[h])
+        mid = (t.pos[a] + t.pos[b]) / 2
+        nb = _element_owner_across(t, None, c, a, b)
+        v = _add_node(t, mid)
+        _insert_after_cell(t, c, a, b, v)
+        if nb >= 0:
+            _insert_after_cell(t, nb, b, a, v)
+        _split_element_values(t, a, b, v)
+        new.append(v)
+    if new:
+        t.touch()
+    return new
+
+
+def division_plan(p: np.ndarray):
+    """Cut line of a polygon ``p (k, 2)``: through the centroid, perpendicular to the long axis.
+
+    Returns ``(crossings, centroid, axis)`` where crossings is a list of ``(i, s)``: the line
+    crosses element ``i -> i+1`` at fraction ``s`` in [0, 1).
+    """
+    a, cen, (mxx, mxy, myy) = polygon_moments(p)
+    _, vx, vy = long_axis(mxx, mxy, myy)
+    axis = np.array([vx, vy])
+    s = (p - np.asarray(cen)) @ axis
+    sn = np.roll(s, -1)
+    side = s >= 0
+    crossing = side != np.roll(side, -1)
+    out = []
+    for i in np.nonzero(crossing)[0]:
+        frac = s[i] / (s[i] - sn[i])
+        out.append((int(i), float(np.clip(frac, 0.0, 1.0))))
+    return out, np.asarray(cen), axis
+
+
+def _plan_cuts(t: Tissue, ring: list, crossings, threshold: float):
+    """Cut points as ``("node", v)`` (reuse) or ``("split", (a, b, xy))``; None if degenerate."""
+    k = len(ring)
+    cuts = []
+    for i, s in crossings:
+        a, b = ring[i], ring[(i + 1) % k]
+        if s <= threshold:
+            cuts.append(("node", a))
+        elif s >= 1 - threshold:
+            cuts.append(("node", b))
+        else:
+            cuts.append(("split", (a, b, t.pos[a] + s * (t.pos[b] - t.pos[a]))))
+    ends = [d if kind == "node" else None for kind, d in cuts]
+    if ends[0] is not None and ends[0] == ends[1]:
+        return None
+    if ends[0] is not None and ends[1] is not None:
+        ia, ib = ring.index(ends[0]), ring.index(ends[1])
+        if (ia - ib) % k in (1, k - 1):
+            return None  # the cut would run along an existing element
+    return cuts
+
+
+def _cut_is_clean(t: Tissue, ring: list, cuts) -> bool:
+    """The straight new wall crosses no element of the cell and both daughters have positive
+    area (checked on coordinates, before anything is changed)."""
+    k = len(ring)
+    pts, where, touch = [], [], set()
+    for kind, d in cuts:
+        if kind == "node":
+            pts.append(t.pos[d])
+            where.append((ring.index(d), None))
+            touch.add(("n", d))
+        else:
+            a, b, xy = d
+            pts.append(np.asarray(xy))
+            where.append((ring.index(a), xy))
+            touch.add(("e", a))
+    pa, pb = pts
+
+    def orient(p, q, r):
+        return (q[0] - p[0]) * (r[1] - p[1]) - (q[1] - p[1]) * (r[0] - p[0])
+
+    for i in range(k):
+        u, v = ring[i], ring[(i + 1) % k]
+        if ("n", u) in touch or ("n", v) in touch or ("e", u) in touch:
+            continue
+        pu, pv = t.pos[u], t.pos[v]
+        if (orient(pa, pb, pu) * orient(pa, pb, pv) < 0) and (
+                orient(pu, pv, pa) * orient(pu, pv, pb) < 0):
+            return False
+    # Daughter areas: walk the ring from cut 0 to cut 1 and back along the wall.
+    seq = []  # ring coordinates with split points inserted, and the positions of the cuts
+    idx = {}
+    for i in range(k):
+        for j, (wi, xy) in enumerate(where):
+            if wi == i and xy is None:
+                idx[j] = len(seq)
+        seq.append(t.pos[ring[i]])
+        for j, (wi, xy) in enumerate(where):
+            if wi == i and xy is not None:
+                idx[j] = len(seq)
+                seq.append(np.asarray(xy))
+    n = len(seq)
+    i0, i1 = idx[0], idx[1]
+    for a_, b_ in ((i0, i1), (i1, i0)):
+        poly = np.array([seq[(a_ + m) % n] for m in range((b_ - a_) % n + 1)])
+        if len(poly) < 3:
+            return False
+        x, y = poly[:, 0] - poly[0, 0], poly[:, 1] - poly[0, 1]
+        if 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) <= 0:
+            return False
+    return True
+
+
+def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_threshold: float = 0.05):
+    """Divide cell ``c`` over its shortest axis. Returns a :class:`DivisionResult`, or ``None`` when
+    the division is refused (the cut does not cross exactly two elements, or would leave a
+    degenerate daughter); a refused division changes nothing.
+
+    The cut goes through the centroid perpendicular to the long axis. A cut point within
+    ``collapse_node_threshold`` (a fraction of the element's length) of an existing node reuses
+    that node; otherwise a new node splits the element, in the neighbour across it too. The new
+    wall gets ``floor(d / L_T / 4 + 0.5)`` interior nodes (VirtualLeaf's rule). Both daughters get
+    half the parent's target area and keep every other per-cell field; the daughter on the
+    "ring start" side keeps index ``c``, the other gets index ``C`` (appended).
+    """
+    ring = list(t.cells[c])
+    p = t.pos[ring]
+    crossings, cen, axis = division_plan(p)
+    if len(crossings) != 2:
+        return None
+    topo = None
+    cuts = _plan_cuts(t, ring, crossings, collapse_node_threshold)
+    if cuts is None or not _cut_is_clean(t, ring, cuts):
+        # Reusing a node off the cut line can make the straight new wall leave a non-convex
+        # cell; cut at the exact crossing points instead, and refuse if that fails too.
+        cuts = _plan_cuts(t, ring, crossings, 0.0)
+        if cuts is None or not _cut_is_clean(t, ring, cuts):
+            return None
+    ends = [d if kind == "node" else None for kind, d in cuts]
+    # Commit: split elements (in this cell and its neighbours).
+    new_nodes = []
+    for j, (kind, d) in enumerate(cuts):
+        if kind == "split":
+            a, b, xy = d
+            nb = _element_owner_across(t, topo, c, a, b)
+            v = _add_node(t, xy)
+            _insert_after_cell(t, c, a, b, v)
+            if nb >= 0:
+                _insert_after_cell(t, nb, b, a, v)
+            _split_element_values(t, a, b, v)
+            ends[j] = v
+            new_nodes.append(v)
+    A, B = ends
+    ring = t.cells[c]
+    ia, ib = ring.index(A), ring.index(B)
+    n = len(ring)
+    half1 = [ring[(ia + m) % n] for m in range((ib - ia) % n + 1)]  # A .. B
+    half2 = [ring[(ib + m) % n] for m in range((ia - ib) % n + 1)]  # B .. A
+    xa, xb = t.pos[A].copy(), t.pos[B].copy()
+    dist = float(np.hypot(*(xb - xa)))
+    n_int = int(np.floor(dist / edge_rest_length / 4 + 0.5))
+    inner = [_add_node(t, xa + (xb - xa) * m / (n_int + 1)) for m in range(1, n_int + 1)]  # A -> B
+    new_nodes += inner
+    d1 = half1 + inner[::-1]  # A..B then back along the wall B -> A
+    d2 = half2 + inner  # B..A then A -> B
+    if len(d1) < 3 or len(d2) < 3:
+        raise AssertionError("degenerate daughter after committed division")
+    _set_ring(t, c, d1)
+    _set_ring(t, len(t.cells), d2)
+    for name, arr in t.cell.items():
+        t.cell[name] = np.append(arr, arr[c])
+    t.cell["target_area"][c] /= 2
+    t.cell["target_area"][-1] = t.cell["target_area"][c]
+    t.chem = np.vstack([t.chem, t.chem[c : c + 1]])
+    t.touch()
+    return DivisionResult(parent=c, daughter=len(t.cells) - 1, new_nodes=new_nodes)
+
+
+def remap_wall_state(t: Tissue, old_topo: Topology, old_pos: np.ndarray, old_state: dict,
+                     old_type: dict, parent_of: np.ndarray) -> None:
+    """Carry wall-side amounts and wall types across a topology change.
+
+    ``parent_of[c]`` is the pre-change index of new cell ``c`` (itself for unchanged cells). All
+    old walls between a pair of (parent) cells pool their amounts, which are shared among the new
+    walls between cells with those parents in proportion to length; so amounts are conserved. A
+    new wall between two daughters of the same parent starts at zero. Side order follows each
+    wall's key (side 0 = first cell of the key).
+    """
+    nw = t.n_wall_chem
+    topo = t.topology
+    new_keys = topo.wall_keys
+    if nw == 0 and not old_type:
+        t.wall_state, t.wall_type = {}, {}
+        return
+
+    def lengths(topo_, pos):
+        d = pos[topo_.he_next] - pos[topo_.he_node]
+        ln = np.hypot(d[:, 0], d[:, 1]) * (topo_.he_side == 0)
+        return np.bincount(topo_.he_wall, ln, minlength=len(topo_.wall_keys))
+
+    def pair(a, b):
+        return (min(a, b), max(a, b)) if (a >= 0 and b >= 0) else (max(a, b), -1)
+
+    pooled, ptype = {}, {}
+    for key in old_topo.wall_keys:
+        a, b = key[0], key[1]
+        v = old_state.get(key)
+        pk = pair(a, b)
+        if v is not None:
+            v = np.asarray(v)
+            # Pool in the pair's canonical orientation (side 0 = pk[0]).
+            if pk[0] != a:
+                v = v[::-1]
+            pooled[pk] = pooled.get(pk, 0) + v
+        if key in old_type:
+            ptype[pk] = old_type[key]
+    new_len = lengths(topo, t.pos)
+    groups = {}
+    for w, key in enumerate(new_keys):
+        a, b = key[0], key[1]
+        pa = int(parent_of[a])
+        pb = int(parent_of[b]) if b >= 0 else -1
+        groups.setdefault(pair(pa, pb), []).append((w, key, pa))
+    state, wtype = {}, {}
+    for pk, members in groups.items():
+        total = float(sum(new_len[w] for w, _, _ in members)) or 1.0
+        src = pooled.get(pk)
+        for w, key, pa in members:
+            if nw:
+                if src is None or pk[0] == pk[1]:
+                    state[key] = np.zeros((2, nw))
+                else:
+                    v = src * (new_len[w] / total)
+                    state[key] = v if pa == pk[0] else v[::-1]
+            if pk in ptype:
+                wtype[key] = ptype[pk]
+    t.wall_state, t.wall_type = state, wtype

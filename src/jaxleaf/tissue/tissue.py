@@ -17,7 +17,7 @@ Conventions
   ``c1 < c2`` for internal walls and ``(c, -1, k)`` for margin walls; ``k`` numbers the (rare)
   several walls between the same pair. Side 0 of a wall is ``c1``'s membrane, side 1 ``c2``'s.
 - Wall-side chemicals (transporters) are stored per wall key as an array ``(2, n_wall_chem)``
-  (amounts per membrane side) and carried across topology changes by key (see _topology).
+  (amounts per membrane side) and carried across topology changes by key (see mechanics.topology).
 """
 
 from __future__ import annotations

@@ -15,6 +15,18 @@ CACHE_DIR = tempfile.mkdtemp(prefix="jaxleaf-test-cache-")
 atexit.register(shutil.rmtree, CACHE_DIR, ignore_errors=True)
 
 
+def live_ctrl_c():
+    """``preexec_fn`` for a subprocess that a test interrupts with SIGINT: Ctrl-C live in the
+    child, as in a terminal. An ignored or blocked SIGINT is inherited across exec, and in full
+    test runs the pytest process had SIGINT ignored or blocked by the time the Ctrl-C tests ran
+    (they then fail exactly as when pytest itself is started with SIGINT ignored); which earlier
+    test leaves it so is not found yet."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def process_env(**extra) -> dict:
     """The environment for a ``jaxleaf`` subprocess: this session's cache, unbuffered output."""
     return dict(os.environ, JAXLEAF_CACHE_DIR=CACHE_DIR, PYTHONUNBUFFERED="1", **extra)

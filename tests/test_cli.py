@@ -9,7 +9,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from _proc_cache import process_env
+from _proc_cache import live_ctrl_c, process_env
 
 from jaxleaf import _cli
 from jaxleaf._runner import Progress, run
@@ -388,21 +388,11 @@ def test_relaxation_at_max_sweeps_reported_in_summary_and_last_line(tiny):
 # ----------------------------------------------------------------------------- Ctrl-C, pipes
 
 
-def _live_ctrl_c():
-    """In the child before exec: Ctrl-C live, as in a terminal. An ignored SIGINT is inherited
-    across exec, and in a full test run the pytest process had SIGINT ignored by the time these
-    tests ran (reproduced: with SIGINT ignored in pytest, the Ctrl-C tests fail exactly so)."""
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
 def _popen(args, env, cwd):
     code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.Popen([sys.executable, "-c", code, *map(str, args)], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=_live_ctrl_c)
+                            preexec_fn=live_ctrl_c)
 
 
 def _wait_for_line(proc, fragment, timeout=120.0):

@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from _proc_cache import live_ctrl_c
 
 import jaxleaf as jl
 from jaxleaf.fitting import FitError, fit_shape, read_shape_data, synthetic_shape_columns
@@ -25,7 +26,7 @@ def jaxleaf_process(args, cwd=REPO, timeout=300, popen=False):
     cmd = [sys.executable, "-c", _CODE, *map(str, args)]
     if popen:
         return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                env=env, cwd=cwd)
+                                env=env, cwd=cwd, preexec_fn=live_ctrl_c)
     return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd,
                           timeout=timeout)
 TRUE = np.array([100.0, 2.0])  # lambda_length, rel_perimeter_stiffness

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _proc_cache import process_env
+from _proc_cache import live_ctrl_c, process_env
 
 from jaxleaf import _cli
 from jaxleaf._runner import ResumeError, list_frames, render_outputs, resume, run
@@ -92,7 +92,7 @@ def start_run(scene, out, env):
     code = "import sys; from jaxleaf._cli import main; sys.exit(main(sys.argv[1:]))"
     return subprocess.Popen([sys.executable, "-c", code, "run", str(scene), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            cwd=REPO)
+                            cwd=REPO, preexec_fn=live_ctrl_c)
 
 
 def wait_for_frames(proc, out, n, timeout=240):

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _proc_cache import live_ctrl_c
 
 from jaxleaf.screening.run import screen
 from jaxleaf.screening.spec import ScreenError, load_screen
@@ -472,7 +473,7 @@ def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
             "--set", "run.steps=3", "--set", "run.max_cells=5"]
     out = tmp_path / "out"
     p = subprocess.Popen(args, cwd=tmp_path, env=env, text=True, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE)
+                         stderr=subprocess.PIPE, preexec_fn=live_ctrl_c)
     sel = selectors.DefaultSelector()
     sel.register(p.stderr, selectors.EVENT_READ)
     seen, end = "", time.monotonic() + 300

@@ -405,7 +405,7 @@ def _recovery_and_coverage(name, truth, chemical, n_seeds=20, seed0=100):
 
 @pytest.mark.parametrize("name,truth,true,chemical", [
     pytest.param("fit_morphogen", {"D": [1.1], "aux_breakdown": 0.08}, [1.1, 0.08],
-                 "morphogen", id="fig3_morphogen"),
+                 "morphogen", id="fig3_morphogen", marks=pytest.mark.slow),
     pytest.param("fit_auxin_transport", {"transport": 0.36, "D": [0.01, 0.0]}, [0.36, 0.01],
                  "auxin", id="fig5_pin_transport", marks=pytest.mark.slow),
 ])

@@ -127,6 +127,7 @@ def test_tiny_cells_with_unscaled_step_size_reject_rather_than_invert():
     assert np.abs(t.pos - before).max() < 0.3  # no node jumped across the tissue
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_very_elongated_cells():
     """Cells of aspect ratio ~40 relax and divide over their short axis; with the cell-length
     term on too (it needs the moments)."""
@@ -154,6 +155,7 @@ def test_very_elongated_cells():
     assert t.n_cells > 2
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_cell_with_hundreds_of_nodes():
     t = jl.one_cell(n=300, radius=100.0)  # elements 2.09 long, area 31400
     st, _ = relax_into(t, MechParams(), sweeps=30, criterion="virtualleaf")

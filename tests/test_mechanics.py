@@ -367,7 +367,8 @@ def _screen_cases():
 
 
 @pytest.mark.parametrize("case", [pytest.param("huge_steps", marks=pytest.mark.slow), "tiny_cells",
-                                  pytest.param("elongated", marks=pytest.mark.slow), "tutorial_1b"])
+                                  pytest.param("elongated", marks=pytest.mark.slow),
+                                  pytest.param("tutorial_1b", marks=pytest.mark.slow)])
 def test_screened_admissibility_makes_the_exact_tests_decisions(case):
     """The screen (a cached distance per node) skips the exact simple-polygon test only where
     it cannot fail: 40 sweeps with and without it make the same accept/reject decisions, so the

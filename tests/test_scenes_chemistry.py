@@ -64,7 +64,9 @@ def test_scene_tissues_do_not_depend_on_shared():
                 assert Path(src[k]).is_relative_to(CONFIGS / "leaves"), src[k]
 
 
-@pytest.mark.parametrize("name", SCENES)
+@pytest.mark.parametrize("name", [  # two of them in the slow tier: default tier under 10 min
+    pytest.param(n, marks=pytest.mark.slow) if n in ("meinhardt", "fig5_auxin_growth") else n
+    for n in SCENES])
 def test_scene_runs_from_the_cli(name, tmp_path, capsys):
     model, colour, walls, sets = SCENES[name]
     out = tmp_path / name

@@ -17,10 +17,10 @@ atexit.register(shutil.rmtree, CACHE_DIR, ignore_errors=True)
 
 def live_ctrl_c():
     """``preexec_fn`` for a subprocess that a test interrupts with SIGINT: Ctrl-C live in the
-    child, as in a terminal. An ignored or blocked SIGINT is inherited across exec, and in full
-    test runs the pytest process had SIGINT ignored or blocked by the time the Ctrl-C tests ran
-    (they then fail exactly as when pytest itself is started with SIGINT ignored); which earlier
-    test leaves it so is not found yet."""
+    child, as in a terminal. An ignored SIGINT is inherited across exec, and a shell without job
+    control starts background commands (``make test &``, ``nohup ... &``) with SIGINT ignored:
+    the Ctrl-C tests of such a run failed (found: no test changes the handler or the signal mask,
+    checked per test; the background launch alone gives ``SIG_IGN``)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -15,6 +15,18 @@ CACHE_DIR = tempfile.mkdtemp(prefix="jaxleaf-test-cache-")
 atexit.register(shutil.rmtree, CACHE_DIR, ignore_errors=True)
 
 
+def live_ctrl_c():
+    """``preexec_fn`` for a subprocess that a test interrupts with SIGINT: Ctrl-C live in the
+    child, as in a terminal. An ignored SIGINT is inherited across exec, and a shell without job
+    control starts background commands (``make test &``, ``nohup ... &``) with SIGINT ignored:
+    the Ctrl-C tests of such a run failed (found: no test changes the handler or the signal mask,
+    checked per test; the background launch alone gives ``SIG_IGN``)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def process_env(**extra) -> dict:
     """The environment for a ``jaxleaf`` subprocess: this session's cache, unbuffered output."""
     return dict(os.environ, JAXLEAF_CACHE_DIR=CACHE_DIR, PYTHONUNBUFFERED="1", **extra)

@@ -59,6 +59,7 @@ def alone(sc, capacity):
     return sim
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_batched_growth_equals_alone():
     members = [{"run.seed": 1},
                {"run.seed": 2, "growth.cell_expansion_rate": 60.0,

@@ -10,6 +10,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from jaxleaf.mechanics import export_cache as _export_cache
 from jaxleaf.mechanics import loop as _loop
@@ -62,6 +63,7 @@ def _grow(monkeypatch) -> tuple:
     return ns["result"], len(ns["traces"])
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_exported_loop_same_trajectory_and_no_retrace(tmp_path, monkeypatch):
     plain, n = _grow(monkeypatch)  # the test process has no persistent cache: the engine's jit
     assert plain[0] >= 2 and n >= 1

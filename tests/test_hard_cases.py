@@ -94,6 +94,7 @@ def test_stiff_chemistry_kvaerno5_completes():
 # ----------------------------------------------------------------------------- odd geometry
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_very_small_cells():
     """A hex tissue scaled by 1e-3 (rest length, step size, growth and thresholds scaled with it)
     grows and divides like the unscaled one: valid throughout."""
@@ -281,6 +282,7 @@ def test_float32_fig2a_scene_stays_valid():
     assert_valid(res.tissue)
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_float32_chemistry_and_energy_match_float64():
     """float32 against float64 on the same tissue: the Fig. 5 model's solve on VirtualLeaf's
     4-cell leaf (virtualleaf convention, t = 200; auxin, cytosolic and membrane PIN) agrees to

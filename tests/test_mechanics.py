@@ -226,6 +226,7 @@ def test_term_not_enabled_is_not_in_program():
         jl.Hamiltonian.from_names(("area", "bending"))
 
 
+@pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow
 def test_per_node_criterion_scales_with_the_number_of_movable_nodes():
     """``per_node`` stops at the first sweep whose accepted dH / (movable nodes) is above
     -threshold: it takes exactly as many sweeps as ``virtualleaf`` with the threshold times the

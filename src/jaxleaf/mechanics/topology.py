@@ -113,14 +113,19 @@ def _insert_after_cell(t: Tissue, c: int, a: int, b: int, new: int) -> None:
 def split_element(t: Tissue, c: int, a: int, b: int, xy, topo: Topology | None = None) -> int:
     """Insert a new node at ``xy`` on the element ``a -> b`` of cell ``c`` and on the opposite
     element of the neighbour (the outline follows automatically). Returns the new node index."""
-    topo = t.topology if topo is None else topo
-    nb = _element_owner_across(t, topo, c, a, b)
+    v = _split(t, c, a, b, xy)
+    t.touch()
+    return v
+
+
+def _split(t: Tissue, c: int, a: int, b: int, xy) -> int:
+    """:func:`split_element` without the topology refresh (yielding refreshes once at the end)."""
+    nb = _element_owner_across(t, None, c, a, b)
     v = _add_node(t, xy)
     _insert_after_cell(t, c, a, b, v)
     if nb >= 0:
         _insert_after_cell(t, nb, b, a, v)
     _split_element_values(t, a, b, v)
-    t.touch()
     return v
 
 
@@ -154,14 +159,7 @@ def yield_walls(t: Tissue, threshold_length: float) -> list:
     new = []
     for h in hs:
         a, b, c = int(topo.he_node[h]), int(topo.he_next[h]), int(topo.he_cell[h])
-        mid = (t.pos[a] + t.pos[b]) / 2
-        nb = _element_owner_across(t, None, c, a, b)
-        v = _add_node(t, mid)
-        _insert_after_cell(t, c, a, b, v)
-        if nb >= 0:
-            _insert_after_cell(t, nb, b, a, v)
-        _split_element_values(t, a, b, v)
-        new.append(v)
+        new.append(_split(t, c, a, b, (t.pos[a] + t.pos[b]) / 2))
     if new:
         t.touch()
     return new

@@ -33,13 +33,22 @@ from .lateral_root import LateralRoot as LateralRoot
 from .leaf_venation import LeafVenation as LeafVenation
 from .meinhardt import Meinhardt as Meinhardt
 from .morphogen import Morphogen as Morphogen
+from .my_model import MyModel as MyModel
 from .turing import Turing as Turing
+from .tutorial3 import Tutorial3 as Tutorial3
+from .tutorials import Tutorial0 as Tutorial0
+from .tutorials import Tutorial1A as Tutorial1A
+from .tutorials import Tutorial1C as Tutorial1C
+from .tutorials import Tutorial1D as Tutorial1D
 from .venation import Venation as Venation
 
 MODELS = {
     m.name: m for m in (Diffusion, Morphogen, Venation, LeafVenation, AuxinGrowth, Meinhardt,
                         Turing, LateralRoot, CellTypes)
 }
+# VirtualLeaf2021's remaining tutorial plugins and MyModel ("Bubbles")
+MODELS.update({m.name: m for m in (Tutorial0, Tutorial1A, Tutorial1C, Tutorial1D, Tutorial3,
+                                   MyModel)})
 
 
 def get_model(name: str) -> type[AbstractModel]:

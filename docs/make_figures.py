@@ -34,7 +34,8 @@ also draws its measured PIN channel, the longest polar file from a source-wall c
 through the cell centres. Meinhardt's line adds the shape of its vessel cells
 (:func:`jaxleaf.models.meinhardt.vessel_pattern`, what its slow test checks). LateralRoot's
 line counts the founder lineage by the plugin's colours
-(:func:`jaxleaf.models.lateral_root.lateral_root_colour`), CellTypes' the cells of each type.
+(:func:`jaxleaf.models.lateral_root.lateral_root_colour`), CellTypes' the cells of each type;
+the VirtualLeaf2021 tutorial scenes say what their plugin shows (:func:`_tutorial_note`).
 """
 
 from __future__ import annotations
@@ -72,6 +73,14 @@ FIGURES = {
     "turing": ("turing", [], "Turing: activator A, 50x50 grid"),
     "lateral_root": ("lateral_root", [], "LateralRoot (VirtualLeaf2021's file): c0"),
     "cell_types": ("cell_types", [], "CellTypes (VirtualLeaf2021's lateralRoot.xml)"),
+    "tutorial0": ("tutorial0", [], "Tutorial0 (VirtualLeaf2021): nothing happens"),
+    "tutorial1a": ("tutorial1a", [], "Tutorial1A (tutorial1_init.xml): growth, no division"),
+    "tutorial1c": ("tutorial1c", ["run.max_cells=50"],
+                   "Tutorial1C: ring-ordered wall stiffness, wall elements"),
+    "tutorial1d": ("tutorial1d", ["run.max_cells=50"],
+                   "Tutorial1D: growth, division; area"),
+    "tutorial3": ("tutorial3", [], "Tutorial3 (tutorial3_init.xml): hormone"),
+    "my_model": ("my_model", [], "MyModel, Bubbles (smalltissue.xml): area"),
 }
 
 
@@ -126,6 +135,7 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
     if name == "cell_types":
         ty, n = np.unique(t.cell["cell_type"], return_counts=True)
         drawn = "; cell types " + ", ".join(f"{a}: {b}" for a, b in zip(ty, n))
+    drawn += _tutorial_note(name, t)
     fig.savefig(path, dpi=dpi)
     line = (f"{name}: {t.n_cells} cells after {t.step} steps in {wall:.0f} s; "
             f"{o['color_by']} {np.min(v):.3g}..{np.max(v):.3g}"
@@ -133,6 +143,28 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
             + f"; {path.stat().st_size // 1024} KB{drawn}")
     print(line, flush=True)
     return line
+
+
+def _tutorial_note(name: str, t) -> str:
+    """The figures.txt note of the VirtualLeaf2021 tutorial scenes (what each plugin shows)."""
+    if name == "tutorial1c":
+        s, b = t.element_arrays()
+        return (f"; element stiffness {np.nanmin(s):.3g}..{np.nanmax(s):.3g}, "
+                f"base lengths set on {np.isfinite(b).mean():.0%} of the elements")
+    if name == "tutorial1d":
+        from jaxleaf.models.tutorials import tutorial1d_colour
+
+        k = np.bincount(tutorial1d_colour(t), minlength=2)
+        return f"; SetCellColor: {k[1]} blue (area > 1.8 base areas), {k[0]} green"
+    if name == "tutorial3":
+        c = t.chem[:, 0]
+        return f"; t = {t.time:g}; hormone total {c.sum():.4g}, median {np.median(c):.3g}"
+    if name == "my_model":
+        from jaxleaf.models.my_model import bubble_cell
+
+        return (f"; growing cell {bubble_cell(t)}, largest area "
+                f"{t.areas().max() / t.base_area:.2f} base areas")
+    return ""
 
 
 def _revision() -> str:

@@ -24,7 +24,9 @@ Fig. 2 scenes.)
   the ``from`` node for that cell), jaxleaf's directed element (half-edge), so the two sides of
   a wall carry their own values. The stiffness acts through VirtualLeaf2021's wall-element
   mechanics, jaxleaf's ``wall_elements`` effect (:mod:`jaxleaf.mechanics.energy`): a stiffer
-  element costs more to stretch past its base length.
+  element costs more to stretch past its base length. With the classic ``wall_springs``
+  instead, the values are carried but no energy term reads them (the model cannot see which
+  effects a scene enables; ``configs/tutorial1c.toml`` enables ``wall_elements``).
 
   What differs, and why (jaxleaf's housekeeping returns target areas, divisions and types, not
   element values; the only host hook is ``on_divide``): :func:`tutorial1c_stiffness` is applied

@@ -11,8 +11,8 @@ import pytest
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
+from jaxleaf.chemistry import solver as _solver
 from jaxleaf.chemistry.solver import (
-    TRACE_COUNT,
     Chemistry,
     ChemistryError,
     integrate,
@@ -329,19 +329,24 @@ def test_padded_capacity_does_not_change_the_solution():
     assert float(jnp.max(jnp.abs(b.chem[C:]))) == 0.0
 
 
-def test_changing_a_rate_or_stepping_does_not_recompile():
+def test_changing_a_rate_or_stepping_does_not_recompile(monkeypatch):
+    """The growth-loop solve traced once: a new rate (set with ``eqx.tree_at``) and later steps
+    reuse it. A fresh jit of the solve's body, wrapped in ``eqx.debug.assert_max_traces``,
+    stands in for ``_solve_step``: a second trace raises RuntimeError."""
+    counted = eqx.debug.assert_max_traces(_solver._solve_step_impl, max_traces=1)
+    monkeypatch.setattr(_solver, "_solve_step", eqx.filter_jit(counted))
     t = grid(3, 3, size=10.0)
     m = Morphogen(D=(0.1,))
     chem = Chemistry(m, rd_dt=2.0)
     chem.initial_conditions(t)
     s = pack(t)
     s, _ = chem.solve(s, 0)
-    n0 = TRACE_COUNT["solve"]
+    assert eqx.debug.get_num_traces(counted) == 1
     chem.model = eqx.tree_at(lambda mm: (mm.D, mm.aux_breakdown), m,
                              (jnp.array([0.3]), jnp.asarray(0.2)))
     s, _ = chem.solve(s, 1)
     s, _ = chem.solve(s, 2)
-    assert TRACE_COUNT["solve"] == n0
+    assert eqx.debug.get_num_traces(counted) == 1
 
 
 @pytest.mark.slow  # default tier under 10 min: moved here, run by make test-slow

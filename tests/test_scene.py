@@ -426,7 +426,7 @@ def test_mechanics_only_never_imports_chemistry(tmp_path):
         import jaxleaf
         jaxleaf.enable_x64()
         def chem_modules():
-            return {{m for m in sys.modules if m in ("jaxleaf.chemistry.solver", "diffrax")
+            return {{m for m in sys.modules if m.startswith("jaxleaf.chemistry") or m == "diffrax"
                     or m.startswith("jaxleaf.models")}}
         before = chem_modules()
         print("BEFORE", sorted(before))
@@ -436,17 +436,13 @@ def test_mechanics_only_never_imports_chemistry(tmp_path):
         sim.run(2)
         assert sim.chemistry is None
         print("NEW", sorted(chem_modules() - before))
-        ch = sys.modules.get("jaxleaf.chemistry.solver")
-        print("TRACES", dict(ch.TRACE_COUNT) if ch is not None else None)
     """)
     env = dict(os.environ, JAXLEAF_CACHE_DIR="")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        cwd=REPO, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "BEFORE []" in r.stdout  # import jaxleaf loads no chemistry (lazy)
-    assert "NEW []" in r.stdout
-    traces = r.stdout.split("TRACES ")[1].strip()
-    assert traces == "None" or all(v == 0 for v in eval(traces).values()), traces
+    assert "NEW []" in r.stdout  # so no chemistry module is loaded: no ODE solve was traced
 
 
 def test_leafml_parsed_once_per_file_version(tmp_path):

@@ -31,309 +31,53 @@ error norm is the RMS over *live* entries only (padding would otherwise loosen t
 shared/JAX-NOTES.md); padded entries have zero derivative. A failed solve (max steps, non-finite
 values) raises :class:`ChemistryError` naming the step, the cells and the chemical; NaNs are never
 repaired silently (a VirtualLeaf defect).
+
+This module is the growth-loop stage, :class:`Chemistry` (dilution, the per-step solve, failure
+diagnosis); the vector field is :mod:`jaxleaf.chemistry.field`, the diffrax solve and the pure API
+:mod:`jaxleaf.chemistry.ode`, the errors :mod:`jaxleaf.chemistry.errors`. Their names are
+re-exported here, so ``from jaxleaf.chemistry.solver import integrate`` keeps working.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from typing import NamedTuple
-
 import diffrax
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..mechanics.geometry import cell_areas, wall_lengths
-from ..mechanics.simulate import SimulationError
-from ..models._base import AbstractModel, CellView, WallView
+from ..models._base import AbstractModel
 from ..tissue.packing import TissueState
 from ..tissue.tissue import Tissue
-
-CONVENTIONS = ("physical", "virtualleaf")
-SOLVERS = {
-    "tsit5": diffrax.Tsit5,
-    "dopri5": diffrax.Dopri5,
-    "dopri8": diffrax.Dopri8,
-    "kvaerno5": diffrax.Kvaerno5,
-    "kvaerno3": diffrax.Kvaerno3,
-    "bosh3": diffrax.Bosh3,
-    "heun": diffrax.Heun,
-    "euler": diffrax.Euler,
-}
-
-#: Number of times the jitted solve has been traced (a no-recompile test reads it).
-TRACE_COUNT = {"solve": 0, "integrate": 0}
-
-
-class ChemistryError(SimulationError):
-    """The chemistry solve failed; the message names the step, the cells and the chemical."""
-
-
-def make_solver(solver) -> diffrax.AbstractSolver:
-    """The diffrax solver for ``solver``: a name of :data:`SOLVERS` (what scene and fit files
-    give) or a ``diffrax.AbstractSolver`` instance (used as it is)."""
-    return solver if isinstance(solver, diffrax.AbstractSolver) else SOLVERS[solver]()
-
-
-@dataclasses.dataclass(frozen=True)
-class SolverConfig:
-    """Static solver configuration (changing any of it recompiles).
-
-    ``solver``: a name of :data:`SOLVERS` or a ``diffrax.AbstractSolver`` instance, e.g.
-    ``diffrax.Kvaerno5(root_finder=...)`` (equinox modules compare by value, so an equal
-    instance reuses the compiled solve)."""
-
-    solver: str | diffrax.AbstractSolver = "tsit5"
-    rtol: float = 1e-6
-    atol: float = 1e-8
-    max_steps: int = 4096
-    convention: str = "physical"
-    fixed: bool = False  # constant step size ``dt0`` (no error control), e.g. order tests
-
-    def __post_init__(self):
-        if isinstance(self.solver, diffrax.AbstractSolver):
-            pass
-        elif not isinstance(self.solver, str):
-            raise ValueError(f"solver must be a name ({', '.join(SOLVERS)}) or a "
-                             f"diffrax.AbstractSolver instance, got {type(self.solver).__name__}")
-        elif self.solver not in SOLVERS:
-            raise ValueError(f"unknown solver {self.solver!r}; choose one of {', '.join(SOLVERS)}")
-        if self.convention not in CONVENTIONS:
-            raise ValueError(f"unknown convention {self.convention!r}; choose one of "
-                             f"{', '.join(CONVENTIONS)}")
-        if (self.solver == "euler" or isinstance(self.solver, diffrax.Euler)) and not self.fixed:
-            raise ValueError("solver 'euler' has no error estimate: give a fixed step (fixed_dt)")
-
-
-class Context(NamedTuple):
-    """Everything the vector field reads besides the ODE state (geometry frozen over a solve)."""
-
-    cell: CellView
-    wall: WallView
-    wall_cells: jnp.ndarray  # (W, 2) int, sentinel C
-    side_mask: jnp.ndarray  # (W, 2) bool: the side's cell is live
-    inv_area: jnp.ndarray  # (C,) 1/area on live cells, 0 on padding
-
-
-class ChemSolution(NamedTuple):
-    """Result of :func:`integrate`: solved ``chem`` ``(C, n_chem)`` and ``wall_chem``
-    ``(W, 2, nw)``, ``ok`` (bool: solver succeeded and all live values finite), the diffrax
-    ``result`` and the number of accepted/rejected steps."""
-
-    chem: jnp.ndarray
-    wall_chem: jnp.ndarray
-    ok: jnp.ndarray
-    result: diffrax.RESULTS
-    num_steps: jnp.ndarray
-    num_rejected: jnp.ndarray
-
-
-class MaskedRMSNorm(eqx.Module):
-    """``sqrt(sum(mask * e^2) / sum(mask))`` over a pytree of errors (``mask`` the same pytree)."""
-
-    mask: tuple
-
-    def __call__(self, err) -> jnp.ndarray:
-        num = sum(jnp.sum(jnp.where(m, e * e, 0.0)) for e, m in zip(jax.tree.leaves(err),
-                                                                       self.mask))
-        den = sum(jnp.sum(m) for m in self.mask)
-        return jnp.sqrt(num / jnp.maximum(den, 1))
-
-
-# ---------------------------------------------------------------------- context & vector field
-def _safe_inv(x, ok):
-    ok = ok & (x > 0)
-    return jnp.where(ok, 1.0 / jnp.where(ok, x, 1.0), 0.0)
-
-
-def make_context(model: AbstractModel, state: TissueState, fields: dict | None = None) -> Context:
-    """Geometry and views of a (relaxed) state; ``fields`` the model's padded ``cell_fields``."""
-    C = state.cell_mask.shape[0]
-    dt = state.pos.dtype
-    areas = cell_areas(state)
-    lengths = wall_lengths(state)
-    boundary = jax.ops.segment_sum((state.he_margin & state.he_mask).astype(jnp.int32),
-                                   state.he_cell, C) > 0
-    fields = dict(fields or {})
-    for f in model.cell_fields:
-        if f not in fields:
-            raise ChemistryError(f"model {model.name!r} needs the per-cell field {f!r}: call "
-                                 f"Chemistry.initial_conditions(tissue) or Chemistry.bind(tissue)")
-        fields[f] = jnp.where(state.cell_mask, jnp.asarray(fields[f], dt), 0.0)
-    cm = state.cell_mask
-    cell = CellView(area=jnp.where(cm, areas, 0.0), cell_type=state.cell_type,
-                    boundary=boundary & cm, mask=cm, target_area=state.target_area, fields=fields)
-    wc = state.wall_cells
-    live = (wc < C) & state.wall_mask[:, None]
-    wall = WallView(length=jnp.where(state.wall_mask, lengths, 0.0),
-                    inv_length=_safe_inv(lengths, state.wall_mask), wall_type=state.wall_type,
-                    internal=live[:, 0] & live[:, 1], margin=live[:, 0] & ~live[:, 1],
-                    mask=state.wall_mask)
-    return Context(cell=cell, wall=wall, wall_cells=wc, side_mask=live,
-                   inv_area=_safe_inv(areas, cm))
-
-
-class VectorField(eqx.Module):
-    """The ODE right-hand side ``(t, (chem, wall_chem), (model, ctx)) -> derivatives``."""
-
-    convention: str = eqx.field(static=True, default="physical")
-
-    def __call__(self, t, y, args):
-        model, ctx = args
-        c, w = y
-        C, n = c.shape
-        cm = ctx.cell.mask
-        ext = jnp.concatenate([c, jnp.zeros((1, n), c.dtype)], axis=0)  # row C: outside/padding
-        i1, i2 = ctx.wall_cells[:, 0], ctx.wall_cells[:, 1]
-        c1, c2 = ext[i1], ext[i2]
-        wall = ctx.wall
-        L = wall.length[:, None]
-        dc = model.cell_dynamics(c, ctx.cell)
-        flux = jnp.where(wall.internal[:, None], model.transport(c1, c2, w, wall) * L, 0.0)
-        bflux = jnp.where(wall.margin[:, None], model.boundary_flux(c1, w, wall) * L, 0.0)
-        into1 = bflux - flux
-        into2 = flux
-        dw = jnp.zeros_like(w)
-        if w.shape[-1] or model.wall_chemicals:
-            rates = model.wall_dynamics(c1, c2, w, wall)
-            dw = jnp.where(ctx.side_mask[..., None], rates.membrane, 0.0)
-            if rates.cytosol is not None:
-                cyt = jnp.where(ctx.side_mask[..., None], rates.cytosol, 0.0)
-                into1 = into1 + cyt[:, 0]
-                into2 = into2 + cyt[:, 1]
-        amount = (jax.ops.segment_sum(into1, i1, num_segments=C)
-                  + jax.ops.segment_sum(into2, i2, num_segments=C))
-        if self.convention == "physical":
-            amount = amount * ctx.inv_area[:, None]
-        dc = jnp.where(cm[:, None], dc + amount, 0.0)
-        return dc, dw
-
-
-def _masks(ctx: Context, y):
-    c, w = y
-    return (jnp.broadcast_to(ctx.cell.mask[:, None], c.shape),
-            jnp.broadcast_to(ctx.side_mask[..., None], w.shape))
-
-
-def solve_raw(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None, saveat=None, adjoint=None):
-    """The one diffrax call of the package: the tissue ODE from ``t0`` to ``t1`` with the
-    configured solver, a PID controller on the masked RMS norm (or constant steps of ``dt0``),
-    ``throw=False``. ``saveat`` defaults to ``SaveAt(t1=True)``, ``adjoint`` to diffrax's
-    ``RecursiveCheckpointAdjoint`` (the fits pass others). Returns ``(solution, ok)``, ``ok``
-    meaning: the solver succeeded and every live saved value is finite."""
-    field = VectorField(cfg.convention)
-    solver = make_solver(cfg.solver)
-    if cfg.fixed:
-        controller = diffrax.ConstantStepSize()
-    else:
-        controller = diffrax.PIDController(rtol=cfg.rtol, atol=cfg.atol,
-                                           norm=MaskedRMSNorm(_masks(ctx, y0)))
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(field), solver, t0, t1, dt0, y0, args=(model, ctx),
-        saveat=saveat if saveat is not None else diffrax.SaveAt(t1=True),
-        stepsize_controller=controller, max_steps=cfg.max_steps, throw=False,
-        adjoint=adjoint if adjoint is not None else diffrax.RecursiveCheckpointAdjoint(),
-    )
-    c, w = sol.ys  # leading axis: the save times
-    finite = (jnp.all(jnp.isfinite(jnp.where(ctx.cell.mask[:, None], c, 0.0)))
-              & jnp.all(jnp.isfinite(jnp.where(ctx.side_mask[..., None], w, 0.0))))
-    return sol, (sol.result == diffrax.RESULTS.successful) & finite & geometry_ok(ctx)
-
-
-def geometry_ok(ctx: Context) -> jnp.ndarray:
-    """``()`` bool: every live cell has a positive area and every live wall a positive length.
-
-    The vector field guards ``1 / area`` and ``1 / length`` with a double ``where`` (so padding
-    never makes NaN gradients), which would give a degenerate live cell or wall zero flux; this
-    check makes such a solve fail instead (``ok`` False; :meth:`Chemistry.solve` names them)."""
-    return (jnp.all(jnp.where(ctx.cell.mask, ctx.cell.area > 0, True))
-            & jnp.all(jnp.where(ctx.wall.mask, ctx.wall.length > 0, True)))
-
-
-def _diffeqsolve(model, ctx, y0, t0, t1, cfg: SolverConfig, dt0=None):
-    sol, ok = solve_raw(model, ctx, y0, t0, t1, cfg, dt0)
-    return ChemSolution(chem=sol.ys[0][0], wall_chem=sol.ys[1][0], ok=ok, result=sol.result,
-                        num_steps=sol.stats["num_accepted_steps"],
-                        num_rejected=sol.stats["num_rejected_steps"])
-
-
-def canonical_model(model: AbstractModel, dtype=None) -> AbstractModel:
-    """Float leaves as strongly typed arrays (a Python float or a weakly typed array set with
-    ``eqx.tree_at`` would otherwise retrace the jitted solve), in the state's float ``dtype`` when
-    given (float64 parameters would otherwise promote a float32 ODE state)."""
-
-    def fix(x):
-        if isinstance(x, float) or (isinstance(x, (np.ndarray, np.floating)) and
-                                    np.issubdtype(np.asarray(x).dtype, np.floating)):
-            return jnp.asarray(x, dtype=dtype or float)
-        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
-            if dtype is not None and x.dtype != dtype:
-                return jnp.asarray(x, dtype=dtype)
-            if x.weak_type:
-                return jnp.asarray(x, dtype=x.dtype)
-        return x
-
-    return jax.tree.map(fix, model)
-
-
-# ---------------------------------------------------------------------- pure, differentiable API
-@eqx.filter_jit
-def _integrate_jit(model, state, fields, chem, wall_chem, t0, t1, dt0, cfg):
-    TRACE_COUNT["integrate"] += 1
-    ctx = make_context(model, state, fields)
-    return _diffeqsolve(model, ctx, (chem, wall_chem), t0, t1, cfg, dt0)
-
-
-def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
-              fields: dict | None = None, solver: str | diffrax.AbstractSolver = "tsit5",
-              rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
-              convention: str = "physical", dt0: float | None = None,
-              fixed_dt: float | None = None) -> ChemSolution:
-    """Solve the reaction-transport ODE of ``model`` on the fixed tissue ``state`` from ``t0`` to
-    ``t1``; pure and differentiable (``jax.grad`` / ``eqx.filter_grad`` w.r.t. the model's
-    parameters, ``chem``, ``wall_chem``; ``jax.vmap`` over stacked models).
-
-    ``chem`` ``(C, n_chem)`` / ``wall_chem`` ``(W, 2, nw)`` default to the state's. ``fields``: the
-    model's ``cell_fields`` as padded ``(C,)`` arrays. The tissue's geometry is frozen. Solver
-    options as in :class:`SolverConfig` (``solver``: a name or a ``diffrax.AbstractSolver``);
-    no error is raised here: check ``ok`` (under ``vmap`` it is elementwise). Gradients use
-    diffrax's ``RecursiveCheckpointAdjoint``.
-    """
-    cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol), max_steps=int(max_steps),
-                       convention=convention, fixed=fixed_dt is not None)
-    chem = state.chem if chem is None else chem
-    wall_chem = state.wall_chem if wall_chem is None else wall_chem
-    dt = state.pos.dtype
-    h = fixed_dt if fixed_dt is not None else dt0
-    h = None if h is None else jnp.asarray(h, dt)
-    return _integrate_jit(canonical_model(model, state.pos.dtype), state, fields, chem, wall_chem,
-                          jnp.asarray(t0, dt),
-                          jnp.asarray(t1, dt), h, cfg)
-
-
-def solve_chemistry(model: AbstractModel, state: TissueState, t1, **kw):
-    """:func:`integrate`, returning only the solved ``(chem, wall_chem)`` (for fitting)."""
-    sol = integrate(model, state, t1, **kw)
-    return sol.chem, sol.wall_chem
-
-
-def rates(model: AbstractModel, state: TissueState, fields: dict | None = None,
-          convention: str = "physical"):
-    """The vector field at the state's chemicals: ``(dchem/dt, dwall_chem/dt)`` (jitted)."""
-    return _rates_jit(model, state, fields, convention)
-
-
-@eqx.filter_jit
-def _rates_jit(model, state, fields, convention):
-    ctx = make_context(model, state, fields)
-    return VectorField(convention)(0.0, (state.chem, state.wall_chem), (model, ctx))
+from .errors import ChemistryError as ChemistryError
+from .errors import _degenerate_geometry as _degenerate_geometry
+from .field import Context as Context
+from .field import VectorField as VectorField
+from .field import _safe_inv as _safe_inv
+from .field import geometry_ok as geometry_ok
+from .field import make_context as make_context
+from .ode import CONVENTIONS as CONVENTIONS
+from .ode import SOLVERS as SOLVERS
+from .ode import ChemSolution as ChemSolution
+from .ode import MaskedRMSNorm as MaskedRMSNorm
+from .ode import SolverConfig as SolverConfig
+from .ode import _diffeqsolve as _diffeqsolve
+from .ode import _integrate_jit as _integrate_jit
+from .ode import _masks as _masks
+from .ode import _rates_jit as _rates_jit
+from .ode import canonical_model as canonical_model
+from .ode import integrate as integrate
+from .ode import make_solver as make_solver
+from .ode import rates as rates
+from .ode import solve_chemistry as solve_chemistry
+from .ode import solve_raw as solve_raw
 
 
 # ---------------------------------------------------------------------- the growth-loop stage
-@eqx.filter_jit
-def _solve_step(model, state, fields, ref_area, cfg, rd_dt, dt0):
-    TRACE_COUNT["solve"] += 1
+def _solve_step_impl(model, state, fields, ref_area, cfg, rd_dt, dt0):
+    """One growth step's solve over ``rd_dt`` from ``state.time``, the concentrations first
+    diluted by ``ref_area / area`` (physical convention); returns ``(ChemSolution, diluted chem
+    (C, n_chem), areas (C,))``. Jitted as :func:`_solve_step`; kept unjitted here so a test can
+    wrap it in ``eqx.debug.assert_max_traces`` to check that stepping does not retrace."""
     ctx = make_context(model, state, fields)
     chem = state.chem
     if cfg.convention == "physical":
@@ -347,24 +91,7 @@ def _solve_step(model, state, fields, ref_area, cfg, rd_dt, dt0):
     return sol, chem, ctx.cell.area
 
 
-def _degenerate_geometry(state: TissueState) -> str:
-    """'' or a description of the live cells with area <= 0 and live walls of length <= 0."""
-    cm = np.asarray(state.cell_mask)
-    a = np.asarray(cell_areas(state))
-    wm = np.asarray(state.wall_mask)
-    ln = np.asarray(wall_lengths(state))
-    C = cm.shape[0]
-    out = []
-    cells = np.nonzero(cm & ~(a > 0))[0]
-    if cells.size:
-        out.append(f"cells {cells[:10].tolist()} have non-positive area "
-                   f"{[float(f'{x:.3g}') for x in a[cells[:10]]]}")
-    walls = np.nonzero(wm & ~(ln > 0))[0]
-    if walls.size:
-        wc = np.asarray(state.wall_cells)
-        pairs = [(int(wc[w, 0]), int(wc[w, 1]) if wc[w, 1] < C else -1) for w in walls[:10]]
-        out.append(f"walls {walls[:10].tolist()} (between cells {pairs}) have zero length")
-    return "; ".join(out)
+_solve_step = eqx.filter_jit(_solve_step_impl)
 
 
 class Chemistry:

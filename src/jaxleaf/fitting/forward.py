@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..chemistry.solver import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
+from ..mechanics.topology import wall_ancestry
 from ..models._base import AbstractModel
 from ..tissue.packing import TissueState, pack
 from .errors import FitError
@@ -185,46 +186,16 @@ class _Recorder:
         self.inner.on_divide(tissue, divisions)
 
 
-def _wall_lengths_host(topo, pos) -> np.ndarray:
-    d = pos[topo.he_next] - pos[topo.he_node]
-    ln = np.hypot(d[:, 0], d[:, 1]) * (topo.he_side == 0)
-    return np.bincount(topo.he_wall, ln, minlength=len(topo.wall_keys))
-
-
 def _wall_map(old_topo, new_topo, new_pos, parent_of):
     """The linear map of :func:`jaxleaf.mechanics.topology.remap_wall_state` as lists of
-    ``(new wall, new side) -> [(old wall * 2 + old side, weight)]``: old walls between a pair of
-    parent cells pool (oriented to the pair), new walls of that pair share by length; a new wall
-    between two daughters of one parent starts empty."""
-
-    def pair(a, b):
-        return (min(a, b), max(a, b)) if (a >= 0 and b >= 0) else (max(a, b), -1)
-
-    pooled: dict = {}
-    for j, key in enumerate(old_topo.wall_keys):
-        a, b = key[0], key[1]
-        pk = pair(a, b)
-        flip = pk[0] != a
-        pooled.setdefault(pk, []).append((j, flip))
-    new_len = _wall_lengths_host(new_topo, new_pos)
-    groups: dict = {}
-    for w, key in enumerate(new_topo.wall_keys):
-        a, b = key[0], key[1]
-        pa = int(parent_of[a])
-        pb = int(parent_of[b]) if b >= 0 else -1
-        groups.setdefault(pair(pa, pb), []).append((w, pa))
+    ``(new wall, new side) -> [(old wall * 2 + old side, weight)]``, from the same
+    :func:`jaxleaf.mechanics.topology.wall_ancestry` (each old wall shared by length among the new
+    walls lying on it; a new wall between two daughters of one parent starts empty)."""
     out = [[[], []] for _ in new_topo.wall_keys]
-    for pk, members in groups.items():
-        total = float(sum(new_len[w] for w, _ in members)) or 1.0
-        src = pooled.get(pk)
-        if src is None or pk[0] == pk[1]:
-            continue
-        for w, pa in members:
-            frac = new_len[w] / total
+    for w, parts in enumerate(wall_ancestry(old_topo, new_topo, new_pos, parent_of)):
+        for j, flip, frac in parts:
             for s in (0, 1):
-                ps = s if pa == pk[0] else 1 - s  # side in the pair's orientation
-                for j, flip in src:
-                    out[w][s].append((2 * j + (1 - ps if flip else ps), frac))
+                out[w][s].append((2 * j + (1 - s if flip else s), frac))
     return out
 
 

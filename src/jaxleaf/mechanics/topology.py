@@ -40,6 +40,9 @@ def _add_node(t: Tissue, xy) -> int:
     t.node_fixed = np.append(t.node_fixed, False)
     t.node_sam = np.append(t.node_sam, False)
     t.colour = np.append(t.colour, np.int32(-1)).astype(np.int32)
+    # A new node lies inside an element (yielding, a division's cut point) or inside the new
+    # wall: never a wall break, so a split element stays in its wall.
+    t.wall_break = np.append(t.wall_break, False)
     return len(t.pos) - 1
 
 
@@ -324,15 +327,121 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
     return DivisionResult(parent=c, daughter=len(t.cells) - 1, new_nodes=new_nodes)
 
 
+def _wall_lengths(topo: Topology, pos: np.ndarray) -> np.ndarray:
+    """``(W,)`` wall lengths (sum over the side-0 elements)."""
+    d = pos[topo.he_next] - pos[topo.he_node]
+    ln = np.hypot(d[:, 0], d[:, 1]) * (topo.he_side == 0)
+    return np.bincount(topo.he_wall, ln, minlength=len(topo.wall_keys))
+
+
+def element_ancestors(old_topo: Topology, new_topo: Topology, parent_of) -> np.ndarray:
+    """``(M_new,)`` the old half-edge each new half-edge lies on, ``-1`` for none (the elements
+    of a division's new wall).
+
+    Works from the two topologies alone (so a recorded history can be remapped afterwards): a
+    topology change only inserts nodes into elements and adds walls between two daughters of one
+    parent. So every new element not between two cells of the same parent runs along an old
+    element ``a -> b`` of its cell's parent, split into a chain ``a -> v1 -> ... -> b`` of new
+    nodes (index ``>=`` the old node count) whose links, oriented as the parent's ring, each start
+    at a node once among the parent's descendants. Walking the chain back and forward to its old
+    ends gives ``(a, b)``, looked up among the parent's old elements.
+    """
+    parent_of = np.asarray(parent_of, np.int64)
+    n_old = len(old_topo.node_boundary)
+    cell_p = parent_of[new_topo.he_cell]
+    nb_p = np.where(new_topo.he_nb >= 0, parent_of[np.maximum(new_topo.he_nb, 0)], -1)
+    along = cell_p != nb_p  # not an element of a new wall between two daughters
+    u, w = new_topo.he_node, new_topo.he_next
+    a, b = u.copy(), w.copy()
+    hs = np.nonzero(along & ((u >= n_old) | (w >= n_old)))[0]
+    if hs.size:
+        start = {(int(cell_p[h]), int(u[h])): int(h) for h in np.nonzero(along)[0]
+                 if u[h] >= n_old}
+        end = {(int(cell_p[h]), int(w[h])): int(h) for h in np.nonzero(along)[0]
+               if w[h] >= n_old}
+        for h in hs.tolist():
+            p = int(cell_p[h])
+            x, guard = int(u[h]), 0
+            while x >= n_old and guard <= len(u):
+                g = end.get((p, x))
+                x = int(u[g]) if g is not None else -1
+                guard += 1
+            y, guard = int(w[h]), 0
+            while y >= n_old and guard <= len(u):
+                g = start.get((p, y))
+                y = int(w[g]) if g is not None else -1
+                guard += 1
+            a[h], b[h] = x, y
+    N = max(n_old, 1)
+    okey = old_topo.he_node * N + old_topo.he_next
+    order = np.argsort(okey, kind="stable")
+    skey = okey[order]
+    valid = along & (a >= 0) & (b >= 0) & (a < n_old) & (b < n_old)
+    q = np.where(valid, a * N + b, -1)
+    out = np.full(len(u), -1, np.int64)
+    if len(skey):
+        i = np.minimum(np.searchsorted(skey, q), len(skey) - 1)
+        j = order[i]
+        hit = valid & (skey[i] == q) & (old_topo.he_cell[j] == cell_p)
+        out[hit] = j[hit]
+    return out
+
+
+def wall_ancestry(old_topo: Topology, new_topo: Topology, new_pos: np.ndarray,
+                  parent_of) -> list:
+    """How the walls after a topology change descend from the walls before it.
+
+    Returns, per new wall (``new_topo.wall_keys`` order), a list of ``(old wall, flip,
+    fraction)``: the new wall holds ``fraction`` of that old wall's amounts, with its sides
+    swapped when ``flip`` (the new wall's first cell descends from the old wall's second cell).
+    An old wall's amounts are shared among the new walls lying on it in proportion to the length
+    that lies on it, so amounts are conserved; a new wall between two daughters of one parent (a
+    division's new wall) descends from nothing and starts empty. Walls are followed by identity
+    (:func:`element_ancestors`), so two walls of the same cell pair (separate contacts, or split
+    at a break node, :attr:`jaxleaf.tissue.tissue.Tissue.wall_break`) keep their own amounts.
+    """
+    anc = element_ancestors(old_topo, new_topo, parent_of)
+    W = len(new_topo.wall_keys)
+    s0 = (new_topo.he_side == 0) & (anc >= 0)
+    new_len = _wall_lengths(new_topo, new_pos)
+    src_w = new_topo.he_wall[s0]
+    src_old = old_topo.he_wall[anc[s0]]
+    src_flip = old_topo.he_side[anc[s0]] != 0
+    # (new wall, old wall, flip) groups; a wall on one old wall (the rule) takes its own length.
+    groups = {}
+    for h, (w, j, f) in enumerate(zip(src_w.tolist(), src_old.tolist(), src_flip.tolist())):
+        groups.setdefault(w, {}).setdefault((j, f), []).append(h)
+    d = new_pos[new_topo.he_next] - new_pos[new_topo.he_node]
+    seg = np.hypot(d[:, 0], d[:, 1])[s0]
+    share = {}
+    for w in range(W):
+        g = groups.get(w)
+        if not g:
+            continue
+        if len(g) == 1:
+            share[w] = [(j, f, float(new_len[w])) for (j, f) in g]
+        else:
+            share[w] = [(j, f, float(np.sum(seg[hs]))) for (j, f), hs in g.items()]
+    total = {}
+    for w in range(W):
+        for j, _, ln in share.get(w, ()):
+            total[j] = total.get(j, 0.0) + ln
+    out = [[] for _ in range(W)]
+    for w in range(W):
+        for j, f, ln in share.get(w, ()):
+            out[w].append((j, f, ln / (total[j] or 1.0)))
+    return out
+
+
 def remap_wall_state(t: Tissue, old_topo: Topology, old_pos: np.ndarray, old_state: dict,
                      old_type: dict, parent_of: np.ndarray) -> None:
-    """Carry wall-side amounts and wall types across a topology change.
+    """Carry wall-side amounts and wall types across a topology change, wall by wall.
 
-    ``parent_of[c]`` is the pre-change index of new cell ``c`` (itself for unchanged cells). All
-    old walls between a pair of (parent) cells pool their amounts, which are shared among the new
-    walls between cells with those parents in proportion to length; so amounts are conserved. A
-    new wall between two daughters of the same parent starts at zero. Side order follows each
-    wall's key (side 0 = first cell of the key).
+    ``parent_of[c]`` is the pre-change index of new cell ``c`` (itself for unchanged cells). Each
+    old wall's amounts are shared among the new walls lying on it in proportion to length, so
+    amounts are conserved; a new wall between two daughters of the same parent starts at zero;
+    a new wall takes the type of the old wall it lies on (:func:`wall_ancestry`). Side order
+    follows each wall's key (side 0 = first cell of the key).
     """
     nw = t.n_wall_chem
     topo = t.topology
@@ -340,46 +449,19 @@ def remap_wall_state(t: Tissue, old_topo: Topology, old_pos: np.ndarray, old_sta
     if nw == 0 and not old_type:
         t.wall_state, t.wall_type = {}, {}
         return
-
-    def lengths(topo_, pos):
-        d = pos[topo_.he_next] - pos[topo_.he_node]
-        ln = np.hypot(d[:, 0], d[:, 1]) * (topo_.he_side == 0)
-        return np.bincount(topo_.he_wall, ln, minlength=len(topo_.wall_keys))
-
-    def pair(a, b):
-        return (min(a, b), max(a, b)) if (a >= 0 and b >= 0) else (max(a, b), -1)
-
-    pooled, ptype = {}, {}
-    for key in old_topo.wall_keys:
-        a, b = key[0], key[1]
-        v = old_state.get(key)
-        pk = pair(a, b)
-        if v is not None:
-            v = np.asarray(v)
-            # Pool in the pair's canonical orientation (side 0 = pk[0]).
-            if pk[0] != a:
-                v = v[::-1]
-            pooled[pk] = pooled.get(pk, 0) + v
-        if key in old_type:
-            ptype[pk] = old_type[key]
-    new_len = lengths(topo, t.pos)
-    groups = {}
-    for w, key in enumerate(new_keys):
-        a, b = key[0], key[1]
-        pa = int(parent_of[a])
-        pb = int(parent_of[b]) if b >= 0 else -1
-        groups.setdefault(pair(pa, pb), []).append((w, key, pa))
+    old_keys = old_topo.wall_keys
     state, wtype = {}, {}
-    for pk, members in groups.items():
-        total = float(sum(new_len[w] for w, _, _ in members)) or 1.0
-        src = pooled.get(pk)
-        for w, key, pa in members:
-            if nw:
-                if src is None or pk[0] == pk[1]:
-                    state[key] = np.zeros((2, nw))
-                else:
-                    v = src * (new_len[w] / total)
-                    state[key] = v if pa == pk[0] else v[::-1]
-            if pk in ptype:
-                wtype[key] = ptype[pk]
+    for w, parts in enumerate(wall_ancestry(old_topo, topo, t.pos, parent_of)):
+        key = new_keys[w]
+        if nw:
+            got = [(np.asarray(old_state[old_keys[j]]), flip, frac) for j, flip, frac in parts
+                   if old_keys[j] in old_state]
+            v = None
+            for src, flip, frac in got:  # one part (the rule): no sum, so no rounding added
+                x = (src * frac)[::-1] if flip else src * frac
+                v = x if v is None else v + x
+            state[key] = np.zeros((2, nw)) if v is None else v
+        typed = [(frac, old_type[old_keys[j]]) for j, _, frac in parts if old_keys[j] in old_type]
+        if typed:
+            wtype[key] = max(typed, key=lambda x: x[0])[1]
     t.wall_state, t.wall_type = state, wtype

@@ -13,9 +13,19 @@ Conventions
 - y up, rings counter-clockwise, signed areas positive.
 - Outside of the tissue: cell index ``-1`` (in snapshots, walls, LeafML).
 - A *wall* is a maximal run of consecutive wall elements of one cell that border the same
-  neighbour (another cell or the outside). It is identified by the key ``(c1, c2, k)`` with
-  ``c1 < c2`` for internal walls and ``(c, -1, k)`` for margin walls; ``k`` numbers the (rare)
-  several walls between the same pair. Side 0 of a wall is ``c1``'s membrane, side 1 ``c2``'s.
+  neighbour (another cell or the outside) and pass no *wall break* node
+  (``Tissue.wall_break``). It is identified by the key ``(c1, c2, k)`` with ``c1 < c2`` for
+  internal walls and ``(c, -1, k)`` for margin walls; ``k`` numbers the several walls between the
+  same pair (separate stretches of contact, or stretches split at a break). Side 0 of a wall is
+  ``c1``'s membrane, side 1 ``c2``'s.
+- Wall breaks: VirtualLeaf's walls are objects with their own end nodes (src/GUI/wall.h ``Wall``:
+  ``n1``, ``n2``, ``c1``, ``c2``), and two walls of the same cell pair may meet at a node that is
+  no junction: ``Cell::attachFreeWallEnd`` (src/GUI/cell.cpp) adds a ``connectWall`` next to the
+  wall it splits, and hand-made files give each margin element its own wall (data/leaves/
+  area_proof.xml, stiffness.xml, tissue_layout_infect.xml, pathogen_infection.xml). jaxleaf keeps
+  those walls by flagging such a node (``wall_break[n] = True``): every run through it ends there,
+  on both sides. A flag on a junction changes nothing (walls end there anyway); a new node
+  (yielding, division) is never a break, so a split element stays in its wall.
 - Wall-side chemicals (transporters) are stored per wall key as an array ``(2, n_wall_chem)``
   (amounts per membrane side) and carried across topology changes by key (see mechanics.topology).
 """
@@ -82,6 +92,9 @@ class Tissue:
         wall_type: dict wall key -> wall type (WALL_NORMAL, WALL_SOURCE, WALL_SINK).
         base_area: VirtualLeaf's base area; division at ``rel_cell_div_threshold * base_area``.
         time, step: simulated time and growth step.
+        wall_break: ``(N,)`` bool, nodes where walls end although the neighbour does not change
+            (see the module docstring); all ``False`` by default, which gives the walls of a
+            tissue without breaks (a wall = a maximal run of one neighbour).
         elements: dict directed wall element ``(a, b)`` (consecutive nodes of one cell's ring)
             -> ``(stiffness, base_length)``, VirtualLeaf2021's per-element ``WallElement``
             (src/Library/wallelement.h: both start as NaN, "unset"); a missing element is ``(nan,
@@ -104,6 +117,7 @@ class Tissue:
     step: int = 0
     colour: np.ndarray = None  # (N,) node colours for the checkerboard sweep (-1 = none yet)
     elements: dict = None  # (a, b) -> (stiffness, base_length) per directed wall element
+    wall_break: np.ndarray = None  # (N,) bool: walls end at this node (VirtualLeaf wall ends)
     _topo: Topology = dataclasses.field(default=None, repr=False, compare=False)
     _edges: dict = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -146,6 +160,9 @@ class Tissue:
             self.colour = np.full(n, -1, np.int32)
         self.elements = {(int(a), int(b)): (float(v[0]), float(v[1]))
                          for (a, b), v in (self.elements or {}).items()}
+        if self.wall_break is None:
+            self.wall_break = np.zeros(n, bool)
+        self.wall_break = np.asarray(self.wall_break, bool).reshape(-1)
 
     # ----------------------------------------------------------------- basic sizes
     @property
@@ -181,6 +198,7 @@ class Tissue:
             step=self.step,
             colour=self.colour.copy(),
             elements=dict(self.elements),
+            wall_break=self.wall_break.copy(),
         )
 
     def touch(self, edges: bool = False) -> None:
@@ -194,7 +212,7 @@ class Tissue:
     @property
     def topology(self) -> Topology:
         if self._topo is None:
-            self._topo = derive_topology(self.cells, self.n_nodes)
+            self._topo = derive_topology(self.cells, self.n_nodes, self.wall_break)
         return self._topo
 
     # ----------------------------------------------------------------- geometry (host)
@@ -272,8 +290,12 @@ def element_values(elements: dict, topo: Topology, n_nodes: int):
     return stiff, base
 
 
-def derive_topology(cells: list, n_nodes: int) -> Topology:
+def derive_topology(cells: list, n_nodes: int, wall_break=None) -> Topology:
     """Derive half-edges, twins, margin, walls and outline from CCW rings (vectorised numpy).
+
+    ``wall_break`` (optional ``(n_nodes,)`` bool, :attr:`Tissue.wall_break`): nodes where a wall
+    ends even though the neighbour does not change; ``None`` or all ``False`` gives the walls as
+    maximal runs of one neighbour.
 
     Raises TissueError when an element is used twice in the same direction (two cells claiming the
     same directed element means overlapping or wrongly oriented polygons).
@@ -318,8 +340,14 @@ def derive_topology(cells: list, n_nodes: int) -> Topology:
     node_boundary = np.zeros(n_nodes, bool)
     node_boundary[he_node[margin]] = True
 
-    # Walls: maximal cyclic runs of equal neighbour along each ring.
+    # Walls: maximal cyclic runs of equal neighbour along each ring, cut at break nodes (both
+    # sides of a wall cut at the same node, so their runs stay twins).
     run_start = he_nb != he_nb[he_previ]
+    if wall_break is not None and M:
+        wb = np.asarray(wall_break, bool)
+        if wb.shape != (n_nodes,):
+            raise TissueError(f"wall_break has shape {wb.shape}, expected ({n_nodes},)")
+        run_start = run_start | wb[he_node]
     has_start = np.zeros(C, bool)
     np.logical_or.at(has_start, he_cell, run_start)
     run_start = run_start | (~has_start[he_cell] & (local == 0))
@@ -393,6 +421,16 @@ def derive_topology(cells: list, n_nodes: int) -> Topology:
         wall_keys=keys,
         outline=outline,
     )
+
+
+def junction_nodes(topo: Topology, n_nodes: int) -> np.ndarray:
+    """``(n_nodes,)`` bool: nodes where the neighbour changes along some ring, i.e. where walls
+    end without a break (three cells meet, or two cells and the outside). A break flag
+    (:attr:`Tissue.wall_break`) matters only on the other nodes."""
+    out = np.zeros(n_nodes, bool)
+    change = topo.he_nb != topo.he_nb[topo.he_previ]
+    out[topo.he_node[change]] = True
+    return out
 
 
 def polygon_moments(p: np.ndarray):

@@ -79,7 +79,11 @@ def validate(t: Tissue) -> None:
     if not used.all():
         raise TissueError(f"node {int(np.nonzero(~used)[0][0])} belongs to no cell")
 
-    topo = derive_topology(t.cells, N)  # raises on same-direction duplicates
+    wb = np.asarray(t.wall_break)
+    if wb.shape != (N,) or wb.dtype != bool:
+        raise TissueError(f"wall_break has shape {wb.shape} and dtype {wb.dtype}, expected "
+                          f"({N},) bool")
+    topo = derive_topology(t.cells, N, wb)  # raises on same-direction duplicates
     areas = t.areas()
     if np.any(areas <= 0):
         c = int(np.argmin(areas))

@@ -12,7 +12,7 @@ from jaxleaf.io.snapshot import (
     write_snapshot,
 )
 from jaxleaf.tissue.construct import grid, hex_tissue, one_cell, random_tissue
-from jaxleaf.tissue.tissue import WALL_SINK, WALL_SOURCE, Tissue
+from jaxleaf.tissue.tissue import WALL_SINK, WALL_SOURCE, Tissue, junction_nodes
 
 
 def _decorate(t: Tissue, seed: int) -> Tissue:
@@ -145,3 +145,50 @@ def test_tampered_rings_detected(tmp_path):
     np.savez(tmp_path / "bad.npz", **d)
     with pytest.raises(SnapshotError, match="bad.npz"):
         read_snapshot(tmp_path / "bad.npz")
+
+
+DATA = os.path.join(os.path.dirname(__file__), "data")
+
+
+def test_wall_breaks_round_trip(tmp_path):
+    """Version 2 stores the wall breaks: a wall of a grid's margin cut at a node stays cut."""
+    t = _decorate(grid(3, 2, sub=2), seed=5)
+    n_walls = len(t.topology.wall_keys)
+    junction = junction_nodes(t.topology, t.n_nodes)
+    mid = [n for n in t.topology.outline.tolist() if not junction[n]]
+    t.wall_break[mid[:3]] = True
+    t.touch()
+    assert len(t.topology.wall_keys) == n_walls + 3
+    p = write_snapshot(tmp_path / "b.npz", t)
+    back = read_snapshot(p)
+    assert tissue_diff(t, back) == []
+    assert back.topology.wall_keys == t.topology.wall_keys
+    with np.load(p) as z:
+        assert int(z["format_version"]) == 2 and z["node_wall_break"].sum() == 3
+
+
+def test_version1_snapshot_still_reads():
+    """tests/data/snapshot_v1.npz was written by jaxleaf before wall breaks (format 1, from
+    auxin_growth.xml with a wall type and an element value set): it reads as a tissue without
+    breaks, with its walls, transporters, types and run state."""
+    p = os.path.join(DATA, "snapshot_v1.npz")
+    with np.load(p) as z:
+        assert int(z["format_version"]) == 1 and "node_wall_break" not in z
+    t, extra = read_snapshot(p, with_extra=True)
+    t.validate()
+    assert not t.wall_break.any() and t.wall_break.shape == (t.n_nodes,)
+    assert (t.n_nodes, t.n_cells, len(t.topology.wall_keys), t.step) == (22, 4, 9, 7)
+    assert t.wall_state[(1, 2, 0)].tolist() == [[0, 0.254701], [0, 0.217027]]
+    assert t.wall_type[(0, -1, 0)] == WALL_SOURCE
+    assert t.elements[(t.cells[0][0], t.cells[0][1])] == (2.5, 1.25)
+    assert extra["rng"].tolist() == [0, 1, 2, 3]
+
+
+def test_version2_without_breaks_is_refused(tmp_path):
+    t = _decorate(grid(2, 2), 0)
+    p = write_snapshot(tmp_path / "c.npz", t)
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files if k != "node_wall_break"}
+    np.savez(tmp_path / "d.npz", **arrays)
+    with pytest.raises(SnapshotError, match="without node_wall_break"):
+        read_snapshot(tmp_path / "d.npz")

@@ -179,3 +179,70 @@ def test_one_cell_grows_past_1000_cells_valid_throughout():
             t.validate()
         assert steps < 2000
     t.validate()
+
+
+def _two_walls_between_0_and_1():
+    """grid(3, 1) stretched to 20 x 40 cells, sides in 4 elements; a wall break at the node a
+    quarter up the wall between cells 0 and 1 makes two walls of that pair: A (the lower quarter)
+    and B (the rest), with different transporters."""
+    t = jl.grid(3, 1, size=20.0, sub=4)
+    t.pos[:, 1] *= 2.0
+    t.wall_chem_names = ("PIN",)
+    x01 = t.pos[t.topology.wall_nodes[t.topology.wall_keys.index((0, 1, 0))]][:, 0].mean()
+    on = np.nonzero(np.isclose(t.pos[:, 0], x01))[0]
+    quarter = int(on[np.argsort(t.pos[on, 1])][1])
+    t.wall_break[quarter] = True
+    t.touch()
+    t.validate()
+    keys = [k for k in t.topology.wall_keys if k[:2] == (0, 1)]
+    assert len(keys) == 2
+    topo = t.topology
+    ends = {k: set(topo.wall_nodes[topo.wall_keys.index(k)].tolist()) for k in keys}
+    lower = min(keys, key=lambda k: t.pos[list(ends[k]), 1].min())
+    upper = [k for k in keys if k != lower][0]
+    for k in topo.wall_keys:
+        t.wall_state[k] = np.ones((2, 1))
+    t.wall_state[lower] = np.array([[1.0], [2.0]])
+    t.wall_state[upper] = np.array([[30.0], [60.0]])
+    return t, lower, upper, quarter
+
+
+def test_walls_split_at_a_break_keep_their_own_amounts_through_division_and_yielding():
+    t, lower, upper, quarter = _two_walls_between_0_and_1()
+    total = sum(v.sum() for v in t.wall_state.values())
+    # Cell 1 (20 x 40) divides across its long axis, at half height: wall B is cut, A is not.
+    old_topo, old_pos, old_state = t.topology, t.pos.copy(), dict(t.wall_state)
+    r = divide_cell(t, 1, L_T)
+    assert r is not None
+    remap_wall_state(t, old_topo, old_pos, old_state, {}, np.array([0, 1, 2, 1]))
+    t.validate()
+    assert t.wall_break[quarter] and not t.wall_break[r.new_nodes].any()
+    assert sum(v.sum() for v in t.wall_state.values()) == pytest.approx(total)
+    topo = t.topology
+    between = {k: t.wall_state[k][:, 0].tolist() for k in topo.wall_keys
+               if k[0] == 0 and k[1] in (1, r.daughter)}
+    # A stays whole (one wall, its own amounts); B's quarter below the cut gets 1/3 of B, the
+    # half above 2/3; pooling the pair would have mixed A into them.
+    got = sorted(between.values())
+    assert len(got) == 3
+    np.testing.assert_allclose(got, [[1.0, 2.0], [10.0, 20.0], [20.0, 40.0]], rtol=1e-12)
+    # Yielding splits elements of both walls; each stays one wall with its own amounts.
+    old_topo, old_pos, old_state = t.topology, t.pos.copy(), dict(t.wall_state)
+    new = yield_walls(t, 4.0)
+    assert new and not t.wall_break[new].any()
+    remap_wall_state(t, old_topo, old_pos, old_state, {}, np.arange(t.n_cells))
+    t.validate()
+    after = {k: t.wall_state[k][:, 0].tolist() for k in t.topology.wall_keys
+             if k[0] == 0 and k[1] in (1, r.daughter)}
+    assert sorted(map(tuple, after.values())) == sorted(map(tuple, between.values()))
+    assert sum(v.sum() for v in t.wall_state.values()) == pytest.approx(total)
+
+
+def test_break_on_a_junction_changes_nothing():
+    t = jl.grid(3, 2, sub=2)
+    keys = t.topology.wall_keys
+    from jaxleaf.tissue.tissue import junction_nodes
+
+    t.wall_break[junction_nodes(t.topology, t.n_nodes)] = True
+    t.touch()
+    assert t.topology.wall_keys == keys

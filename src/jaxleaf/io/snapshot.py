@@ -1,6 +1,6 @@
 """Snapshots: a whole :class:`Tissue` (plus run state) in one ``.npz``, exact and resumable.
 
-Format (``format_version`` 1), readable with numpy alone (``np.load(path)``; no pickles):
+Format (``format_version`` 2), readable with numpy alone (``np.load(path)``; no pickles):
 
 =======================  ======================  ===========================================
 array                    shape / dtype           meaning
@@ -10,6 +10,8 @@ array                    shape / dtype           meaning
 ``node_fixed``           (N,) bool               fixed nodes
 ``node_sam``             (N,) bool               VirtualLeaf's sam flag
 ``node_colour``          (N,) int32              checkerboard colours (a resumed run colours alike)
+``node_wall_break``      (N,) bool               walls end at the node (``Tissue.wall_break``);
+                                                 new in version 2
 ``cell_offsets``         (C+1,) int64            ring ``c`` is ``cell_nodes[off[c]:off[c+1]]``
 ``cell_nodes``           (M,) int64              the rings, counter-clockwise
 ``cell_<name>``          (C,) any                every per-cell field of ``tissue.cell``
@@ -37,6 +39,9 @@ Walls are not stored by key: reading re-derives the topology from the rings and 
 reproduces ``wall_cells``/``wall_nodes`` (a cheap integrity check), then maps the per-wall rows
 back to keys. Entries of ``wall_state``/``wall_type`` whose key is no longer a wall of the tissue
 (stale after a topology edit) are not written.
+
+Versions: 1 had no ``node_wall_break`` (walls were the maximal runs of one neighbour); a version-1
+file still reads, as a tissue without breaks, which is what it described.
 """
 
 from __future__ import annotations
@@ -51,12 +56,12 @@ import numpy as np
 from ..tissue.tissue import Tissue, derive_topology, element_values
 from .atomic import atomic_write
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 # Tissue dataclass fields this format stores; a new public field must be added here (a test checks).
 STORED_FIELDS = frozenset(
     {"pos", "cells", "node_fixed", "node_sam", "cell", "chem", "chem_names", "wall_chem_names",
-     "wall_state", "wall_type", "base_area", "time", "step", "colour", "elements"}
+     "wall_state", "wall_type", "base_area", "time", "step", "colour", "elements", "wall_break"}
 )
 
 _REQUIRED = (
@@ -84,7 +89,8 @@ def _snapshot_arrays(tissue: Tissue, extra: dict | None) -> dict:
     if unknown:
         warnings.warn(f"write_snapshot: Tissue fields {sorted(unknown)} are not stored",
                       stacklevel=3)
-    topo = derive_topology(tissue.cells, tissue.n_nodes)  # fresh: never trust a stale cache
+    # fresh: never trust a stale cache
+    topo = derive_topology(tissue.cells, tissue.n_nodes, tissue.wall_break)
     keys = topo.wall_keys
     W, nw = len(keys), tissue.n_wall_chem
     wall_chem = np.zeros((W, 2, nw))
@@ -108,6 +114,7 @@ def _snapshot_arrays(tissue: Tissue, extra: dict | None) -> dict:
         "node_fixed": np.asarray(tissue.node_fixed, bool),
         "node_sam": np.asarray(tissue.node_sam, bool),
         "node_colour": np.asarray(tissue.colour, np.int32),
+        "node_wall_break": np.asarray(tissue.wall_break, bool),
         "cell_offsets": offsets,
         "cell_nodes": np.fromiter((i for r in tissue.cells for i in r), np.int64, int(offsets[-1])),
         "chem": np.asarray(tissue.chem, np.float64),
@@ -208,9 +215,14 @@ def read_snapshot(path, with_extra: bool = False):
         raise bad(f"cell_nodes refer to nodes outside 0..{N - 1}")
     C = len(off) - 1
     cells = [flat[off[c]:off[c + 1]].tolist() for c in range(C)]
-    for name in ("node_fixed", "node_sam", "node_colour"):
-        if z[name].shape != (N,):
-            raise bad(f"{name} has shape {z[name].shape}, expected ({N},)")
+    if version >= 2 and "node_wall_break" not in z:
+        raise bad(f"format {version} without node_wall_break")
+    # Version 1 had no wall breaks: its walls were the maximal runs of one neighbour.
+    wall_break = z["node_wall_break"] if version >= 2 else np.zeros(N, bool)
+    for name, arr in (("node_fixed", z["node_fixed"]), ("node_sam", z["node_sam"]),
+                      ("node_colour", z["node_colour"]), ("node_wall_break", wall_break)):
+        if arr.shape != (N,):
+            raise bad(f"{name} has shape {arr.shape}, expected ({N},)")
     cell = {(k if k == "cell_type" else k[5:]): v for k, v in z.items()
             if k.startswith("cell_") and k not in ("cell_offsets", "cell_nodes")}
     for k, v in cell.items():
@@ -220,7 +232,7 @@ def read_snapshot(path, with_extra: bool = False):
     if chem.ndim != 2 or chem.shape[0] != C or chem.shape[1] != len(z["chem_names"]):
         raise bad(f"chem has shape {chem.shape} for {C} cells and {len(z['chem_names'])} names")
     try:
-        topo = derive_topology(cells, N)
+        topo = derive_topology(cells, N, wall_break.astype(bool))
     except ValueError as e:
         raise bad(f"rings: {e}") from None
     W, nw = len(topo.wall_keys), len(z["wall_chem_names"])
@@ -248,6 +260,7 @@ def read_snapshot(path, with_extra: bool = False):
         time=float(z["time"]),
         step=int(z["step"]),
         colour=z["node_colour"].astype(np.int32),
+        wall_break=wall_break.astype(bool),
     )
     t._topo = topo
     if "element_stiffness" in z or "element_base_length" in z:
@@ -283,7 +296,7 @@ def tissue_diff(a: Tissue, b: Tissue, atol: float = 0.0) -> list:
         out.append("positions differ")
     if a.cells != b.cells:
         out.append("rings differ")
-    for name in ("node_fixed", "node_sam", "colour"):
+    for name in ("node_fixed", "node_sam", "colour", "wall_break"):
         if not np.array_equal(getattr(a, name), getattr(b, name)):
             out.append(f"{name} differs")
     if set(a.cell) != set(b.cell):

@@ -16,7 +16,7 @@ from jaxleaf.io.export import (
     write_wall_vtu,
 )
 from jaxleaf.tissue.construct import grid, hex_tissue, one_cell, random_tissue
-from jaxleaf.tissue.tissue import WALL_SOURCE, Tissue
+from jaxleaf.tissue.tissue import WALL_SOURCE, Tissue, junction_nodes
 
 
 def _tissue() -> Tissue:
@@ -73,6 +73,29 @@ def test_vtu_walls(tmp_path):
     assert np.array_equal(m.cell_data["pin_1"][0], t.wall_chem_array()[w, 0, 0])
     assert np.array_equal(m.cell_data["pin_2"][0], t.wall_chem_array()[w, 1, 0])
     assert np.array_equal(m.cell_data["wall_type"][0], t.wall_type_array()[w])
+
+
+def test_vtu_and_table_keep_walls_split_at_a_break(tmp_path):
+    """A wall cut by a wall break (VirtualLeaf's walls meeting at a node) is two walls in the
+    VTU and in the wall table, with their own transporters."""
+    t = _tissue()
+    n_walls = len(t.topology.wall_keys)
+    margin_mid = [n for n in t.topology.outline.tolist()
+                  if not junction_nodes(t.topology, t.n_nodes)[n]]
+    t.wall_break[margin_mid[0]] = True
+    t.touch()
+    topo = t.topology
+    assert len(topo.wall_keys) == n_walls + 1
+    for i, k in enumerate(topo.wall_keys):
+        t.wall_state[k] = np.array([[i], [10.0 + i]])
+    m = meshio.read(write_wall_vtu(tmp_path / "w.vtu", t))
+    w = m.cell_data["wall"][0]
+    assert sorted(set(w.tolist())) == list(range(n_walls + 1))
+    assert np.array_equal(m.cell_data["pin_1"][0], np.asarray(w, float))
+    rows = wall_table(t)
+    split = [r for r in rows if margin_mid[0] in (r["n1"], r["n2"])]
+    assert len(split) == 2 and split[0]["c1"] == split[1]["c1"] and split[0]["c2"] == -1
+    assert {split[0]["k"], split[1]["k"]} == {0, 1}
 
 
 def test_cell_table_values(tmp_path):

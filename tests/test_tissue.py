@@ -8,7 +8,7 @@ import jaxleaf as jl
 from jaxleaf.mechanics.geometry import cell_areas, cell_centroids, cell_lengths, wall_lengths
 from jaxleaf.tissue.colouring import colouring_conflicts
 from jaxleaf.tissue.packing import pack
-from jaxleaf.tissue.tissue import TissueError, long_axis, polygon_moments
+from jaxleaf.tissue.tissue import TissueError, junction_nodes, long_axis, polygon_moments
 
 
 def test_one_cell_start_matches_virtualleaf():
@@ -177,3 +177,20 @@ def test_fixed_topology_is_packed_without_headroom():
         pack(t, headroom=0.5)
     assert jl.Simulation(jl.grid(12, 12), topology=None).capacity == tight
     assert jl.Simulation(jl.grid(12, 12)).capacity == loose
+
+
+def test_wall_break_cuts_a_run_and_a_bad_one_is_one_line():
+    t = jl.grid(2, 1, sub=3)
+    before = t.topology
+    inner = [n for n in t.cells[0] if n in t.cells[1] and not junction_nodes(before, t.n_nodes)[n]]
+    assert len(inner) == 2  # the shared side has 3 elements: 2 nodes inside it
+    t.wall_break[inner[0]] = True
+    t.touch()
+    after = t.topology
+    assert [k for k in after.wall_keys if k[:2] == (0, 1)] == [(0, 1, 0), (0, 1, 1)]
+    assert len(after.wall_keys) == len(before.wall_keys) + 1
+    t.validate()
+    t.wall_break = np.zeros(t.n_nodes - 1, bool)
+    t.touch()
+    with pytest.raises(TissueError, match=r"wall_break has shape \(\d+,\)"):
+        t.validate()

@@ -235,10 +235,20 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
     # Wall identities: VirtualLeaf's walls end where the file says (n1, n2), which may be a node
     # where the neighbour does not change (two walls of one pair meeting there). Such ends become
     # wall breaks, so jaxleaf derives the file's walls; ends at junctions need no flag.
-    ends = np.zeros(N, bool)
+    # Only an end inside a wall of the file wall's own pair counts: a file wall between cells
+    # that do not touch must not cut other walls (it is reported below, as having no match).
+    topo0 = t.topology
+    s0 = np.nonzero(topo0.he_side == 0)[0]
+    inner = s0[topo0.he_wall[topo0.he_nexti[s0]] == topo0.he_wall[s0]]
+    wc = topo0.wall_cells[topo0.he_wall[inner]]
+    inside = set(zip(wc[:, 0].tolist(), wc[:, 1].tolist(), topo0.he_next[inner].tolist()))
+    brk = np.zeros(N, bool)
     for c1, c2, n1, n2, _, _ in vl_walls.values():
-        ends[[n1, n2]] = True
-    brk = ends & ~junction_nodes(t.topology, N)
+        pair = (min(c1, c2), max(c1, c2)) if min(c1, c2) >= 0 else (max(c1, c2), -1)
+        for n in (n1, n2):
+            if (*pair, n) in inside:
+                brk[n] = True
+    brk &= ~junction_nodes(topo0, N)
     if brk.any():
         t.wall_break = brk
         t.touch()

@@ -34,8 +34,11 @@ REFUSED = {
     # svg_to_vl's template (readsvg.py -t template.xml fills in the tissue): no nodes, no cells
     "svg_to_vl_template.xml.gz": r"<nodes> holds no <node>",
 }
-#: Slow ones (thousands of cells): the slow tier.
-BIG = {"grid.xml.gz"}
+#: The big ones (1200-2600 nodes, 2-20 s each) run in the slow tier; tutorial3_init.xml (the
+#: same 293-cell leaf as auxin, myAuxin, tutorial4_init and Models_Tutorial3/4) stays in the
+#: default tier for them.
+BIG = {"grid.xml.gz", "auxin.xml.gz", "myAuxin.xml.gz", "myleaf.xml.gz", "tutorial4_init.xml.gz",
+       "Models_Tutorial3_tutorial3_init.xml.gz", "Models_Tutorial4_tutorial4_init.xml.gz"}
 
 
 def _params(f):

@@ -355,10 +355,10 @@ def element_ancestors(old_topo: Topology, new_topo: Topology, parent_of) -> np.n
     a, b = u.copy(), w.copy()
     hs = np.nonzero(along & ((u >= n_old) | (w >= n_old)))[0]
     if hs.size:
-        start = {(int(cell_p[h]), int(u[h])): int(h) for h in np.nonzero(along)[0]
-                 if u[h] >= n_old}
-        end = {(int(cell_p[h]), int(w[h])): int(h) for h in np.nonzero(along)[0]
-               if w[h] >= n_old}
+        hu = np.nonzero(along & (u >= n_old))[0]
+        hw = np.nonzero(along & (w >= n_old))[0]
+        start = dict(zip(zip(cell_p[hu].tolist(), u[hu].tolist()), hu.tolist()))
+        end = dict(zip(zip(cell_p[hw].tolist(), w[hw].tolist()), hw.tolist()))
         for h in hs.tolist():
             p = int(cell_p[h])
             x, guard = int(u[h]), 0

@@ -20,13 +20,13 @@ Conventions and fixes:
   all clockwise (e.g. drawn in y-down image coordinates) has every ring and the boundary polygon
   reversed on reading (positions untouched), with a warning; mixed orientations are an error.
 - Walls: jaxleaf derives them from the rings (``topology.wall_keys``), cut where the file's walls
-  end. A VirtualLeaf wall is an object with its own end nodes (src/GUI/wall.h ``Wall``: ``n1``,
-  ``n2``; read by ``Mesh::XMLReadWalls``, src/GUI/qtxmlwrite.cpp), and two walls of one cell pair
-  may meet at a node where the neighbour does not change (``Cell::attachFreeWallEnd``,
-  src/GUI/cell.cpp, adds such a ``connectWall``; pathogen_infection.xml has walls 12 and 108
-  between cells 3 and 42 meeting at node 137; area_proof.xml gives every margin element of cell 0
-  its own wall). Every file wall end that is no junction becomes a wall break
-  (``Tissue.wall_break``), so each file wall is one jaxleaf wall. Each VirtualLeaf wall is matched
+  end. A VirtualLeaf wall is an object with its own end nodes (src/Library/wallbase.h
+  ``WallBase``: ``n1``, ``n2``), built one per ``<wall>`` (``Mesh::XMLReadWalls``,
+  src/GUI/qtxmlwrite.cpp), so two walls of one cell pair may meet at a node where the neighbour
+  does not change (pathogen_infection.xml has walls 12 and 108 between cells 3 and 42 meeting at
+  node 137; area_proof.xml gives each margin element of its lone cell its own wall). A file wall
+  end inside a jaxleaf wall of the same cell pair becomes a wall break (``Tissue.wall_break``),
+  so each file wall is one jaxleaf wall. Each VirtualLeaf wall is matched
   to the jaxleaf wall with the same cell pair and end nodes; its transporters go to
   ``tissue.wall_state[key]`` with side 0 = the key's first cell (VirtualLeaf's ``transporters1``
   belong to its ``c1``, so sides swap when its ``c1`` is the key's second cell) and its type to

@@ -18,13 +18,15 @@ Conventions
   internal walls and ``(c, -1, k)`` for margin walls; ``k`` numbers the several walls between the
   same pair (separate stretches of contact, or stretches split at a break). Side 0 of a wall is
   ``c1``'s membrane, side 1 ``c2``'s.
-- Wall breaks: VirtualLeaf's walls are objects with their own end nodes (src/GUI/wall.h ``Wall``:
-  ``n1``, ``n2``, ``c1``, ``c2``), and two walls of the same cell pair may meet at a node that is
-  no junction: ``Cell::attachFreeWallEnd`` (src/GUI/cell.cpp) adds a ``connectWall`` next to the
-  wall it splits, and hand-made files give each margin element its own wall (data/leaves/
-  area_proof.xml, stiffness.xml, tissue_layout_infect.xml, pathogen_infection.xml). jaxleaf keeps
-  those walls by flagging such a node (``wall_break[n] = True``): every run through it ends there,
-  on both sides. A flag on a junction changes nothing (walls end there anyway); a new node
+- Wall breaks: VirtualLeaf's walls are objects with their own end nodes (src/Library/wallbase.h
+  ``WallBase``: ``Node *n1, *n2``, ``CellBase *c1, *c2``), built one per ``<wall>`` of a file
+  from its ``n1``, ``n2``, ``c1``, ``c2`` (src/GUI/qtxmlwrite.cpp ``Mesh::XMLReadWalls``), so
+  two walls of the same cell pair may meet at a node that is no junction. VirtualLeaf2021's own
+  files have such walls (data/leaves/pathogen_infection.xml: walls 12 and 108 between cells 3
+  and 42 meet at node 137; area_proof.xml gives each of its lone cell's 7 margin elements its
+  own wall; stiffness.xml, tissue_layout_infect.xml, grid.xml have more). jaxleaf keeps them
+  by flagging such a node (``wall_break[n] = True``): every run through it ends there, on both
+  sides. A flag on a junction changes nothing (walls end there anyway); a new node
   (yielding, division) is never a break, so a split element stays in its wall.
 - Wall-side chemicals (transporters) are stored per wall key as an array ``(2, n_wall_chem)``
   (amounts per membrane side) and carried across topology changes by key (see mechanics.topology).

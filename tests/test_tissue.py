@@ -194,3 +194,31 @@ def test_wall_break_cuts_a_run_and_a_bad_one_is_one_line():
     t.touch()
     with pytest.raises(TissueError, match=r"wall_break has shape \(\d+,\)"):
         t.validate()
+
+
+def test_packed_state_keeps_walls_split_at_a_break():
+    """pack/unpack_into: the device arrays have one row per wall, a wall split at a break
+    included, and transporters come back to their own wall keys."""
+    import equinox as eqx
+
+    from jaxleaf.tissue.packing import unpack_into
+
+    t = jl.grid(2, 1, sub=3)
+    inner = [n for n in t.cells[0] if n in t.cells[1]
+             and not junction_nodes(t.topology, t.n_nodes)[n]]
+    t.wall_break[inner[0]] = True
+    t.touch()
+    t.wall_chem_names = ("pin",)
+    keys = t.topology.wall_keys
+    for i, k in enumerate(keys):
+        t.wall_state[k] = np.array([[i], [100.0 + i]])
+    s = pack(t)
+    W = len(keys)
+    assert int(np.asarray(s.wall_mask).sum()) == W
+    he_wall = np.asarray(s.he_wall)[: len(t.topology.he_node)]
+    assert np.array_equal(he_wall, t.topology.he_wall)
+    a, b = keys.index((0, 1, 0)), keys.index((0, 1, 1))
+    assert np.asarray(s.wall_chem)[a, 0, 0] == a and np.asarray(s.wall_chem)[b, 0, 0] == b
+    s = eqx.tree_at(lambda s: s.wall_chem, s, s.wall_chem * 2)
+    unpack_into(s, t)
+    assert t.wall_state[(0, 1, 1)].tolist() == [[2.0 * b], [2.0 * (100.0 + b)]]

@@ -46,3 +46,38 @@ def tree_allclose(a, b, rtol=1e-10, atol=1e-12):
 
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+
+
+# Every XLA:CPU executable holds ~3 memory mappings (its JIT code pages) for as long as JAX's
+# caches keep it; the kernel allows `vm.max_map_count` (65530 here) per process. One pytest
+# process that compiles tens of thousands of programs (the slow tier: fuzz tests over many
+# capacities) then dies with a segmentation fault inside XLA's compile, wherever the limit is
+# reached (it did twice, in tests/test_hard_cases.py, after ~53 slow tests). Past a safe share
+# of the limit the caches are cleared between tests, which returns the mappings
+# (tests/test_conftest_maps.py checks both facts).
+def _map_count() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:  # not Linux: no such limit to watch
+        return 0
+
+
+def _map_limit() -> int:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return 0
+
+
+MAP_LIMIT = _map_limit()
+
+
+def pytest_runtest_teardown(item, nextitem):
+    n = _map_count()
+    if os.environ.get("JAXLEAF_TEST_MAPLOG"):  # a record of the counts, to see the growth
+        with open(os.environ["JAXLEAF_TEST_MAPLOG"], "a") as f:
+            f.write(f"{n} {item.nodeid}\n")
+    if MAP_LIMIT and n > MAP_LIMIT // 2:
+        jax.clear_caches()

@@ -503,20 +503,22 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-#: VirtualLeaf2021 on this machine kind (speed issue, measured 2026-12-17: release build, classic
-#: mechanics, drawing and file output off; two runs at a time): VirtualLeaf is not built here.
+#: VirtualLeaf2021 on this machine kind (the speed issue's figure: release build, classic
+#: mechanics, drawing and file output off; two runs at a time), used when no build is given.
 VIRTUALLEAF_SCREEN_S = 33.9
 
 
-def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2):
+def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2, virtualleaf=None):
     """The speed issue's screen, end to end as a user runs it: Fig. 2A/B, margin stiffness
     0.5 / 1 / 1.5 / 2 x seeds 1-8 (32 members), one cell -> ``cells`` cells, as ``jaxleaf
     screen`` processes: one process (the CLI shards its batches over one host device per core)
     and ``--scheduler local:N``; each first with an empty compilation cache ("first run"), then
     again ("rerun"). ``srcs``: engine source folders to compare side by side (this checkout's
     and, e.g., a ``git worktree`` of an earlier commit), run alternately per configuration so
-    they share the machine's load. VirtualLeaf's own figure is the issue's
-    (:data:`VIRTUALLEAF_SCREEN_S`), not measured here."""
+    they share the machine's load. ``virtualleaf``: a benchmark build of VirtualLeaf2021
+    (benchmarks/virtualleaf.py), whose own screen (``workers`` runs at a time) is then measured
+    before each jaxleaf configuration, so every ratio is side by side; without it the ratio uses
+    the issue's figure (:data:`VIRTUALLEAF_SCREEN_S`)."""
     import shutil
     import tempfile
 
@@ -532,6 +534,13 @@ def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2):
         f.write(text)
     try:
         for sched in (None, f"local:{workers}"):
+            vl_s = VIRTUALLEAF_SCREEN_S
+            if virtualleaf:
+                import virtualleaf as vl
+
+                rec = vl.screen(virtualleaf, members, cells, workers)
+                vl_s = rec["wall_s"]
+                emit(dict(rec, workload=f"vs-virtualleaf screen (Fig. 2A/B, {members} members)"))
             caches = {src: os.path.join(tmp, f"cache{k}-{sched}") for k, src in enumerate(srcs)}
             for rnd in ("first run", "rerun"):
                 for k, src in enumerate(srcs):
@@ -547,8 +556,8 @@ def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2):
                     emit({"workload": "vs-virtualleaf screen (Fig. 2A/B, 32 members)",
                           "engine": os.path.abspath(src), "cells": cells, "members": members,
                           "mode": sched or "one process", "cache": rnd, "wall_s": wall,
-                          "virtualleaf_s": VIRTUALLEAF_SCREEN_S,
-                          "vs_virtualleaf": VIRTUALLEAF_SCREEN_S / wall})
+                          "virtualleaf_s": vl_s, "virtualleaf_measured": bool(virtualleaf),
+                          "vs_virtualleaf": vl_s / wall})
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -575,6 +584,8 @@ def main(argv=None) -> int:
                    help="vs-virtualleaf: engine source folder (repeat to compare; default: this "
                         "checkout's src)")
     p.add_argument("--members", type=int, default=32, help="vs-virtualleaf: screen members")
+    p.add_argument("--virtualleaf", help="vs-virtualleaf: a VirtualLeaf2021 benchmark build "
+                   "(benchmarks/virtualleaf.py build --prefix), timed side by side")
     a = p.parse_args(argv)
     sizes = [int(x) for x in (a.sizes or ("1,4" if a.quick else "1,8,32,128")).split(",")]
     cells = a.cells or (16 if a.quick else 128)
@@ -613,7 +624,7 @@ def main(argv=None) -> int:
         chem_designs(sizes, a.t1, emit)
     if "vs-virtualleaf" in whats:
         vs_virtualleaf(emit, a.src or [os.path.join(ROOT, "src")], a.members, a.cells or 128,
-                       a.workers)
+                       a.workers, a.virtualleaf)
     if "end-to-end-chem" in whats:
         end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache, "chemistry")
     return 0

@@ -72,7 +72,7 @@ def test_exported_loop_same_trajectory_and_no_retrace(tmp_path, monkeypatch):
     monkeypatch.setattr(_export_cache, "_programs", {})
     monkeypatch.setattr(_export_cache, "stats", {"exported": 0, "loaded": 0, "jit": 0})
     res, n = _grow(monkeypatch)  # traced (once per level), exported, written, called
-    files = sorted(exports.glob("*.jaxexp"))
+    files = sorted(exports.glob(f"{_export_cache.source_hash()}/*.jaxexp"))
     assert res == plain and n == len(files) >= 1
     assert _export_cache.stats == {"exported": len(files), "loaded": 0, "jit": 0}
     # a new process reads the exports: same trajectory, no grow loop traced
@@ -114,3 +114,83 @@ def test_key_refuses_unhashed_code_and_tracks_avals():
     td_user = jax.tree_util.tree_structure((UserRule(), 0))
     assert _export_cache.program_key(ham, {}, td_user, av[:1]) is None
     assert _export_cache.program_key(ham, {"f": lambda: 0}, td, av) is None
+
+
+#: Two Fig. 2A-like members (seed and margin stiffness differ), one division or more each.
+BATCH_SCENE = {
+    "tissue": {"start": "one_cell"},
+    "effects": {"enabled": ["area", "wall_springs", "growth", "division", "yielding"]},
+    "mechanics": {"lambda_length": 100.0, "max_sweeps": 200},
+    "growth": {"cell_expansion_rate": 40.0},
+    "run": {"steps": 26, "seed": 1},
+    "output": {"pictures": False},
+}
+
+
+def _batch_run():
+    """The members' final (cells, positions) after a BatchSimulation run."""
+    import jaxleaf
+    from jaxleaf.mechanics.batch import BatchSimulation
+
+    scenes = [jaxleaf.load_scene(BATCH_SCENE, **m) for m in
+              ({"run.seed": 1}, {"run.seed": 2, "mechanics.rel_perimeter_stiffness": 1.0})]
+    b = BatchSimulation([s.simulation() for s in scenes], mode="map")
+    b.run([s.steps for s in scenes])
+    assert [st.label for st in b.status] == ["ok", "ok"]
+    return [(s.tissue.n_cells, s.tissue.pos.copy()) for s in b.sims]
+
+
+def _same(a, b):
+    assert [x[0] for x in a] == [x[0] for x in b]
+    for (_, p), (_, q) in zip(a, b):
+        np.testing.assert_array_equal(p, q)
+
+
+@pytest.mark.slow  # ~30-60 s of compiles on the 2-core machine: make test-slow
+def test_batch_exported_loop_same_members_bit_for_bit(tmp_path, monkeypatch):
+    monkeypatch.setattr(_export_cache, "export_dir", lambda: None)  # the engine's jit
+    plain = _batch_run()
+    assert max(n for n, _ in plain) >= 2, "no division happened"
+    exports = tmp_path / "jaxleaf-exports"
+    monkeypatch.setattr(_export_cache, "export_dir", lambda: exports)
+    monkeypatch.setattr(_export_cache, "_pruned", [])
+    for fresh in ("exported", "loaded"):  # written by this process, then read back from files
+        monkeypatch.setattr(_export_cache, "_programs", {})
+        monkeypatch.setattr(_export_cache, "batch_stats", {"exported": 0, "loaded": 0, "jit": 0})
+        _same(_batch_run(), plain)
+        files = sorted(exports.glob(f"{_export_cache.source_hash()}/*.jaxexp"))
+        assert len(files) >= 1
+        assert _export_cache.batch_stats == {"exported": 0, "loaded": 0, "jit": 0,
+                                             fresh: len(files)}
+
+
+def test_export_switch_and_pruning(tmp_path, monkeypatch):
+    import jax
+
+    old = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path))
+    try:  # (nothing compiles meanwhile: the process's XLA cache stays as it was)
+        for v, on in (("", True), ("1", True), ("0", False), ("off", False)):
+            monkeypatch.setenv("JAXLEAF_EXPORT", v)
+            assert (_export_cache.export_dir() is not None) == on, v
+        monkeypatch.setenv("JAXLEAF_EXPORT", "maybe")
+        with pytest.raises(ValueError, match="JAXLEAF_EXPORT='maybe': allowed: 0"):
+            _export_cache.export_dir()
+        monkeypatch.setenv("JAXLEAF_EXPORT", "0")
+        assert _export_cache.module_dir() is None
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+    # pruning: other sources' folders and the old flat modules go, everything else stays
+    root = tmp_path / "jaxleaf-exports"
+    mine, other = _export_cache.source_hash(), "ab" * 32
+    for p in (root / mine / "k.jaxexp", root / other / "k.jaxexp", root / "old.jaxexp",
+              root / "old.jaxexp.123.tmp", root / "notes.txt", root / "user" / "k.jaxexp"):
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(b"x")
+    monkeypatch.setattr(_export_cache, "export_dir", lambda: root)
+    monkeypatch.setattr(_export_cache, "_pruned", [])
+    assert _export_cache.module_dir() == root / mine
+    left = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+    assert left == sorted([f"{mine}/k.jaxexp", "notes.txt", "user/k.jaxexp"])
+    (root / other).mkdir()  # pruned once per process, not at every call
+    assert _export_cache.module_dir() == root / mine and (root / other).is_dir()

@@ -124,6 +124,23 @@ def test_cli_bad_screen_exit_2(files, capsys):
     assert not (files / "o").exists()
 
 
+def test_cli_export_switch(files, capsys, monkeypatch):
+    """``JAXLEAF_EXPORT`` other than 0/1: one line, exit 2, nothing written; ``--no-export-cache``
+    sets it to 0 for the process and its local workers (before the screen file is read)."""
+    from jaxleaf.cli.main import main
+
+    monkeypatch.setenv("JAXLEAF_EXPORT", "maybe")
+    assert main(["screen", str(files / "screen.toml"), "--out", str(files / "o")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["jaxleaf: error: JAXLEAF_EXPORT='maybe': allowed: 0 (exported grow loops "
+                   "off) or 1 (on, the default)"]
+    assert not (files / "o").exists()
+    p = files / "bad.toml"
+    p.write_text(BAD[2][0])
+    assert main(["screen", str(p), "--out", str(files / "o"), "--no-export-cache"]) == 2
+    assert os.environ["JAXLEAF_EXPORT"] == "0" and not (files / "o").exists()
+
+
 _HOST_DEVICES = r"""
 import json, os
 import jaxleaf, jaxleaf.cli.main, jaxleaf.screening.cli

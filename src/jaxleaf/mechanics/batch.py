@@ -58,6 +58,7 @@ import numpy as np
 
 from ..tissue.packing import Capacity, TissueState, pack, unpack_into
 from .energy import Hamiltonian
+from .export_cache import batch_call
 from .geometry import cell_areas
 from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial, grow_loop
 from .simulate import loop_args
@@ -516,11 +517,14 @@ class BatchSimulation:
             n = np.array([want[m] - len(stats[m]) if (m in todo and first[m] == j) else 0
                           for j, m in enumerate(slots)], np.int32)
             with jax.named_scope("relax"):
-                out = _loop_batch(put(batch), self.ham, put(rules), put(params), put(keys),
-                                  put(jnp.asarray(steps)), put(jnp.asarray(bases)),
-                                  put(jnp.asarray(n)), np.int32(mo.max_sweeps),
-                                  np.int32(mo.min_sweeps), put(jnp.asarray(yt)), put(parts),
-                                  tuple(sorted(opts.items())), self.mode, self._mesh.mesh)
+                # through the exported program of this level, width and mode when the
+                # persistent cache is on (one device; export_cache), else the jitted batch
+                out = batch_call(_loop_batch, put(batch), self.ham, put(rules), put(params),
+                                 put(keys), put(jnp.asarray(steps)), put(jnp.asarray(bases)),
+                                 put(jnp.asarray(n)), np.int32(mo.max_sweeps),
+                                 np.int32(mo.min_sweeps), put(jnp.asarray(yt)), put(parts),
+                                 opts=tuple(sorted(opts.items())), mode=self.mode,
+                                 mesh=self._mesh.mesh)
             batch = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), batch,
                                 (out.pos, out.target_area, out.cell_type))
             if out.base_length is not None:  # wall elements grew plastically

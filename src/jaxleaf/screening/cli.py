@@ -1,15 +1,20 @@
 """``jaxleaf screen SCREEN.toml --out DIR [--set section.key=value ...] [--scheduler ADDR|local:N]
-[--batch-size N]``.
+[--batch-size N] [--no-export-cache]``.
 
 Runs a parameter screen (:mod:`jaxleaf.screening`); rerunning into the same ``--out`` resumes.
 Bad input prints ``jaxleaf: error: FILE: KEY: message`` and exits 2; a screen whose members all
 fail exits 1; Ctrl-C exits 130 with one line saying how many members are kept (a rerun of the
 same command continues).
+
+``--no-export-cache`` runs the jitted grow loops instead of their stored ``jax.export`` modules
+(:mod:`jaxleaf.mechanics.export_cache`) by setting ``JAXLEAF_EXPORT=0`` for this process and the
+local workers it starts (a remote Dask cluster's workers need it in their own environment).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -37,6 +42,9 @@ def main(argv: list | None = None) -> int:
     p.add_argument("--mode", choices=("auto", "vmap", "map"), help="override screen.mode")
     p.add_argument("--no-plot", action="store_true", help="skip plot.png")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")
+    p.add_argument("--no-export-cache", action="store_true",
+                   help="trace and compile the grow loops instead of calling their stored "
+                        "exported modules (sets JAXLEAF_EXPORT=0)")
     try:
         a = p.parse_args(list(sys.argv[1:] if argv is None else argv))
     except SystemExit as e:
@@ -54,6 +62,15 @@ def main(argv: list | None = None) -> int:
             local_workers(a.scheduler)
         except ValueError as e:
             return _err(str(e))
+    if a.no_export_cache:
+        # in the environment: local Dask workers started below inherit it
+        os.environ["JAXLEAF_EXPORT"] = "0"
+    from ..mechanics.export_cache import enabled
+
+    try:
+        enabled()
+    except ValueError as e:  # a bad JAXLEAF_EXPORT value: one line, before any work
+        return _err(str(e))
     ov = {}
     if a.batch_size is not None:
         ov["batch_size"] = a.batch_size

@@ -218,15 +218,39 @@ def _housekeep_batch(rules, states, base_areas):
     return eqx.filter_vmap(one)(rules, states, base_areas)
 
 
-@jax.jit
-def _copy_rows(batch, dst, src):
+# Row updates of the device batch are done on the host: one copy of each leaf there and back,
+# and no compiled program. As jitted scatters they compiled once per capacity level and row
+# count (19 programs in an 8-member screen to 32 cells; ~0.3 s each to lower and load from the
+# persistent cache in a warm process), more than the copies cost (benchmarks/README.md, "Warm
+# screens").
+def _copy_rows(batch, dst, src, sharding):
     """Rows ``dst`` of every leaf := rows ``src`` (spare slots repeat a running member)."""
-    return jax.tree.map(lambda x: x.at[dst].set(x[src]), batch)
+    leaves, treedef = jax.tree.flatten(batch)
+    out = []
+    for a in jax.device_get(leaves):
+        a = np.array(a)  # a writable copy
+        a[dst] = a[src]
+        out.append(jax.device_put(a, sharding))
+    return jax.tree.unflatten(treedef, out)
 
 
-@jax.jit
-def _set_rows(batch, idx, rows):
-    return jax.tree.map(lambda x, r: x.at[idx].set(r), batch, rows)
+def _set_rows(batch, rows: dict, sharding):
+    """Rows ``j`` of every leaf := the leaves of the state ``rows[j]``."""
+    leaves, treedef = jax.tree.flatten(batch)
+    idx = np.array(list(rows), np.intp)
+    new = [jax.device_get(jax.tree.leaves(rows[j])) for j in idx]
+    out = []
+    for k, a in enumerate(jax.device_get(leaves)):
+        a = np.array(a)
+        a[idx] = np.stack([np.asarray(r[k], a.dtype) for r in new])
+        out.append(jax.device_put(a, sharding))
+    return jax.tree.unflatten(treedef, out)
+
+
+def _dynamic_host(batch) -> tuple:
+    """``(pos, target_area, cell_type)`` of every row, as numpy (one transfer; indexing device
+    arrays row by row compiled a slice program per shape)."""
+    return tuple(jax.device_get((batch.pos, batch.target_area, batch.cell_type)))
 
 
 # ----------------------------------------------------------------------------- members
@@ -317,6 +341,10 @@ class BatchSimulation:
         self.status = [MemberStatus(steps=int(s.tissue.step)) for s in sims]
         self.records: list[list] = [[] for _ in sims]
         self._mesh = _Mesh(devices, len(sims))
+        #: where the batch's rows live: sharded over the mesh, or committed to its one device
+        #: (every leaf alike: mixed committed and uncommitted inputs would compile twice)
+        self._placement = (self._mesh.sharding
+                           or jax.sharding.SingleDeviceSharding(self._mesh.devices[0]))
         cap = capacity
         for s in sims:
             cap = s.capacity if cap is None else cap.grow(s.capacity)
@@ -370,7 +398,7 @@ class BatchSimulation:
                 states[m] = pack(self.sims[m].tissue, self.capacity, self.dtype)
         w = self._mesh.width(len(run))
         self._slots = tuple(self._mesh.layout(run, w))
-        self._batch = _stack_states([states[m] for m in self._slots], self._mesh.sharding)
+        self._batch = _stack_states([states[m] for m in self._slots], self._placement)
         self.n_rebuilds += 1
 
     def _refill(self) -> None:
@@ -390,7 +418,8 @@ class BatchSimulation:
         slots = list(self._slots)
         for j in stale:
             slots[j] = run[0]
-        self._batch = _copy_rows(self._batch, jnp.asarray(stale), jnp.asarray([src] * len(stale)))
+        self._batch = _copy_rows(self._batch, np.array(stale), np.array([src] * len(stale)),
+                                 self._placement)
         self._slots = tuple(slots)
 
     # ------------------------------------------------------------------ one step
@@ -469,15 +498,11 @@ class BatchSimulation:
         tt = np.array([self.sims[m].tissue.time for m in slots], np.dtype(self.dtype))
         st_ = np.array([self.sims[m].tissue.step for m in slots], np.int32)
         self._batch = eqx.tree_at(lambda s: (s.step, s.time), self._batch,
-                                  (jnp.asarray(st_), jnp.asarray(tt)))
+                                  tuple(jax.device_put((st_, tt), self._placement)))
         if regrow:
             self._rebuild()
         elif changed_rows:
-            idx = list(changed_rows)
-            k = _pow2(len(idx))  # few distinct update sizes, few compiles
-            idx += [idx[0]] * (k - len(idx))
-            rows = _stack_states([changed_rows[j] for j in idx])
-            self._batch = _set_rows(self._batch, jnp.asarray(idx), rows)
+            self._batch = _set_rows(self._batch, changed_rows, self._placement)
         for m in bad:
             if on_finish is not None:
                 on_finish(self, m)
@@ -538,7 +563,7 @@ class BatchSimulation:
                 for m in todo:
                     if reason[first[m]] == DIVIDE:
                         divide[first[m]] = dv[first[m]]
-            changed, regrow = {}, False
+            changed, regrow, host = {}, False, None
             for m in sorted(todo):
                 j = first[m]
                 for i in range(int(nst[j])):  # the member's completed steps
@@ -554,7 +579,9 @@ class BatchSimulation:
                     todo.discard(m)
                 elif reason[j] == YIELD:
                     try:
-                        changed[j] = self._yield_member(m, batch, j)
+                        if host is None:  # one fetch for every member that yields
+                            host = _dynamic_host(batch)
+                        changed[j] = self._yield_member(m, host, j)
                         regrow = regrow or (changed[j] is not None
                                             and changed[j].capacity != self.capacity)
                     except Exception as e:  # noqa: BLE001  (one member's failure freezes it)
@@ -571,39 +598,36 @@ class BatchSimulation:
                 # capacity (same members, same slots)
                 for st in changed.values():
                     self.capacity = self.capacity.grow(st.capacity)
+                host = _dynamic_host(batch) if host is None else host
                 for m in self.running:
                     if first[m] not in changed:
-                        self._sync_member(m, batch, first[m])
+                        self._sync_member(m, host, first[m])
                 self._rebuild()
                 batch = self._batch
                 divide = np.zeros((B, self.capacity.C), bool) if in_loop else divide
             elif changed:
-                batch = self._set_member_rows(batch, changed)
+                batch = _set_rows(batch, changed, self._placement)
         return batch, stats, divide, steps
 
-    def _sync_member(self, m: int, batch, j: int) -> None:
-        """Row ``j``'s positions, target areas and cell types into member ``m``'s tissue."""
+    def _sync_member(self, m: int, host: tuple, j: int) -> None:
+        """Row ``j``'s positions, target areas and cell types (``host``: the batch's, as numpy,
+        from :func:`_dynamic_host`) into member ``m``'s tissue."""
         t = self.sims[m].tissue
-        pos, ta, ct = jax.device_get((batch.pos[j], batch.target_area[j], batch.cell_type[j]))
+        pos, ta, ct = host[0][j], host[1][j], host[2][j]
         t.pos = np.array(pos, np.float64)[: t.n_nodes]
         t.cell["target_area"] = np.array(ta, np.float64)[: t.n_cells]
         t.cell["cell_type"] = np.array(ct, np.int32)[: t.n_cells]
 
-    def _yield_member(self, m: int, batch, j: int):
-        """Member ``m`` (row ``j``) stopped to yield: its arrays into its tissue, the host
-        yielding, and its repacked state (``None`` if nothing was inserted; a larger capacity
-        than the batch's if it outgrew it)."""
+    def _yield_member(self, m: int, host: tuple, j: int):
+        """Member ``m`` (row ``j``) stopped to yield: its arrays (``host``, as in
+        :meth:`_sync_member`) into its tissue, the host yielding, and its repacked state
+        (``None`` if nothing was inserted; a larger capacity than the batch's if it outgrew
+        it)."""
         s = self.sims[m]
-        self._sync_member(m, batch, j)
+        self._sync_member(m, host, j)
         if not s._yield_host():
             return None
         return pack(s.tissue, self.capacity, s.dtype)
-
-    def _set_member_rows(self, batch, rows: dict):
-        idx = list(rows)
-        k = _pow2(len(idx))  # few distinct update sizes, few compiles
-        idx += [idx[0]] * (k - len(idx))
-        return _set_rows(batch, jnp.asarray(idx), _stack_states([rows[j] for j in idx]))
 
     def _host_step(self, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
         """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into

@@ -9,7 +9,8 @@ stiffness 0.5 / 1 / 1.5 / 2 x seeds 1 ..), ``--members`` members, one cell -> ``
 written as :func:`screen.vs_virtualleaf` writes it. Each engine (a source folder, e.g. a ``git
 archive`` of a commit: a key over the source of a checkout being edited would change between
 processes) gets its own persistent cache folder; every engine runs once cold (fills it), then
-``--repeat`` rounds run every engine warm, alternately, so they share the machine's load.
+``--repeat`` rounds run every engine warm, alternately, so they share the machine's load
+(``--cache-root`` keeps the caches for a later ``--no-cold`` run).
 
 Each run is a new process ``python -c <child> screen FILE --out DIR --quiet --no-plot
 [--scheduler S]``: the child times its imports, the screen, JAX's compile events (trace, lower,
@@ -73,7 +74,8 @@ if prof:
     pr.disable()
     pr.dump_stats(prof)
 ru = resource.getrusage(resource.RUSAGE_SELF)
-out = {"rc": rc, "import_s": t_import, "screen_s": t_screen, "self_cpu_s": ru.ru_utime + ru.ru_stime}
+out = {"rc": rc, "import_s": t_import, "screen_s": t_screen,
+       "self_cpu_s": ru.ru_utime + ru.ru_stime}
 out.update(ev)
 try:
     from jaxleaf.mechanics import export_cache as ec
@@ -160,6 +162,11 @@ def main(argv=None) -> int:
     p.add_argument("--profile", help="folder for a cProfile of every warm child")
     p.add_argument("--out", help="append the JSON lines to this file")
     p.add_argument("--note", default="", help="a note stored in every line")
+    p.add_argument("--cache-root", help="keep the engines' cache folders here (cache<k>, by "
+                   "--src position) instead of a temporary folder; with --no-cold a later run "
+                   "reuses them")
+    p.add_argument("--no-cold", action="store_true", help="skip the cold round (the caches in "
+                   "--cache-root are filled already)")
     a = p.parse_args(argv)
     labels = a.label or a.src
     envs = [dict([e.split("=", 1)]) if e != "-" else {} for e in a.env] + [{}] * len(a.src)
@@ -171,8 +178,9 @@ def main(argv=None) -> int:
     if a.profile:
         os.makedirs(a.profile, exist_ok=True)
     try:
-        caches = [os.path.join(tmp, f"cache{k}") for k in range(len(a.src))]
-        rounds = ["cold"] + [f"warm {i + 1}" for i in range(a.repeat)]
+        root = a.cache_root or tmp
+        caches = [os.path.join(root, f"cache{k}") for k in range(len(a.src))]
+        rounds = ([] if a.no_cold else ["cold"]) + [f"warm {i + 1}" for i in range(a.repeat)]
         for rnd in rounds:
             for k, src in enumerate(a.src):
                 prof = (os.path.join(a.profile, f"{k}-{rnd.replace(' ', '')}.prof")

@@ -82,6 +82,24 @@ def test_batched_growth_equals_alone():
             r["sweeps"] for r in _records(sc, CAP)]
 
 
+@pytest.mark.slow  # ~2 min of compiles on the 2-core machine: make test-slow
+def test_map_batch_keeps_width_as_members_stop_and_equals_alone():
+    """Members stopping at different steps: a "map" batch keeps its width (the stopped slots run
+    no step, one program per capacity level) and every member still equals its run alone."""
+    scenes = [scene(GROW, **{"run.seed": s, "run.steps": n}) for s, n in ((1, 8), (2, 26),
+                                                                           (3, 16))]
+    b = BatchSimulation([s.simulation() for s in scenes], capacity=CAP, mode="map")
+    widths = []
+    b.run([s.steps for s in scenes], callback=lambda bb, r: widths.append(len(bb._slots)))
+    assert b.capacity == CAP and [st.label for st in b.status] == ["ok"] * 3
+    assert set(widths) == {3} and b.n_rebuilds == 1
+    for m, sc in enumerate(scenes):
+        ref = alone(sc, CAP)
+        got = b.sims[m].tissue
+        assert got.step == sc.steps == ref.tissue.step and got.cells == ref.tissue.cells
+        np.testing.assert_array_equal(got.pos, ref.tissue.pos)
+
+
 def _records(sc, cap):
     t = sc.initial_tissue()
     sim = Simulation(t, params=sc.mech_params(), mechanics=sc.mechanics_options(),

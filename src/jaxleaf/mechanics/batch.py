@@ -30,7 +30,8 @@ Members that finish (``steps`` done, ``max_cells`` reached), fail (an exception 
 a failed chemistry solve) or diverge (non-finite positions) are frozen: their slots at once repeat a
 running member (results dropped), so a diverged member cannot hold up the while loops, and the
 program shrinks to the next power of two of running members when that is narrower (few shapes,
-few compiles).
+few compiles); a ``"map"`` batch of growth without chemistry keeps its width instead (its spare
+slots run no step: one program per capacity level).
 
 Several local devices: the batch axis is sharded over a 1-D mesh of ``jax.devices()``
 (``jax.sharding.NamedSharding``); the batch width is then a multiple of the device count. In
@@ -337,6 +338,12 @@ class BatchSimulation:
                     if self.mechanics is not None else None)
         self.has_chemistry = s0.chemistry is not None
         self.has_housekeeping = s0.housekeeping is not None
+        # A "map" batch of growth without chemistry keeps its width as members stop: their
+        # slots then run no step (max_steps 0) and cost next to nothing, while each narrower
+        # width is one more program per capacity level to compile or load (benchmarks/README.md,
+        # "Warm screens"). Lock-step vmap and the chemistry solve do spend work on spare slots.
+        self._keep_width = (mode == "map" and not self.has_chemistry
+                            and self.mechanics is not None)
         self._base_keys = [jax.random.PRNGKey(s.seed) for s in sims]
         self.status = [MemberStatus(steps=int(s.tissue.step)) for s in sims]
         self.records: list[list] = [[] for _ in sims]
@@ -397,6 +404,8 @@ class BatchSimulation:
             if states[m].capacity != self.capacity:
                 states[m] = pack(self.sims[m].tissue, self.capacity, self.dtype)
         w = self._mesh.width(len(run))
+        if self._keep_width and self._slots:
+            w = max(w, len(self._slots))
         self._slots = tuple(self._mesh.layout(run, w))
         self._batch = _stack_states([states[m] for m in self._slots], self._placement)
         self.n_rebuilds += 1
@@ -408,7 +417,8 @@ class BatchSimulation:
         run = self.running
         if not run:
             return
-        if self._mesh.width(len(run), len(self._slots)) < len(self._slots):
+        if not self._keep_width and self._mesh.width(len(run), len(self._slots)) < len(
+                self._slots):
             self._rebuild()
             return
         stale = [j for j, m in enumerate(self._slots) if self.status[m].status != RUNNING]

@@ -9,6 +9,8 @@
   ``jax.export`` programs;
 - ``simulate``: :class:`Simulation`, the host side of a run;
 - ``batch``: :class:`BatchSimulation` and ``integrate_batch`` (the chemistry imported on use);
+  ``batch_device``: its stacked states, device mesh and batched kernels; ``batch_chemistry``:
+  ``integrate_batch``;
 - ``equilibrium``: the polished minimum and its implicit gradients; ``shape``: shape observables.
 
 The public names are re-exported by :mod:`jaxleaf`; this package imports nothing itself.

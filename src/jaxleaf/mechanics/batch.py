@@ -48,7 +48,6 @@ parameter sets.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time as _time
 from collections.abc import Callable
 
@@ -58,200 +57,28 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..tissue.packing import Capacity, TissueState, pack, unpack_into
+from .batch_chemistry import integrate_batch
+from .batch_device import (
+    MODES,
+    _copy_rows,
+    _dynamic_host,
+    _energy_batch,
+    _housekeep_batch,
+    _loop_batch,
+    _member,
+    _Mesh,
+    _set_rows,
+    _solve_batch,
+    _stack_states,
+    stack_trees,
+)
 from .energy import Hamiltonian
 from .export_cache import batch_call
-from .geometry import cell_areas
-from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial, grow_loop
+from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
 from .simulate import loop_args
 
 RUNNING, OK, FAILED, DIVERGED = "running", "ok", "failed", "diverged"
 
-
-# ----------------------------------------------------------------------------- helpers
-def _pow2(n: int) -> int:
-    return 1 << max(int(n) - 1, 0).bit_length()
-
-
-def stack_trees(trees: list):
-    """Stack pytrees of equal structure along a new leading axis (device arrays, weak types kept:
-    a weakly typed ``MechParams`` scalar must stay weak, or a float32 run would promote)."""
-    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
-
-
-def _stack_states(states: list, sharding=None):
-    """Stack member states on the host (one transfer per leaf, not one per member and leaf)."""
-    leaves = [jax.tree.leaves(s) for s in states]
-    treedef = jax.tree.structure(states[0])
-    out = []
-    for k in range(len(leaves[0])):
-        a = np.stack([np.asarray(lv[k]) for lv in leaves])
-        out.append(jax.device_put(a, sharding))
-    return jax.tree.unflatten(treedef, out)
-
-
-def _member(tree, j):
-    return jax.tree.map(lambda x: x[j], tree)
-
-
-class _Mesh:
-    """A 1-D device mesh over ``jax.devices()`` sharding the batch axis (one device: a no-op)."""
-
-    def __init__(self, devices=None, members: int | None = None):
-        # By default no more devices than members (a spare slot per device would repeat work).
-        self.devices = list(devices if devices is not None
-                            else jax.devices()[: max(members or len(jax.devices()), 1)])
-        self.n = len(self.devices)
-        if self.n > 1:
-            from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-            self.mesh = Mesh(np.array(self.devices), ("batch",))
-            self.sharding = NamedSharding(self.mesh, PartitionSpec("batch"))
-        else:
-            self.mesh = self.sharding = None
-
-    def put(self, tree):
-        """Every batched array leaf of ``tree`` sharded over the mesh (one device: unchanged).
-        The kernels' outputs may come back with other shardings than their inputs; without
-        this, each new combination of input shardings recompiles the kernel."""
-        if self.sharding is None:
-            return tree
-        sh = self.sharding
-
-        def one(x):
-            if not isinstance(x, jax.Array) or not x.ndim or x.sharding.is_equivalent_to(
-                    sh, x.ndim):
-                return x
-            return jax.device_put(x, sh)
-
-        return jax.tree.map(one, tree)
-
-    def layout(self, items: list, width: int) -> list:
-        """``items`` padded to ``width`` (a multiple of the device count) by repeating the first
-        (spare slots), then dealt round the devices: device k, which holds the k-th contiguous
-        block, gets items k, k + n, k + 2n, ..., so neighbouring members of a screen (a grid's
-        neighbouring parameters, similar costs) go to different devices, whose ``lax.map``s then
-        take about equally long. One device: only padded."""
-        items = list(items) + [items[0]] * (width - len(items))
-        n = self.n
-        return items if n == 1 else [items[j] for k in range(n) for j in range(k, width, n)]
-
-    def width(self, n_active: int, current: int = 0) -> int:
-        """Batch width for ``n_active`` running members: all of them at first (``current`` 0),
-        later the next power of two once that is narrower than ``current``; a multiple of the
-        device count."""
-        # (a batch of two keeps its width: a new compile costs more than the spare slot)
-        w = n_active if not current or current <= 2 else min(current, _pow2(n_active))
-        return -(-max(w, 1) // self.n) * self.n
-
-
-# ----------------------------------------------------------------------------- kernels
-MODES = ("vmap", "map")
-
-
-def _shard_map(g, mesh):
-    from jax.sharding import PartitionSpec
-
-    spec = PartitionSpec("batch")
-    sm = getattr(jax, "shard_map", None)
-    if sm is not None:
-        # check_vma off: diffrax's and our while loops start from unvarying (replicated)
-        # constants and carry varying values; every leaf in and out is split by members.
-        return sm(g, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    from jax.experimental.shard_map import shard_map  # jax < 0.7
-
-    return shard_map(g, mesh=mesh, in_specs=spec, out_specs=spec, check_rep=False)
-
-
-def _over_members(f, xs, mode, mesh=None):
-    """``f`` over the leading axis of ``xs``: ``"vmap"`` (lock-step, the accelerator choice) or
-    ``"map"`` (one member after another inside one compiled program: no lock-step waste and no
-    batched gathers; on a CPU the two cost about the same per member, see benchmarks/screen.py).
-    ``mesh``: a 1-D ``("batch",)`` device mesh (static) over which the leading axis is sharded;
-    ``"map"`` then runs one ``lax.map`` per device over that device's members, in parallel."""
-    if mode == "vmap":
-        return jax.vmap(f)(*xs)
-    if mode == "map":
-        def mapped(*xs):
-            return jax.lax.map(lambda a: f(*a), xs)
-
-        return mapped(*xs) if mesh is None else _shard_map(mapped, mesh)(*xs)
-    raise ValueError(f"unknown batch mode {mode!r}; choose one of {', '.join(MODES)}")
-
-
-@functools.partial(jax.jit, static_argnames=("ham", "opts", "mode", "mesh"))
-def _loop_batch(states, ham, rules, params, base_keys, steps, base_areas, max_steps, max_sweeps,
-                min_sweeps, yield_thr, partials, opts, mode="vmap", mesh=None):
-    """:func:`jaxleaf.mechanics.loop.grow_loop` over the members (``opts``: its static keywords as a
-    tuple of pairs): each member runs until its own host event, a member with ``max_steps`` 0
-    does nothing."""
-    kw = dict(opts)
-
-    def one(state, rule, p, k, s, b, n, y, part):
-        return grow_loop(state, ham, rule, p, k, s, b, n, max_sweeps, min_sweeps, y, part, **kw)
-
-    return _over_members(one, (states, rules, params, base_keys, steps, base_areas, max_steps,
-                               yield_thr, partials), mode, mesh)
-
-
-@eqx.filter_jit
-def _solve_batch(models, states, fields, refs, cfg, rd_dt, dt0, mode="vmap", mesh=None):
-    from ..chemistry.solver import _solve_step
-
-    def one(m, s, f, r, rd):
-        return _solve_step(m, s, f, r, cfg, rd, dt0)
-
-    return _over_members(one, (models, states, fields, refs, rd_dt), mode, mesh)
-
-
-@eqx.filter_jit
-def _energy_batch(ham, states, params):
-    return jax.vmap(lambda s, p: ham.energy(s, p))(states, params)
-
-
-@eqx.filter_jit
-def _housekeep_batch(rules, states, base_areas):
-    def one(rule, state, base):
-        hk = rule(state, cell_areas(state), base)
-        state = eqx.tree_at(lambda s: (s.target_area, s.cell_type), state,
-                            (hk.target_area, hk.cell_type))
-        return state, hk.divide
-
-    return eqx.filter_vmap(one)(rules, states, base_areas)
-
-
-# Row updates of the device batch are done on the host: one copy of each leaf there and back,
-# and no compiled program. As jitted scatters they compiled once per capacity level and row
-# count (19 programs in an 8-member screen to 32 cells; ~0.3 s each to lower and load from the
-# persistent cache in a warm process), more than the copies cost (benchmarks/README.md, "Warm
-# screens").
-def _copy_rows(batch, dst, src, sharding):
-    """Rows ``dst`` of every leaf := rows ``src`` (spare slots repeat a running member)."""
-    leaves, treedef = jax.tree.flatten(batch)
-    out = []
-    for a in jax.device_get(leaves):
-        a = np.array(a)  # a writable copy
-        a[dst] = a[src]
-        out.append(jax.device_put(a, sharding))
-    return jax.tree.unflatten(treedef, out)
-
-
-def _set_rows(batch, rows: dict, sharding):
-    """Rows ``j`` of every leaf := the leaves of the state ``rows[j]``."""
-    leaves, treedef = jax.tree.flatten(batch)
-    idx = np.array(list(rows), np.intp)
-    new = [jax.device_get(jax.tree.leaves(rows[j])) for j in idx]
-    out = []
-    for k, a in enumerate(jax.device_get(leaves)):
-        a = np.array(a)
-        a[idx] = np.stack([np.asarray(r[k], a.dtype) for r in new])
-        out.append(jax.device_put(a, sharding))
-    return jax.tree.unflatten(treedef, out)
-
-
-def _dynamic_host(batch) -> tuple:
-    """``(pos, target_area, cell_type)`` of every row, as numpy (one transfer; indexing device
-    arrays row by row compiled a slice program per shape)."""
-    return tuple(jax.device_get((batch.pos, batch.target_area, batch.cell_type)))
 
 
 # ----------------------------------------------------------------------------- members
@@ -787,80 +614,4 @@ class BatchSimulation:
         return np.asarray(_energy_batch(self.ham, _stack_states(states), params))
 
 
-# ----------------------------------------------------------------------------- chemistry only
-@eqx.filter_jit
-def _integrate_many(models, state, fields, chem, wall_chem, t0, t1, dt0, cfg, mode, shared,
-                    mesh=None):
-    from ..chemistry.solver import _diffeqsolve, make_context
-
-    def one(model, f, c, w):
-        ctx = make_context(model, state, fields if shared else f)
-        return _diffeqsolve(model, ctx, (c, w), t0, t1, cfg, dt0)
-
-    dummy = jnp.zeros(chem.shape[0])
-    return _over_members(one, (models, dummy if shared else fields, chem, wall_chem), mode, mesh)
-
-
-def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
-                    fields: dict | None = None, mode: str = "vmap", solver: str = "tsit5",
-                    rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
-                    convention: str = "physical", dt0=None, devices=None):
-    """:func:`jaxleaf.chemistry.solver.integrate` over many parameter sets of one model on one fixed
-    tissue, as a single compiled program.
-
-    Args:
-        models: a model whose parameter leaves have a leading batch axis (:func:`stack_trees`
-            of models), or a list of models (stacked here).
-        state: the shared tissue (geometry, walls); not batched.
-        chem, wall_chem: initial values, ``(B, C, n_chem)`` / ``(B, W, 2, nw)``, or unbatched
-            (shared; default the state's).
-        fields: the model's per-cell fields, ``(C,)`` shared or ``(B, C)`` per member.
-        mode: ``"vmap"`` (lock-step; the accelerator choice) or ``"map"`` (one solve after
-            another inside the program; on a CPU with spread rates often faster).
-        devices: devices to shard the members over (default ``jax.devices()``, at most one per
-            member); the batch is padded to a multiple of their number by repeating member 0.
-    Returns:
-        a :class:`ChemSolution` with a leading batch axis (``ok`` per member).
-    """
-    from ..chemistry.solver import SolverConfig, canonical_model
-
-    if isinstance(models, (list, tuple)):
-        models = stack_trees([canonical_model(m) for m in models])
-    else:
-        models = canonical_model(models)
-    B = int(jax.tree.leaves(models)[0].shape[0])
-    cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol),
-                       max_steps=int(max_steps), convention=convention)
-    dt = state.pos.dtype
-    chem = state.chem if chem is None else jnp.asarray(chem, dt)
-    wall_chem = state.wall_chem if wall_chem is None else jnp.asarray(wall_chem, dt)
-    if chem.ndim == 2:
-        chem = jnp.broadcast_to(chem, (B,) + chem.shape)
-    if wall_chem.ndim == 3:
-        wall_chem = jnp.broadcast_to(wall_chem, (B,) + wall_chem.shape)
-    fields = {k: jnp.asarray(v, dt) for k, v in (fields or {}).items()}
-    shared = all(v.ndim == 1 for v in fields.values())
-    if not shared:
-        fields = {k: (jnp.broadcast_to(v, (B,) + v.shape) if v.ndim == 1 else v)
-                  for k, v in fields.items()}
-    mesh = _Mesh(devices, B)
-    if mesh.n > 1:
-        # Slot j runs member order[j]; spare slots repeat member 0 (results dropped); back[m]:
-        # member m's (first) slot.
-        order = np.asarray(mesh.layout(range(B), mesh.width(B)))
-        back = jnp.asarray(np.unique(order, return_index=True)[1])
-        order = jnp.asarray(order)
-
-        def take(x):
-            return mesh.put(jnp.take(x, order, axis=0))
-
-        models, chem, wall_chem = jax.tree.map(take, (models, chem, wall_chem))
-        if not shared:
-            fields = jax.tree.map(take, fields)
-    sol = _integrate_many(models, state, fields, chem, wall_chem, jnp.asarray(t0, dt),
-                          jnp.asarray(t1, dt), None if dt0 is None else jnp.asarray(dt0, dt),
-                          cfg, mode, shared, mesh.mesh)
-    return jax.tree.map(lambda x: jnp.take(x, back, axis=0), sol) if mesh.n > 1 else sol
-
-
-__all__ = ["BatchSimulation", "MemberStatus", "integrate_batch", "stack_trees"]
+__all__ = ["MODES", "BatchSimulation", "MemberStatus", "integrate_batch", "stack_trees"]

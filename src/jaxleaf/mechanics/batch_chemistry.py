@@ -1,0 +1,92 @@
+"""Chemistry-only screens on one fixed tissue: :func:`integrate_batch`, one
+:func:`jaxleaf.chemistry.solver.integrate`-style solve over many parameter sets in one program
+(split from :mod:`jaxleaf.mechanics.batch`, which re-exports it)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..tissue.packing import TissueState
+from .batch_device import _Mesh, _over_members, stack_trees
+
+
+# ----------------------------------------------------------------------------- chemistry only
+@eqx.filter_jit
+def _integrate_many(models, state, fields, chem, wall_chem, t0, t1, dt0, cfg, mode, shared,
+                    mesh=None):
+    from ..chemistry.solver import _diffeqsolve, make_context
+
+    def one(model, f, c, w):
+        ctx = make_context(model, state, fields if shared else f)
+        return _diffeqsolve(model, ctx, (c, w), t0, t1, cfg, dt0)
+
+    dummy = jnp.zeros(chem.shape[0])
+    return _over_members(one, (models, dummy if shared else fields, chem, wall_chem), mode, mesh)
+
+
+def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
+                    fields: dict | None = None, mode: str = "vmap", solver: str = "tsit5",
+                    rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
+                    convention: str = "physical", dt0=None, devices=None):
+    """:func:`jaxleaf.chemistry.solver.integrate` over many parameter sets of one model on one fixed
+    tissue, as a single compiled program.
+
+    Args:
+        models: a model whose parameter leaves have a leading batch axis (:func:`stack_trees`
+            of models), or a list of models (stacked here).
+        state: the shared tissue (geometry, walls); not batched.
+        chem, wall_chem: initial values, ``(B, C, n_chem)`` / ``(B, W, 2, nw)``, or unbatched
+            (shared; default the state's).
+        fields: the model's per-cell fields, ``(C,)`` shared or ``(B, C)`` per member.
+        mode: ``"vmap"`` (lock-step; the accelerator choice) or ``"map"`` (one solve after
+            another inside the program; on a CPU with spread rates often faster).
+        devices: devices to shard the members over (default ``jax.devices()``, at most one per
+            member); the batch is padded to a multiple of their number by repeating member 0.
+    Returns:
+        a :class:`ChemSolution` with a leading batch axis (``ok`` per member).
+    """
+    from ..chemistry.solver import SolverConfig, canonical_model
+
+    if isinstance(models, (list, tuple)):
+        models = stack_trees([canonical_model(m) for m in models])
+    else:
+        models = canonical_model(models)
+    B = int(jax.tree.leaves(models)[0].shape[0])
+    cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol),
+                       max_steps=int(max_steps), convention=convention)
+    dt = state.pos.dtype
+    chem = state.chem if chem is None else jnp.asarray(chem, dt)
+    wall_chem = state.wall_chem if wall_chem is None else jnp.asarray(wall_chem, dt)
+    if chem.ndim == 2:
+        chem = jnp.broadcast_to(chem, (B,) + chem.shape)
+    if wall_chem.ndim == 3:
+        wall_chem = jnp.broadcast_to(wall_chem, (B,) + wall_chem.shape)
+    fields = {k: jnp.asarray(v, dt) for k, v in (fields or {}).items()}
+    shared = all(v.ndim == 1 for v in fields.values())
+    if not shared:
+        fields = {k: (jnp.broadcast_to(v, (B,) + v.shape) if v.ndim == 1 else v)
+                  for k, v in fields.items()}
+    mesh = _Mesh(devices, B)
+    if mesh.n > 1:
+        # Slot j runs member order[j]; spare slots repeat member 0 (results dropped); back[m]:
+        # member m's (first) slot.
+        order = np.asarray(mesh.layout(range(B), mesh.width(B)))
+        back = jnp.asarray(np.unique(order, return_index=True)[1])
+        order = jnp.asarray(order)
+
+        def take(x):
+            return mesh.put(jnp.take(x, order, axis=0))
+
+        models, chem, wall_chem = jax.tree.map(take, (models, chem, wall_chem))
+        if not shared:
+            fields = jax.tree.map(take, fields)
+    sol = _integrate_many(models, state, fields, chem, wall_chem, jnp.asarray(t0, dt),
+                          jnp.asarray(t1, dt), None if dt0 is None else jnp.asarray(dt0, dt),
+                          cfg, mode, shared, mesh.mesh)
+    return jax.tree.map(lambda x: jnp.take(x, back, axis=0), sol) if mesh.n > 1 else sol
+
+
+__all__ = ["integrate_batch"]

@@ -9,8 +9,9 @@
   ``jax.export`` programs;
 - ``simulate``: :class:`Simulation`, the host side of a run;
 - ``batch``: :class:`BatchSimulation` and ``integrate_batch`` (the chemistry imported on use);
-  ``batch_device``: its stacked states, device mesh and batched kernels; ``batch_chemistry``:
-  ``integrate_batch``;
+  ``batch_device``: its stacked states, device mesh and batched kernels; ``batch_members``:
+  member status and each member's host work; ``batch_chemistry``: a batch step's chemistry
+  solve and ``integrate_batch``;
 - ``equilibrium``: the polished minimum and its implicit gradients; ``shape``: shape observables.
 
 The public names are re-exported by :mod:`jaxleaf`; this package imports nothing itself.

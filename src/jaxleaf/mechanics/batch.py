@@ -47,7 +47,6 @@ parameter sets.
 
 from __future__ import annotations
 
-import dataclasses
 import time as _time
 from collections.abc import Callable
 
@@ -56,8 +55,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..tissue.packing import Capacity, TissueState, pack, unpack_into
-from .batch_chemistry import integrate_batch
+from ..tissue.packing import Capacity, TissueState, pack
+from .batch_chemistry import chemistry_step, integrate_batch
 from .batch_device import (
     MODES,
     _copy_rows,
@@ -65,65 +64,27 @@ from .batch_device import (
     _energy_batch,
     _housekeep_batch,
     _loop_batch,
-    _member,
     _Mesh,
     _set_rows,
-    _solve_batch,
     _stack_states,
     stack_trees,
+)
+from .batch_members import (
+    DIVERGED,
+    FAILED,
+    OK,
+    RUNNING,
+    MemberStatus,
+    _HostView,
+    _signature,
+    host_step,
+    sync_member,
+    yield_member,
 )
 from .energy import Hamiltonian
 from .export_cache import batch_call
 from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
 from .simulate import loop_args
-
-RUNNING, OK, FAILED, DIVERGED = "running", "ok", "failed", "diverged"
-
-
-
-# ----------------------------------------------------------------------------- members
-@dataclasses.dataclass
-class MemberStatus:
-    """State of one member: ``status`` is "running", "ok", "failed" or "diverged"; ``message``
-    says why it stopped or failed; ``steps``: growth steps done; ``wall_s``: its share of the
-    batch's wall time."""
-
-    status: str = RUNNING
-    message: str = ""
-    steps: int = 0
-    wall_s: float = 0.0
-
-    @property
-    def label(self) -> str:
-        """``ok``, ``failed: <message>`` or ``diverged`` (the screen table's status column)."""
-        if self.status == FAILED:
-            return f"failed: {self.message}"
-        return self.status
-
-
-def _signature(sim) -> tuple:
-    """The static configuration the members of one batch must share."""
-    chem = sim.chemistry
-    csig = None
-    if chem is not None:
-        csig = (type(chem.model).__name__, chem.cfg, chem.dilution, chem.dt0,
-                jax.tree.structure(chem.model),
-                tuple(np.shape(x) for x in jax.tree.leaves(chem.model)))
-    hk = sim.housekeeping
-    hsig = None if hk is None else jax.tree.structure(hk)
-    topo = sim.topology
-    tsig = None if topo is None else (topo.division, topo.yielding)
-    return (sim.mechanics, tsig, hsig, csig, np.dtype(sim.dtype).name,
-            sim.tissue.n_chem, sim.tissue.n_wall_chem)
-
-
-class _HostView:
-    """The dynamic arrays of one member as numpy (what :func:`unpack_into` reads)."""
-
-    def __init__(self, pos, chem, target_area, wall_chem, time, he_stiffness, he_base_length):
-        self.pos, self.chem, self.target_area = pos, chem, target_area
-        self.wall_chem, self.time = wall_chem, time
-        self.he_stiffness, self.he_base_length = he_stiffness, he_base_length
 
 
 class BatchSimulation:
@@ -288,7 +249,7 @@ class BatchSimulation:
                                                       in_loop)
         infos: dict = {}
         if self.has_chemistry:
-            batch = self._chemistry(batch, slots, first, run, bad, infos)
+            batch = chemistry_step(self, batch, slots, first, run, bad, infos)
         if self.has_housekeeping and not (in_loop and self.mechanics is not None):
             rules = self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
             bases = jnp.asarray(np.array([s.tissue.base_area for s in sims], self.dtype))
@@ -311,7 +272,7 @@ class BatchSimulation:
                              host[5][j], host[6][j])
             try:
                 n_done = len(stats[m]) if stats is not None else 1
-                recs, new_state = self._host_step(m, view, host[4][j],
+                recs, new_state = host_step(self, m, view, host[4][j],
                                                   None if divide is None else divide[j], n_done)
             except Exception as e:  # noqa: BLE001  (one member's failure freezes it only)
                 msg = str(e).splitlines()[0] if str(e) else type(e).__name__
@@ -418,7 +379,7 @@ class BatchSimulation:
                     try:
                         if host is None:  # one fetch for every member that yields
                             host = _dynamic_host(batch)
-                        changed[j] = self._yield_member(m, host, j)
+                        changed[j] = yield_member(self, m, host, j)
                         regrow = regrow or (changed[j] is not None
                                             and changed[j].capacity != self.capacity)
                     except Exception as e:  # noqa: BLE001  (one member's failure freezes it)
@@ -438,116 +399,13 @@ class BatchSimulation:
                 host = _dynamic_host(batch) if host is None else host
                 for m in self.running:
                     if first[m] not in changed:
-                        self._sync_member(m, host, first[m])
+                        sync_member(self, m, host, first[m])
                 self._rebuild()
                 batch = self._batch
                 divide = np.zeros((B, self.capacity.C), bool) if in_loop else divide
             elif changed:
                 batch = _set_rows(batch, changed, self._placement)
         return batch, stats, divide, steps
-
-    def _sync_member(self, m: int, host: tuple, j: int) -> None:
-        """Row ``j``'s positions, target areas and cell types (``host``: the batch's, as numpy,
-        from :func:`_dynamic_host`) into member ``m``'s tissue."""
-        t = self.sims[m].tissue
-        pos, ta, ct = host[0][j], host[1][j], host[2][j]
-        t.pos = np.array(pos, np.float64)[: t.n_nodes]
-        t.cell["target_area"] = np.array(ta, np.float64)[: t.n_cells]
-        t.cell["cell_type"] = np.array(ct, np.int32)[: t.n_cells]
-
-    def _yield_member(self, m: int, host: tuple, j: int):
-        """Member ``m`` (row ``j``) stopped to yield: its arrays (``host``, as in
-        :meth:`_sync_member`) into its tissue, the host yielding, and its repacked state
-        (``None`` if nothing was inserted; a larger capacity than the batch's if it outgrew
-        it)."""
-        s = self.sims[m]
-        self._sync_member(m, host, j)
-        if not s._yield_host():
-            return None
-        return pack(s.tissue, self.capacity, s.dtype)
-
-    def _host_step(self, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
-        """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into
-        its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
-        mechanics; with mechanics the device loop stopped for it) and a repack on a topology
-        change. Returns the steps' records and the repacked state (``None`` if the topology did
-        not change)."""
-        s = self.sims[m]
-        t = s.tissue
-        step = t.step
-        recs = [{"step": step + 1 + i} for i in range(n_done)]
-        if self.mechanics is None:
-            recs[0].update(sweeps=0, proposals=0, accept_rate=0.0, hit_cap=False)
-        for i, rec in enumerate(recs[:-1]):  # before the last step's divisions
-            rec.update(time=float(step + 1 + i) if s.chemistry is None else t.time,
-                       cells=t.n_cells, nodes=t.n_nodes, divisions=0)
-        unpack_into(view, t)
-        if self.has_housekeeping:
-            t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
-        changed, divisions = s.update_topology(divide if self.has_housekeeping else None,
-                                               yielding=self.mechanics is None)
-        t.step = step + n_done
-        if s.chemistry is None:
-            t.time = float(t.step)
-        new_state = pack(t, self.capacity, s.dtype) if changed else None
-        recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
-                        divisions=len(divisions))
-        return recs, new_state
-
-    def _chemistry(self, batch, slots, first, run, bad, infos):
-        from ..chemistry.solver import ChemistryError, canonical_model
-
-        chems = [self.sims[m].chemistry for m in slots]
-        c0 = chems[0]
-        C = self.capacity.C
-        dt = np.dtype(self.dtype)
-        models = self._stacked("models",
-                               lambda: stack_trees([canonical_model(c.model) for c in chems]))
-        n_live = [int(self.sims[m].tissue.n_cells) for m in slots]
-        refs, fields = [], []
-        for m, c, n in zip(slots, chems, n_live):  # as Chemistry.solve computes them
-            try:
-                ref = c.dilution_reference(C, n, self.sims[m].tissue.step)
-            except ChemistryError as e:  # no silent "no dilution": the member fails
-                if m in run and m not in bad:
-                    self.freeze(m, FAILED, f"ChemistryError: {e}")
-                    bad.add(m)
-                ref = np.zeros(C)
-            refs.append(ref.astype(dt))
-            fields.append({k: np.asarray(v) for k, v in c.fields(C).items()})
-        fields = {k: jnp.asarray(np.stack([f[k] for f in fields])) for k in fields[0]}
-        rd = jnp.asarray(np.array([c.rd_dt for c in chems], dt))
-        dt0 = None if c0.dt0 is None else jnp.asarray(c0.dt0, dt)
-        with jax.named_scope("chemistry"):
-            put = self._mesh.put
-            sol, chem0, areas = _solve_batch(put(models), put(batch), put(fields),
-                                             put(jnp.asarray(np.stack(refs))), c0.cfg, put(rd),
-                                             dt0, self.mode, self._mesh.mesh)
-        ok = np.asarray(sol.ok)
-        nsteps, nrej = np.asarray(sol.num_steps), np.asarray(sol.num_rejected)
-        areas_h = np.asarray(areas)
-        for m in run:
-            if m in bad:
-                continue
-            j = first[m]
-            c = self.sims[m].chemistry
-            if not ok[j]:
-                step = self.sims[m].tissue.step
-                try:
-                    s0 = eqx.tree_at(lambda s: s.chem, _member(batch, j), chem0[j])
-                    msg = c._diagnose(s0, {k: v[j] for k, v in fields.items()},
-                                      _member(sol, j), step)
-                except Exception as e:  # noqa: BLE001  (the diagnosis must not hide the failure)
-                    msg = f"chemistry solve failed at step {step} ({type(e).__name__}: {e})"
-                self.freeze(m, FAILED, f"ChemistryError: {msg}")
-                bad.add(m)
-                continue
-            if c.dilution:
-                c._ref_area = areas_h[j, : n_live[j]].astype(float).copy()
-            infos[m] = {"ode_steps": int(nsteps[j]), "ode_rejected": int(nrej[j])}
-        # Chemistry.solve adds rd_dt (a Python float) to the time in the state's dtype
-        return eqx.tree_at(lambda s: (s.chem, s.wall_chem, s.time), batch,
-                           (sol.chem, sol.wall_chem, batch.time + rd))
 
     # ------------------------------------------------------------------ running
     def run(self, steps, max_cells=None, on_finish: Callable | None = None,

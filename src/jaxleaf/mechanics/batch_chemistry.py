@@ -1,4 +1,5 @@
-"""Chemistry-only screens on one fixed tissue: :func:`integrate_batch`, one
+"""Chemistry in batches: :func:`chemistry_step`, the solve of one :class:`jaxleaf.BatchSimulation`
+step, and chemistry-only screens on one fixed tissue, :func:`integrate_batch`, one
 :func:`jaxleaf.chemistry.solver.integrate`-style solve over many parameter sets in one program
 (split from :mod:`jaxleaf.mechanics.batch`, which re-exports it)."""
 
@@ -10,7 +11,69 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..tissue.packing import TissueState
-from .batch_device import _Mesh, _over_members, stack_trees
+from .batch_device import _member, _Mesh, _over_members, _solve_batch, stack_trees
+from .batch_members import FAILED
+
+
+# ----------------------------------------------------------------------------- batch steps
+def chemistry_step(bs, batch, slots, first, run, bad, infos):
+    """The chemistry solve of one batch step (:meth:`jaxleaf.BatchSimulation.step`, ``bs``) for
+    the members in ``slots``: per-member dilution references and fields as
+    :meth:`Chemistry.solve` computes them, one batched solve, and a failed member frozen with
+    its diagnosis. Returns the batch with the new chemicals and times."""
+    from ..chemistry.solver import ChemistryError, canonical_model
+
+    chems = [bs.sims[m].chemistry for m in slots]
+    c0 = chems[0]
+    C = bs.capacity.C
+    dt = np.dtype(bs.dtype)
+    models = bs._stacked("models",
+                           lambda: stack_trees([canonical_model(c.model) for c in chems]))
+    n_live = [int(bs.sims[m].tissue.n_cells) for m in slots]
+    refs, fields = [], []
+    for m, c, n in zip(slots, chems, n_live):  # as Chemistry.solve computes them
+        try:
+            ref = c.dilution_reference(C, n, bs.sims[m].tissue.step)
+        except ChemistryError as e:  # no silent "no dilution": the member fails
+            if m in run and m not in bad:
+                bs.freeze(m, FAILED, f"ChemistryError: {e}")
+                bad.add(m)
+            ref = np.zeros(C)
+        refs.append(ref.astype(dt))
+        fields.append({k: np.asarray(v) for k, v in c.fields(C).items()})
+    fields = {k: jnp.asarray(np.stack([f[k] for f in fields])) for k in fields[0]}
+    rd = jnp.asarray(np.array([c.rd_dt for c in chems], dt))
+    dt0 = None if c0.dt0 is None else jnp.asarray(c0.dt0, dt)
+    with jax.named_scope("chemistry"):
+        put = bs._mesh.put
+        sol, chem0, areas = _solve_batch(put(models), put(batch), put(fields),
+                                         put(jnp.asarray(np.stack(refs))), c0.cfg, put(rd),
+                                         dt0, bs.mode, bs._mesh.mesh)
+    ok = np.asarray(sol.ok)
+    nsteps, nrej = np.asarray(sol.num_steps), np.asarray(sol.num_rejected)
+    areas_h = np.asarray(areas)
+    for m in run:
+        if m in bad:
+            continue
+        j = first[m]
+        c = bs.sims[m].chemistry
+        if not ok[j]:
+            step = bs.sims[m].tissue.step
+            try:
+                s0 = eqx.tree_at(lambda s: s.chem, _member(batch, j), chem0[j])
+                msg = c._diagnose(s0, {k: v[j] for k, v in fields.items()},
+                                  _member(sol, j), step)
+            except Exception as e:  # noqa: BLE001  (the diagnosis must not hide the failure)
+                msg = f"chemistry solve failed at step {step} ({type(e).__name__}: {e})"
+            bs.freeze(m, FAILED, f"ChemistryError: {msg}")
+            bad.add(m)
+            continue
+        if c.dilution:
+            c._ref_area = areas_h[j, : n_live[j]].astype(float).copy()
+        infos[m] = {"ode_steps": int(nsteps[j]), "ode_rejected": int(nrej[j])}
+    # Chemistry.solve adds rd_dt (a Python float) to the time in the state's dtype
+    return eqx.tree_at(lambda s: (s.chem, s.wall_chem, s.time), batch,
+                       (sol.chem, sol.wall_chem, batch.time + rd))
 
 
 # ----------------------------------------------------------------------------- chemistry only
@@ -89,4 +152,4 @@ def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_c
     return jax.tree.map(lambda x: jnp.take(x, back, axis=0), sol) if mesh.n > 1 else sol
 
 
-__all__ = ["integrate_batch"]
+__all__ = ["chemistry_step", "integrate_batch"]

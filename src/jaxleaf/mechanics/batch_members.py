@@ -1,0 +1,113 @@
+"""The members of a :class:`jaxleaf.BatchSimulation`: their status, the static signature they must
+share, and each member's host work in a batch step (its arrays into its tissue, yielding,
+division, a repack), numpy only. Split from :mod:`jaxleaf.mechanics.batch` (which re-exports
+:class:`MemberStatus`); ``bs`` is the batch."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+
+from ..tissue.packing import pack, unpack_into
+
+RUNNING, OK, FAILED, DIVERGED = "running", "ok", "failed", "diverged"
+
+
+@dataclasses.dataclass
+class MemberStatus:
+    """State of one member: ``status`` is "running", "ok", "failed" or "diverged"; ``message``
+    says why it stopped or failed; ``steps``: growth steps done; ``wall_s``: its share of the
+    batch's wall time."""
+
+    status: str = RUNNING
+    message: str = ""
+    steps: int = 0
+    wall_s: float = 0.0
+
+    @property
+    def label(self) -> str:
+        """``ok``, ``failed: <message>`` or ``diverged`` (the screen table's status column)."""
+        if self.status == FAILED:
+            return f"failed: {self.message}"
+        return self.status
+
+
+def _signature(sim) -> tuple:
+    """The static configuration the members of one batch must share."""
+    chem = sim.chemistry
+    csig = None
+    if chem is not None:
+        csig = (type(chem.model).__name__, chem.cfg, chem.dilution, chem.dt0,
+                jax.tree.structure(chem.model),
+                tuple(np.shape(x) for x in jax.tree.leaves(chem.model)))
+    hk = sim.housekeeping
+    hsig = None if hk is None else jax.tree.structure(hk)
+    topo = sim.topology
+    tsig = None if topo is None else (topo.division, topo.yielding)
+    return (sim.mechanics, tsig, hsig, csig, np.dtype(sim.dtype).name,
+            sim.tissue.n_chem, sim.tissue.n_wall_chem)
+
+
+class _HostView:
+    """The dynamic arrays of one member as numpy (what :func:`unpack_into` reads)."""
+
+    def __init__(self, pos, chem, target_area, wall_chem, time, he_stiffness, he_base_length):
+        self.pos, self.chem, self.target_area = pos, chem, target_area
+        self.wall_chem, self.time = wall_chem, time
+        self.he_stiffness, self.he_base_length = he_stiffness, he_base_length
+
+
+def sync_member(bs, m: int, host: tuple, j: int) -> None:
+    """Row ``j``'s positions, target areas and cell types (``host``: the batch's, as numpy,
+    from :func:`_dynamic_host`) into member ``m``'s tissue."""
+    t = bs.sims[m].tissue
+    pos, ta, ct = host[0][j], host[1][j], host[2][j]
+    t.pos = np.array(pos, np.float64)[: t.n_nodes]
+    t.cell["target_area"] = np.array(ta, np.float64)[: t.n_cells]
+    t.cell["cell_type"] = np.array(ct, np.int32)[: t.n_cells]
+
+
+def yield_member(bs, m: int, host: tuple, j: int):
+    """Member ``m`` (row ``j``) stopped to yield: its arrays (``host``, as in
+    :func:`sync_member`) into its tissue, the host yielding, and its repacked state
+    (``None`` if nothing was inserted; a larger capacity than the batch's if it outgrew
+    it)."""
+    s = bs.sims[m]
+    sync_member(bs, m, host, j)
+    if not s._yield_host():
+        return None
+    return pack(s.tissue, bs.capacity, s.dtype)
+
+
+def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
+    """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into
+    its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
+    mechanics; with mechanics the device loop stopped for it) and a repack on a topology
+    change. Returns the steps' records and the repacked state (``None`` if the topology did
+    not change)."""
+    s = bs.sims[m]
+    t = s.tissue
+    step = t.step
+    recs = [{"step": step + 1 + i} for i in range(n_done)]
+    if bs.mechanics is None:
+        recs[0].update(sweeps=0, proposals=0, accept_rate=0.0, hit_cap=False)
+    for i, rec in enumerate(recs[:-1]):  # before the last step's divisions
+        rec.update(time=float(step + 1 + i) if s.chemistry is None else t.time,
+                   cells=t.n_cells, nodes=t.n_nodes, divisions=0)
+    unpack_into(view, t)
+    if bs.has_housekeeping:
+        t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
+    changed, divisions = s.update_topology(divide if bs.has_housekeeping else None,
+                                           yielding=bs.mechanics is None)
+    t.step = step + n_done
+    if s.chemistry is None:
+        t.time = float(t.step)
+    new_state = pack(t, bs.capacity, s.dtype) if changed else None
+    recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
+                    divisions=len(divisions))
+    return recs, new_state
+
+
+__all__ = ["MemberStatus"]

@@ -15,7 +15,7 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "jaxleaf"
 MAX_LINES = 520
 #: Modules still over the limit, each being split by its own change (issue #18); remove an entry
 #: when its module is split.
-OVER_LIMIT = {"mechanics/batch.py"}
+OVER_LIMIT: set = set()
 
 
 def _modules() -> dict:

@@ -132,6 +132,14 @@ def leaf_file(prefix, dest, seed, stiffness):
     return dest
 
 
+class VirtualLeafFailed(RuntimeError):
+    """A VirtualLeaf run that ended with a non-zero status (it aborts on an exception)."""
+
+    def __init__(self, wall, status, message):
+        super().__init__(f"VirtualLeaf exited {status} after {wall:.1f} s: {message}")
+        self.wall, self.status, self.message = wall, status, message
+
+
 def run_one(prefix, cells, seed=1, stiffness=2.0, workdir=None):
     """One VirtualLeaf process growing Tutorial 1B from one cell to ``cells`` cells."""
     exe, plugin = binary(prefix)
@@ -146,7 +154,8 @@ def run_one(prefix, cells, seed=1, stiffness=2.0, workdir=None):
                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         wall = time.perf_counter() - t0
         if r.returncode != 0:
-            raise RuntimeError(f"VirtualLeaf exited {r.returncode}: {r.stderr[-500:]}")
+            err = r.stderr.strip().splitlines()
+            raise VirtualLeafFailed(wall, r.returncode, " / ".join(err[-2:]))
         return wall
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -171,13 +180,23 @@ def screen(prefix, members=32, cells=128, workers=2):
     jobs = [(s, k) for k in (0.5, 1.0, 1.5, 2.0) for s in seeds]
     c0 = _children_cpu()
     t0 = time.perf_counter()
+    failed = []
+
+    def member(job):
+        try:
+            return run_one(prefix, cells, job[0], job[1])
+        except VirtualLeafFailed as e:  # counted and named: a crashed member ends early
+            failed.append({"seed": job[0], "rel_perimeter_stiffness": job[1],
+                           "after_s": e.wall, "error": e.message})
+            return e.wall
+
     with ThreadPoolExecutor(workers) as ex:
-        runs = list(ex.map(lambda j: run_one(prefix, cells, j[0], j[1]), jobs))
+        runs = list(ex.map(member, jobs))
     wall = time.perf_counter() - t0
     return {"engine": "VirtualLeaf2021", "workload": f"screen (Fig. 2A/B, {len(jobs)} members)",
             "cells": cells, "members": len(jobs), "mode": f"{workers} at a time",
             "wall_s": wall, "cpu_s": _children_cpu() - c0,
-            "run_s_median": sorted(runs)[len(runs) // 2]}
+            "run_s_median": sorted(runs)[len(runs) // 2], "failed": failed}
 
 
 def grow_side_by_side(prefix, cells, repeat=3, seed=1, emit=print):

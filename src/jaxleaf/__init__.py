@@ -13,6 +13,10 @@ it itself::
 
 Public surface (everything else is private and may change; ``jaxleaf.__all__`` lists it):
 - precision: ``enable_x64``;
+- errors (all defined in :mod:`jaxleaf.errors`): :class:`JaxleafError`, the base of
+  :class:`TissueError`, :class:`SimulationError` (and its :class:`ChemistryError`),
+  :class:`SceneError`, :class:`LeafMLError`, :class:`SnapshotError`, :class:`ConvertError`,
+  :class:`FitError`, :class:`ScreenError`;
 - tissues: :class:`Tissue` (host, numpy), :class:`TissueState` (padded device pytree), ``pack``,
   ``unpack_into``, constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``,
   ``random_tissue``;
@@ -51,6 +55,8 @@ from .io.leafml import read_leafml as read_leafml, write_leafml as write_leafml
 from .io.convert import ConvertError as ConvertError, convert as convert
 from .mechanics.metropolis import relax as relax
 from .precision import enable_x64 as enable_x64
+from .errors import ChemistryError as ChemistryError, FitError as FitError
+from .errors import JaxleafError as JaxleafError, ScreenError as ScreenError
 from .io.render import render as render, write_movie as write_movie
 from .mechanics.simulate import MechanicsOptions as MechanicsOptions
 from .mechanics.simulate import Simulation as Simulation, SimulationError as SimulationError
@@ -65,17 +71,16 @@ from .scene.scene import Scene as Scene, SceneError as SceneError, load_scene as
 from .io.stats import stats as stats
 
 # Chemistry and fitting (and so diffrax) are imported on first use: a mechanics-only scene never
-# loads it.
-_LAZY = {"Chemistry": ".chemistry.solver", "ChemistryError": ".chemistry.solver",
+# loads it. (Their error classes are eager: jaxleaf.errors imports nothing.)
+_LAZY = {"Chemistry": ".chemistry.solver",
          "integrate": ".chemistry.solver", "solve_chemistry": ".chemistry.solver",
          "models": ".models", "MODELS": ".models", "get_model": ".models", "fit": ".fitting",
-         "fit_batch": ".fitting",
-         "FitError": ".fitting", "FitResult": ".fitting", "GrowthHistory": ".fitting",
+         "fit_batch": ".fitting", "FitResult": ".fitting", "GrowthHistory": ".fitting",
          "record_history": ".fitting", "read_data": ".fitting", "synthetic_columns": ".fitting",
          "write_data_csv": ".fitting", "fit_shape": ".fitting",
          "synthetic_shape_columns": ".fitting", "read_shape_data": ".fitting",
          "screen": ".screening.run", "ScreenResult": ".screening.run",
-         "load_screen": ".screening.spec", "ScreenError": ".screening.spec",
+         "load_screen": ".screening.spec",
          "ScreenSpec": ".screening.spec", "use_host_devices": ".screening.devices",
          "equilibrium": ".mechanics.equilibrium",
          "EquilibriumSolver": ".mechanics.equilibrium"}

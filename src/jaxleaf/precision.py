@@ -13,6 +13,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
+from .errors import SimulationError
+
 #: The one line every precision error ends with.
 HOW = ("call jaxleaf.enable_x64() first, before any JAX array is created (or set "
        "JAX_ENABLE_X64=1)")
@@ -42,7 +44,4 @@ def require_x64(what: str, dtype=np.float64) -> None:
     when ``dtype`` is float64 and 64-bit floats are off in JAX; nothing for other dtypes."""
     if np.dtype(dtype) != np.float64 or x64_enabled():
         return
-    # here: mechanics.simulate imports tissue.packing, which imports us
-    from .mechanics.simulate import SimulationError
-
     raise SimulationError(f"{what} needs 64-bit floats, which are off in JAX: {HOW}")

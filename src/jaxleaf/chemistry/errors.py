@@ -1,4 +1,5 @@
-"""Chemistry failures: :class:`ChemistryError` and the description of degenerate geometry.
+"""Chemistry failures: :class:`ChemistryError` (defined in :mod:`jaxleaf.errors`, re-exported
+here) and the description of degenerate geometry.
 
 A failed solve is never repaired: :meth:`jaxleaf.chemistry.solver.Chemistry.solve` raises
 :class:`ChemistryError` with a message naming the step, the cells and the chemical (or the
@@ -9,13 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import ChemistryError as ChemistryError
 from ..mechanics.geometry import cell_areas, wall_lengths
-from ..mechanics.simulate import SimulationError
 from ..tissue.packing import TissueState
-
-
-class ChemistryError(SimulationError):
-    """The chemistry solve failed; the message names the step, the cells and the chemical."""
 
 
 def _degenerate_geometry(state: TissueState) -> str:

@@ -1,19 +1,11 @@
-"""The fitting layer's one error: :class:`FitError`, raised for a fit that cannot be set up."""
+"""The fitting layer's one error: :class:`FitError`, raised for a fit that cannot be set up.
+
+Defined in :mod:`jaxleaf.errors` (every jaxleaf error lives there); re-exported here so the fitting
+modules and ``from jaxleaf.fitting.errors import FitError`` keep working.
+"""
 
 from __future__ import annotations
 
+from ..errors import FitError as FitError
 
-class FitError(ValueError):
-    """A fit cannot be set up. ``str(err)`` is one line ``<file>: <key>: <message>`` (file and
-    key left out when unknown)."""
-
-    def __init__(self, message: str, key: str | None = None, file=None):
-        self.file = None if file is None else str(file)
-        self.key = key
-        self.message = message
-        parts = [p for p in (self.file, key) if p]
-        super().__init__(": ".join(parts + [message]))
-
-    def located(self, file, key: str | None = None) -> FitError:
-        """The same error, naming ``file`` (and ``key`` when it had none)."""
-        return FitError(self.message, self.key or key, file)
+__all__ = ["FitError"]

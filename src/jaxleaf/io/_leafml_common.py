@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import LeafMLError as LeafMLError
+
 #: VirtualLeaf's cell boundary types (the cell attribute ``boundary``).
 BOUNDARY_TYPES = ("None", "NoFlux", "SourceSink", "SAM")
 
@@ -47,10 +49,6 @@ _CELL_DERIVED = ("index", "area", "at_boundary", "boundary")  # boundary handled
 _CELL_ATTR_ORDER = ("index", "area", "target_area", "target_length", "lambda_celllength",
                     "stiffness", "fixed", "pin_fixed", "at_boundary", "dead", "source", "boundary",
                     "div_counter", "cell_type")
-
-
-class LeafMLError(ValueError):
-    """A LeafML file cannot be read; the message names the file and the offending element."""
 
 
 def _fmt(x) -> str:

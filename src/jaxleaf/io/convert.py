@@ -42,6 +42,7 @@ import tempfile
 import warnings
 from pathlib import Path
 
+from ..errors import ConvertError as ConvertError
 from .atomic import file_mode
 
 LEAFML_SUFFIXES = (".xml", ".xml.gz", ".leafml", ".leafml.gz")
@@ -51,10 +52,6 @@ PVD_SUFFIXES = (".pvd",)
 
 
 _MODE = file_mode()  # what open() would give a new file (mkstemp makes 0600)
-
-
-class ConvertError(ValueError):
-    """A conversion cannot be done; ``str(err)`` is ``FILE: message``."""
 
 
 def _err(msg: str, code: int = 2) -> int:

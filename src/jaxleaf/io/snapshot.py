@@ -53,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import SnapshotError as SnapshotError
 from ..tissue.tissue import Tissue, derive_topology, element_values
 from .atomic import atomic_write
 
@@ -69,10 +70,6 @@ _REQUIRED = (
     "cell_nodes", "chem", "chem_names", "wall_cells", "wall_nodes", "wall_chem", "wall_chem_names",
     "wall_type", "wall_has_state", "wall_has_type", "base_area", "time", "step",
 )
-
-
-class SnapshotError(ValueError):
-    """A file is not a readable jaxleaf snapshot; the message names the file and the problem."""
 
 
 def _str_array(names) -> np.ndarray:

@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import SimulationError as SimulationError
 from ..tissue.packing import DEFAULT_HEADROOM, Capacity, pack, unpack_into
 from ..tissue.tissue import Tissue
 from .energy import Hamiltonian, MechParams
@@ -53,10 +54,6 @@ class TopologyOptions:
     yielding: bool = True
     yielding_threshold: float = 4.0
     collapse_node_threshold: float = 0.05
-
-
-class SimulationError(RuntimeError):
-    """A run cannot continue (failed chemistry solve, invalid tissue); the message says where."""
 
 
 @eqx.filter_jit

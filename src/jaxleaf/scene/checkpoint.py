@@ -12,16 +12,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..errors import ResumeError as ResumeError
+
 if TYPE_CHECKING:
     from .scene import Scene
 
 
 #: Version of the resume information stored in every snapshot's ``extra``.
 CHECKPOINT_VERSION = 1
-
-
-class ResumeError(ValueError):
-    """A run directory cannot be resumed; the message (one line) names the file and the problem."""
 
 
 def checkpoint_extra(sim, scene: Scene, start_step: int) -> dict:

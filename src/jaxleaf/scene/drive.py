@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import RenderInterrupted as RenderInterrupted
 from .checkpoint import checkpoint_extra
 from .outputs import SUMMARY_COLUMNS, _Summary, render_outputs, tissue_totals
 from .progress import Progress
@@ -61,15 +62,6 @@ def history_arrays(records: list) -> dict:
         except (ValueError, TypeError):
             out[c] = np.asarray(vals, dtype=object)
     return out
-
-
-class RenderInterrupted(KeyboardInterrupt):
-    """Ctrl-C while the pictures were rendered: the simulation itself was complete (or stopped
-    with a checkpoint, ``stopped``) and every frame is saved; ``jaxleaf render DIR`` redraws."""
-
-    def __init__(self, out, step: int, stopped: bool = False):
-        super().__init__(str(out))
-        self.out, self.step, self.stopped = Path(out), int(step), stopped
 
 
 def _parse_cell(v: str):

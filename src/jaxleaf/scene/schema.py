@@ -15,17 +15,7 @@ import math
 import tomllib
 from typing import Any
 
-# ----------------------------------------------------------------------------- errors
-
-
-class SceneError(ValueError):
-    """A scene is invalid. ``str(err)`` is one line: ``<file>: <key>: <message>``."""
-
-    def __init__(self, file, key: str | None, message: str):
-        self.file = str(file)
-        self.key = key
-        self.message = message
-        super().__init__(f"{self.file}: {key}: {message}" if key else f"{self.file}: {message}")
+from ..errors import SceneError as SceneError
 
 
 def _suggest(name: str, allowed) -> str:

@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ScreenError as ScreenError
 from .metrics import BUILTIN_METRICS, _user_metric
 
 METHODS = ("grid", "random", "lhs")
@@ -61,14 +62,6 @@ SECTIONS = {"screen", "set", "parameters", "metrics", "plot"}
 STATIC_PREFIXES = ("effects.", "tissue.", "chemistry.", "run.dtype", "growth.rule",
                    "mechanics.criterion", "mechanics.proposal", "mechanics.max_sweeps",
                    "mechanics.min_sweeps", "mechanics.check_simple")
-
-
-class ScreenError(ValueError):
-    """A screen file is invalid. ``str(err)`` is one line: ``<file>: <key>: <message>``."""
-
-    def __init__(self, file, key: str | None, message: str):
-        self.file, self.key, self.message = str(file), key, message
-        super().__init__(f"{self.file}: {key}: {message}" if key else f"{self.file}: {message}")
 
 
 # ----------------------------------------------------------------------------- the spec

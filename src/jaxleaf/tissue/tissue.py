@@ -39,6 +39,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..errors import TissueError as TissueError
+
 # Wall types (VirtualLeaf: normal, aux_source, aux_sink).
 WALL_NORMAL, WALL_SOURCE, WALL_SINK = 0, 1, 2
 WALL_TYPE_NAMES = ("normal", "aux_source", "aux_sink")
@@ -46,10 +48,6 @@ WALL_TYPE_NAMES = ("normal", "aux_source", "aux_sink")
 # Per-cell float fields every tissue carries; models may add more via ``cell_fields``.
 CELL_FLOAT_FIELDS = ("target_area", "target_length", "lambda_length")
 CELL_INT_FIELDS = ("cell_type",)
-
-
-class TissueError(ValueError):
-    """A tissue violates an invariant; the message names the element."""
 
 
 class Topology(NamedTuple):

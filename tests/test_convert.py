@@ -60,7 +60,7 @@ def test_shipped_leaves_exist():
 @pytest.mark.parametrize("src", SHIPPED, ids=lambda p: p.name)
 def test_round_trip_shipped_leaf(capsys, tmp_path, src):
     t = round_trip(capsys, tmp_path, src)
-    assert t.n_cells > 1
+    assert t.n_cells == read_leafml(src).n_cells >= 1  # tutorial1_init.xml is one cell
 
 
 @needs_shared

@@ -508,7 +508,8 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
 VIRTUALLEAF_SCREEN_S = 33.9
 
 
-def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2, virtualleaf=None):
+def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2, virtualleaf=None,
+                   schedulers=None, batch_size=None):
     """The speed issue's screen, end to end as a user runs it: Fig. 2A/B, margin stiffness
     0.5 / 1 / 1.5 / 2 x seeds 1-8 (32 members), one cell -> ``cells`` cells, as ``jaxleaf
     screen`` processes: one process (the CLI shards its batches over one host device per core)
@@ -533,7 +534,7 @@ def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2, virtualleaf=Non
     with open(path, "w") as f:
         f.write(text)
     try:
-        for sched in (None, f"local:{workers}"):
+        for sched in schedulers or (None, f"local:{workers}"):
             vl_s = VIRTUALLEAF_SCREEN_S
             if virtualleaf:
                 import virtualleaf as vl
@@ -550,12 +551,15 @@ def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2, virtualleaf=Non
                     out = os.path.join(tmp, f"out{k}-{sched}-{rnd[0]}")
                     cmd = [sys.executable, "-c", _layout.CLI_MAIN, "screen", path, "--out", out,
                            "--quiet", "--no-plot"] + (["--scheduler", sched] if sched else [])
+                    if batch_size:
+                        cmd += ["--batch-size", str(batch_size)]
                     t0 = time.perf_counter()
                     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
                     wall = time.perf_counter() - t0
                     emit({"workload": "vs-virtualleaf screen (Fig. 2A/B, 32 members)",
                           "engine": os.path.abspath(src), "cells": cells, "members": members,
                           "mode": sched or "one process", "cache": rnd, "wall_s": wall,
+                          "batch_size": batch_size or 32,
                           "virtualleaf_s": vl_s, "virtualleaf_measured": bool(virtualleaf),
                           "vs_virtualleaf": vl_s / wall})
     finally:
@@ -584,6 +588,8 @@ def main(argv=None) -> int:
                    help="vs-virtualleaf: engine source folder (repeat to compare; default: this "
                         "checkout's src)")
     p.add_argument("--members", type=int, default=32, help="vs-virtualleaf: screen members")
+    p.add_argument("--schedulers", help="vs-virtualleaf: e.g. 'one,local:2' (default both)")
+    p.add_argument("--batch-size", type=int, help="vs-virtualleaf: jaxleaf screen --batch-size")
     p.add_argument("--virtualleaf", help="vs-virtualleaf: a VirtualLeaf2021 benchmark build "
                    "(benchmarks/virtualleaf.py build --prefix), timed side by side")
     a = p.parse_args(argv)
@@ -624,7 +630,9 @@ def main(argv=None) -> int:
         chem_designs(sizes, a.t1, emit)
     if "vs-virtualleaf" in whats:
         vs_virtualleaf(emit, a.src or [os.path.join(ROOT, "src")], a.members, a.cells or 128,
-                       a.workers, a.virtualleaf)
+                       a.workers, a.virtualleaf,
+                       [None if x == "one" else x for x in a.schedulers.split(",")]
+                       if a.schedulers else None, a.batch_size)
     if "end-to-end-chem" in whats:
         end_to_end(max(sizes), cells, a.workers, emit, a.cli_members, a.cache, "chemistry")
     return 0

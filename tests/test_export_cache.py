@@ -116,15 +116,9 @@ def test_key_refuses_unhashed_code_and_tracks_avals():
     assert _export_cache.program_key(ham, {"f": lambda: 0}, td, av) is None
 
 
-#: Two Fig. 2A-like members (seed and margin stiffness differ), one division or more each.
-BATCH_SCENE = {
-    "tissue": {"start": "one_cell"},
-    "effects": {"enabled": ["area", "wall_springs", "growth", "division", "yielding"]},
-    "mechanics": {"lambda_length": 100.0, "max_sweeps": 200},
-    "growth": {"cell_expansion_rate": 40.0},
-    "run": {"steps": 26, "seed": 1},
-    "output": {"pictures": False},
-}
+#: Fig. 2A-like members (seed and margin stiffness differ), one division or more each: the
+#: batch tests' scene.
+from test_batch import GROW as BATCH_SCENE  # noqa: E402
 
 
 def _batch_run():

@@ -1,0 +1,214 @@
+"""Tissue statistics of Tutorial 1B at N cells: VirtualLeaf2021's own runs against jaxleaf's.
+
+    python benchmarks/vl_stats.py --prefix /tmp/vl-bench --cells 256 --seeds 1-4
+                                  [--mechanics classic,elements] [--engines virtualleaf,jaxleaf]
+                                  [--out benchmarks/results/vl_stats_256.jsonl]
+
+Issue #19: "a comparison with VirtualLeaf2021's own runs where one is possible: tissue statistics
+of Tutorial 1B with the default (enhanced) mechanics at 256 cells against jaxleaf with the same
+flags". One JSON line per run (engine, mechanics, seed, cells, the statistics of
+benchmarks/grow.py's ``tissue_stats``, wall_s, load average, machine), appended to ``--out``.
+
+VirtualLeaf (the benchmark build of benchmarks/virtualleaf.py, ``libtutorial1Bstop.so``, which
+exits once the tissue has ``VL_STOP_CELLS`` cells) runs its own data/leaves/tutorial1_init.xml
+with ``rseed`` = the seed and ``compatibility_level``:
+
+* ``classic``: 0, VirtualLeaf 2011's mechanics (jaxleaf: configs/fig2a_stiff_margin.toml as is);
+* ``elements``: 0xFFFF, VirtualLeaf2021's default, enhanced mechanics (jaxleaf: the same scene
+  with the effect ``wall_elements`` in place of ``wall_springs``, ``elastic_modulus`` 50 and
+  ``elastic_limit`` 1.15, VirtualLeaf's defaults from src/Library/parameter.cpp).
+
+VirtualLeaf's mechanics flags (src/GUI/mesh.h): ``WALL_STIFFNESS_HAMILTONIAN`` is 1 and
+``WALL_SLIDING`` is 3, tested as ``compatibility_level & 3`` (``activateWallReconfigurationing``),
+so every level with bit 1 set also slides walls (``Mesh::ReconfigurationWallElements``, called in
+``TIMESTEP`` of src/GUI/VirtualLeaf.cpp); wall elements without sliding cannot be asked for, and
+levels 1 and 0xFFFF run the same mechanics. jaxleaf has no wall sliding: its ``elements`` runs are
+VirtualLeaf's enhanced mechanics less the sliding.
+
+The final tissue: the benchmark build's ``MainBase::Plot`` writes nothing while ``VL_NO_OUTPUT``
+is set, so here it is unset and ``xml_storage_stride`` is 1: Plot (after each relaxed step's
+housekeeping) writes ``leaf.NNNNNN.xml`` (and a PNG and a PDF) every step into ``datadir``; the
+stop happens in the next step's housekeeping, so the last XML is the tissue at the end of the step
+that reached N cells, as jaxleaf's ``run.max_cells`` stop. It is read with
+:func:`jaxleaf.read_leafml`. ``wall_s`` of a VirtualLeaf run includes that drawing and writing
+(not a speed figure; benchmarks/virtualleaf.py times runs without it).
+
+The two engines' random generators differ, so seed k of one is not seed k of the other: compare
+distributions over seeds, not runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+from grow import tissue_stats  # noqa: E402  (also puts this checkout's src on sys.path)
+from virtualleaf import binary, leaf_file, machine  # noqa: E402
+
+#: mechanics name -> VirtualLeaf compatibility_level and jaxleaf's spring effect
+MECHANICS = {"classic": (0, "wall_springs"), "elements": (0xFFFF, "wall_elements")}
+SCENE = os.path.join(HERE, "..", "configs", "fig2a_stiff_margin.toml")
+
+
+def _setpar(xml, name, val):
+    pat = re.compile(rf'(<par name="{name}" val=")[^"]*(")')
+    if not pat.search(xml):
+        raise SystemExit(f"tutorial1_init.xml: no parameter {name!r}")
+    return pat.sub(rf"\g<1>{val}\g<2>", xml, count=1)
+
+
+def element_counts(t):
+    """Directed wall elements of ``t`` with a stiffness / a base length set (finite), and all:
+    an element counts in VirtualLeaf2021's wall-element energy only with both (src/GUI/mesh.cpp
+    ``extractWallData``; jaxleaf's ``_element_energy`` in src/jaxleaf/mechanics/energy.py)."""
+    import numpy as np
+
+    stiff, base = t.element_arrays()
+    return {"elements": int(stiff.size),
+            "elements_with_stiffness": int(np.isfinite(stiff).sum()),
+            "elements_with_base_length": int(np.isfinite(base).sum())}
+
+
+def run_virtualleaf(prefix, cells, seed, mechanics):
+    """One VirtualLeaf run to ``cells`` cells; returns ``(record, tissue)`` (the last XML)."""
+    import jaxleaf
+
+    exe, plugin = binary(prefix)
+    level = MECHANICS[mechanics][0]
+    work = tempfile.mkdtemp(prefix="vl-stats-")
+    try:
+        leaf = leaf_file(prefix, os.path.join(work, "leaf.xml"), seed, 2.0)
+        with open(leaf) as f:
+            xml = f.read()
+        xml = _setpar(xml, "compatibility_level", level)
+        xml = _setpar(xml, "xml_storage_stride", 1)
+        with open(leaf, "w") as f:
+            f.write(xml)
+        env = dict(os.environ, QT_QPA_PLATFORM="offscreen", VL_STOP_CELLS=str(cells))
+        env.pop("VL_NO_OUTPUT", None)
+        t0 = time.perf_counter()
+        r = subprocess.run([exe, "-b", "-m", os.path.basename(plugin), "-l", leaf], cwd=work,
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            err = r.stderr.strip().splitlines()
+            raise SystemExit(f"VirtualLeaf seed {seed} {mechanics}: exited {r.returncode} "
+                             f"after {wall:.1f} s: {' / '.join(err[-2:])}")
+        xmls = sorted(glob.glob(os.path.join(work, "leaf.[0-9]*.xml")))
+        if not xmls:
+            raise SystemExit(f"VirtualLeaf seed {seed} {mechanics}: wrote no leaf.NNNNNN.xml")
+        t = jaxleaf.read_leafml(xmls[-1])
+        rec = {"engine": "VirtualLeaf2021", "mechanics": mechanics,
+               "compatibility_level": level, "seed": seed, "cells": t.n_cells,
+               # the file's number: Mesh::getTime(), VirtualLeaf's time step counter
+               "vl_time": int(os.path.basename(xmls[-1]).split(".")[1]),
+               "wall_s": round(wall, 2), **tissue_stats(t), **element_counts(t)}
+        return rec, t
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def run_jaxleaf(cells, seed, mechanics):
+    """configs/fig2a_stiff_margin.toml (Tutorial 1B) to ``cells`` cells with ``seed``."""
+    from jaxleaf.scene.runner import run
+    from jaxleaf.scene.scene import load_scene
+
+    spring = MECHANICS[mechanics][1]
+    scene = load_scene(SCENE, **{"effects.enabled": ["area", spring, "growth", "division",
+                                                     "yielding"],
+                                 "run.seed": seed, "run.max_cells": cells, "run.steps": 20000})
+    t0 = time.perf_counter()
+    res = run(scene, out=None, progress=False)
+    wall = time.perf_counter() - t0
+    t = res.tissue
+    rec = {"engine": "jaxleaf", "mechanics": mechanics, "effect": spring, "seed": seed,
+           "cells": t.n_cells, "steps": len(next(iter(res.history.values()), [])),
+           "wall_s": round(wall, 2), **tissue_stats(t), **element_counts(t)}
+    return rec, t
+
+
+def _seeds(text):
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out.extend(range(int(a), int(b or a) + 1))
+    return out
+
+
+def summarize(recs):
+    """``(engine, mechanics) -> {stat: (mean, sd, n)}`` over seeds."""
+    import numpy as np
+
+    groups = {}
+    for r in recs:
+        if "error" in r:
+            continue
+        groups.setdefault((r["engine"], r["mechanics"]), []).append(r)
+    out = {}
+    for key, rs in sorted(groups.items()):
+        out[key] = {}
+        for s in ("cells", "mean_neighbours_interior", "fraction_hexagons", "convexity"):
+            v = np.array([r[s] for r in rs], float)
+            out[key][s] = (float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, v.size)
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--prefix", required=True, help="benchmarks/virtualleaf.py's build")
+    p.add_argument("--cells", type=int, default=256)
+    p.add_argument("--seeds", default="1-4", help="e.g. 1-4 or 1,3,5")
+    p.add_argument("--mechanics", default="classic,elements")
+    p.add_argument("--engines", default="virtualleaf,jaxleaf")
+    p.add_argument("--out", default=None, help="append JSON lines here")
+    a = p.parse_args(argv)
+    mechs = a.mechanics.split(",")
+    engines = a.engines.split(",")
+    for m in mechs:
+        if m not in MECHANICS:
+            p.error(f"--mechanics: {m!r} is not one of {', '.join(MECHANICS)}")
+    for e in engines:
+        if e not in ("virtualleaf", "jaxleaf"):
+            p.error(f"--engines: {e!r} is not virtualleaf or jaxleaf")
+    import jaxleaf
+
+    jaxleaf.enable_x64()
+    recs = []
+    for m in mechs:  # sequential: the machine is shared
+        for seed in _seeds(a.seeds):
+            for e in engines:
+                if e == "virtualleaf":
+                    try:
+                        rec, _ = run_virtualleaf(a.prefix, a.cells, seed, m)
+                    except SystemExit as err:  # a crashed run is recorded, not dropped
+                        print(err, file=sys.stderr, flush=True)
+                        rec = {"engine": "VirtualLeaf2021", "mechanics": m, "seed": seed,
+                               "error": str(err)}
+                else:
+                    rec, _ = run_jaxleaf(a.cells, seed, m)
+                rec.update(machine())
+                recs.append(rec)
+                line = json.dumps(rec)
+                print(line, flush=True)
+                if a.out:
+                    with open(a.out, "a") as f:
+                        f.write(line + "\n")
+    for (e, m), st in summarize(recs).items():
+        print(f"{e:16s} {m:9s} " + "  ".join(f"{k} {mu:.3f} +- {sd:.3f} (n={n})"
+                                            for k, (mu, sd, n) in st.items()), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -2,7 +2,8 @@
 
     python benchmarks/vl_stats.py --prefix /tmp/vl-bench --cells 256 --seeds 1-4
                                   [--mechanics classic,elements] [--engines virtualleaf,jaxleaf]
-                                  [--out benchmarks/results/vl_stats_256.jsonl]
+                                  [--out benchmarks/results/vl_stats_256.jsonl] [--keep DIR]
+    python benchmarks/vl_stats.py --table benchmarks/results/vl_stats_256.jsonl
 
 Issue #19: "a comparison with VirtualLeaf2021's own runs where one is possible: tissue statistics
 of Tutorial 1B with the default (enhanced) mechanics at 256 cells against jaxleaf with the same
@@ -16,14 +17,21 @@ with ``rseed`` = the seed and ``compatibility_level``:
 * ``classic``: 0, VirtualLeaf 2011's mechanics (jaxleaf: configs/fig2a_stiff_margin.toml as is);
 * ``elements``: 0xFFFF, VirtualLeaf2021's default, enhanced mechanics (jaxleaf: the same scene
   with the effect ``wall_elements`` in place of ``wall_springs``, ``elastic_modulus`` 50 and
-  ``elastic_limit`` 1.15, VirtualLeaf's defaults from src/Library/parameter.cpp).
+  ``elastic_limit`` 1.15, VirtualLeaf's defaults from src/Library/parameter.cpp);
+* VirtualLeaf only: ``level1`` (1, WALL_STIFFNESS_HAMILTONIAN alone) and ``sliding`` (2: wall
+  sliding on the classic springs), to tell the two parts of the enhanced mechanics apart.
 
 VirtualLeaf's mechanics flags (src/GUI/mesh.h): ``WALL_STIFFNESS_HAMILTONIAN`` is 1 and
 ``WALL_SLIDING`` is 3, tested as ``compatibility_level & 3`` (``activateWallReconfigurationing``),
 so every level with bit 1 set also slides walls (``Mesh::ReconfigurationWallElements``, called in
 ``TIMESTEP`` of src/GUI/VirtualLeaf.cpp); wall elements without sliding cannot be asked for, and
 levels 1 and 0xFFFF run the same mechanics. jaxleaf has no wall sliding: its ``elements`` runs are
-VirtualLeaf's enhanced mechanics less the sliding.
+VirtualLeaf's enhanced mechanics less the sliding, and more: VirtualLeaf gives the elements at
+a division's cut points the cell's wall stiffness (src/Library/wallelementinfo.cpp
+``WallElementInfo::updateFrom``: ``original->stiffness()`` falls back to
+``CellBase::GetWallStiffness()``, 1), which makes them count in the wall-element energy; jaxleaf
+keeps them unset (src/jaxleaf/mechanics/topology.py ``_split_element_values``), so in Tutorial 1B
+no jaxleaf element ever has a stiffness. ``element_counts`` shows both in each record.
 
 The final tissue: the benchmark build's ``MainBase::Plot`` writes nothing while ``VL_NO_OUTPUT``
 is set, so here it is unset and ``xml_storage_stride`` is 1: Plot (after each relaxed step's
@@ -41,6 +49,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import gzip
 import json
 import os
 import re
@@ -56,8 +65,11 @@ sys.path.insert(0, HERE)
 from grow import tissue_stats  # noqa: E402  (also puts this checkout's src on sys.path)
 from virtualleaf import binary, leaf_file, machine  # noqa: E402
 
-#: mechanics name -> VirtualLeaf compatibility_level and jaxleaf's spring effect
-MECHANICS = {"classic": (0, "wall_springs"), "elements": (0xFFFF, "wall_elements")}
+#: mechanics name -> VirtualLeaf compatibility_level and jaxleaf's spring effect (None: only
+#: VirtualLeaf has it). "level1" asks for WALL_STIFFNESS_HAMILTONIAN alone, which slides walls
+#: too (``& 3``): the same mechanics as 0xFFFF. "sliding" (level 2) slides walls on classic springs.
+MECHANICS = {"classic": (0, "wall_springs"), "elements": (0xFFFF, "wall_elements"),
+             "level1": (1, None), "sliding": (2, None)}
 SCENE = os.path.join(HERE, "..", "configs", "fig2a_stiff_margin.toml")
 
 
@@ -80,10 +92,39 @@ def element_counts(t):
             "elements_with_base_length": int(np.isfinite(base).sum())}
 
 
-def run_virtualleaf(prefix, cells, seed, mechanics):
-    """One VirtualLeaf run to ``cells`` cells; returns ``(record, tissue)`` (the last XML)."""
+def read_cells(path):
+    """``(tissue, note)``: the LeafML file read by :func:`jaxleaf.read_leafml`. Where its
+    ``<walls>`` list does not match the cells' rings (VirtualLeaf's wall sliding moves nodes
+    between cells, src/GUI/mesh.cpp ``Mesh::ReconfigurationWallElement``, and leaves walls such
+    as one from node 20 to node 20, between cells that no longer touch, or two for one wall),
+    the file is read again without ``<walls>`` and the cells' ``<wall w>`` references, and
+    ``note`` is the
+    reader's message. The statistics need only nodes and rings (jaxleaf derives the walls from
+    the rings); walls carry only transporters and types, none in Tutorial 1B."""
     import jaxleaf
+    from jaxleaf.io.leafml import LeafMLError
 
+    try:
+        return jaxleaf.read_leafml(path), None
+    except LeafMLError as e:
+        if "has no counterpart" not in str(e) and "both describe" not in str(e):
+            raise
+        note = str(e).split(": ", 1)[-1]
+    with open(path) as f:
+        xml = f.read()
+    xml, n = re.subn(r"<walls\b.*?</walls>", "", xml, count=1, flags=re.S)
+    if n != 1:
+        raise SystemExit(f"{path}: {note}, and no <walls> element to leave out")
+    xml = re.sub(r"<wall w=\"\d+\"\s*/>", "", xml)  # the cells' references to them
+    bare = path + ".nowalls.xml"
+    with open(bare, "w") as f:
+        f.write(xml)
+    return jaxleaf.read_leafml(bare), note
+
+
+def run_virtualleaf(prefix, cells, seed, mechanics, keep=None):
+    """One VirtualLeaf run to ``cells`` cells; returns ``(record, tissue)`` (the last XML, also
+    written gzipped into ``keep`` where given)."""
     exe, plugin = binary(prefix)
     level = MECHANICS[mechanics][0]
     work = tempfile.mkdtemp(prefix="vl-stats-")
@@ -108,12 +149,19 @@ def run_virtualleaf(prefix, cells, seed, mechanics):
         xmls = sorted(glob.glob(os.path.join(work, "leaf.[0-9]*.xml")))
         if not xmls:
             raise SystemExit(f"VirtualLeaf seed {seed} {mechanics}: wrote no leaf.NNNNNN.xml")
-        t = jaxleaf.read_leafml(xmls[-1])
+        if keep:
+            os.makedirs(keep, exist_ok=True)
+            with open(xmls[-1], "rb") as f, gzip.open(os.path.join(
+                    keep, f"vl_{mechanics}_seed{seed}_{cells}.xml.gz"), "wb") as g:
+                shutil.copyfileobj(f, g)
+        t, walls_note = read_cells(xmls[-1])
         rec = {"engine": "VirtualLeaf2021", "mechanics": mechanics,
                "compatibility_level": level, "seed": seed, "cells": t.n_cells,
                # the file's number: Mesh::getTime(), VirtualLeaf's time step counter
                "vl_time": int(os.path.basename(xmls[-1]).split(".")[1]),
                "wall_s": round(wall, 2), **tissue_stats(t), **element_counts(t)}
+        if walls_note:
+            rec["walls_ignored"] = walls_note
         return rec, t
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -164,15 +212,41 @@ def summarize(recs):
     return out
 
 
+def table(path):
+    """Markdown table of a results file: mean +- sample standard deviation over seeds."""
+    with open(path) as f:
+        recs = [json.loads(line) for line in f if line.strip()]
+    rows = ["| engine | mechanics | runs | cells | mean neighbours (interior) | hexagons | "
+            "convexity |", "|---|---|---|---|---|---|---|"]
+    for (e, m), st in summarize(recs).items():
+        n = st["cells"][2]
+        rows.append(f"| {e} | {m} | {n} | {st['cells'][0]:.0f} | " + " | ".join(
+            f"{st[k][0]:.3f} +- {st[k][1]:.3f}" for k in
+            ("mean_neighbours_interior", "fraction_hexagons", "convexity")) + " |")
+    failed = [r for r in recs if "error" in r]
+    if failed:
+        rows.append(f"\n{len(failed)} failed: " + "; ".join(
+            f"{r['engine']} {r['mechanics']} seed {r['seed']}: {r['error']}" for r in failed))
+    return "\n".join(rows)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--prefix", required=True, help="benchmarks/virtualleaf.py's build")
+    p.add_argument("--prefix", help="benchmarks/virtualleaf.py's build")
+    p.add_argument("--table", default=None, metavar="JSONL",
+                   help="only print a Markdown table of a results file")
     p.add_argument("--cells", type=int, default=256)
     p.add_argument("--seeds", default="1-4", help="e.g. 1-4 or 1,3,5")
     p.add_argument("--mechanics", default="classic,elements")
     p.add_argument("--engines", default="virtualleaf,jaxleaf")
     p.add_argument("--out", default=None, help="append JSON lines here")
+    p.add_argument("--keep", default=None, help="keep VirtualLeaf's final XMLs (gzipped) here")
     a = p.parse_args(argv)
+    if a.table:
+        print(table(a.table))
+        return 0
+    if not a.prefix:
+        p.error("--prefix is required (the VirtualLeaf build)")
     mechs = a.mechanics.split(",")
     engines = a.engines.split(",")
     for m in mechs:
@@ -190,11 +264,13 @@ def main(argv=None):
             for e in engines:
                 if e == "virtualleaf":
                     try:
-                        rec, _ = run_virtualleaf(a.prefix, a.cells, seed, m)
+                        rec, _ = run_virtualleaf(a.prefix, a.cells, seed, m, a.keep)
                     except SystemExit as err:  # a crashed run is recorded, not dropped
                         print(err, file=sys.stderr, flush=True)
                         rec = {"engine": "VirtualLeaf2021", "mechanics": m, "seed": seed,
                                "error": str(err)}
+                elif MECHANICS[m][1] is None:
+                    continue  # jaxleaf has no wall sliding
                 else:
                     rec, _ = run_jaxleaf(a.cells, seed, m)
                 rec.update(machine())

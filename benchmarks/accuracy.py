@@ -169,9 +169,10 @@ def chemistry_bench(quick: bool, log) -> list:
         for size, n in (("large", 196), ("small", 36)):
             t, model = setup(case, n)
             st = jl.pack(t)
-            fields = {f: jnp.asarray(np.pad(t.cell[f], (0, st.cell_mask.shape[0] - t.n_cells)))
+            fields = {f: jnp.asarray(np.pad(t.cell[f],
+                                               (0, st.graph.cell_mask.shape[0] - t.n_cells)))
                       for f in model.cell_fields}
-            y0 = (st.chem, st.wall_chem)
+            y0 = (st.data.chem, st.data.wall_chem)
             t0 = time.perf_counter()
             c, w, ok, ns, _ = solve(model, st, fields, y0, jnp.asarray(1e-13),
                                     jnp.asarray(1e-15), "dopri8")
@@ -185,7 +186,7 @@ def chemistry_bench(quick: bool, log) -> list:
             dt = jnp.float32 if dtn == "float32" else jnp.float64
             m, s, f, y = (cast(model, dt), jl.pack(t, st.capacity, dt), cast(fields, dt),
                           cast(y0, dt))
-            cm = np.asarray(st.cell_mask)[:, None]
+            cm = np.asarray(st.graph.cell_mask)[:, None]
             sm = np.asarray(make_context(model, st, fields).side_mask)[..., None]
             compiled = False
             for rtol in rtols:
@@ -309,7 +310,7 @@ def mechanics_bench(quick: bool, out: Path, log) -> list:
         sec, (s2, stt) = _timeit(go, reps)
         e = float(_energy(ham, s2, params))
         t2 = tissue.copy()
-        jl.unpack_into(s2, t2)
+        jl.unpack_into(s2.data, t2)
         return sec, e, stt, t2
 
     e0 = float(_energy(ham, jl.pack(start), MechParams()))
@@ -379,17 +380,17 @@ def growth_lag_bench(quick: bool, out: Path, log) -> list:
         key = jax.random.PRNGKey(seed)
         sweeps, t_run = 0, 0.0
         for k in range(n_steps):
-            st = eqx.tree_at(lambda s: s.target_area, st, st.target_area + 5.0)
+            st = eqx.tree_at(lambda s: s.data.target_area, st, st.data.target_area + 5.0)
             t0 = time.perf_counter()
             st, stt = relax(st, ham, params, jax.random.fold_in(key, k), max_sweeps, criterion)
-            jax.block_until_ready(st.pos)
+            jax.block_until_ready(st.data.pos)
             t_run += time.perf_counter() - t0
             sweeps += int(stt.sweeps)
         if final_sweeps:
             st, _ = relax(st, ham, params, jax.random.fold_in(key, n_steps), final_sweeps,
                           "fixed")
         t = base.copy()
-        jl.unpack_into(st, t)
+        jl.unpack_into(st.data, t)
         return t_run, sweeps, float(_energy(ham, st, params)), _stats(t)
 
     # warm-up (compile) once
@@ -446,7 +447,7 @@ def checkerboard_bench(quick: bool, out: Path, log) -> list:
         if mode == "sequential":
             t.colour = np.arange(t.n_nodes, dtype=np.int32)
         st = jl.pack(t)
-        G = int(st.n_colours)
+        G = int(st.graph.n_colours)
         key = jax.random.PRNGKey(0)
         tc = time.perf_counter()
         jax.block_until_ready(relax(st, ham, params, key, sweeps_t, "fixed"))

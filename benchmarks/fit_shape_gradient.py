@@ -53,31 +53,31 @@ def one(cells: int, repeats: int) -> dict:
     def obs(st, pp):
         return _shape.cell_observables(st, solver(st, pp).pos, names)
 
-    target = obs(eqx.tree_at(lambda q: q.target_area, s, s.target_area * 1.01), p)
-    live = s.cell_mask[:, None]
+    target = obs(eqx.tree_at(lambda q: q.data.target_area, s, s.data.target_area * 1.01), p)
+    live = s.graph.cell_mask[:, None]
 
     def loss(pp, ta):
-        o = obs(eqx.tree_at(lambda q: q.target_area, s, ta), pp)
+        o = obs(eqx.tree_at(lambda q: q.data.target_area, s, ta), pp)
         r = jnp.where(live, (o - target) / jnp.where(live, target, 1.0), 0.0)
         return jnp.sum(r * r)
 
     vg = jax.value_and_grad(loss, argnums=(0, 1))
     t0 = time.perf_counter()
-    compiled = jax.jit(vg).lower(p, s.target_area).compile()
+    compiled = jax.jit(vg).lower(p, s.data.target_area).compile()
     compile_s = time.perf_counter() - t0
     mem = compiled.memory_analysis()
     fwd = eqx.filter_jit(solver)
     eq = fwd(s, p)
-    jax.block_until_ready(compiled(p, s.target_area))
+    jax.block_until_ready(compiled(p, s.data.target_area))
     g_times, f_times = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(compiled(p, s.target_area))
+        jax.block_until_ready(compiled(p, s.data.target_area))
         g_times.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         jax.block_until_ready(fwd(s, p).pos)
         f_times.append(time.perf_counter() - t0)
-    (val, (gp, gt)) = compiled(p, s.target_area)
+    (val, (gp, gt)) = compiled(p, s.data.target_area)
     out = {"cells": t.n_cells, "nodes": t.n_nodes, "newton_iterations": int(eq.iterations),
            "converged": bool(eq.converged), "grad_norm": float(eq.grad_norm),
            "energy_start": float(eq.energy_start), "energy": float(eq.energy),

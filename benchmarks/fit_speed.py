@@ -196,8 +196,8 @@ def coverage(n_seeds: int = 20) -> list:
         ch = Chemistry(true_model)
         ch.bind(tissue)
         state = pack(tissue, headroom=1.0)
-        fields = ch.fields(state.cell_mask.shape[0])
-        c, w, t0 = state.chem, state.wall_chem, float(tissue.time)
+        fields = ch.fields(state.graph.cell_mask.shape[0])
+        c, w, t0 = state.data.chem, state.data.wall_chem, float(tissue.time)
         k = list(true_model.cell_chemicals).index(chemical)
         clean = []
         for t1 in times:

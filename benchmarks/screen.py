@@ -308,7 +308,7 @@ def chem_designs(sizes, t1, emit):
             max_steps=4096, throw=False)
         return sol.ys[0][0], sol.stats["num_accepted_steps"]
 
-    y0 = (state.chem, state.wall_chem)
+    y0 = (state.data.chem, state.data.wall_chem)
     row("rhs single", 1, best(jax.jit(loop), ms[0], y0) / K)
     one = integrate(ms[0], state, t1)
     row("solve single", 1, best(lambda m: integrate(m, state, t1).chem, ms[0]),

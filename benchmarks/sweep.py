@@ -88,8 +88,9 @@ def main(argv=None):
                 if scr:
                     from jaxleaf.mechanics.metropolis import max_step, safe_cache
 
-                    cache = safe_cache(state, state.pos, max_step(params.mc_stepsize, "square"))
-                return jax.lax.fori_loop(0, a.sweeps, body, (state.pos, cache))[0]
+                    cache = safe_cache(state, state.data.pos,
+                                   max_step(params.mc_stepsize, "square"))
+                return jax.lax.fori_loop(0, a.sweeps, body, (state.data.pos, cache))[0]
 
             key = jax.random.PRNGKey(0)
             t0 = time.perf_counter()

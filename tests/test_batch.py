@@ -138,7 +138,7 @@ def test_failed_chemistry_member_reported_others_equal_alone():
 def test_member_without_dilution_reference_fails_not_silently_undiluted():
     sims = [scene(CHEM).simulation() for _ in range(2)]
     assert sims[1].chemistry.dilution
-    sims[1].chemistry._ref_area = None  # as if never bound to its initial tissue
+    sims[1].tissue.ref_area = None  # as if never bound to its initial tissue
     b = BatchSimulation(sims)
     b.run(2)
     assert b.status[0].label == "ok"
@@ -188,8 +188,8 @@ for mode in ("vmap", "map"):
                             devices=devs, mode=mode)
         b.run(GROW["run"]["steps"])
         out[mode + " " + name] = {
-            "width": int(b._batch.pos.shape[0]),
-            "shards": len(b._batch.pos.sharding.device_set),
+            "width": int(b._batch.data.pos.shape[0]),
+            "shards": len(b._batch.data.pos.sharding.device_set),
             "status": [st.label for st in b.status],
             "pos": [s.tissue.pos.tolist() for s in b.sims],
             "cells": [s.tissue.n_cells for s in b.sims]}

@@ -60,12 +60,12 @@ def test_steady_state_source_decay_chain(convention):
     chem = Chemistry(m, rd_dt=600.0, rtol=1e-10, atol=1e-12, convention=convention)
     chem.initial_conditions(t, direction=(-1.0, 0.0))
     assert t.cell["source"][0] == 1 and t.cell["source"].sum() == 1
-    s, info = chem.solve(pack(t), step=0)
+    s, info = chem.solve(pack(t), step=0, tissue=t)
     exact = _chain_system(t, D, k, t.cell["source"], physical=convention == "physical")
-    got = np.asarray(s.chem[: t.n_cells, 0])
+    got = np.asarray(s.data.chem[: t.n_cells, 0])
     np.testing.assert_allclose(got, exact, rtol=1e-6)
     assert exact[0] / exact[-1] > 100  # a real gradient, not a flat profile
-    assert float(s.time) == pytest.approx(600.0)
+    assert float(s.data.time) == pytest.approx(600.0)
     assert info["ode_steps"] > 0
 
 
@@ -133,8 +133,8 @@ def test_unbound_chemistry_with_dilution_is_an_error():
     m.initial_conditions(t)
     chem = Chemistry(m, rd_dt=1.0)
     with pytest.raises(ChemistryError, match="step 3.*bind"):
-        chem.solve(pack(t), step=3)
-    Chemistry(m, rd_dt=1.0, dilution=False).solve(pack(t), step=3)  # no reference needed
+        chem.solve(pack(t), step=3, tissue=t)
+    Chemistry(m, rd_dt=1.0, dilution=False).solve(pack(t), step=3, tissue=t)  # no reference needed
 
 
 def test_degenerate_cell_or_wall_is_an_error_naming_it():
@@ -151,7 +151,7 @@ def test_degenerate_cell_or_wall_is_an_error_naming_it():
     t.pos[right, 0] = xs.min()
     t.touch()
     with pytest.raises(ChemistryError) as ei:
-        chem.solve(pack(t), step=7)
+        chem.solve(pack(t), step=7, tissue=t)
     msg = str(ei.value)
     assert "step 7" in msg and "cells [2]" in msg and "non-positive area" in msg
     assert "\n" not in msg
@@ -163,7 +163,7 @@ def test_degenerate_cell_or_wall_is_an_error_naming_it():
     t.pos[shared] = t.pos[shared].mean(axis=0)
     assert np.all(t.areas() > 0)
     with pytest.raises(ChemistryError) as ei:
-        chem.solve(pack(t), step=2)
+        chem.solve(pack(t), step=2, tissue=t)
     msg = str(ei.value)
     assert "step 2" in msg and "(between cells [(0, 1)])" in msg and "zero length" in msg
     assert not bool(integrate(chem.model, pack(t), 1.0).ok)
@@ -183,10 +183,11 @@ def test_pin_conserved_between_membranes_and_cytosol():
     a = t.areas()
 
     def total_pin(s):
-        return float(np.sum(np.asarray(s.chem[: t.n_cells, 1]) * a) + np.sum(s.wall_chem[..., 0]))
+        return float(np.sum(np.asarray(s.data.chem[: t.n_cells, 1]) * a)
+                     + np.sum(s.data.wall_chem[..., 0]))
 
-    s1, _ = chem.solve(s0, 0)
-    assert float(np.sum(s1.wall_chem)) > 0.1  # PIN did move to the membranes
+    s1, _ = chem.solve(s0, 0, tissue=t)
+    assert float(np.sum(s1.data.wall_chem)) > 0.1  # PIN did move to the membranes
     assert total_pin(s1) == pytest.approx(total_pin(s0), rel=1e-10)
 
 
@@ -195,11 +196,11 @@ def test_concentrations_stay_non_negative():
     t = hex_tissue(4, 4, radius=10.0)
     chem = Chemistry(Venation(D=(0.01, 0.0), leaf_tip_source=0.01), rd_dt=200.0)
     chem.initial_conditions(t)
-    s, _ = chem.solve(pack(t), 0)
+    s, _ = chem.solve(pack(t), 0, tissue=t)
     C = t.n_cells
-    assert np.min(np.asarray(s.chem[:C])) >= -1e-12
-    assert np.min(np.asarray(s.wall_chem)) >= -1e-12
-    assert np.max(np.asarray(s.chem[:C, 0])) > 0
+    assert np.min(np.asarray(s.data.chem[:C])) >= -1e-12
+    assert np.min(np.asarray(s.data.wall_chem)) >= -1e-12
+    assert np.max(np.asarray(s.data.chem[:C, 0])) > 0
 
 
 def _small_linear_problem():
@@ -207,7 +208,7 @@ def _small_linear_problem():
     m = Morphogen(D=(1.0,), aux_breakdown=0.5, leaf_tip_source=1.0)
     m.initial_conditions(t, direction=(-1.0, 0.0))
     t.chem[:, 0] = [0.1, 0.4, 0.9, 0.2]
-    fields = {"source": jnp.zeros(pack(t).cell_mask.shape[0]).at[0].set(1.0)}
+    fields = {"source": jnp.zeros(pack(t).graph.cell_mask.shape[0]).at[0].set(1.0)}
     return t, m, pack(t), fields
 
 
@@ -258,7 +259,7 @@ def test_gradient_matches_central_differences():
                                solver="tsit5", max_steps=100)
         return jnp.sum(c[:4, 0] * wts)
 
-    c0 = s.chem
+    c0 = s.data.chem
     gm, gc = eqx.filter_grad(loss)(m, c0), jax.grad(loss, argnums=1)(m, c0)
     h = 1e-6
     for name in ("aux_breakdown", "leaf_tip_source"):
@@ -297,7 +298,7 @@ def test_failed_solve_raises_chemistry_error_naming_step_cells_chemical():
     chem.initial_conditions(t)
     t.chem[4, 0] = 1.0  # blows up at t = 1 in cell 4 only
     with pytest.raises(ChemistryError) as ei:
-        chem.solve(pack(t), step=7)
+        chem.solve(pack(t), step=7, tissue=t)
     msg = str(ei.value)
     assert "step 7" in msg and "[4]" in msg and "'x'" in msg, msg
     assert isinstance(ei.value, SimulationError)
@@ -307,7 +308,7 @@ def test_failed_solve_raises_chemistry_error_naming_step_cells_chemical():
     chem2.initial_conditions(t2)
     t2.chem[0, 0] = 1.0
     with pytest.raises(ChemistryError, match="step 3.*maximum number of solver steps"):
-        chem2.solve(pack(t2), step=3)
+        chem2.solve(pack(t2), step=3, tissue=t2)
 
 
 def test_padded_capacity_does_not_change_the_solution():
@@ -319,33 +320,34 @@ def test_padded_capacity_does_not_change_the_solution():
     s1 = pack(t)
     cap = s1.capacity
     s2 = pack(t, cap._replace(C=4 * cap.C, W=4 * cap.W))
-    assert s2.cell_mask.shape[0] == 4 * s1.cell_mask.shape[0]
-    a, ia = chem.solve(s1, 0)
-    b, ib = chem.solve(s2, 0)
+    assert s2.graph.cell_mask.shape[0] == 4 * s1.graph.cell_mask.shape[0]
+    a, ia = chem.solve(s1, 0, tissue=t)
+    b, ib = chem.solve(s2, 0, tissue=t)
     assert ia["ode_steps"] == ib["ode_steps"]
     C, W = t.n_cells, len(t.topology.wall_keys)
-    np.testing.assert_allclose(a.chem[:C], b.chem[:C], rtol=1e-10, atol=1e-14)
-    np.testing.assert_allclose(a.wall_chem[:W], b.wall_chem[:W], rtol=1e-10, atol=1e-14)
-    assert float(jnp.max(jnp.abs(b.chem[C:]))) == 0.0
+    np.testing.assert_allclose(a.data.chem[:C], b.data.chem[:C], rtol=1e-10, atol=1e-14)
+    np.testing.assert_allclose(a.data.wall_chem[:W], b.data.wall_chem[:W], rtol=1e-10,
+                               atol=1e-14)
+    assert float(jnp.max(jnp.abs(b.data.chem[C:]))) == 0.0
 
 
 def test_changing_a_rate_or_stepping_does_not_recompile(monkeypatch):
     """The growth-loop solve traced once: a new rate (set with ``eqx.tree_at``) and later steps
     reuse it. A fresh jit of the solve's body, wrapped in ``eqx.debug.assert_max_traces``,
     stands in for ``_solve_step``: a second trace raises RuntimeError."""
-    counted = eqx.debug.assert_max_traces(_solver._solve_step_impl, max_traces=1)
+    counted = eqx.debug.assert_max_traces(_solver.chemistry_stage, max_traces=1)
     monkeypatch.setattr(_solver, "_solve_step", eqx.filter_jit(counted))
     t = grid(3, 3, size=10.0)
     m = Morphogen(D=(0.1,))
     chem = Chemistry(m, rd_dt=2.0)
     chem.initial_conditions(t)
     s = pack(t)
-    s, _ = chem.solve(s, 0)
+    s, _ = chem.solve(s, 0, tissue=t)
     assert eqx.debug.get_num_traces(counted) == 1
     chem.model = eqx.tree_at(lambda mm: (mm.D, mm.aux_breakdown), m,
                              (jnp.array([0.3]), jnp.asarray(0.2)))
-    s, _ = chem.solve(s, 1)
-    s, _ = chem.solve(s, 2)
+    s, _ = chem.solve(s, 1, tissue=t)
+    s, _ = chem.solve(s, 2, tissue=t)
     assert eqx.debug.get_num_traces(counted) == 1
 
 
@@ -360,11 +362,11 @@ def test_stiff_solver_selectable():
         chem.initial_conditions(t, direction=(-1.0, 0.0))
         if not ok:
             with pytest.raises(ChemistryError, match="kvaerno5"):
-                chem.solve(pack(t), 0)
+                chem.solve(pack(t), 0, tissue=t)
         else:
-            s, info = chem.solve(pack(t), 0)
+            s, info = chem.solve(pack(t), 0, tissue=t)
             exact = _chain_system(t, 2000.0, 1.0, t.cell["source"])
-            np.testing.assert_allclose(s.chem[:4, 0], exact, rtol=1e-6)
+            np.testing.assert_allclose(s.data.chem[:4, 0], exact, rtol=1e-6)
             assert info["ode_steps"] < 256
 
 

@@ -42,7 +42,7 @@ def setup():
     p = jl.MechParams(lambda_length=100.0, T=1.0)
     t = _tissue()
     s = _relaxed(t, ham, p)  # headroom 1.5: padded nodes, elements, cells and walls
-    assert s.pos.shape[0] > t.n_nodes and s.cell_mask.shape[0] > t.n_cells
+    assert s.data.pos.shape[0] > t.n_nodes and s.graph.cell_mask.shape[0] > t.n_cells
     solver = EquilibriumSolver.for_state(s, ham, gtol=GTOL)
     return dict(ham=ham, p=p, t=t, s=s, solver=solver, fwd=eqx.filter_jit(solver))
 
@@ -64,7 +64,7 @@ def test_polish_is_a_minimum_below_the_metropolis_start(setup):
         dh, acc = max_downhill_move(s, p, ham, eq.pos, jax.random.PRNGKey(5), 20, step)
         assert acc == 0 and dh == 0.0
     # the Metropolis-relaxed start itself is not a minimum: T = 0 sweeps still go downhill
-    dh, acc = max_downhill_move(s, p, ham, s.pos, jax.random.PRNGKey(5), 20)
+    dh, acc = max_downhill_move(s, p, ham, s.data.pos, jax.random.PRNGKey(5), 20)
     assert acc > 0 and dh < 0
 
 
@@ -72,23 +72,24 @@ def test_polish_is_a_minimum_below_the_metropolis_start(setup):
 def test_padding_does_not_change_the_equilibrium(setup):
     """The same start packed without headroom polishes to the same positions and energy."""
     s, p, ham, t = setup["s"], setup["p"], setup["ham"], setup["t"].copy()
-    jl.unpack_into(s, t)
+    jl.unpack_into(s.data, t)
     s1 = jl.pack(t, headroom=1.0)
-    assert s1.pos.shape[0] < s.pos.shape[0]
+    assert s1.data.pos.shape[0] < s.data.pos.shape[0]
     e1 = EquilibriumSolver.for_state(s1, ham, gtol=GTOL)(s1, p)
     e2 = setup["fwd"](s, p)
     n = t.n_nodes
     np.testing.assert_allclose(np.asarray(e1.pos)[:n], np.asarray(e2.pos)[:n], atol=1e-9)
     np.testing.assert_allclose(float(e1.energy), float(e2.energy), rtol=1e-12)
-    assert np.all(np.asarray(e2.pos)[n:] == np.asarray(s.pos)[n:])  # padding untouched
+    assert np.all(np.asarray(e2.pos)[n:] == np.asarray(s.data.pos)[n:])  # padding untouched
 
 
 def _observable_loss(s, rng):
     """A random linear combination of every shape observable (and node positions)."""
-    C, N = s.cell_mask.shape[0], s.pos.shape[0]
+    C, N = s.graph.cell_mask.shape[0], s.data.pos.shape[0]
     w = {k: jnp.asarray(rng.normal(size=C)) for k in _shape.CELL_OBSERVABLES}
-    wc = np.asarray(s.wall_cells)
-    live = np.nonzero(np.asarray(s.wall_mask) & (wc < s.cell_mask.shape[0]).all(1))[0][:6]
+    wc = np.asarray(s.graph.wall_cells)
+    C = s.graph.cell_mask.shape[0]
+    live = np.nonzero(np.asarray(s.graph.wall_mask) & (wc < C).all(1))[0][:6]
     pairs = wc[live]
     idx = _shape.wall_index(s, pairs)
     ww = jnp.asarray(rng.normal(size=len(pairs)))
@@ -110,19 +111,21 @@ def test_gradients_match_central_differences_of_repolished_tissues(setup):
     cell's target area, cell-length weight and target length; padding present, no fixed node
     (the rigid gauge)."""
     s0, p, solver = setup["s"], setup["p"], setup["solver"]
-    s = eqx.tree_at(lambda q: q.pos, s0, setup["fwd"](s0, p).pos)  # polished start
+    s = eqx.tree_at(lambda q: q.data.pos, s0, setup["fwd"](s0, p).pos)  # polished start
     loss = _observable_loss(s, np.random.default_rng(0))
 
     def f(p, cells):
-        st = eqx.tree_at(lambda q: (q.target_area, q.lambda_length, q.target_length), s, cells)
+        st = eqx.tree_at(lambda q: (q.data.target_area, q.data.lambda_length,
+                                    q.data.target_length), s, cells)
         return loss(solver(st, p).pos)
 
-    cells = (s.target_area, s.lambda_length, s.target_length)
+    cells = (s.data.target_area, s.data.lambda_length, s.data.target_length)
     gp, gc = eqx.filter_jit(jax.grad(f, argnums=(0, 1)))(p, cells)
     fwd, loss_j = setup["fwd"], jax.jit(loss)
 
     def f(p, cells):  # noqa: F811  the differences: the fixture's compiled polish, then the loss
-        st = eqx.tree_at(lambda q: (q.target_area, q.lambda_length, q.target_length), s, cells)
+        st = eqx.tree_at(lambda q: (q.data.target_area, q.data.lambda_length,
+                                    q.data.target_length), s, cells)
         return loss_j(fwd(st, p).pos)
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree_util.tree_leaves((gp, gc)))
     for name in ("lambda_length", "rel_perimeter_stiffness", "edge_rest_length", "lambda_area"):
@@ -164,12 +167,12 @@ def test_fixed_nodes_forward_mode_and_node_positions():
         s0 = _relaxed(t, ham, p)
         solver = EquilibriumSolver.for_state(s0, ham, gtol=GTOL)
         assert solver.gauge == ("none" if len(fixed) == 2 else "rotation")
-        s = eqx.tree_at(lambda q: q.pos, s0, eqx.filter_jit(solver)(s0, p).pos)
-        wn = jnp.asarray(np.random.default_rng(1).normal(size=s.pos.shape))
+        s = eqx.tree_at(lambda q: q.data.pos, s0, eqx.filter_jit(solver)(s0, p).pos)
+        wn = jnp.asarray(np.random.default_rng(1).normal(size=s.data.pos.shape))
 
         @eqx.filter_jit
         def f(lam):
-            pp = eqx.tree_at(lambda q: q.lambda_length, p, lam)
+            pp = eqx.tree_at(lambda q: q.data.lambda_length, p, lam)
             return jnp.sum(wn * _shape.node_positions(s, solver(s, pp).pos))
 
         lam = jnp.asarray(100.0)

@@ -175,7 +175,7 @@ def test_history_has_divisions_at_one_capacity(growth):
     _, h, _ = growth["morphogen"]
     assert h.n_cells[0] == 4 and h.n_cells[-1] == 16 and len(set(h.n_cells)) == 3
     shapes = {x.shape[1:] for x in jax.tree.leaves(h.replay.states)}
-    assert h.replay.states.cell_mask.shape == (4, h.capacity)
+    assert h.replay.states.graph.cell_mask.shape == (4, h.capacity)
     assert len(shapes) > 1  # stacked leaves of several kinds, all sharing the leading axis 4
 
 
@@ -369,8 +369,8 @@ def _integrate_clean(model, tissue, times, chemical):
     chem = Chemistry(model)
     chem.bind(tissue)
     state = pack(tissue, headroom=1.0)
-    fields = chem.fields(state.cell_mask.shape[0])
-    c, w, t0 = state.chem, state.wall_chem, float(tissue.time)
+    fields = chem.fields(state.graph.cell_mask.shape[0])
+    c, w, t0 = state.data.chem, state.data.wall_chem, float(tissue.time)
     k = list(model.cell_chemicals).index(chemical)
     out = []
     for t1 in times:

@@ -40,7 +40,7 @@ def _relaxed_tissue(seed=3):
     ham = jl.Hamiltonian.from_names(HAM)
     p = jl.MechParams(lambda_length=TRUE[0], rel_perimeter_stiffness=TRUE[1])
     s, _ = jl.relax(jl.pack(t, headroom=1.0), ham, p, jax.random.PRNGKey(0), 2000)
-    jl.unpack_into(s, t)
+    jl.unpack_into(s.data, t)
     return t, ham, p
 
 

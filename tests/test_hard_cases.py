@@ -49,7 +49,7 @@ def assert_valid(t, chem_tol=None):
 def relax_into(t, params, sweeps=20, criterion="fixed", seed=0, ham=HAM, cap=None):
     s = pack(t, cap)
     s, st = relax(s, ham, params, jax.random.PRNGKey(seed), sweeps, criterion)
-    unpack_into(s, t)
+    unpack_into(s.data, t)
     return st, s.capacity
 
 
@@ -69,7 +69,7 @@ def test_stiff_chemistry_tsit5_step_limit_is_reported():
     chem = Chemistry(m, rd_dt=10.0, solver="tsit5", max_steps=256)
     chem.initial_conditions(t)
     with pytest.raises(ChemistryError) as ei:
-        chem.solve(pack(t), step=4)
+        chem.solve(pack(t), step=4, tissue=t)
     msg = str(ei.value)
     assert "step 4" in msg and "'morphogen'" in msg and "kvaerno5" in msg
     assert "\n" not in msg
@@ -79,8 +79,8 @@ def test_stiff_chemistry_kvaerno5_completes():
     t, m = _stiff_tissue()
     chem = Chemistry(m, rd_dt=10.0, solver="kvaerno5", rtol=1e-6, atol=1e-9, max_steps=256)
     chem.initial_conditions(t)
-    s, info = chem.solve(pack(t), step=0)
-    unpack_into(s, t)
+    s, info = chem.solve(pack(t), step=0, tissue=t)
+    unpack_into(s.data, t)
     assert_valid(t, chem_tol=1e-8)
     c = t.chem[:, 0]
     # Fast diffusion: the tissue is well mixed, and the total is what the source put in.
@@ -248,8 +248,8 @@ def test_near_zero_concentrations_stay_non_negative():
     chem.initial_conditions(t)
     t.chem[:] = 1e-300  # denormal-adjacent
     t.chem[3, 0] = 1e-12
-    s, _ = chem.solve(pack(t), step=0)
-    unpack_into(s, t)
+    s, _ = chem.solve(pack(t), step=0, tissue=t)
+    unpack_into(s.data, t)
     assert_valid(t, chem_tol=1e-12)
 
 
@@ -257,15 +257,15 @@ def test_huge_production_rates_stay_finite_and_non_negative():
     t = jl.hex_tissue(4, 4, radius=10.0)
     chem = Chemistry(Morphogen(leaf_tip_source=1e8, aux_breakdown=1e-3, D=(1.0,)), rd_dt=10.0)
     chem.initial_conditions(t)
-    s, _ = chem.solve(pack(t), step=0)
-    unpack_into(s, t)
+    s, _ = chem.solve(pack(t), step=0, tissue=t)
+    unpack_into(s.data, t)
     assert_valid(t, chem_tol=1e-6)
     assert t.chem.max() > 1e8
     t2 = jl.hex_tissue(3, 3, radius=10.0)
     chem2 = Chemistry(AuxinGrowth(leaf_tip_source=1e6, transport_rate=100.0), rd_dt=10.0)
     chem2.initial_conditions(t2)
-    s2, _ = chem2.solve(pack(t2), step=0)
-    unpack_into(s2, t2)
+    s2, _ = chem2.solve(pack(t2), step=0, tissue=t2)
+    unpack_into(s2.data, t2)
     assert_valid(t2, chem_tol=1e-6)
     assert t2.chem[:, 0].max() > 1e3
 
@@ -444,7 +444,7 @@ def test_division_reusing_an_off_line_node_keeps_daughters_simple():
     assert t.areas().sum() == pytest.approx(a0, rel=1e-12)
     exact = fresh()
     assert divide_cell(exact, 0, 2.7558423228727444, 0.0) is not None
-    np.testing.assert_array_equal(t.pos, exact.pos)
+    np.testing.assert_array_equal(t.pos, exact.data.pos)
     assert t.cells == exact.cells
     # the cut's two end nodes are new nodes on the cut line (no node was reused)
     from jaxleaf.mechanics.topology import division_plan

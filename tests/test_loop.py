@@ -87,4 +87,4 @@ def test_chunk_is_bounded_and_records_are_per_step():
     # without divisions or yielding, 37 steps took two device calls and no repack
     assert sim.n_packs == 1
     assert sim.tissue.cell["target_area"][0] == pytest.approx(
-        pack(jl.one_cell()).target_area[0] + 40.0 * (CHUNK + 5))
+        pack(jl.one_cell()).data.target_area[0] + 40.0 * (CHUNK + 5))

@@ -35,11 +35,11 @@ def test_colour_batch_dH_equals_full_energy_difference(terms):
     ham = jl.Hamiltonian.from_names(terms)
     p = _params(T=1e12, mc_stepsize=1.0)  # accept (almost) every admissible move
     ref = reference_points(s)
-    sums = cell_sums(s, s.pos, ref, moments=ham.needs_moments)
+    sums = cell_sums(s, s.data.pos, ref, moments=ham.needs_moments)
     e0 = ham.energy(s, p)
-    for g in range(int(s.n_colours)):
+    for g in range(int(s.graph.n_colours)):
         key = jax.random.PRNGKey(g)
-        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.pos, ref, sums, g, key)
+        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.data.pos, ref, sums, g, key)
         assert int(nacc) > 0
         e1 = ham.energy(s, p, pos)
         np.testing.assert_allclose(float(dh), float(e1 - e0), rtol=1e-9, atol=1e-9 * abs(float(e0)))
@@ -57,9 +57,9 @@ def test_single_node_dH_equals_energy_difference_for_random_moves(rng):
         t2.node_fixed[v] = False
         s = pack(t2)
         ref = reference_points(s)
-        sums = cell_sums(s, s.pos, ref, moments=True)
+        sums = cell_sums(s, s.data.pos, ref, moments=True)
         g = int(t2.colour[v])
-        pos, _, dh, nacc, nprop = colour_batch(s, ham, p, s.pos, ref, sums, g,
+        pos, _, dh, nacc, nprop = colour_batch(s, ham, p, s.data.pos, ref, sums, g,
                                                jax.random.PRNGKey(trial))
         assert int(nprop) == 1
         diff = ham.energy(s, p, pos) - ham.energy(s, p)
@@ -124,14 +124,14 @@ def test_checkerboard_and_sequential_agree_in_distribution():
     seq = base.copy()
     seq.colour = np.arange(seq.n_nodes, dtype=np.int32)
     s_cb, s_sq = pack(base.copy()), pack(seq)
-    assert int(s_cb.n_colours) < int(s_sq.n_colours) == base.n_nodes
+    assert int(s_cb.graph.n_colours) < int(s_sq.graph.n_colours) == base.n_nodes
     run = jax.jit(jax.vmap(lambda s, k: relax(s, ham, p, k, 40, "fixed")[0], in_axes=(None, 0)))
     keys = jax.random.split(jax.random.PRNGKey(0), 400)
     out = {}
     for name, s in (("cb", s_cb), ("seq", s_sq)):
         fin = run(s, keys)
-        e = jax.vmap(lambda q: ham.energy(s, p, q))(fin.pos)
-        a = jax.vmap(lambda q: cell_areas(s, q)[:4].sum())(fin.pos)
+        e = jax.vmap(lambda q: ham.energy(s, p, q))(fin.data.pos)
+        a = jax.vmap(lambda q: cell_areas(s, q)[:4].sum())(fin.data.pos)
         out[name] = (np.asarray(e), np.asarray(a))
     for i in range(2):
         x, y = out["cb"][i], out["seq"][i]
@@ -146,7 +146,7 @@ def test_moves_never_invert_or_tangle_polygons_at_high_temperature():
     p = _params(T=1e6, mc_stepsize=8.0)  # huge steps, almost everything energetically accepted
     s, st = relax(s, ham, p, jax.random.PRNGKey(0), 30, "fixed")
     assert int(st.accepted) > 0
-    jl.unpack_into(s, t)
+    jl.unpack_into(s.data, t)
     t.validate()
 
 
@@ -156,8 +156,8 @@ def test_fixed_nodes_never_move():
     s = pack(t)
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
     s2, _ = relax(s, ham, _params(T=100.0), jax.random.PRNGKey(0), 10, "fixed")
-    np.testing.assert_array_equal(np.asarray(s2.pos)[: t.n_nodes][::2], t.pos[::2])
-    assert not np.array_equal(np.asarray(s2.pos)[: t.n_nodes], t.pos)
+    np.testing.assert_array_equal(np.asarray(s2.data.pos)[: t.n_nodes][::2], t.pos[::2])
+    assert not np.array_equal(np.asarray(s2.data.pos)[: t.n_nodes], t.pos)
 
 
 def test_relaxation_criteria_and_cap():
@@ -194,9 +194,9 @@ def _uses_cell_length_inputs(fn, s):
     from jax._src.interpreters import partial_eval as pe
 
     def f(tl, ll):
-        return fn(eqx.tree_at(lambda q: (q.target_length, q.lambda_length), s, (tl, ll)))
+        return fn(eqx.tree_at(lambda q: (q.data.target_length, q.data.lambda_length), s, (tl, ll)))
 
-    cj = jax.make_jaxpr(f)(s.target_length, s.lambda_length)
+    cj = jax.make_jaxpr(f)(s.data.target_length, s.data.lambda_length)
     _, used = pe.dce_jaxpr(cj.jaxpr, [True] * len(cj.jaxpr.outvars))
     return used, str(cj).count("sqrt")
 
@@ -219,8 +219,9 @@ def test_term_not_enabled_is_not_in_program():
     assert used == [False, False] and used2 == [True, True]
     assert n_sqrt2 > n_sqrt
     key = jax.random.PRNGKey(0)
-    used, _ = _uses_cell_length_inputs(lambda st: relax(st, ham, p, key, 2, "fixed")[0].pos, s)
-    used2, _ = _uses_cell_length_inputs(lambda st: relax(st, ham2, p, key, 2, "fixed")[0].pos, s)
+    used, _ = _uses_cell_length_inputs(lambda st: relax(st, ham, p, key, 2, "fixed")[0].data.pos, s)
+    used2, _ = _uses_cell_length_inputs(
+        lambda st: relax(st, ham2, p, key, 2, "fixed")[0].data.pos, s)
     assert used == [False, False] and used2 == [True, True]
     with pytest.raises(ValueError, match="unknown energy term"):
         jl.Hamiltonian.from_names(("area", "bending"))
@@ -266,7 +267,7 @@ def test_margin_weight_only_on_outline_elements():
     wall's bottom node, which changes both kinds of element."""
     t = jl.grid(2, 1, size=10.0)
     shared = sorted(set(t.cells[0]) & set(t.cells[1]))
-    assert len(shared) == 2 and np.asarray(pack(t).node_boundary)[shared].all()
+    assert len(shared) == 2 and np.asarray(pack(t).graph.node_boundary)[shared].all()
     L = 3.09017
     ham = jl.Hamiltonian.from_names(("wall_springs",))
     for w in (1.0, 2.0, 3.5):
@@ -281,8 +282,8 @@ def test_margin_weight_only_on_outline_elements():
     s = pack(t2)
     p = _params(rel_perimeter_stiffness=3.5, lambda_length=7.0, T=1e12, mc_stepsize=2.0)
     ref = reference_points(s)
-    sums = cell_sums(s, s.pos, ref, moments=False)
-    pos, _, dh, nacc, nprop = colour_batch(s, ham, p, s.pos, ref, sums, int(t2.colour[bottom]),
+    sums = cell_sums(s, s.data.pos, ref, moments=False)
+    pos, _, dh, nacc, nprop = colour_batch(s, ham, p, s.data.pos, ref, sums, int(t2.colour[bottom]),
                                            jax.random.PRNGKey(1))
     assert int(nprop) == 1 and int(nacc) == 1
     x = np.asarray(pos)[bottom]
@@ -317,12 +318,12 @@ def test_proposal_distributions(proposal):
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
     p = _params(T=1e12, mc_stepsize=r)
     ref = reference_points(s)
-    sums = cell_sums(s, s.pos, ref, moments=False)
+    sums = cell_sums(s, s.data.pos, ref, moments=False)
     g = int(t.colour[0])
 
     def move(key):
-        pos, _, _, nacc, _ = colour_batch(s, ham, p, s.pos, ref, sums, g, key, proposal)
-        return pos[0] - s.pos[0], nacc
+        pos, _, _, nacc, _ = colour_batch(s, ham, p, s.data.pos, ref, sums, g, key, proposal)
+        return pos[0] - s.data.pos[0], nacc
 
     n = 4000
     d, acc = jax.jit(jax.vmap(move))(jax.random.split(jax.random.PRNGKey(2), n))
@@ -346,14 +347,14 @@ def test_float32_relaxation_stays_valid():
     s = pack(t, dtype=jnp.float32)
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
     s2, st = relax(s, ham, _params(), jax.random.PRNGKey(0), 20, "fixed")
-    assert s2.pos.dtype == jnp.float32
-    jl.unpack_into(s2, t)
+    assert s2.data.pos.dtype == jnp.float32
+    jl.unpack_into(s2.data, t)
     t.validate()
 
 
 def _screen_cases():
     tiny = jl.hex_tissue(3, 3, radius=10.0)
-    tiny.pos = tiny.pos * 1e-3
+    tiny.data.pos = tiny.data.pos * 1e-3
     tiny.cell["target_area"] = tiny.areas()
     return {
         # huge steps at high temperature: the exact test rejects many moves
@@ -382,16 +383,16 @@ def test_screened_admissibility_makes_the_exact_tests_decisions(case):
     key = jax.random.PRNGKey(7)
     exact, st_e = relax(s, ham, p, key, 40, "fixed", screen=False)
     screened, st_s = relax(s, ham, p, key, 40, "fixed", screen=True)
-    np.testing.assert_array_equal(np.asarray(exact.pos), np.asarray(screened.pos))
+    np.testing.assert_array_equal(np.asarray(exact.data.pos), np.asarray(screened.data.pos))
     assert int(st_e.accepted) == int(st_s.accepted) > 0
-    risky = int(safe_cache(s, s.pos, max_step(p.mc_stepsize, "square")).n_risky)
+    risky = int(safe_cache(s, s.data.pos, max_step(p.mc_stepsize, "square")).n_risky)
     if case == "tutorial_1b":  # no colour is risky: the test is skipped in all of them
         assert risky == 0
     elif case == "tiny_cells":  # every colour is
-        assert risky == int(s.n_colours)
+        assert risky == int(s.graph.n_colours)
     if case == "huge_steps":  # the exact test did reject: without it the trajectory differs
         unchecked, _ = relax(s, ham, p, key, 40, "fixed", check_simple=False)
-        assert not np.array_equal(np.asarray(unchecked.pos), np.asarray(exact.pos))
+        assert not np.array_equal(np.asarray(unchecked.data.pos), np.asarray(exact.data.pos))
 
 
 def test_segment_distance_against_dense_sampling(rng):

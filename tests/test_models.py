@@ -25,19 +25,19 @@ def test_morphogen_three_zones_ordered_by_distance_from_source():
     m = Morphogen(D=(0.5,), aux_breakdown=0.05, leaf_tip_source=1.0, theta1=1.0, theta2=0.05)
     chem = Chemistry(m, rd_dt=400.0)
     chem.initial_conditions(t, direction=(-1.0, 0.0))
-    s, _ = chem.solve(pack(t), 0)
+    s, _ = chem.solve(pack(t), 0, tissue=t)
     src = int(np.argmax(t.cell["source"]))
     dist = np.linalg.norm(cell_centroids_host(t) - cell_centroids_host(t)[src], axis=1)
-    zones = np.asarray(m.zones(s.chem))[: t.n_cells]
+    zones = np.asarray(m.zones(s.data.chem))[: t.n_cells]
     order = np.argsort(dist)
     assert set(zones.tolist()) == {0, 1, 2}
     assert np.all(np.diff(zones[order]) <= 0), zones[order]  # 2 ... 1 ... 0 outward
-    C = s.cell_mask.shape[0]
+    C = s.graph.cell_mask.shape[0]
     big = jnp.full(C, 3.0 * t.base_area)
     hk = m.housekeeping(s, big, jnp.asarray(t.base_area))
     n = t.n_cells
     np.testing.assert_array_equal(np.asarray(hk.divide[:n]), zones == 2)
-    grew = np.asarray(hk.target_area[:n] - s.target_area[:n]) > 0
+    grew = np.asarray(hk.target_area[:n] - s.data.target_area[:n]) > 0
     np.testing.assert_array_equal(grew, zones >= 1)
     assert not np.any(np.asarray(hk.divide[n:]))
 
@@ -170,8 +170,8 @@ def test_venation_rhs_is_tutorial5_by_hand_on_four_cells(tutorial):
     t = _tutorial_tissue()
     s = pack(t)
     keys = t.topology.wall_keys
-    wc = np.asarray(s.wall_cells)[: len(keys)]
-    C = s.cell_mask.shape[0]
+    wc = np.asarray(s.graph.wall_cells)[: len(keys)]
+    C = s.graph.cell_mask.shape[0]
     assert [(int(a), int(b) if b < C else -1) for a, b in wc] == [k[:2] for k in keys]
     react, amount, dw = _tutorial5_by_hand(t, p)
     assert np.all(np.abs(amount) > 1e-6)  # every term is exercised
@@ -220,7 +220,7 @@ def test_venation_growth_and_division_are_tutorial5():
     t = _tutorial_tissue(2)
     m = Venation()
     s = pack(t)
-    areas = jnp.asarray(np.r_[t.areas(), np.zeros(s.cell_mask.shape[0] - 4)])
+    areas = jnp.asarray(np.r_[t.areas(), np.zeros(s.graph.cell_mask.shape[0] - 4)])
     areas = areas.at[1].set(2.01 * t.base_area)
     hk = m.housekeeping(s, areas, jnp.asarray(t.base_area))
     a = t.chem[:, 0]
@@ -254,10 +254,10 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
     m = Venation(D=(0.1, 0.0), leaf_tip_source=0.01, aux_breakdown=1e-4)
     chem = Chemistry(m, rd_dt=1000.0)
     chem.initial_conditions(t, n_source_walls=2)
-    s, _ = chem.solve(pack(t), 0)
+    s, _ = chem.solve(pack(t), 0, tissue=t)
     C = t.n_cells
-    aux = np.asarray(s.chem[:C, 0])
-    w = np.asarray(s.wall_chem[..., 0])
+    aux = np.asarray(s.data.chem[:C, 0])
+    w = np.asarray(s.data.wall_chem[..., 0])
     sources = {k[0] for k, v in t.wall_type.items() if v == WALL_SOURCE}
     assert sources
     best, total = {}, np.zeros(C)
@@ -277,7 +277,7 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
     # Membrane turnover (k2 = 0.3) is fast against the auxin changes, so each membrane sits at
     # its quasi-steady state P_ij = k1 P_i R(c_j) / ((km + P_i) k2): within a cell P_ij / R(c_j)
     # is one number for all its walls (and margin membranes, R(0) = 0, are empty).
-    pin = np.asarray(s.chem[:C, 1])
+    pin = np.asarray(s.data.chem[:C, 1])
     ratio = {}
     for wi, (a, b, _) in enumerate(t.topology.wall_keys):
         for side, cell, nb in ((0, a, b), (1, b, a)):
@@ -321,19 +321,19 @@ def test_leaf_venation_conserves_auxin_and_pin_in_a_closed_patch():
     chem = Chemistry(m, rd_dt=200.0, rtol=1e-10, atol=1e-13)
     chem.bind(t)
     s0 = pack(t)
-    s1, info = chem.solve(s0, 0)
+    s1, info = chem.solve(s0, 0, tissue=t)
     assert info["ode_steps"] > 0
     C, a = t.n_cells, t.areas()
 
     def amounts(s):
-        c = np.asarray(s.chem[:C])
+        c = np.asarray(s.data.chem[:C])
         return (float(np.sum(c[:, 0] * a)),
-                float(np.sum(c[:, 1] * a) + np.sum(np.asarray(s.wall_chem[..., 0]))))
+                float(np.sum(c[:, 1] * a) + np.sum(np.asarray(s.data.wall_chem[..., 0]))))
 
     aux0, pin0 = amounts(s0)
     aux1, pin1 = amounts(s1)
-    assert float(np.sum(s1.wall_chem)) > 10.0  # PIN did move to the membranes (measured 47)
-    assert np.ptp(np.asarray(s1.chem[:C, 0]) - t.chem[:, 0]) > 1e-2  # auxin did move
+    assert float(np.sum(s1.data.wall_chem)) > 10.0  # PIN did move to the membranes (measured 47)
+    assert np.ptp(np.asarray(s1.data.chem[:C, 0]) - t.chem[:, 0]) > 1e-2  # auxin did move
     assert aux1 == pytest.approx(aux0, rel=1e-9) and pin1 == pytest.approx(pin0, rel=1e-9)
 
 
@@ -365,7 +365,7 @@ def test_leaf_venation_van3_is_a_bistable_switch():
     cell = make_context(m, s).cell
 
     def dv(v, a):
-        c = jnp.zeros((s.cell_mask.shape[0], 4)).at[:, 0].set(a).at[:, 3].set(v)
+        c = jnp.zeros((s.graph.cell_mask.shape[0], 4)).at[:, 0].set(a).at[:, 3].set(v)
         return float(m.cell_dynamics(c, cell)[0, 3])
 
     v_hi, v_lo = (1 + np.sqrt(0.6)) / 2, (1 - np.sqrt(0.6)) / 2
@@ -386,15 +386,15 @@ def test_leaf_venation_sink_walls_draw_pin_and_drain_auxin():
     t.chem[:, 0] = 1.0
     t.chem[:, 1] = 1.0
     chem = Chemistry(m, rd_dt=100.0, convention="virtualleaf")
-    s1, ok = chem.solve(pack(t), 0)
+    s1, ok = chem.solve(pack(t), 0, tissue=t)
     assert bool(ok)
-    w = np.asarray(s1.wall_chem[..., 0])
+    w = np.asarray(s1.data.wall_chem[..., 0])
     keys = t.topology.wall_keys
     margin = [i for i, k in enumerate(keys) if k[1] == -1]
     i_sink = keys.index(sink[0])
     assert w[i_sink, 0] > 1e-3 and all(w[i, 0] == 0.0 for i in margin if i != i_sink)
     c = sink[0][0]
-    assert float(s1.chem[c, 0]) < 1.0
+    assert float(s1.data.chem[c, 0]) < 1.0
 
 
 # ---------------------------------------------------------------------- auxin growth (Fig. 5)
@@ -626,7 +626,7 @@ def test_meinhardt_reaction_rates_are_virtualleafs_and_H_zero_is_an_error():
     chem = Chemistry(m, rd_dt=5.0)
     chem.bind(t)
     with pytest.raises(ChemistryError) as ei:
-        chem.solve(pack(t), step=5)
+        chem.solve(pack(t), step=5, tissue=t)
     msg = str(ei.value)
     assert "step 5" in msg and "non-finite" in msg and "cells [2]" in msg
 
@@ -674,7 +674,7 @@ def _meinhardt_file_course(convention, t_end=1000.0, dt=10.0, homogeneous=False)
     else:
         name_chemicals(t, m.cell_chemicals, m.wall_chemicals)
     s = pack(t)
-    chem, out = s.chem, []
+    chem, out = s.data.chem, []
     for k in range(int(t_end / dt)):
         sol = integrate(m, s, (k + 1) * dt, t0=k * dt, chem=chem, convention=convention,
                         rtol=1e-6, atol=1e-12)
@@ -719,11 +719,11 @@ def test_meinhardt_growth_switch_is_virtualleafs():
     t.chem = np.array([[0.0, 0, 1, 0.4], [0.0, 0, 1, 1.3], [0.7, 0, 1, 0.2], [0.49, 0, 1, 0.9]])
     t.chem_names = Meinhardt.cell_chemicals
     s = pack(t)
-    a = jnp.zeros(s.cell_mask.shape[0])
+    a = jnp.zeros(s.graph.cell_mask.shape[0])
     for limit, want in ((4.0, [0.6, 0.0, 0.25, 0.1]), (5.0, [1.0] * 4), (0.0, [1.0] * 4)):
         m = Meinhardt(constituous_expansion_limit=limit)
         hk = m.housekeeping(s, a, jnp.asarray(t.base_area))
-        np.testing.assert_allclose(np.asarray(hk.target_area - s.target_area)[:4], want,
+        np.testing.assert_allclose(np.asarray(hk.target_area - s.data.target_area)[:4], want,
                                    rtol=1e-12)
     assert np.asarray(hk.cell_type)[:4].tolist() == [0, 0, 1, 0]
 
@@ -785,8 +785,8 @@ def test_turing_pattern_forms_from_a_small_perturbation():
     A0 = t.chem[:, 0].copy()
     cv0 = A0.std() / A0.mean()
     assert 0 < cv0 < 0.01
-    s, _ = chem.solve(pack(t), 0)
-    A = np.asarray(s.chem[: t.n_cells, 0])
+    s, _ = chem.solve(pack(t), 0, tissue=t)
+    A = np.asarray(s.data.chem[: t.n_cells, 0])
     assert A.std() / A.mean() > 100 * cv0
     nb = cell_neighbours(t)
     peaks = [i for i in range(t.n_cells) if all(A[i] > A[j] for j in nb[i])]

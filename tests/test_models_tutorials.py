@@ -50,7 +50,7 @@ def _run(name, sets=()):
 
 def _hk(model, t, areas):
     s = pack(t)
-    a = np.zeros(s.cell_mask.shape[0])
+    a = np.zeros(s.graph.cell_mask.shape[0])
     a[: t.n_cells] = areas
     hk = model.housekeeping(s, jnp.asarray(a), jnp.asarray(t.base_area))
     return s, hk
@@ -72,8 +72,8 @@ def test_tutorial0_changes_nothing():
     Tutorial0().initial_conditions(t)
     assert t.chem.shape == (6, 0)
     s, hk = _hk(Tutorial0(), t, np.full(6, 10 * t.base_area))
-    np.testing.assert_array_equal(np.asarray(hk.target_area), np.asarray(s.target_area))
-    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.cell_type))
+    np.testing.assert_array_equal(np.asarray(hk.target_area), np.asarray(s.data.target_area))
+    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.data.cell_type))
     assert not np.asarray(hk.divide).any()
 
 
@@ -92,7 +92,7 @@ def test_tutorial1a_grows_every_cell_and_never_divides():
     s, hk = _hk(m, t, np.array([1.0, 2.5, 10.0, 100.0, 0.5, 3.0]) * t.base_area)
     ta = np.asarray(hk.target_area)
     np.testing.assert_allclose(ta[:6], t.cell["target_area"] + 5.0, rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(ta[6:], np.asarray(s.target_area)[6:])
+    np.testing.assert_array_equal(ta[6:], np.asarray(s.data.target_area)[6:])
     assert not np.asarray(hk.divide).any()
 
 
@@ -103,7 +103,7 @@ def test_tutorial1d_is_tutorial1b_and_colours_by_relative_area():
     areas = np.array([1.0, 1.8, 1.81, 2.0, 2.01, 3.0]) * t.base_area
     _, hk = _hk(Tutorial1D(), t, areas)
     s = pack(t)
-    a = np.zeros(s.cell_mask.shape[0])
+    a = np.zeros(s.graph.cell_mask.shape[0])
     a[:6] = areas
     ref = ConstantGrowth(cell_expansion_rate=5.0, rel_cell_div_threshold=2.0)(
         s, jnp.asarray(a), jnp.asarray(t.base_area))
@@ -151,8 +151,8 @@ def test_tutorial1c_stiffness_follows_each_ring_and_shows_in_the_state():
             assert t.elements[(a, b)][0] == want[i]  # bit for bit
     assert _cpp_ring(10)[9] != 2.9  # the accumulation is not 2 + 0.1 * 9 in floating point
     s = pack(t)
-    np.testing.assert_array_equal(np.asarray(s.he_stiffness)[:M], stiff)
-    assert np.isnan(np.asarray(s.he_stiffness)[M:]).all()
+    np.testing.assert_array_equal(np.asarray(s.data.he_stiffness)[:M], stiff)
+    assert np.isnan(np.asarray(s.data.he_stiffness)[M:]).all()
     # the two sides of an internal wall carry different values in general
     topo = t.topology
     twin = topo.he_twin
@@ -238,7 +238,7 @@ def test_my_model_grows_only_cell_i1():
     want = t.cell["target_area"].copy()
     want[4] += 10.0
     np.testing.assert_allclose(np.asarray(hk.target_area)[:9], want, rtol=0, atol=1e-12)
-    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.cell_type))
+    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.data.cell_type))
     assert not np.asarray(hk.divide).any()
 
 
@@ -248,14 +248,14 @@ def test_my_model_switches_at_ten_base_areas_to_randomnumber():
     leaves no growing cell; a new i1 above the old one grows in the same step."""
     t, m = _bubble_tissue(4)
     s = pack(t)
-    C = s.cell_mask.shape[0]
+    C = s.graph.cell_mask.shape[0]
     a = np.zeros(C)
     a[:9] = t.base_area
     a[4] = 10.01 * t.base_area
     hk_fn = jax.jit(lambda st, a, b: m.housekeeping(st, a, b))
     seen = []
     for step in range(300):
-        st = eqx.tree_at(lambda x: x.step, s, jnp.asarray(step, s.step.dtype))
+        st = eqx.tree_at(lambda x: x.data.step, s, jnp.asarray(step, s.data.step.dtype))
         hk = hk_fn(st, jnp.asarray(a), jnp.asarray(t.base_area))
         ta = np.asarray(hk.target_area)
         ct = np.asarray(hk.cell_type)[:9]

@@ -48,7 +48,7 @@ def test_lateral_root_housekeeping_is_the_plugins():
     t = _founder_tissue(types, c0)
     m = LateralRoot.from_params({"cell_expansion_rate": 20.0, "rel_cell_div_threshold": 2.0})
     s = pack(t)
-    C = s.cell_mask.shape[0]
+    C = s.graph.cell_mask.shape[0]
     base = t.base_area  # 100: the mean area of the 10 x 10 cells
     a = np.zeros(C)
     a[:6] = np.array([2.01, 5.0, 1.99, 5.0, 5.0, 5.0]) * base
@@ -57,7 +57,7 @@ def test_lateral_root_housekeeping_is_the_plugins():
     np.testing.assert_allclose(np.asarray(hk.target_area)[:6], want_ta, rtol=0, atol=1e-12)
     assert np.asarray(hk.divide)[:6].tolist() == [True, False, False, False, False, False]
     assert not np.asarray(hk.divide)[6:].any()  # padding
-    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.cell_type))
+    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.data.cell_type))
     # SetCellColor: red (1) active founders, green (2) inactive founders, blue (0) the rest
     assert lateral_root_colour(t).tolist() == [1, 2, 1, 2, 2, 0]
 
@@ -163,10 +163,10 @@ def test_cell_types_changes_nothing_and_colours_as_the_plugin():
     assert t.chem.shape == (12, 0) and m.cell_chemicals == ()
     t.cell["cell_type"] = np.arange(12, dtype=np.int32)
     s = pack(t)
-    a = jnp.full(s.cell_mask.shape, 10.0 * t.base_area)
+    a = jnp.full(s.graph.cell_mask.shape, 10.0 * t.base_area)
     hk = m.housekeeping(s, a, jnp.asarray(t.base_area))
-    np.testing.assert_array_equal(np.asarray(hk.target_area), np.asarray(s.target_area))
-    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.cell_type))
+    np.testing.assert_array_equal(np.asarray(hk.target_area), np.asarray(s.data.target_area))
+    np.testing.assert_array_equal(np.asarray(hk.cell_type), np.asarray(s.data.cell_type))
     assert not np.asarray(hk.divide).any()
     # CellTypes.cpp SetCellColor, copied by hand
     cpp = {0: (255, 0, 0), 1: (0, 255, 0), 2: (0, 0, 255), 3: (255, 255, 0), 4: (255, 0, 255),

@@ -111,8 +111,8 @@ def _walk(tissue, T, step, sweeps, seeds, lambda_length, gap_seeds=None):
     batch = jax.jit(lambda pos, sums, ref, g, dx, u: colour_batch(
         s, ham, p, pos, ref, sums, g, None, draws=(dx, u))[:2])
     N = tissue.n_nodes
-    cn = np.asarray(s.colour_nodes)
-    G, S = int(s.n_colours), cn.shape[1]
+    cn = np.asarray(s.graph.colour_nodes)
+    G, S = int(s.graph.n_colours), cn.shape[1]
     on_outline = set(tissue.topology.outline.tolist())
     slots = [[k for k in range(S) if cn[g, k] < N and int(cn[g, k]) in on_outline]
              for g in range(G)]
@@ -120,7 +120,7 @@ def _walk(tissue, T, step, sweeps, seeds, lambda_length, gap_seeds=None):
     rng = np.random.default_rng(0)
     gaps, fires, proposals = [], 0, 0
     for run in range(seeds):
-        pos = s.pos
+        pos = s.data.pos
         for _ in range(sweeps):
             ref = reference_points(s, pos)
             sums = cell_sums(s, pos, ref, moments=False)

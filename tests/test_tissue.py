@@ -214,11 +214,11 @@ def test_packed_state_keeps_walls_split_at_a_break():
         t.wall_state[k] = np.array([[i], [100.0 + i]])
     s = pack(t)
     W = len(keys)
-    assert int(np.asarray(s.wall_mask).sum()) == W
-    he_wall = np.asarray(s.he_wall)[: len(t.topology.he_node)]
+    assert int(np.asarray(s.graph.wall_mask).sum()) == W
+    he_wall = np.asarray(s.graph.he_wall)[: len(t.topology.he_node)]
     assert np.array_equal(he_wall, t.topology.he_wall)
     a, b = keys.index((0, 1, 0)), keys.index((0, 1, 1))
-    assert np.asarray(s.wall_chem)[a, 0, 0] == a and np.asarray(s.wall_chem)[b, 0, 0] == b
-    s = eqx.tree_at(lambda s: s.wall_chem, s, s.wall_chem * 2)
-    unpack_into(s, t)
+    assert np.asarray(s.data.wall_chem)[a, 0, 0] == a and np.asarray(s.data.wall_chem)[b, 0, 0] == b
+    s = eqx.tree_at(lambda s: s.data.wall_chem, s, s.data.wall_chem * 2)
+    unpack_into(s.data, t)
     assert t.wall_state[(0, 1, 1)].tolist() == [[2.0 * b], [2.0 * (100.0 + b)]]

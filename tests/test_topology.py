@@ -128,7 +128,7 @@ def test_random_divisions_keep_tissue_valid():
             s = pack(t, cap)
             cap = s.capacity
             s, _ = relax(s, ham, p, jax.random.PRNGKey(i), 3, "fixed")
-            jl.unpack_into(s, t)
+            jl.unpack_into(s.data, t)
             t.validate()
         assert i < 2000
     assert t.n_cells == 516

@@ -42,14 +42,15 @@ def test_colour_batch_dH_equals_full_energy_difference(terms):
     t.cell["target_length"] = np.full(t.n_cells, 25.0)
     _with_elements(t)
     s = pack(t)
-    assert np.isfinite(np.asarray(s.he_stiffness)).sum() > 10
+    assert np.isfinite(np.asarray(s.data.he_stiffness)).sum() > 10
     ham = jl.Hamiltonian.from_names(terms)
     p = _params(T=1e12, mc_stepsize=1.0)
     ref = reference_points(s)
-    sums = cell_sums(s, s.pos, ref, moments=ham.needs_moments)
+    sums = cell_sums(s, s.data.pos, ref, moments=ham.needs_moments)
     e0 = ham.energy(s, p)
-    for g in range(int(s.n_colours)):
-        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.pos, ref, sums, g, jax.random.PRNGKey(g))
+    for g in range(int(s.graph.n_colours)):
+        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.data.pos, ref, sums, g,
+                                           jax.random.PRNGKey(g))
         assert int(nacc) > 0
         e1 = ham.energy(s, p, pos)
         np.testing.assert_allclose(float(dh), float(e1 - e0), rtol=1e-9,
@@ -67,8 +68,8 @@ def test_single_node_dH_for_random_moves(rng):
         t2.node_fixed[v] = False
         s = pack(t2)
         ref = reference_points(s)
-        sums = cell_sums(s, s.pos, ref)
-        pos, _, dh, _, nprop = colour_batch(s, ham, p, s.pos, ref, sums, int(t2.colour[v]),
+        sums = cell_sums(s, s.data.pos, ref)
+        pos, _, dh, _, nprop = colour_batch(s, ham, p, s.data.pos, ref, sums, int(t2.colour[v]),
                                             jax.random.PRNGKey(trial))
         assert int(nprop) == 1
         diff = ham.energy(s, p, pos) - ham.energy(s, p)
@@ -137,7 +138,7 @@ def test_relaxed_single_cell_matches_analytic_balance():
     assert l_eq < 1.15 * 6.0  # no plastic growth at the balance
     assert 300 < expect < target
     assert a == pytest.approx(expect, rel=2e-3)
-    np.testing.assert_array_equal(np.asarray(s.he_base_length)[:M], 6.0)
+    np.testing.assert_array_equal(np.asarray(s.data.he_base_length)[:M], 6.0)
 
 
 def test_plastic_update():
@@ -157,14 +158,15 @@ def test_plastic_update():
     # relax applies it before every sweep: with (almost) no moves, after one sweep
     s1, _ = relax(s, jl.Hamiltonian.from_names(("area", "wall_elements")), _params(T=0.0,
                   mc_stepsize=1e-9), jax.random.PRNGKey(0), 1, "fixed")
-    np.testing.assert_allclose(np.asarray(s1.he_base_length)[:M], expect, rtol=1e-9)
+    np.testing.assert_allclose(np.asarray(s1.data.he_base_length)[:M], expect, rtol=1e-9)
     # not carried where no term reads the elements
     s2, _ = relax(s, jl.Hamiltonian.from_names(("area", "wall_springs")), p,
                   jax.random.PRNGKey(0), 1, "fixed")
-    np.testing.assert_array_equal(np.asarray(s2.he_base_length), np.asarray(s.he_base_length))
+    np.testing.assert_array_equal(np.asarray(s2.data.he_base_length),
+                                  np.asarray(s.data.he_base_length))
     # and back to the host
     t1 = t.copy()
-    unpack_into(s1, t1)
+    unpack_into(s1.data, t1)
     np.testing.assert_allclose(t1.element_arrays()[1], expect, rtol=1e-9)
 
 
@@ -178,7 +180,7 @@ def test_padding_does_not_change_energy_or_plastic_update():
     m = len(t.topology.he_node)
     np.testing.assert_array_equal(np.asarray(plastic_base_length(s1, p))[:m],
                                   np.asarray(plastic_base_length(s2, p))[:m])
-    g = jax.grad(lambda x: ham.energy(s2, p, x))(s2.pos)
+    g = jax.grad(lambda x: ham.energy(s2, p, x))(s2.data.pos)
     assert np.all(np.isfinite(np.asarray(g)))
 
 

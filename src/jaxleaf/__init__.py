@@ -17,8 +17,8 @@ Public surface (everything else is private and may change; ``jaxleaf.__all__`` l
   :class:`TissueError`, :class:`SimulationError` (and its :class:`ChemistryError`),
   :class:`SceneError`, :class:`LeafMLError`, :class:`SnapshotError`, :class:`ConvertError`,
   :class:`FitError`, :class:`ScreenError`;
-- tissues: :class:`Tissue` (host, numpy), :class:`TissueState` (padded device pytree), ``pack``,
-  ``unpack_into``, constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``,
+- tissues: :class:`Tissue` (host, numpy), :class:`TissueState` (padded device pytree, the pair of
+  :class:`Graph`, the topology, and :class:`Data`, the dynamic arrays), ``pack``, ``unpack_into``, constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``,
   ``random_tissue``;
 - scenes: ``load_scene``, :class:`Scene`, ``run``, :class:`Result`, ``stats``;
 - mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`,
@@ -63,7 +63,8 @@ from .mechanics.simulate import Simulation as Simulation, SimulationError as Sim
 from .mechanics.simulate import TopologyOptions as TopologyOptions
 from .io.snapshot import SnapshotError as SnapshotError
 from .io.snapshot import read_snapshot as read_snapshot, write_snapshot as write_snapshot
-from .tissue.packing import Capacity as Capacity, TissueState as TissueState, pack as pack
+from .tissue.packing import Capacity as Capacity, Data as Data, Graph as Graph
+from .tissue.packing import TissueState as TissueState, pack as pack
 from .tissue.packing import unpack_into as unpack_into
 from .tissue.tissue import Tissue as Tissue, TissueError as TissueError
 from .scene.runner import Result as Result, run as run

@@ -17,9 +17,9 @@ from ..tissue.packing import TissueState
 
 def _degenerate_geometry(state: TissueState) -> str:
     """'' or a description of the live cells with area <= 0 and live walls of length <= 0."""
-    cm = np.asarray(state.cell_mask)
+    cm = np.asarray(state.graph.cell_mask)
     a = np.asarray(cell_areas(state))
-    wm = np.asarray(state.wall_mask)
+    wm = np.asarray(state.graph.wall_mask)
     ln = np.asarray(wall_lengths(state))
     C = cm.shape[0]
     out = []
@@ -29,7 +29,7 @@ def _degenerate_geometry(state: TissueState) -> str:
                    f"{[float(f'{x:.3g}') for x in a[cells[:10]]]}")
     walls = np.nonzero(wm & ~(ln > 0))[0]
     if walls.size:
-        wc = np.asarray(state.wall_cells)
+        wc = np.asarray(state.graph.wall_cells)
         pairs = [(int(wc[w, 0]), int(wc[w, 1]) if wc[w, 1] < C else -1) for w in walls[:10]]
         out.append(f"walls {walls[:10].tolist()} (between cells {pairs}) have zero length")
     return "; ".join(out)

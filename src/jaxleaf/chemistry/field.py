@@ -41,27 +41,29 @@ def _safe_inv(x, ok):
 
 def make_context(model: AbstractModel, state: TissueState, fields: dict | None = None) -> Context:
     """Geometry and views of a (relaxed) state; ``fields`` the model's padded ``cell_fields``."""
-    C = state.cell_mask.shape[0]
-    dt = state.pos.dtype
+    C = state.graph.cell_mask.shape[0]
+    dt = state.data.pos.dtype
     areas = cell_areas(state)
     lengths = wall_lengths(state)
-    boundary = jax.ops.segment_sum((state.he_margin & state.he_mask).astype(jnp.int32),
-                                   state.he_cell, C) > 0
+    boundary = jax.ops.segment_sum((state.graph.he_margin & state.graph.he_mask).astype(jnp.int32),
+                                   state.graph.he_cell, C) > 0
     fields = dict(fields or {})
     for f in model.cell_fields:
         if f not in fields:
             raise ChemistryError(f"model {model.name!r} needs the per-cell field {f!r}: call "
                                  f"Chemistry.initial_conditions(tissue) or Chemistry.bind(tissue)")
-        fields[f] = jnp.where(state.cell_mask, jnp.asarray(fields[f], dt), 0.0)
-    cm = state.cell_mask
-    cell = CellView(area=jnp.where(cm, areas, 0.0), cell_type=state.cell_type,
-                    boundary=boundary & cm, mask=cm, target_area=state.target_area, fields=fields)
-    wc = state.wall_cells
-    live = (wc < C) & state.wall_mask[:, None]
-    wall = WallView(length=jnp.where(state.wall_mask, lengths, 0.0),
-                    inv_length=_safe_inv(lengths, state.wall_mask), wall_type=state.wall_type,
+        fields[f] = jnp.where(state.graph.cell_mask, jnp.asarray(fields[f], dt), 0.0)
+    cm = state.graph.cell_mask
+    cell = CellView(area=jnp.where(cm, areas, 0.0), cell_type=state.data.cell_type,
+                    boundary=boundary & cm, mask=cm, target_area=state.data.target_area,
+                    fields=fields)
+    wc = state.graph.wall_cells
+    live = (wc < C) & state.graph.wall_mask[:, None]
+    wall = WallView(length=jnp.where(state.graph.wall_mask, lengths, 0.0),
+                    inv_length=_safe_inv(lengths, state.graph.wall_mask),
+                    wall_type=state.graph.wall_type,
                     internal=live[:, 0] & live[:, 1], margin=live[:, 0] & ~live[:, 1],
-                    mask=state.wall_mask)
+                    mask=state.graph.wall_mask)
     return Context(cell=cell, wall=wall, wall_cells=wc, side_mask=live,
                    inv_area=_safe_inv(areas, cm))
 

@@ -179,12 +179,13 @@ def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None
     """
     cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol), max_steps=int(max_steps),
                        convention=convention, fixed=fixed_dt is not None)
-    chem = state.chem if chem is None else chem
-    wall_chem = state.wall_chem if wall_chem is None else wall_chem
-    dt = state.pos.dtype
+    chem = state.data.chem if chem is None else chem
+    wall_chem = state.data.wall_chem if wall_chem is None else wall_chem
+    dt = state.data.pos.dtype
     h = fixed_dt if fixed_dt is not None else dt0
     h = None if h is None else jnp.asarray(h, dt)
-    return _integrate_jit(canonical_model(model, state.pos.dtype), state, fields, chem, wall_chem,
+    return _integrate_jit(canonical_model(model, state.data.pos.dtype), state, fields, chem,
+                          wall_chem,
                           jnp.asarray(t0, dt),
                           jnp.asarray(t1, dt), h, cfg)
 
@@ -204,7 +205,7 @@ def rates(model: AbstractModel, state: TissueState, fields: dict | None = None,
 @eqx.filter_jit
 def _rates_jit(model, state, fields, convention):
     ctx = make_context(model, state, fields)
-    return VectorField(convention)(0.0, (state.chem, state.wall_chem), (model, ctx))
+    return VectorField(convention)(0.0, (state.data.chem, state.data.wall_chem), (model, ctx))
 
 
 __all__ = ["CONVENTIONS", "SOLVERS", "SolverConfig", "ChemSolution", "MaskedRMSNorm",

@@ -19,11 +19,15 @@ area (cell values are then per-cell amounts and a big cell changes as fast as a 
 Growth dilutes: with ``dilution=True`` (the default in the physical convention) the concentrations
 are rescaled at the start of each solve by ``reference_area / area_now``, so amounts are carried
 through relaxation and divisions (daughters share the parent's amount by area). The reference is
-each cell's area when its concentrations were last set: the bound tissue's areas at
+each cell's area when its concentrations were last set: the tissue's areas at
 :meth:`Chemistry.bind` (the initial state, e.g. a LeafML file's geometry with its stored
 concentrations), then the areas of each solve, split between daughters at divisions. So the
 amounts ``sum(c * area)`` of the initial tissue are what the first solve starts from: the first
-relaxation's area change is diluted like every later one.
+relaxation's area change is diluted like every later one. The reference is run state, not
+chemistry state: it lives in the tissue (``Tissue.ref_area``) and in the packed data
+(``Data.ref_area``); :func:`chemistry_stage` returns it updated, and the host topology update
+(``Simulation.update_topology``) splits it at divisions
+(:func:`jaxleaf.tissue.tissue.split_reference_areas`), as it remaps the wall-side amounts.
 
 Geometry (areas, wall lengths) is taken from the relaxed state and held constant over a solve.
 Solver: diffrax, Tsit5 (default) / Dopri5 / Dopri8 / Kvaerno5 (stiff) with a PID controller whose
@@ -32,8 +36,9 @@ shared/JAX-NOTES.md); padded entries have zero derivative. A failed solve (max s
 values) raises :class:`ChemistryError` naming the step, the cells and the chemical; NaNs are never
 repaired silently (a VirtualLeaf defect).
 
-This module is the growth-loop stage, :class:`Chemistry` (dilution, the per-step solve, failure
-diagnosis); the vector field is :mod:`jaxleaf.chemistry.field`, the diffrax solve and the pure API
+This module is the growth-loop stage: :func:`chemistry_stage`, the pure per-step solve with
+dilution, and :class:`Chemistry`, its configuration and host side (checks, the model's per-cell
+fields, failure diagnosis; it keeps no tissue); the vector field is :mod:`jaxleaf.chemistry.field`, the diffrax solve and the pure API
 :mod:`jaxleaf.chemistry.ode`, the errors :mod:`jaxleaf.chemistry.errors`. Their names are
 re-exported here, so ``from jaxleaf.chemistry.solver import integrate`` keeps working.
 """
@@ -46,7 +51,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..models._base import AbstractModel
-from ..tissue.packing import TissueState
+from ..tissue.packing import Data, Graph, TissueState
 from ..tissue.tissue import Tissue
 from .errors import ChemistryError as ChemistryError
 from .errors import _degenerate_geometry as _degenerate_geometry
@@ -73,29 +78,75 @@ from .ode import solve_raw as solve_raw
 
 
 # ---------------------------------------------------------------------- the growth-loop stage
-def _solve_step_impl(model, state, fields, ref_area, cfg, rd_dt, dt0):
-    """One growth step's solve over ``rd_dt`` from ``state.time``, the concentrations first
-    diluted by ``ref_area / area`` (physical convention); returns ``(ChemSolution, diluted chem
-    (C, n_chem), areas (C,))``. Jitted as :func:`_solve_step`; kept unjitted here so a test can
-    wrap it in ``eqx.debug.assert_max_traces`` to check that stepping does not retrace."""
+def chemistry_stage(model, graph: Graph, data: Data, fields: dict, cfg: SolverConfig, rd_dt, dt0,
+                    dilution: bool):
+    """One growth step's reaction-transport solve, a pure function: ``(model, graph, data)`` (and
+    the model's per-cell ``fields``, ``(C,)`` arrays by name) to new data.
+
+    The concentrations are first diluted by ``data.ref_area / area`` (``dilution``, physical
+    convention; zeros in ``ref_area`` leave a cell undiluted), then integrated over ``rd_dt``
+    from ``data.time`` on the (relaxed, frozen) geometry of ``data.pos``.
+
+    Returns ``(new_data, sol, chem0)``: the data with the solution's chemicals and wall-side
+    values, ``time + rd_dt`` and (``dilution``) the areas of this solve as the next reference;
+    the :class:`ChemSolution` (``ok`` says whether it can be used: a caller must check it) and
+    the diluted starting chemicals ``(C, n_chem)`` (for a failure's diagnosis). Jitted as
+    :func:`_solve_step`; kept unjitted so a test can wrap it in ``eqx.debug.assert_max_traces``
+    to check that stepping does not retrace.
+    """
+    state = TissueState(graph, data)
     ctx = make_context(model, state, fields)
-    chem = state.chem
+    chem = data.chem
     if cfg.convention == "physical":
         # Dilution by growth: carry amounts, not concentrations, through relaxation/divisions.
+        ref_area = data.ref_area if dilution else jnp.zeros_like(data.ref_area)
         a = ctx.cell.area
         ok = (ref_area > 0) & (a > 0)
         ratio = jnp.where(ok, ref_area / jnp.where(ok, a, 1.0), 1.0)
         chem = jnp.where(ctx.cell.mask[:, None], chem * ratio[:, None], chem)
-    t0 = state.time
-    sol = _diffeqsolve(model, ctx, (chem, state.wall_chem), t0, t0 + rd_dt, cfg, dt0)
-    return sol, chem, ctx.cell.area
+    t0 = data.time
+    sol = _diffeqsolve(model, ctx, (chem, data.wall_chem), t0, t0 + rd_dt, cfg, dt0)
+    # (areas of padding cells are 0 in ctx.cell.area, as pack pads ref_area)
+    ref = ctx.cell.area.astype(data.ref_area.dtype) if dilution else data.ref_area
+    new = eqx.tree_at(lambda d: (d.chem, d.wall_chem, d.time, d.ref_area), data,
+                      (sol.chem, sol.wall_chem, data.time + rd_dt, ref))
+    return new, sol, chem
 
 
-_solve_step = eqx.filter_jit(_solve_step_impl)
+_solve_step = eqx.filter_jit(chemistry_stage)
+
+
+def cell_fields(model: AbstractModel, tissue: Tissue | None, C: int) -> dict:
+    """The model's per-cell fields (``model.cell_fields``, ``Tissue.cell[name]``) padded to
+    capacity ``C``: ``{name: (C,)}``; zeros for a field the tissue lacks."""
+    out = {}
+    for f in model.cell_fields:
+        if tissue is None:
+            raise ChemistryError(f"model {model.name!r} reads the per-cell field {f!r}: pass the "
+                                 "tissue to Chemistry.solve (a Simulation does)")
+        v = np.zeros(C)
+        src = np.asarray(tissue.cell.get(f, np.zeros(tissue.n_cells)), float)
+        v[: len(src)] = src
+        out[f] = jnp.asarray(v)
+    return out
+
+
+def check_reference(ref_area, n_live: int, step: int) -> None:
+    """Raise :class:`ChemistryError` when the dilution reference areas of the ``n_live`` live
+    cells (``(C,)`` host array, :attr:`Data.ref_area`) are unset (NaN): no silent fallback to "no
+    dilution", which would lose the amounts of the first relaxation."""
+    if np.isnan(np.asarray(ref_area)[:n_live]).any():
+        raise ChemistryError(f"chemistry solve at step {step}: no dilution reference areas; "
+                             "call Chemistry.bind(tissue) (or initial_conditions) on the "
+                             "initial tissue before packing it")
 
 
 class Chemistry:
-    """The chemistry stage of a :class:`jaxleaf.mechanics.simulate.Simulation`.
+    """The chemistry stage of a :class:`jaxleaf.mechanics.simulate.Simulation`: configuration
+    (model, solver options) and the host side of :func:`chemistry_stage` (checks, the model's
+    per-cell fields, a failure's diagnosis). It keeps no tissue or run state: the dilution
+    reference areas live in the tissue (:attr:`Tissue.ref_area`) and the packed
+    :class:`jaxleaf.tissue.packing.Data`.
 
     Args:
         model: a model (:mod:`jaxleaf.models`).
@@ -109,8 +160,8 @@ class Chemistry:
         dt0: first step (``None``: chosen by diffrax).
 
     Use ``chemistry.initial_conditions(tissue)`` (or ``bind(tissue)`` for a tissue that already has
-    its chemicals) before the run: it also binds the host tissue whose per-cell model fields
-    (e.g. "source") are read at each solve.
+    its chemicals) before packing the tissue (before building the Simulation): it sets the
+    tissue's dilution reference areas.
     """
 
     #: Names accepted by :meth:`from_params` (VirtualLeaf's, plus jaxleaf's solver options).
@@ -129,8 +180,6 @@ class Chemistry:
         self.dilution = (convention == "physical") if dilution is None else bool(dilution)
         if self.dilution and convention != "physical":
             raise ValueError("dilution needs convention='physical'")
-        self._tissue = None
-        self._ref_area = None  # host (C,) areas at the last solve, carried across divisions
 
     @classmethod
     def from_params(cls, model: AbstractModel, params: dict) -> Chemistry:
@@ -152,13 +201,12 @@ class Chemistry:
         return self.model.housekeeping
 
     def bind(self, tissue: Tissue) -> None:
-        """Remember the host tissue (modified in place by the Simulation) for the model's
-        per-cell fields, and take its cell areas as the dilution reference: the tissue's
-        concentrations are read as amounts ``c * area`` at *this* geometry, so bind the tissue
-        in the state its chemicals describe (a Simulation is then built on it, as
-        :meth:`jaxleaf.Scene.simulation` does)."""
-        self._tissue = tissue
-        self._ref_area = (np.asarray(tissue.areas(), float).copy() if self.dilution else None)
+        """Take the tissue's cell areas as its dilution reference (:attr:`Tissue.ref_area`; with
+        dilution only): the tissue's concentrations are read as amounts ``c * area`` at *this*
+        geometry, so bind the tissue in the state its chemicals describe, before it is packed
+        (a Simulation is then built on it, as :meth:`jaxleaf.Scene.simulation` does)."""
+        if self.dilution:
+            tissue.ref_area = np.asarray(tissue.areas(), float).copy()
 
     def initial_conditions(self, tissue: Tissue, seed: int = 0, **kw) -> Tissue:
         """``model.initial_conditions(tissue, seed, **kw)``, then :meth:`bind`."""
@@ -166,90 +214,55 @@ class Chemistry:
         self.bind(tissue)
         return tissue
 
-    def fields(self, C: int) -> dict:
-        """The model's per-cell fields from the bound tissue, padded to capacity ``C``."""
-        out = {}
-        for f in self.model.cell_fields:
-            if self._tissue is None:
-                raise ChemistryError(f"model {self.model.name!r} reads the per-cell field {f!r}: "
-                                     "call Chemistry.initial_conditions(tissue) or bind(tissue)")
-            v = np.zeros(C)
-            src = np.asarray(self._tissue.cell.get(f, np.zeros(self._tissue.n_cells)), float)
-            v[: len(src)] = src
-            out[f] = jnp.asarray(v)
-        return out
+    def fields(self, tissue: Tissue | None, C: int) -> dict:
+        """The model's per-cell fields from ``tissue``, padded to capacity ``C``
+        (:func:`cell_fields`)."""
+        return cell_fields(self.model, tissue, C)
 
     def on_divide(self, tissue: Tissue, divisions: list) -> None:
-        """After host divisions: split the dilution reference areas of parents between daughters
-        (by their current areas), then let the model distribute chemicals/fields."""
-        self._tissue = tissue
-        if self._ref_area is not None and len(self._ref_area) + len(divisions) != tissue.n_cells:
-            raise ChemistryError(f"on_divide: {len(divisions)} divisions of "
-                                 f"{len(self._ref_area)} cells do not give the tissue's "
-                                 f"{tissue.n_cells} cells (dilution reference areas lost)")
-        if self._ref_area is not None:
-            ref = list(self._ref_area)
-            areas = tissue.areas()
-            for d in divisions:
-                p, q = d.parent, d.daughter
-                tot = areas[p] + areas[q]
-                r = ref[p]
-                ref[p] = r * areas[p] / tot
-                ref.append(r * areas[q] / tot)
-            self._ref_area = np.asarray(ref)
+        """After host divisions (the dilution reference areas were split by
+        :func:`jaxleaf.tissue.tissue.split_reference_areas`): let the model distribute
+        chemicals/fields."""
         self.model.on_divide(tissue, divisions)
 
     # ------------------------------------------------------------------ device side
-    def dilution_reference(self, C: int, n_live: int, step: int) -> np.ndarray:
-        """``(C,)`` the cell areas of the last solve (or of the bound tissue) that this solve's
-        dilution is relative to (zeros without dilution); raises :class:`ChemistryError`
-        when they are missing or do not match the ``n_live`` cells."""
-        ref = np.zeros(C)
-        if self.dilution:
-            # No silent fallback to "no dilution": without the reference the amounts of the
-            # first relaxation (or of cells added behind on_divide's back) would be lost.
-            if self._ref_area is None:
-                raise ChemistryError(f"chemistry solve at step {step}: no dilution reference "
-                                     "areas; call Chemistry.bind(tissue) (or "
-                                     "initial_conditions) on the initial tissue before the run")
-            if len(self._ref_area) != n_live:
-                raise ChemistryError(f"chemistry solve at step {step}: {n_live} live cells but "
-                                     f"{len(self._ref_area)} dilution reference areas (cells "
-                                     "were added without Chemistry.on_divide)")
-            ref[:n_live] = self._ref_area
-        return ref
-
-    def solve(self, state: TissueState, step: int):
-        """Integrate over ``rd_dt`` from ``state.time``; returns ``(state, info)``.
+    def solve(self, state: TissueState, step: int, tissue: Tissue | None = None):
+        """Integrate over ``rd_dt`` from ``state.data.time`` (:func:`chemistry_stage`); returns
+        ``(state, info)``. ``tissue``: the host tissue the state was packed from, for the model's
+        per-cell fields and the chemical names of a failure (needed only by a model with
+        ``cell_fields``).
 
         Raises ChemistryError (naming step, cells, chemical) if the solve fails.
         """
-        C = state.cell_mask.shape[0]
-        n_live = int(np.sum(np.asarray(state.cell_mask)))
-        ref = self.dilution_reference(C, n_live, step)
-        fields = self.fields(C)
-        dt = state.pos.dtype
-        sol, chem0, areas = _solve_step(canonical_model(self.model, state.pos.dtype), state, fields,
-                                        jnp.asarray(ref, dt), self.cfg,
-                                        jnp.asarray(self.rd_dt, dt),
-                                        None if self.dt0 is None else jnp.asarray(self.dt0, dt))
-        if not bool(sol.ok):
-            state0 = eqx.tree_at(lambda s: s.chem, state, chem0)
-            raise ChemistryError(self._diagnose(state0, fields, sol, step))
+        g, d = state.graph, state.data
+        C = g.cell_mask.shape[0]
+        n_live = int(np.sum(np.asarray(g.cell_mask)))
         if self.dilution:
-            self._ref_area = np.asarray(areas[:n_live], float).copy()
-        state = eqx.tree_at(lambda s: (s.chem, s.wall_chem, s.time), state,
-                            (sol.chem, sol.wall_chem, state.time + self.rd_dt))
-        return state, {"ode_steps": int(sol.num_steps), "ode_rejected": int(sol.num_rejected)}
+            check_reference(d.ref_area, n_live, step)
+        fields = self.fields(tissue, C)
+        dt = d.pos.dtype
+        new, sol, chem0 = _solve_step(canonical_model(self.model, dt), g, d, fields, self.cfg,
+                                      jnp.asarray(self.rd_dt, dt),
+                                      None if self.dt0 is None else jnp.asarray(self.dt0, dt),
+                                      self.dilution)
+        if not bool(sol.ok):
+            state0 = eqx.tree_at(lambda s: s.data.chem, state, chem0)
+            raise ChemistryError(self.diagnose(state0, fields, sol, step, tissue))
+        return (TissueState(g, new),
+                {"ode_steps": int(sol.num_steps), "ode_rejected": int(sol.num_rejected)})
 
-    def _diagnose(self, state, fields, sol, step) -> str:
-        names = (self._tissue.chem_names if self._tissue is not None
-                 and len(self._tissue.chem_names) == state.chem.shape[1]
+    def diagnose(self, state: TissueState, fields: dict, sol, step: int,
+                 tissue: Tissue | None = None) -> str:
+        """The message of a failed solve: the step, the reason, the cells and chemicals (names
+        from ``tissue`` if given, else the model's); ``state`` holds the diluted start."""
+        names = (tissue.chem_names if tissue is not None
+                 and len(tissue.chem_names) == state.data.chem.shape[1]
                  else self.model.cell_chemicals)
-        n_live = int(np.sum(np.asarray(state.cell_mask)))
+        n_live = int(np.sum(np.asarray(state.graph.cell_mask)))
         geo = _degenerate_geometry(state)
         if geo:
-            return (f"chemistry solve failed at step {step} (t = {float(state.time):g}): {geo}; "
+            return (f"chemistry solve failed at step {step} (t = {float(state.data.time):g}): "
+                    f"{geo}; "
                     "the fluxes of such a cell or wall are undefined (1 / area, 1 / length)")
         reason = diffrax.RESULTS[sol.result] if not bool(sol.result == diffrax.RESULTS.successful) \
             else "non-finite values"
@@ -262,7 +275,7 @@ class Chemistry:
         else:
             dc, _ = rates(self.model, state, fields, self.cfg.convention)
             dc = np.asarray(dc[:n_live])
-            c0 = np.asarray(state.chem[:n_live])
+            c0 = np.asarray(state.data.chem[:n_live])
             bad = ~np.isfinite(dc)
             if bad.any():
                 cells, chems = np.nonzero(bad)
@@ -276,11 +289,12 @@ class Chemistry:
         cells_u = list(dict.fromkeys(int(x) for x in cells))[:10]
         chem_u = list(dict.fromkeys(names[int(j)] if int(j) < len(names) else str(int(j))
                                     for j in chems))
-        return (f"chemistry solve failed at step {step} (t = {float(state.time):g} .. "
-                f"{float(state.time) + self.rd_dt:g}): {reason}; {what} in cells {cells_u}, "
+        return (f"chemistry solve failed at step {step} (t = {float(state.data.time):g} .. "
+                f"{float(state.data.time) + self.rd_dt:g}): {reason}; {what} in cells {cells_u}, "
                 f"chemical {', '.join(repr(c) for c in chem_u)}. Try solver='kvaerno5' (stiff), a "
                 f"larger max_steps (now {self.cfg.max_steps}) or a smaller rd_dt.")
 
 
-__all__ = ["Chemistry", "ChemistryError", "ChemSolution", "SolverConfig", "integrate",
+__all__ = ["Chemistry", "chemistry_stage", "cell_fields", "check_reference", "ChemistryError",
+           "ChemSolution", "SolverConfig", "integrate",
            "solve_chemistry", "rates", "make_context", "MaskedRMSNorm", "VectorField"]

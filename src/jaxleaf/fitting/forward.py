@@ -31,7 +31,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..chemistry.solver import Chemistry, SolverConfig, canonical_model, make_context, solve_raw
+from ..chemistry.solver import (
+    Chemistry,
+    SolverConfig,
+    canonical_model,
+    check_reference,
+    make_context,
+    solve_raw,
+)
 from ..mechanics.topology import wall_ancestry
 from ..models._base import AbstractModel
 from ..tissue.packing import TissueState, pack
@@ -106,7 +113,7 @@ class Replay(eqx.Module):
             with jax.named_scope("fit.division_map"):
                 ext = jnp.concatenate([c, jnp.zeros((1, n), c.dtype)], axis=0)
                 c = ext[parent] * ratio[:, None]
-                c = jnp.where(st.cell_mask[:, None], c, 0.0)
+                c = jnp.where(st.graph.cell_mask[:, None], c, 0.0)
                 W, _, nw = w.shape
                 wext = jnp.concatenate([w.reshape(W * 2, nw), jnp.zeros((1, nw), w.dtype)])
                 w = jnp.sum(wext[widx] * ww[..., None], axis=-2)
@@ -162,22 +169,25 @@ class _Recorder:
     def housekeeping(self):
         return self.inner.housekeeping
 
-    def solve(self, state, step):
+    def solve(self, state, step, tissue):
         inner = self.inner
-        t = inner._tissue
-        n, C = t.n_cells, state.cell_mask.shape[0]
-        ref = inner.dilution_reference(n, n, step)  # raises as the solve would
+        t = tissue
+        n, C = t.n_cells, state.graph.cell_mask.shape[0]
+        ref = np.zeros(n)
+        if inner.dilution:
+            ref = np.array(state.data.ref_area, np.float64)[:n]
+            check_reference(ref, n, step)  # raises as the solve would
         copy = t.copy()
-        copy.pos = np.array(state.pos, np.float64)[: t.n_nodes]
-        copy.cell["target_area"] = np.array(state.target_area, np.float64)[:n]
-        fields = {k: np.asarray(v)[:n].copy() for k, v in inner.fields(C).items()}
+        copy.pos = np.array(state.data.pos, np.float64)[: t.n_nodes]
+        copy.cell["target_area"] = np.array(state.data.target_area, np.float64)[:n]
+        fields = {k: np.asarray(v)[:n].copy() for k, v in inner.fields(t, C).items()}
         W = len(t.topology.wall_keys)
-        rec = dict(tissue=copy, topo=t.topology, ref=ref, fields=fields, t0=float(state.time),
-                   chem_start=np.array(state.chem)[:n], wall_start=np.array(state.wall_chem)[:W],
-                   divisions=[])
-        new_state, info = inner.solve(state, step)
-        rec["t1"] = float(new_state.time)
-        rec["chem_end"] = np.array(new_state.chem)[:n]
+        rec = dict(tissue=copy, topo=t.topology, ref=ref, fields=fields,
+                   t0=float(state.data.time), chem_start=np.array(state.data.chem)[:n],
+                   wall_start=np.array(state.data.wall_chem)[:W], divisions=[])
+        new_state, info = inner.solve(state, step, tissue)
+        rec["t1"] = float(new_state.data.time)
+        rec["chem_end"] = np.array(new_state.data.chem)[:n]
         self.records.append(rec)
         return new_state, info
 

@@ -107,15 +107,13 @@ def _source_and_targets(model, tissue_or_history, data, chemistry, fields, t0, c
     if times.size and times[0] < t0 - 1e-12 * max(1.0, abs(t0)):
         raise FitError(f"data time {times[0]:g} is before the start time t0 = {t0:g}", "data")
     state = pack(t, headroom=1.0) if capacity is None else pack(t, capacity)
-    C = state.cell_mask.shape[0]
+    C = state.graph.cell_mask.shape[0]
     if fields is None:
-        chemistry = chemistry or Chemistry(model)
-        chemistry.bind(t)
-        fields = chemistry.fields(C)
+        fields = (chemistry or Chemistry(model)).fields(t, C)
     tg = build_targets(cols, chem_names, times, [t.n_cells] * len(times), C,
                        lambda k: centroids(t))
     src = FixedTissue(state=state, fields={k: jnp.asarray(v) for k, v in fields.items()},
-                      chem0=state.chem, wall0=state.wall_chem, t0=jnp.asarray(t0, float),
+                      chem0=state.data.chem, wall0=state.data.wall_chem, t0=jnp.asarray(t0, float),
                       ts=jnp.asarray(times, float))
     return src, tg
 

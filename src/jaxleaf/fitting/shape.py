@@ -79,7 +79,7 @@ class ShapeModel(eqx.Module):
 
 class ShapeSource(eqx.Module):
     """Forward model of a shape fit: ``predict(model) -> (pred (1, C, K), ok)``, the named
-    observables at the equilibrium polished from ``state.pos`` (``ok``: the polish reached
+    observables at the equilibrium polished from ``state.data.pos`` (``ok``: the polish reached
     ``gtol`` on admissible cells and everything is finite)."""
 
     state: TissueState
@@ -157,13 +157,13 @@ def shape_setup(tissue, data, params, bounds=None, *, mech: MechParams | None = 
     cols = read_shape_data(data)
     observables = observables_of(cols)
     state = pack(tissue, headroom=1.0)
-    C = state.cell_mask.shape[0]
+    C = state.graph.cell_mask.shape[0]
     tg = build_targets(cols, observables, np.zeros(1), [tissue.n_cells], C,
                        lambda k: centroids(tissue))
     if gtol is None:
         from ..mechanics.equilibrium import _grad, split_theta
 
-        g0 = float(jnp.max(jnp.abs(_grad(ham, state, split_theta(state, mech), state.pos))))
+        g0 = float(jnp.max(jnp.abs(_grad(ham, state, split_theta(state, mech), state.data.pos))))
         gtol = EQUILIBRIUM_RTOL * max(g0, 1.0)
     solver = EquilibriumSolver.for_state(state, ham, gtol=float(gtol))
     model = ShapeModel.from_params(mech, observables)

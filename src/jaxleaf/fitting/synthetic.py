@@ -54,9 +54,8 @@ def synthetic_columns(model: AbstractModel, tissue_or_history, times, *, chemica
         cfg = cfg or _solver_cfg(chemistry, None, None, None, None, None)
         state = pack(t, headroom=1.0)  # a fixed tissue: no padding headroom
         chemistry = chemistry or Chemistry(model)
-        chemistry.bind(t)
-        src = FixedTissue(state=state, fields=chemistry.fields(state.cell_mask.shape[0]),
-                          chem0=state.chem, wall0=state.wall_chem,
+        src = FixedTissue(state=state, fields=chemistry.fields(t, state.graph.cell_mask.shape[0]),
+                          chem0=state.data.chem, wall0=state.data.wall_chem,
                           t0=jnp.asarray(float(t.time if t0 is None else t0)),
                           ts=jnp.asarray(times))
         pred, ok = _predict_jit(model, src, cfg, "recursive")

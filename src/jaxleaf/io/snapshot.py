@@ -259,7 +259,7 @@ def read_snapshot(path, with_extra: bool = False):
         colour=z["node_colour"].astype(np.int32),
         wall_break=wall_break.astype(bool),
     )
-    t._topo = topo
+    t.set_topology(topo)
     if "element_stiffness" in z or "element_base_length" in z:
         M = len(flat)
         es = z.get("element_stiffness", np.full(M, np.nan))

@@ -75,7 +75,6 @@ from .batch_members import (
     OK,
     RUNNING,
     MemberStatus,
-    _HostView,
     _signature,
     host_step,
     sync_member,
@@ -156,6 +155,12 @@ class BatchSimulation:
         return len(self.sims)
 
     @property
+    def member_mesh(self):
+        """The members' layout over the devices (``put`` places a stacked tree, ``mesh`` is the
+        jax mesh or ``None``)."""
+        return self._mesh
+
+    @property
     def running(self) -> list:
         return [m for m, st in enumerate(self.status) if st.status == RUNNING]
 
@@ -170,7 +175,9 @@ class BatchSimulation:
         if st.status == RUNNING:
             st.status, st.message = status, message
 
-    def _stacked(self, what: str, build: Callable):
+    def stacked(self, what: str, build: Callable):
+        """``build()`` (a stacked pytree of the current slots' members), placed on the devices
+        and cached per ``(what, slots)``."""
         key = (what, self._slots)
         if key not in self._cache:
             if len(self._cache) > 32:
@@ -251,28 +258,22 @@ class BatchSimulation:
         if self.has_chemistry:
             batch = chemistry_step(self, batch, slots, first, run, bad, infos)
         if self.has_housekeeping and not (in_loop and self.mechanics is not None):
-            rules = self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
+            rules = self.stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
             bases = jnp.asarray(np.array([s.tissue.base_area for s in sims], self.dtype))
             batch, divide = _housekeep_batch(put(rules), put(batch), put(bases))
             divide = np.asarray(divide)
         self._batch = batch
-        fetch = [batch.pos, batch.chem, batch.target_area, batch.time, batch.cell_type,
-                 batch.he_stiffness, batch.he_base_length]
-        if self.sims[run[0]].tissue.n_wall_chem:
-            fetch.append(batch.wall_chem)
-        host = jax.device_get(fetch)
-        wall_chem = host[7] if len(host) > 7 else np.zeros((len(slots), 0))
+        host = jax.device_get(batch.data)  # one fetch of every member's data, as numpy
         out, changed_rows = {}, {}
         regrow = False
         for m in run:
             if m in bad:
                 continue
             j = first[m]
-            view = _HostView(host[0][j], host[1][j], host[2][j], wall_chem[j], host[3][j],
-                             host[5][j], host[6][j])
+            view = jax.tree.map(lambda x: x[j], host)  # member m's Data (numpy)
             try:
                 n_done = len(stats[m]) if stats is not None else 1
-                recs, new_state = host_step(self, m, view, host[4][j],
+                recs, new_state = host_step(self, m, view,
                                                   None if divide is None else divide[j], n_done)
             except Exception as e:  # noqa: BLE001  (one member's failure freezes it only)
                 msg = str(e).splitlines()[0] if str(e) else type(e).__name__
@@ -295,7 +296,7 @@ class BatchSimulation:
         # step and time of every row (a repacked row carries them already)
         tt = np.array([self.sims[m].tissue.time for m in slots], np.dtype(self.dtype))
         st_ = np.array([self.sims[m].tissue.step for m in slots], np.int32)
-        self._batch = eqx.tree_at(lambda s: (s.step, s.time), self._batch,
+        self._batch = eqx.tree_at(lambda s: (s.data.step, s.data.time), self._batch,
                                   tuple(jax.device_put((st_, tt), self._placement)))
         if regrow:
             self._rebuild()
@@ -320,9 +321,9 @@ class BatchSimulation:
         sims = [self.sims[m] for m in slots]
         put = self._mesh.put
         dt = np.dtype(self.dtype)
-        params = self._stacked("params", lambda: stack_trees([s.params for s in sims]))
-        keys = self._stacked("keys", lambda: jnp.stack([self._base_keys[m] for m in slots]))
-        rules = (self._stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
+        params = self.stacked("params", lambda: stack_trees([s.params for s in sims]))
+        keys = self.stacked("keys", lambda: jnp.stack([self._base_keys[m] for m in slots]))
+        rules = (self.stacked("rules", lambda: stack_trees([s.housekeeping for s in sims]))
                  if in_loop else None)
         opts, thr = loop_args(sims[0])
         yt = np.array([thr * float(s.params.edge_rest_length) for s in sims], dt)
@@ -348,10 +349,10 @@ class BatchSimulation:
                                  np.int32(mo.min_sweeps), put(jnp.asarray(yt)), put(parts),
                                  opts=tuple(sorted(opts.items())), mode=self.mode,
                                  mesh=self._mesh.mesh)
-            batch = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), batch,
+            batch = eqx.tree_at(lambda s: (s.data.pos, s.data.target_area, s.data.cell_type), batch,
                                 (out.pos, out.target_area, out.cell_type))
             if out.base_length is not None:  # wall elements grew plastically
-                batch = eqx.tree_at(lambda s: s.he_base_length, batch, out.base_length)
+                batch = eqx.tree_at(lambda s: s.data.he_base_length, batch, out.base_length)
             h = jax.device_get((out.reason, out.n_steps, out.sweeps, out.proposals,
                                 out.accepted, out.hit_cap, out.partial))
             reason, nst, sw, pr, ac, cap, part_h = h

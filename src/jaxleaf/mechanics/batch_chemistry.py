@@ -18,62 +18,57 @@ from .batch_members import FAILED
 # ----------------------------------------------------------------------------- batch steps
 def chemistry_step(bs, batch, slots, first, run, bad, infos):
     """The chemistry solve of one batch step (:meth:`jaxleaf.BatchSimulation.step`, ``bs``) for
-    the members in ``slots``: per-member dilution references and fields as
-    :meth:`Chemistry.solve` computes them, one batched solve, and a failed member frozen with
-    its diagnosis. Returns the batch with the new chemicals and times."""
-    from ..chemistry.solver import ChemistryError, canonical_model
+    the members in ``slots``: :func:`jaxleaf.chemistry.solver.chemistry_stage` vmapped over the
+    stacked (graph, data), with the checks and fields of :meth:`Chemistry.solve` per member, and
+    a failed member frozen with its diagnosis. Returns the batch with the new data (chemicals,
+    times, dilution reference areas)."""
+    from ..chemistry.solver import ChemistryError, canonical_model, check_reference
 
     chems = [bs.sims[m].chemistry for m in slots]
     c0 = chems[0]
     C = bs.capacity.C
     dt = np.dtype(bs.dtype)
-    models = bs._stacked("models",
+    models = bs.stacked("models",
                            lambda: stack_trees([canonical_model(c.model) for c in chems]))
-    n_live = [int(bs.sims[m].tissue.n_cells) for m in slots]
-    refs, fields = [], []
-    for m, c, n in zip(slots, chems, n_live):  # as Chemistry.solve computes them
-        try:
-            ref = c.dilution_reference(C, n, bs.sims[m].tissue.step)
-        except ChemistryError as e:  # no silent "no dilution": the member fails
-            if m in run and m not in bad:
-                bs.freeze(m, FAILED, f"ChemistryError: {e}")
-                bad.add(m)
-            ref = np.zeros(C)
-        refs.append(ref.astype(dt))
-        fields.append({k: np.asarray(v) for k, v in c.fields(C).items()})
+    refs = np.asarray(batch.data.ref_area) if c0.dilution else None
+    fields = []
+    for j, m in enumerate(slots):  # as Chemistry.solve checks them
+        t = bs.sims[m].tissue
+        if refs is not None:
+            try:
+                check_reference(refs[j], t.n_cells, t.step)
+            except ChemistryError as e:  # no silent "no dilution": the member fails
+                if m in run and m not in bad:
+                    bs.freeze(m, FAILED, f"ChemistryError: {e}")
+                    bad.add(m)
+        fields.append({k: np.asarray(v) for k, v in c0.fields(t, C).items()})
     fields = {k: jnp.asarray(np.stack([f[k] for f in fields])) for k in fields[0]}
     rd = jnp.asarray(np.array([c.rd_dt for c in chems], dt))
     dt0 = None if c0.dt0 is None else jnp.asarray(c0.dt0, dt)
     with jax.named_scope("chemistry"):
-        put = bs._mesh.put
-        sol, chem0, areas = _solve_batch(put(models), put(batch), put(fields),
-                                         put(jnp.asarray(np.stack(refs))), c0.cfg, put(rd),
-                                         dt0, bs.mode, bs._mesh.mesh)
+        put = bs.member_mesh.put
+        data, sol, chem0 = _solve_batch(put(models), put(batch), put(fields), c0.cfg, put(rd),
+                                        dt0, c0.dilution, bs.mode, bs.member_mesh.mesh)
     ok = np.asarray(sol.ok)
     nsteps, nrej = np.asarray(sol.num_steps), np.asarray(sol.num_rejected)
-    areas_h = np.asarray(areas)
     for m in run:
         if m in bad:
             continue
         j = first[m]
         c = bs.sims[m].chemistry
         if not ok[j]:
-            step = bs.sims[m].tissue.step
+            t = bs.sims[m].tissue
             try:
-                s0 = eqx.tree_at(lambda s: s.chem, _member(batch, j), chem0[j])
-                msg = c._diagnose(s0, {k: v[j] for k, v in fields.items()},
-                                  _member(sol, j), step)
+                s0 = eqx.tree_at(lambda s: s.data.chem, _member(batch, j), chem0[j])
+                msg = c.diagnose(s0, {k: v[j] for k, v in fields.items()}, _member(sol, j),
+                                 t.step, t)
             except Exception as e:  # noqa: BLE001  (the diagnosis must not hide the failure)
-                msg = f"chemistry solve failed at step {step} ({type(e).__name__}: {e})"
+                msg = f"chemistry solve failed at step {t.step} ({type(e).__name__}: {e})"
             bs.freeze(m, FAILED, f"ChemistryError: {msg}")
             bad.add(m)
             continue
-        if c.dilution:
-            c._ref_area = areas_h[j, : n_live[j]].astype(float).copy()
         infos[m] = {"ode_steps": int(nsteps[j]), "ode_rejected": int(nrej[j])}
-    # Chemistry.solve adds rd_dt (a Python float) to the time in the state's dtype
-    return eqx.tree_at(lambda s: (s.chem, s.wall_chem, s.time), batch,
-                       (sol.chem, sol.wall_chem, batch.time + rd))
+    return TissueState(batch.graph, data)
 
 
 # ----------------------------------------------------------------------------- chemistry only
@@ -120,9 +115,9 @@ def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_c
     B = int(jax.tree.leaves(models)[0].shape[0])
     cfg = SolverConfig(solver=solver, rtol=float(rtol), atol=float(atol),
                        max_steps=int(max_steps), convention=convention)
-    dt = state.pos.dtype
-    chem = state.chem if chem is None else jnp.asarray(chem, dt)
-    wall_chem = state.wall_chem if wall_chem is None else jnp.asarray(wall_chem, dt)
+    dt = state.data.pos.dtype
+    chem = state.data.chem if chem is None else jnp.asarray(chem, dt)
+    wall_chem = state.data.wall_chem if wall_chem is None else jnp.asarray(wall_chem, dt)
     if chem.ndim == 2:
         chem = jnp.broadcast_to(chem, (B,) + chem.shape)
     if wall_chem.ndim == 3:

@@ -143,13 +143,13 @@ def _loop_batch(states, ham, rules, params, base_keys, steps, base_areas, max_st
 
 
 @eqx.filter_jit
-def _solve_batch(models, states, fields, refs, cfg, rd_dt, dt0, mode="vmap", mesh=None):
-    from ..chemistry.solver import _solve_step
+def _solve_batch(models, states, fields, cfg, rd_dt, dt0, dilution, mode="vmap", mesh=None):
+    from ..chemistry.solver import chemistry_stage
 
-    def one(m, s, f, r, rd):
-        return _solve_step(m, s, f, r, cfg, rd, dt0)
+    def one(m, s, f, rd):
+        return chemistry_stage(m, s.graph, s.data, f, cfg, rd, dt0, dilution)
 
-    return _over_members(one, (models, states, fields, refs, rd_dt), mode, mesh)
+    return _over_members(one, (models, states, fields, rd_dt), mode, mesh)
 
 
 @eqx.filter_jit
@@ -161,7 +161,7 @@ def _energy_batch(ham, states, params):
 def _housekeep_batch(rules, states, base_areas):
     def one(rule, state, base):
         hk = rule(state, cell_areas(state), base)
-        state = eqx.tree_at(lambda s: (s.target_area, s.cell_type), state,
+        state = eqx.tree_at(lambda s: (s.data.target_area, s.data.cell_type), state,
                             (hk.target_area, hk.cell_type))
         return state, hk.divide
 
@@ -201,4 +201,4 @@ def _set_rows(batch, rows: dict, sharding):
 def _dynamic_host(batch) -> tuple:
     """``(pos, target_area, cell_type)`` of every row, as numpy (one transfer; indexing device
     arrays row by row compiled a slice program per shape)."""
-    return tuple(jax.device_get((batch.pos, batch.target_area, batch.cell_type)))
+    return tuple(jax.device_get((batch.data.pos, batch.data.target_area, batch.data.cell_type)))

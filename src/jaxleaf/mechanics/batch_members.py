@@ -10,7 +10,7 @@ import dataclasses
 import jax
 import numpy as np
 
-from ..tissue.packing import pack, unpack_into
+from ..tissue.packing import Data, pack, unpack_into
 
 RUNNING, OK, FAILED, DIVERGED = "running", "ok", "failed", "diverged"
 
@@ -50,15 +50,6 @@ def _signature(sim) -> tuple:
             sim.tissue.n_chem, sim.tissue.n_wall_chem)
 
 
-class _HostView:
-    """The dynamic arrays of one member as numpy (what :func:`unpack_into` reads)."""
-
-    def __init__(self, pos, chem, target_area, wall_chem, time, he_stiffness, he_base_length):
-        self.pos, self.chem, self.target_area = pos, chem, target_area
-        self.wall_chem, self.time = wall_chem, time
-        self.he_stiffness, self.he_base_length = he_stiffness, he_base_length
-
-
 def sync_member(bs, m: int, host: tuple, j: int) -> None:
     """Row ``j``'s positions, target areas and cell types (``host``: the batch's, as numpy,
     from :func:`_dynamic_host`) into member ``m``'s tissue."""
@@ -76,13 +67,14 @@ def yield_member(bs, m: int, host: tuple, j: int):
     it)."""
     s = bs.sims[m]
     sync_member(bs, m, host, j)
-    if not s._yield_host():
+    if not s.yield_host():
         return None
     return pack(s.tissue, bs.capacity, s.dtype)
 
 
-def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
-    """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into
+def host_step(bs, m: int, view: Data, divide, n_done: int = 1):
+    """Member ``m``'s host part after ``n_done`` growth steps on the device: its :class:`Data`
+    (``view``, numpy) into
     its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
     mechanics; with mechanics the device loop stopped for it) and a repack on a topology
     change. Returns the steps' records and the repacked state (``None`` if the topology did
@@ -98,7 +90,7 @@ def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
                    cells=t.n_cells, nodes=t.n_nodes, divisions=0)
     unpack_into(view, t)
     if bs.has_housekeeping:
-        t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
+        t.cell["cell_type"] = np.array(view.cell_type, np.int32)[: t.n_cells]
     changed, divisions = s.update_topology(divide if bs.has_housekeeping else None,
                                            yielding=bs.mechanics is None)
     t.step = step + n_done

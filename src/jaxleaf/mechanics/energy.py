@@ -85,11 +85,11 @@ class AreaTerm(eqx.Module):
     needs_elements = False
 
     def full(self, state: TissueState, params: MechParams, sums: CellSums, pos) -> jnp.ndarray:
-        d = sums.a - state.target_area
-        return params.lambda_area * jnp.sum(jnp.where(state.cell_mask, d * d, 0.0))
+        d = sums.a - state.data.target_area
+        return params.lambda_area * jnp.sum(jnp.where(state.graph.cell_mask, d * d, 0.0))
 
     def corner(self, state, params, k: Corner) -> jnp.ndarray:
-        at = state.target_area[k.cell]
+        at = state.data.target_area[k.cell]
         d0 = k.sums.a - at
         d1 = d0 + k.dsums.a
         return params.lambda_area * (d1 * d1 - d0 * d0)
@@ -103,9 +103,9 @@ class WallSprings(eqx.Module):
 
     def full(self, state, params, sums, pos) -> jnp.ndarray:
         ln = element_lengths(state, pos)
-        w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
+        w = jnp.where(state.graph.he_margin, params.rel_perimeter_stiffness, 1.0)
         d = ln - params.edge_rest_length
-        return params.lambda_length * jnp.sum(jnp.where(state.he_mask, w * d * d, 0.0))
+        return params.lambda_length * jnp.sum(jnp.where(state.graph.he_mask, w * d * d, 0.0))
 
     def corner(self, state, params, k: Corner) -> jnp.ndarray:
         L = params.edge_rest_length
@@ -127,15 +127,15 @@ class CellLength(eqx.Module):
 
     def full(self, state, params, sums, pos) -> jnp.ndarray:
         e = length_from_sums(sums)
-        d = e - state.target_length
-        return jnp.sum(jnp.where(state.cell_mask, state.lambda_length * d * d, 0.0))
+        d = e - state.data.target_length
+        return jnp.sum(jnp.where(state.graph.cell_mask, state.data.lambda_length * d * d, 0.0))
 
     def corner(self, state, params, k: Corner) -> jnp.ndarray:
         new = CellSums(*[s + ds for s, ds in zip(k.sums, k.dsums)])
-        E = state.target_length[k.cell]
+        E = state.data.target_length[k.cell]
         d0 = length_from_sums(k.sums) - E
         d1 = length_from_sums(new) - E
-        return state.lambda_length[k.cell] * (d1 * d1 - d0 * d0)
+        return state.data.lambda_length[k.cell] * (d1 * d1 - d0 * d0)
 
 
 def _element_energy(params, ln, stiffness, base, w):
@@ -175,9 +175,9 @@ class WallElements(eqx.Module):
 
     def full(self, state, params, sums, pos) -> jnp.ndarray:
         ln = element_lengths(state, pos)
-        w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
-        e = _element_energy(params, ln, state.he_stiffness, state.he_base_length, w)
-        return params.lambda_length * jnp.sum(jnp.where(state.he_mask, e, 0.0))
+        w = jnp.where(state.graph.he_margin, params.rel_perimeter_stiffness, 1.0)
+        e = _element_energy(params, ln, state.data.he_stiffness, state.data.he_base_length, w)
+        return params.lambda_length * jnp.sum(jnp.where(state.graph.he_mask, e, 0.0))
 
     def corner(self, state, params, k: Corner) -> jnp.ndarray:
         def e(a, b, s, bl, w):
@@ -201,9 +201,9 @@ def plastic_base_length(state: TissueState, params: MechParams, pos=None) -> jnp
     :func:`jaxleaf.mechanics.metropolis.relax` when the ``wall_elements`` term is enabled."""
     ln = element_lengths(state, pos)
     lim = params.elastic_limit
-    bl = state.he_base_length
+    bl = state.data.he_base_length
     grow = jnp.isnan(bl) | (ln > lim * jnp.where(jnp.isnan(bl), 0.0, bl))
-    return jnp.where(state.he_mask & grow, ln / lim, bl)
+    return jnp.where(state.graph.he_mask & grow, ln / lim, bl)
 
 
 TERMS = {"area": AreaTerm, "wall_springs": WallSprings, "cell_length": CellLength,
@@ -238,7 +238,7 @@ class Hamiltonian(eqx.Module):
 
     def energy(self, state: TissueState, params: MechParams, pos=None) -> jnp.ndarray:
         """Total energy of the state (scalar)."""
-        pos = state.pos if pos is None else pos
+        pos = state.data.pos if pos is None else pos
         sums = cell_sums(state, pos, moments=self.needs_moments)
         return sum((t.full(state, params, sums, pos) for t in self.terms), jnp.zeros((), pos.dtype))
 

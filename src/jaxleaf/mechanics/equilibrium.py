@@ -97,12 +97,12 @@ class SimpleTables(eqx.Module):
 
 def simple_tables(state: TissueState) -> SimpleTables:
     """Build :class:`SimpleTables` from a concrete (not traced) state."""
-    E = state.he_node.shape[0]
-    m = np.asarray(state.he_mask)
+    E = state.graph.he_node.shape[0]
+    m = np.asarray(state.graph.he_mask)
     he = np.nonzero(m)[0]
-    u = np.asarray(state.he_node)
-    v = np.asarray(state.he_next)
-    cell = np.asarray(state.he_cell)
+    u = np.asarray(state.graph.he_node)
+    v = np.asarray(state.graph.he_next)
+    cell = np.asarray(state.graph.he_cell)
 
     def pairs(idx, group):
         o = np.argsort(group[idx], kind="stable")
@@ -124,7 +124,7 @@ def simple_tables(state: TissueState) -> SimpleTables:
         return full
 
     cp = pairs(he, cell)
-    mh = np.asarray(state.margin_hes)
+    mh = np.asarray(state.graph.margin_hes)
     mh = mh[mh < E]
     op = pairs(mh, np.zeros(E, int))
     return SimpleTables(cell_pairs=jnp.asarray(cp), outline_pairs=jnp.asarray(op))
@@ -154,15 +154,15 @@ def admissible(state: TissueState, tables: SimpleTables, pos, check_simple: bool
     cell's area is positive, and (``check_simple``) no element crosses a non-adjacent element of
     its own cell or, on the outline, another outline element."""
     a = cell_sums(state, pos).a
-    ok = jnp.all(jnp.where(state.cell_mask, a > 0, True))
+    ok = jnp.all(jnp.where(state.graph.cell_mask, a > 0, True))
     if not check_simple:
         return ok
-    E = state.he_node.shape[0]
+    E = state.graph.he_node.shape[0]
     for pr in (tables.cell_pairs, tables.outline_pairs):
         valid = pr[:, 0] < E
         e1, e2 = jnp.minimum(pr[:, 0], E - 1), jnp.minimum(pr[:, 1], E - 1)
-        hit = _crosses_strict(pos[state.he_node[e1]], pos[state.he_next[e1]],
-                       pos[state.he_node[e2]], pos[state.he_next[e2]])
+        hit = _crosses_strict(pos[state.graph.he_node[e1]], pos[state.graph.he_next[e1]],
+                       pos[state.graph.he_node[e2]], pos[state.graph.he_next[e2]])
         ok = ok & ~jnp.any(hit & valid)
     return ok
 
@@ -170,17 +170,17 @@ def admissible(state: TissueState, tables: SimpleTables, pos, check_simple: bool
 # ---------------------------------------------------------------------- energy and gauge
 def _with_theta(state: TissueState, theta) -> tuple[TissueState, MechParams]:
     params, cells = theta
-    st = eqx.tree_at(lambda s: tuple(getattr(s, f) for f in CELL_FIELDS), state, tuple(cells))
+    st = eqx.tree_at(lambda s: tuple(getattr(s.data, f) for f in CELL_FIELDS), state, tuple(cells))
     return st, params
 
 
 def split_theta(state: TissueState, params: MechParams):
     """``theta = (params, (target_area, target_length, lambda_length))``: what is differentiated."""
-    return params, tuple(getattr(state, f) for f in CELL_FIELDS)
+    return params, tuple(getattr(state.data, f) for f in CELL_FIELDS)
 
 
 def _movable(state: TissueState) -> jnp.ndarray:
-    return (state.node_mask & ~state.node_fixed)[:, None]
+    return (state.graph.node_mask & ~state.graph.node_fixed)[:, None]
 
 
 def _energy(ham, state, theta, pos):
@@ -210,7 +210,7 @@ def _rigid_modes(state, pos, gauge: str):
         vs = [jnp.where(m, jnp.array([1.0, 0.0], pos.dtype), 0.0),
               jnp.where(m, jnp.array([0.0, 1.0], pos.dtype), 0.0)]
     else:  # rotation about the fixed node
-        fixed = state.node_mask & state.node_fixed
+        fixed = state.graph.node_mask & state.graph.node_fixed
         c = pos[jnp.argmax(fixed)]
         vs = []
     d = pos - c
@@ -235,7 +235,7 @@ def _align(state, pos, ref, gauge: str):
         cp = jnp.sum(pos * w[:, None], 0) / n
         cr = jnp.sum(ref * w[:, None], 0) / n
     else:
-        fixed = state.node_mask & state.node_fixed
+        fixed = state.graph.node_mask & state.graph.node_fixed
         cp = cr = ref[jnp.argmax(fixed)]
     p, r = pos - cp, ref - cr
     cross = jnp.sum(w * (p[:, 0] * r[:, 1] - p[:, 1] * r[:, 0]))
@@ -274,9 +274,9 @@ def _truncated_cg(A, b, tol, maxiter):
 
 
 def _polish(ham, opts: Options, gauge, tables, theta, state):
-    """Raw Newton-CG polish of ``state.pos`` (not aligned). Returns ``(pos, stats (6,))`` with
+    """Raw Newton-CG polish of ``state.data.pos`` (not aligned). Returns ``(pos, stats (6,))`` with
     stats = energy_start, energy, grad_norm, iterations, converged, admissible (as floats)."""
-    dt = state.pos.dtype
+    dt = state.data.pos.dtype
     eps = jnp.finfo(dt).eps
     m = _movable(state)
 
@@ -289,7 +289,7 @@ def _polish(ham, opts: Options, gauge, tables, theta, state):
     def gmax(g):
         return jnp.max(jnp.abs(g))
 
-    x0 = state.pos
+    x0 = state.data.pos
     ok0 = admissible(state, tables, x0, opts.check_simple)
     e0, g0 = VG(x0)
 
@@ -389,7 +389,7 @@ def _solve_fn(ham, opts, gauge):
 def gauge_of(state: TissueState) -> str:
     """``"rigid"`` (no fixed node), ``"rotation"`` (one) or ``"none"`` (two or more) for a
     concrete state."""
-    n = int(np.sum(np.asarray(state.node_mask) & np.asarray(state.node_fixed)))
+    n = int(np.sum(np.asarray(state.graph.node_mask) & np.asarray(state.graph.node_fixed)))
     return "rigid" if n == 0 else "rotation" if n == 1 else "none"
 
 
@@ -415,7 +415,7 @@ class EquilibriumSolver(eqx.Module):
                    tables=simple_tables(state))
 
     def __call__(self, state: TissueState, params: MechParams) -> Equilibrium:
-        params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.pos.dtype), params)
+        params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.data.pos.dtype), params)
         theta = split_theta(state, params)
         # the start enters only as a start: no gradient through it
         base = jax.tree_util.tree_map(jax.lax.stop_gradient, state)
@@ -458,7 +458,7 @@ def max_downhill_move(state, params, ham, pos, key, sweeps: int = 20, stepsize=N
     p = eqx.tree_at(lambda q: (q.T,), params, (jnp.zeros(()),))
     if stepsize is not None:
         p = eqx.tree_at(lambda q: q.mc_stepsize, p, jnp.asarray(float(stepsize)))
-    st = eqx.tree_at(lambda s: s.pos, state, pos)
+    st = eqx.tree_at(lambda s: s.data.pos, state, pos)
     _, stats = relax(st, ham, p, key, sweeps, criterion="fixed")
     return float(stats.dH), int(stats.accepted)
 

@@ -52,23 +52,23 @@ def edge_sums(p, q, moments: bool) -> CellSums:
 
 def reference_points(state: TissueState, pos=None) -> jnp.ndarray:
     """``(C, 2)`` reference point of each cell (its first ring node)."""
-    pos = state.pos if pos is None else pos
-    return pos[state.cell_ref]
+    pos = state.data.pos if pos is None else pos
+    return pos[state.graph.cell_ref]
 
 
 def cell_sums(state: TissueState, pos=None, ref=None, moments: bool = False) -> CellSums:
     """Per-cell Green's sums ``(C,)`` each; padded cells get zeros."""
-    pos = state.pos if pos is None else pos
+    pos = state.data.pos if pos is None else pos
     ref = reference_points(state, pos) if ref is None else ref
-    C = state.cell_mask.shape[0]
-    r = ref[state.he_cell]
-    p = pos[state.he_node] - r
-    q = pos[state.he_next] - r
+    C = state.graph.cell_mask.shape[0]
+    r = ref[state.graph.he_cell]
+    p = pos[state.graph.he_node] - r
+    q = pos[state.graph.he_next] - r
     es = edge_sums(p, q, moments)
-    m = state.he_mask
+    m = state.graph.he_mask
     return CellSums(
         *[
-            None if v is None else jax.ops.segment_sum(jnp.where(m, v, 0.0), state.he_cell, C)
+            None if v is None else jax.ops.segment_sum(jnp.where(m, v, 0.0), state.graph.he_cell, C)
             for v in es
         ]
     )
@@ -101,7 +101,7 @@ def cell_areas(state: TissueState, pos=None) -> jnp.ndarray:
 
 def cell_centroids(state: TissueState, pos=None) -> jnp.ndarray:
     """``(C, 2)`` centroids (zeros for padded cells)."""
-    pos = state.pos if pos is None else pos
+    pos = state.data.pos if pos is None else pos
     ref = reference_points(state, pos)
     s = cell_sums(state, pos, ref, moments=True)
     ok = s.a != 0
@@ -136,18 +136,18 @@ def safe_norm(v, axis=-1):
 
 def element_lengths(state: TissueState, pos=None) -> jnp.ndarray:
     """``(E,)`` length of each directed wall element (0 for padding)."""
-    pos = state.pos if pos is None else pos
-    d = pos[state.he_next] - pos[state.he_node]
-    return jnp.where(state.he_mask, safe_norm(d), 0.0)
+    pos = state.data.pos if pos is None else pos
+    d = pos[state.graph.he_next] - pos[state.graph.he_node]
+    return jnp.where(state.graph.he_mask, safe_norm(d), 0.0)
 
 
 def cell_perimeters(state: TissueState, pos=None) -> jnp.ndarray:
-    C = state.cell_mask.shape[0]
-    return jax.ops.segment_sum(element_lengths(state, pos), state.he_cell, C)
+    C = state.graph.cell_mask.shape[0]
+    return jax.ops.segment_sum(element_lengths(state, pos), state.graph.he_cell, C)
 
 
 def wall_lengths(state: TissueState, pos=None) -> jnp.ndarray:
     """``(W,)`` wall lengths: sum over the wall's elements, counted on side 0 only."""
-    W = state.wall_mask.shape[0]
-    ln = jnp.where(state.he_side == 0, element_lengths(state, pos), 0.0)
-    return jax.ops.segment_sum(ln, state.he_wall, W)
+    W = state.graph.wall_mask.shape[0]
+    ln = jnp.where(state.graph.he_side == 0, element_lengths(state, pos), 0.0)
+    return jax.ops.segment_sum(ln, state.graph.he_wall, W)

@@ -41,11 +41,11 @@ class ConstantGrowth(eqx.Module):
     division: bool = eqx.field(static=True, default=True)
 
     def __call__(self, state: TissueState, areas, base_area) -> Housekeeping:
-        ta = state.target_area
+        ta = state.data.target_area
         if self.growth:
-            ta = jnp.where(state.cell_mask, ta + self.cell_expansion_rate, ta)
+            ta = jnp.where(state.graph.cell_mask, ta + self.cell_expansion_rate, ta)
         if self.division:
-            divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
+            divide = state.graph.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
         else:
-            divide = jnp.zeros_like(state.cell_mask)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+            divide = jnp.zeros_like(state.graph.cell_mask)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)

@@ -84,12 +84,14 @@ def long_elements(state, pos, threshold):
     """``(E,)`` elements longer than ``threshold`` whose nodes are both free (VirtualLeaf's
     ``InsertNodes`` never splits an element touching a fixed node)."""
     N = pos.shape[0]
-    u, v = state.he_node, state.he_next
+    u, v = state.graph.he_node, state.graph.he_next
     d = pos[jnp.minimum(v, N - 1)] - pos[jnp.minimum(u, N - 1)]
-    free = ~state.node_fixed[jnp.minimum(u, N - 1)] & ~state.node_fixed[jnp.minimum(v, N - 1)]
+    fixed = state.graph.node_fixed
+    free = ~fixed[jnp.minimum(u, N - 1)] & ~fixed[jnp.minimum(v, N - 1)]
     # squared lengths: no sqrt, and the host's hypot agrees but for round-off at the threshold
     # (then the host inserts nothing and the loop goes on after one more sweep)
-    return state.he_mask & free & (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] > threshold * threshold)
+    long = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] > threshold * threshold
+    return state.graph.he_mask & free & long
 
 
 @functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple",
@@ -117,9 +119,9 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
     Returns:
         :class:`LoopOut`.
     """
-    dt = state.pos.dtype
+    dt = state.data.pos.dtype
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dt), params)
-    n_mov = jnp.maximum(jnp.sum(state.node_mask & ~state.node_fixed), 1)
+    n_mov = jnp.maximum(jnp.sum(state.graph.node_mask & ~state.graph.node_fixed), 1)
     K = CHUNK
     i32 = jnp.int32
 
@@ -142,10 +144,10 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
     plastic = ham.needs_elements
 
     def with_dyn(c, pos, bl=None):
-        st = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), state,
+        st = eqx.tree_at(lambda s: (s.data.pos, s.data.target_area, s.data.cell_type), state,
                          (pos, c.ta, c.ct))
         if plastic:
-            st = eqx.tree_at(lambda s: s.he_base_length, st, c.bl if bl is None else bl)
+            st = eqx.tree_at(lambda s: s.data.he_base_length, st, c.bl if bl is None else bl)
         return st
 
     def cond(c):
@@ -185,14 +187,14 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
             st = with_dyn(c, pos, bl)
             energy = ham.energy(st, params)
             finite = jnp.isfinite(energy) & jnp.all(
-                jnp.where(state.node_mask[:, None], jnp.isfinite(pos), True))
+                jnp.where(state.graph.node_mask[:, None], jnp.isfinite(pos), True))
             if rule is not None:
                 hk = rule(st, cell_areas(st), base_area)
                 ta = hk.target_area.astype(c.ta.dtype)
                 ct = hk.cell_type.astype(c.ct.dtype)
-                divide = hk.divide & state.cell_mask
+                divide = hk.divide & state.graph.cell_mask
             else:
-                ta, ct, divide = c.ta, c.ct, jnp.zeros_like(state.cell_mask)
+                ta, ct, divide = c.ta, c.ct, jnp.zeros_like(state.graph.cell_mask)
             reason = jnp.where(~finite, NONFINITE, jnp.where(jnp.any(divide), DIVIDE, DONE))
             j = c.k
             return c._replace(
@@ -210,12 +212,12 @@ def grow_loop(state, ham, rule, params, key, step0, base_area, max_steps, max_sw
 
     zk = jnp.zeros(K, i32)
     cache = SafeCache.unmeasured(state) if screen and check_simple else None
-    init = C(pos=state.pos, cache=cache, ta=state.target_area, ct=state.cell_type,
+    init = C(pos=state.data.pos, cache=cache, ta=state.data.target_area, ct=state.data.cell_type,
              k=jnp.zeros((), i32),
              part=Partial(*[jnp.asarray(x) for x in partial]), reason=jnp.zeros((), i32),
-             divide=jnp.zeros_like(state.cell_mask), sw=zk, pr=zk, ac=zk,
+             divide=jnp.zeros_like(state.graph.cell_mask), sw=zk, pr=zk, ac=zk,
              cap=jnp.zeros(K, bool), en=jnp.zeros(K, dt),
-             bl=state.he_base_length if plastic else None)
+             bl=state.data.he_base_length if plastic else None)
     c = jax.lax.while_loop(cond, body, init)
     return LoopOut(pos=c.pos, target_area=c.ta, cell_type=c.ct, n_steps=c.k, sweeps=c.sw,
                    proposals=c.pr, accepted=c.ac, hit_cap=c.cap, energy=c.en, reason=c.reason,

@@ -101,26 +101,27 @@ def _simple_bad(state: TissueState, pos, nodes, x_new, g):
     """``(S,)`` bool: does node slot ``i``'s move to ``x_new[i]`` make one of its new elements
     properly cross another element of a cell that owns the node, or (margin nodes) a new outline
     element cross another outline element? (The exact test of the module docstring.)"""
-    E = state.he_node.shape[0]
+    E = state.graph.he_node.shape[0]
     S = nodes.shape[0]
     # ... no new element may cross another element of the same cell ...
-    prank = state.col_pair_rank[g]  # (P,)
+    prank = state.graph.col_pair_rank[g]  # (P,)
     pmask = prank < S
     xa = x_new[jnp.minimum(prank, S - 1)]
-    pu, pv = pos[state.col_pair_u[g]], pos[state.col_pair_v[g]]
-    hit = (_crosses(pos[state.col_pair_a1[g]], xa, pu, pv) & state.col_pair_free1[g]) | (
-        _crosses(xa, pos[state.col_pair_a2[g]], pu, pv) & state.col_pair_free2[g])
+    pu, pv = pos[state.graph.col_pair_u[g]], pos[state.graph.col_pair_v[g]]
+    hit = (_crosses(pos[state.graph.col_pair_a1[g]], xa, pu, pv)
+           & state.graph.col_pair_free1[g]) | (
+        _crosses(xa, pos[state.graph.col_pair_a2[g]], pu, pv) & state.graph.col_pair_free2[g])
     bad = jax.ops.segment_max(hit & pmask, prank, S) > 0
     # ... and (margin nodes) no new outline element may cross another outline element.
-    mrank = state.colour_margin[g]  # (Sm,) rank into nodes, sentinel S
+    mrank = state.graph.colour_margin[g]  # (Sm,) rank into nodes, sentinel S
     mvalid = mrank < S
     mr = jnp.minimum(mrank, S - 1)
     mnode = nodes[mr]
     mx = x_new[mr]
-    op, on = state.out_prev[mnode], state.out_next[mnode]
-    B = state.margin_hes
+    op, on = state.graph.out_prev[mnode], state.graph.out_next[mnode]
+    B = state.graph.margin_hes
     bmask = (B < E)[None, :]
-    bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
+    bu, bv = state.graph.he_node[B][None, :], state.graph.he_next[B][None, :]
     pbu, pbv = pos[bu], pos[bv]
     hits = _segment_hits(pos[op], mx, op, mnode, bu, bv, pbu, pbv, bmask)
     hits = hits | _segment_hits(mx, pos[on], mnode, on, bu, bv, pbu, pbv, bmask)
@@ -147,11 +148,11 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     ``(N, 2)``, the updated cell sums, and the colour's accepted dH, accepted and proposed counts.
     ``ref`` ``(C, 2)`` are the reference points the ``sums`` are relative to.
     """
-    N = state.pos.shape[0]
-    E = state.he_node.shape[0]
-    C = state.cell_mask.shape[0]
+    N = state.data.pos.shape[0]
+    E = state.graph.he_node.shape[0]
+    C = state.graph.cell_mask.shape[0]
     moments = ham.needs_moments
-    nodes = state.colour_nodes[g]  # (S,)
+    nodes = state.graph.colour_nodes[g]  # (S,)
     S = nodes.shape[0]
     valid = nodes < N
     if draws is None:
@@ -162,12 +163,12 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
         dx, u = draws
     x = pos[nodes]
     x_new = x + dx
-    hc = state.col_corners[g]  # (Sc,)
-    rank = state.col_corner_rank[g]
+    hc = state.graph.col_corners[g]  # (Sc,)
+    rank = state.graph.col_corner_rank[g]
     cmask = hc < E
     rk = jnp.minimum(rank, S - 1)
-    cell = state.col_corner_cell[g]
-    ip, inx = state.col_corner_prev[g], state.col_corner_next[g]
+    cell = state.graph.col_corner_cell[g]
+    ip, inx = state.graph.col_corner_prev[g], state.graph.col_corner_next[g]
     r = ref[cell]
     xr, xnr = x[rk] - r, x_new[rk] - r
     xpr, xnnr = pos[ip] - r, pos[inx] - r
@@ -181,13 +182,13 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     elem = {}
     if ham.needs_elements:  # the per-element values of the corner's two elements
         hcc = jnp.minimum(hc, E - 1)
-        hpc = jnp.minimum(state.he_previ[hcc], E - 1)
-        elem = dict(s_prev=state.he_stiffness[hpc], s_next=state.he_stiffness[hcc],
-                    bl_prev=state.he_base_length[hpc], bl_next=state.he_base_length[hcc])
+        hpc = jnp.minimum(state.graph.he_previ[hcc], E - 1)
+        elem = dict(s_prev=state.data.he_stiffness[hpc], s_next=state.data.he_stiffness[hcc],
+                    bl_prev=state.data.he_base_length[hpc], bl_next=state.data.he_base_length[hcc])
     k = Corner(
         x=xr, x_new=xnr, xp=xpr, xn=xnnr, cell=cell, sums=csums, dsums=dsums,
-        w_prev=jnp.where(state.col_corner_mprev[g], rps, 1.0),
-        w_next=jnp.where(state.col_corner_mnext[g], rps, 1.0), **elem,
+        w_prev=jnp.where(state.graph.col_corner_mprev[g], rps, 1.0),
+        w_next=jnp.where(state.graph.col_corner_mnext[g], rps, 1.0), **elem,
     )
     dH = jax.ops.segment_sum(jnp.where(cmask, ham.corner_dH(state, params, k), 0.0), rank, S)
     # Geometric admissibility: no cell area may become non-positive ...
@@ -236,9 +237,9 @@ class SafeCache(NamedTuple):
         the measurement then exists once in a program, inside the sweep (on the 256-cell state:
         the screen's extra tracing and lowering went away, its extra XLA compile time went from
         +54 % to +46 % of the unscreened relaxation's)."""
-        G, S = state.colour_nodes.shape
-        z = jnp.zeros((G, S), state.pos.dtype)
-        return SafeCache(state.pos, z, z, jnp.asarray(-(G + 1), jnp.int32))
+        G, S = state.graph.colour_nodes.shape
+        z = jnp.zeros((G, S), state.data.pos.dtype)
+        return SafeCache(state.data.pos, z, z, jnp.asarray(-(G + 1), jnp.int32))
 
 
 def _seg_dist2(a, b, c, d):
@@ -267,12 +268,12 @@ def safe_cache(state: TissueState, pos, stepsize) -> SafeCache:
     element) pair. Colour by colour over the same tables as the exact test: about one sweep's
     exact tests."""
     N = pos.shape[0]
-    E = state.he_node.shape[0]
-    G, S = state.colour_nodes.shape
+    E = state.graph.he_node.shape[0]
+    G, S = state.graph.colour_nodes.shape
     dt = pos.dtype
     inf = jnp.asarray(jnp.inf, dt)
-    B = state.margin_hes
-    bu, bv = state.he_node[B][None, :], state.he_next[B][None, :]
+    B = state.graph.margin_hes
+    bu, bv = state.graph.he_node[B][None, :], state.graph.he_next[B][None, :]
     pbu, pbv = pos[bu], pos[bv]
 
     def to_outline(a, b, ia, ib):  # (Sm, 2) segments with end nodes ia, ib (Sm,)
@@ -283,21 +284,21 @@ def safe_cache(state: TissueState, pos, stepsize) -> SafeCache:
 
     def colour(g, c):
         d_pair, d_margin = c
-        nodes = state.colour_nodes[g]
+        nodes = state.graph.colour_nodes[g]
         x = pos[nodes]
-        prank = state.col_pair_rank[g]
+        prank = state.graph.col_pair_rank[g]
         pmask = prank < S
         xa = x[jnp.minimum(prank, S - 1)]
-        pu, pv = pos[state.col_pair_u[g]], pos[state.col_pair_v[g]]
-        d1 = jnp.where(state.col_pair_free1[g],
-                       _seg_dist2(pos[state.col_pair_a1[g]], xa, pu, pv), inf)
-        d2 = jnp.where(state.col_pair_free2[g],
-                       _seg_dist2(xa, pos[state.col_pair_a2[g]], pu, pv), inf)
+        pu, pv = pos[state.graph.col_pair_u[g]], pos[state.graph.col_pair_v[g]]
+        d1 = jnp.where(state.graph.col_pair_free1[g],
+                       _seg_dist2(pos[state.graph.col_pair_a1[g]], xa, pu, pv), inf)
+        d2 = jnp.where(state.graph.col_pair_free2[g],
+                       _seg_dist2(xa, pos[state.graph.col_pair_a2[g]], pu, pv), inf)
         dp = jax.ops.segment_min(jnp.where(pmask, jnp.minimum(d1, d2), inf), prank, S)
         dp = jnp.where(nodes < N, dp, inf)
-        mrank = state.colour_margin[g]
+        mrank = state.graph.colour_margin[g]
         mnode = nodes[jnp.minimum(mrank, S - 1)]
-        op, on = state.out_prev[mnode], state.out_next[mnode]
+        op, on = state.graph.out_prev[mnode], state.graph.out_next[mnode]
         xm = pos[mnode]
         dm = jnp.minimum(to_outline(pos[op], xm, op, mnode),
                          to_outline(xm, pos[on], mnode, on))
@@ -305,8 +306,8 @@ def safe_cache(state: TissueState, pos, stepsize) -> SafeCache:
         return d_pair.at[g].set(dp), d_margin.at[g].set(dm)
 
     full = jnp.full((G, S), inf)
-    d_pair, d_margin = jax.lax.fori_loop(0, state.n_colours, colour, (full, full))
-    valid = state.colour_nodes < N
+    d_pair, d_margin = jax.lax.fori_loop(0, state.graph.n_colours, colour, (full, full))
+    valid = state.graph.colour_nodes < N
     risky = _risky(d_pair, d_margin, jnp.zeros((G, S), dt), jnp.zeros((), dt), stepsize)
     return SafeCache(pos, d_pair, d_margin, jnp.sum(jnp.any(risky & valid, axis=1),
                                                     dtype=jnp.int32))
@@ -325,16 +326,17 @@ def _displacement_bounds(state: TissueState, pos, x0):
     """``(N,)`` per node the largest displacement ``|pos - x0|`` over the nodes of its cells, and
     ``()`` the largest over the outline nodes."""
     N = pos.shape[0]
-    C = state.cell_mask.shape[0]
+    C = state.graph.cell_mask.shape[0]
     d = pos - x0
-    disp = jnp.where(state.node_mask, jnp.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]), 0.0)
-    hn = jnp.minimum(state.he_node, N - 1)
-    per_cell = jax.ops.segment_max(jnp.where(state.he_mask, disp[hn], 0.0), state.he_cell, C)
+    disp = jnp.where(state.graph.node_mask, jnp.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]), 0.0)
+    hn = jnp.minimum(state.graph.he_node, N - 1)
+    per_cell = jax.ops.segment_max(jnp.where(state.graph.he_mask, disp[hn], 0.0),
+                                   state.graph.he_cell, C)
     per_cell = jnp.maximum(per_cell, 0.0)
     m_node = jax.ops.segment_max(
-        jnp.where(state.he_mask, per_cell[jnp.minimum(state.he_cell, C - 1)], 0.0),
-        state.he_node, N)
-    m_out = jnp.max(jnp.where(state.node_boundary, disp, 0.0))
+        jnp.where(state.graph.he_mask, per_cell[jnp.minimum(state.graph.he_cell, C - 1)], 0.0),
+        state.graph.he_node, N)
+    m_out = jnp.max(jnp.where(state.graph.node_boundary, disp, 0.0))
     return jnp.maximum(m_node, 0.0), m_out
 
 
@@ -348,11 +350,11 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
     was measured made a quarter of the colours more risky (module docstring, "Screening"); the
     accept/reject decisions are those of ``cache=None`` (the exact test in every colour).
     """
-    G, S = state.colour_nodes.shape
+    G, S = state.graph.colour_nodes.shape
     N = pos.shape[0]
     ko, kp, ku = jax.random.split(key, 3)
     # Random permutation of the colours in use (unused colour slots sort last).
-    prio = jax.random.uniform(ko, (G,), pos.dtype) + (jnp.arange(G) >= state.n_colours)
+    prio = jax.random.uniform(ko, (G,), pos.dtype) + (jnp.arange(G) >= state.graph.n_colours)
     order = jnp.argsort(prio)
     # Every proposal and acceptance draw of the sweep at once: on a CPU each random-number
     # program is a fixed cost, which per colour was a sizeable part of a small tissue's sweep.
@@ -364,19 +366,20 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
     if screen:
         r = max_step(params.mc_stepsize, proposal)
         m_node, m_out = _displacement_bounds(state, pos, cache.x0)
-        valid = state.colour_nodes < N
-        risky = _risky(cache.d_pair, cache.d_margin, m_node[state.colour_nodes], m_out, r)
+        valid = state.graph.colour_nodes < N
+        risky = _risky(cache.d_pair, cache.d_margin, m_node[state.graph.colour_nodes], m_out, r)
         n_risky = jnp.sum(jnp.any(risky & valid, axis=1), dtype=jnp.int32)
         # A new measurement costs about the test in every colour; a risky colour costs the test
         # in that colour: measure again once a quarter of the colours more than at the
         # measurement are risky (on a 64-cell tissue, measuring whenever one more node was
         # risky re-measured in 15 of 50 sweeps).
-        stale = n_risky > cache.n_risky + jnp.maximum(state.n_colours // 4, 1)
+        stale = n_risky > cache.n_risky + jnp.maximum(state.graph.n_colours // 4, 1)
         cache = jax.lax.cond(stale, lambda: safe_cache(state, pos, r), lambda: cache)
         m_node = jnp.where(stale, 0.0, m_node)
         m_out = jnp.where(stale, 0.0, m_out)
         # (G, S): the bounds are the sweep's start's, so one table serves every colour
-        risky = valid & _risky(cache.d_pair, cache.d_margin, m_node[state.colour_nodes], m_out,
+        risky = valid & _risky(cache.d_pair, cache.d_margin, m_node[state.graph.colour_nodes],
+                               m_out,
                                r)
 
     def body(i, carry):
@@ -389,7 +392,7 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
 
     z = jnp.zeros((), jnp.int32)
     pos, _, dh, na, npr = jax.lax.fori_loop(
-        0, state.n_colours, body, (pos, sums, jnp.zeros((), pos.dtype), z, z)
+        0, state.graph.n_colours, body, (pos, sums, jnp.zeros((), pos.dtype), z, z)
     )
     return pos, cache, dh, na, npr
 
@@ -428,8 +431,8 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
         state's ``he_base_length`` has grown plastically before every sweep.
     """
     # Work in the state's precision (a float32 state is not silently promoted by float64 params).
-    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.pos.dtype), params)
-    n_mov = jnp.maximum(jnp.sum(state.node_mask & ~state.node_fixed), 1)
+    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, state.data.pos.dtype), params)
+    n_mov = jnp.maximum(jnp.sum(state.graph.node_mask & ~state.graph.node_fixed), 1)
 
     cache = SafeCache.unmeasured(state) if screen and check_simple else None
     # Wall-element mechanics: base lengths grow plastically before every sweep, as VirtualLeaf2021
@@ -445,22 +448,23 @@ def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_swe
         pos, cache, s, dh, last, na, npr, done = c[:8]
         st = state
         if plastic:
-            st = eqx.tree_at(lambda t: t.he_base_length, state, c[8])
-            st = eqx.tree_at(lambda t: t.he_base_length, st, plastic_base_length(st, params, pos))
+            st = eqx.tree_at(lambda t: t.data.he_base_length, state, c[8])
+            st = eqx.tree_at(lambda t: t.data.he_base_length, st,
+                             plastic_base_length(st, params, pos))
         pos, cache, d, a, p = sweep(st, ham, params, pos, jax.random.fold_in(key, s),
                                     proposal, check_simple, cache)
         done = converged(criterion, d, n_mov, params.energy_threshold) & (s + 1 >= min_sweeps)
         out = (pos, cache, s + 1, dh + d, d, na + a, npr + p, done)
-        return out + ((st.he_base_length,) if plastic else ())
+        return out + ((st.data.he_base_length,) if plastic else ())
 
     z = jnp.zeros((), jnp.int32)
-    zf = jnp.zeros((), state.pos.dtype)
-    init = (state.pos, cache, z, zf, zf, z, z, jnp.zeros((), bool))
-    out = jax.lax.while_loop(cond, body, init + ((state.he_base_length,) if plastic else ()))
+    zf = jnp.zeros((), state.data.pos.dtype)
+    init = (state.data.pos, cache, z, zf, zf, z, z, jnp.zeros((), bool))
+    out = jax.lax.while_loop(cond, body, init + ((state.data.he_base_length,) if plastic else ()))
     pos, _, s, dh, last, na, npr, done = out[:8]
     stats = RelaxStats(sweeps=s, proposals=npr, accepted=na, dH=dh, last_dH=last,
                        hit_cap=~done & (criterion != "fixed"))
-    state = eqx.tree_at(lambda t: t.pos, state, pos)
+    state = eqx.tree_at(lambda t: t.data.pos, state, pos)
     if plastic:
-        state = eqx.tree_at(lambda t: t.he_base_length, state, out[8])
+        state = eqx.tree_at(lambda t: t.data.he_base_length, state, out[8])
     return state, stats

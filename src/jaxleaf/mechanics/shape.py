@@ -20,12 +20,12 @@ from .geometry import cell_lengths, cell_perimeters, cell_sums, central_moments,
 
 def areas(state: TissueState, pos) -> jnp.ndarray:
     """``(C,)`` cell areas (Green's theorem)."""
-    return jnp.where(state.cell_mask, cell_sums(state, pos).a, 0.0)
+    return jnp.where(state.graph.cell_mask, cell_sums(state, pos).a, 0.0)
 
 
 def perimeters(state: TissueState, pos) -> jnp.ndarray:
     """``(C,)`` cell perimeters (sum of the cell's element lengths)."""
-    return jnp.where(state.cell_mask, cell_perimeters(state, pos), 0.0)
+    return jnp.where(state.graph.cell_mask, cell_perimeters(state, pos), 0.0)
 
 
 def aspect_ratios(state: TissueState, pos) -> jnp.ndarray:
@@ -39,18 +39,18 @@ def aspect_ratios(state: TissueState, pos) -> jnp.ndarray:
     ok = disc2 > 0  # double where: finite gradients at isotropic and padded cells
     disc = jnp.where(ok, jnp.sqrt(jnp.where(ok, disc2, 1.0)), 0.0)
     lo, hi = half_tr - disc, half_tr + disc
-    good = state.cell_mask & (lo > 0)
+    good = state.graph.cell_mask & (lo > 0)
     return jnp.where(good, jnp.sqrt(jnp.where(good, hi / jnp.where(good, lo, 1.0), 1.0)), 0.0)
 
 
 def lengths(state: TissueState, pos) -> jnp.ndarray:
     """``(C,)`` VirtualLeaf's cell length ``4 sqrt(lambda_max / a)`` (the cell-length term's)."""
-    return jnp.where(state.cell_mask, cell_lengths(state, pos), 0.0)
+    return jnp.where(state.graph.cell_mask, cell_lengths(state, pos), 0.0)
 
 
 def node_positions(state: TissueState, pos) -> jnp.ndarray:
     """``(N, 2)`` node positions (0 for padding)."""
-    return jnp.where(state.node_mask[:, None], pos, 0.0)
+    return jnp.where(state.graph.node_mask[:, None], pos, 0.0)
 
 
 #: Per-cell observables by name (the ``observable`` column of a shape data file).
@@ -69,8 +69,8 @@ def wall_index(state: TissueState, pairs) -> np.ndarray:
     shares no wall."""
     pairs = np.asarray(pairs, int).reshape(-1, 2)
     K = len(pairs)
-    wc = np.sort(np.asarray(state.wall_cells), axis=1)
-    live = np.asarray(state.wall_mask)
+    wc = np.sort(np.asarray(state.graph.wall_cells), axis=1)
+    live = np.asarray(state.graph.wall_mask)
     key = {(int(a), int(b)): k for k, (a, b) in enumerate(np.sort(pairs, axis=1))}
     out = np.full(len(wc), K, np.int32)
     for w in np.nonzero(live)[0]:

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import SimulationError as SimulationError
 from ..tissue.packing import DEFAULT_HEADROOM, Capacity, pack, unpack_into
-from ..tissue.tissue import Tissue
+from ..tissue.tissue import Tissue, split_reference_areas
 from .energy import Hamiltonian, MechParams
 from .export_cache import grow_loop  # the engine's, or its exported program (cache on)
 from .geometry import cell_areas
@@ -96,7 +96,7 @@ class Simulation:
         topology: :class:`TopologyOptions`, or ``None`` for a fixed topology.
         housekeeping: a rule ``(state, areas, base_area) -> Housekeeping``, or ``None`` (no growth
             and no division decisions); default ``"constant"``, :class:`ConstantGrowth` ``()``.
-        chemistry: an object with ``solve(state, step) -> (state, info)`` and optionally
+        chemistry: an object with ``solve(state, step, tissue) -> (state, info)`` and optionally
             ``on_divide(tissue, divisions)``; ``None`` for mechanics only (no ODE is ever built).
         seed: run seed. dtype: float dtype of the device state.
         capacity: starting capacity (grown as needed, never shrunk). Without one, a tissue whose
@@ -184,10 +184,11 @@ class Simulation:
             state = self.state
             td = _time.perf_counter()
             r = grow_loop(state, self.ham, rule, self.params, self._key,
-                          np.int32(t.step), np.asarray(t.base_area, state.pos.dtype),
+                          np.int32(t.step), np.asarray(t.base_area, state.data.pos.dtype),
                           np.int32(k_max - len(recs)), np.int32(m.max_sweeps),
                           np.int32(m.min_sweeps),
-                          np.asarray(thr * float(self.params.edge_rest_length), state.pos.dtype),
+                          np.asarray(thr * float(self.params.edge_rest_length),
+                                     state.data.pos.dtype),
                           part, **opts)
             self.n_calls += 1
             reason = int(r.reason)  # waits for the device
@@ -195,10 +196,10 @@ class Simulation:
             self.device_s += _time.perf_counter() - td
             if ns:
                 st = jax.device_get((r.sweeps, r.proposals, r.accepted, r.hit_cap, r.energy))
-            state = eqx.tree_at(lambda s: (s.pos, s.target_area, s.cell_type), state,
+            state = eqx.tree_at(lambda s: (s.data.pos, s.data.target_area, s.data.cell_type), state,
                                 (r.pos, r.target_area, r.cell_type))
             if r.base_length is not None:  # wall elements grew plastically
-                state = eqx.tree_at(lambda s: s.he_base_length, state, r.base_length)
+                state = eqx.tree_at(lambda s: s.data.he_base_length, state, r.base_length)
             self.state = state
             for i in range(ns):
                 sw, pr, ac = int(st[0][i]), int(st[1][i]), int(st[2][i])
@@ -221,7 +222,7 @@ class Simulation:
                 continue
             break
         if in_loop:
-            unpack_into(self.state, t)
+            unpack_into(self.state.data, t)
             t.cell["cell_type"] = np.array(r.cell_type, np.int32)[: t.n_cells]
             divisions = []
             if reason == DIVIDE:
@@ -242,17 +243,18 @@ class Simulation:
         t = self.tissue
         step = t.step
         if self.chemistry is not None:
-            state, info = self.chemistry.solve(state, step)
+            state, info = self.chemistry.solve(state, step, t)
             rec.update(info or {})
         divide = None
         if self.housekeeping is not None:
-            hk = _housekeep(self.housekeeping, state, jnp.asarray(t.base_area, state.pos.dtype))
-            state = eqx.tree_at(lambda s: (s.target_area, s.cell_type), state,
-                                (hk.target_area.astype(state.target_area.dtype),
-                                 hk.cell_type.astype(state.cell_type.dtype)))
+            hk = _housekeep(self.housekeeping, state,
+                            jnp.asarray(t.base_area, state.data.pos.dtype))
+            state = eqx.tree_at(lambda s: (s.data.target_area, s.data.cell_type), state,
+                                (hk.target_area.astype(state.data.target_area.dtype),
+                                 hk.cell_type.astype(state.data.cell_type.dtype)))
             divide = hk.divide  # fetched to the host only when divisions are on
         self.state = state
-        unpack_into(state, t)
+        unpack_into(state.data, t)
         if self.housekeeping is not None:
             t.cell["cell_type"] = np.array(hk.cell_type, np.int32)[: t.n_cells]
         changed, divisions = self.update_topology(divide, yielding=yield_too)
@@ -268,12 +270,12 @@ class Simulation:
 
     def _sync_step(self):
         t = self.tissue
-        self.state = eqx.tree_at(lambda s: (s.step, s.time), self.state,
+        self.state = eqx.tree_at(lambda s: (s.data.step, s.data.time), self.state,
                                  (np.asarray(t.step, np.int32),
-                                  np.asarray(t.time, self.state.time.dtype)))
+                                  np.asarray(t.time, self.state.data.time.dtype)))
 
     def _nonfinite(self, state, step):
-        pos = np.asarray(state.pos)[: self.tissue.n_nodes]
+        pos = np.asarray(state.data.pos)[: self.tissue.n_nodes]
         bad = np.nonzero(~np.all(np.isfinite(pos), axis=1))[0]
         where = f"node {int(bad[0])}" if bad.size else "the energy"
         raise SimulationError(f"non-finite mechanics at step {step}: {where} "
@@ -283,14 +285,17 @@ class Simulation:
         """Insert midpoints into long elements (after a sweep) and repack."""
         t0 = _time.perf_counter()
         t = self.tissue
-        unpack_into(self.state, t)
-        t.cell["cell_type"] = np.array(self.state.cell_type, np.int32)[: t.n_cells]
-        changed = self._yield_host()
+        unpack_into(self.state.data, t)
+        t.cell["cell_type"] = np.array(self.state.data.cell_type, np.int32)[: t.n_cells]
+        changed = self.yield_host()
         self.host_s += _time.perf_counter() - t0
         if changed:
             self._repack()
 
-    def _yield_host(self) -> bool:
+    def yield_host(self) -> bool:
+        """Yield long walls of the host tissue (no repack; shared by batches): insert midpoints
+        into elements longer than the threshold and remap the wall state; returns whether the
+        topology changed."""
         t = self.tissue
         thr = self.topology.yielding_threshold * float(self.params.edge_rest_length)
         old_topo, old_pos = t.topology, t.pos.copy()
@@ -312,8 +317,9 @@ class Simulation:
         """The host half of a growth step, after ``unpack_into``: divide the cells flagged in
         ``divide`` (``(C,)`` bool, host or device array, or ``None``) over their short axes,
         then (``yielding``) yield long walls, and remap the wall-side amounts (shared by length)
-        and wall types onto the new walls; the chemistry's ``on_divide`` hook sees the
-        divisions. Shared by :class:`BatchSimulation`.
+        and wall types onto the new walls, split the dilution reference areas
+        (:func:`jaxleaf.tissue.tissue.split_reference_areas`); the chemistry's ``on_divide`` hook
+        sees the divisions. Shared by :class:`BatchSimulation`.
 
         Returns ``(changed, divisions)``: whether the topology changed (the caller repacks) and
         the ``DivisionResult`` list.
@@ -337,10 +343,12 @@ class Simulation:
                     changed = True
                     remap_wall_state(t, old_topo, old_pos, old_state, old_type,
                                      np.asarray(parent_of))
+                    # the chemistry's dilution reference areas, shared as the geometry is
+                    split_reference_areas(t, divisions)
                     if self.chemistry is not None and hasattr(self.chemistry, "on_divide"):
                         self.chemistry.on_divide(t, divisions)
         if yielding and topo_opts is not None and topo_opts.yielding:
-            changed = self._yield_host() or changed
+            changed = self.yield_host() or changed
         return changed, divisions
 
     def run(self, steps: int, max_cells: int | None = None, callback=None) -> list:

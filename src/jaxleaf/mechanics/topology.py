@@ -47,15 +47,9 @@ def _add_node(t: Tissue, xy) -> int:
 
 
 def edge_owners(t: Tissue) -> dict:
-    """Directed element ``(a, b) -> cell`` map, built once and kept up to date by the edits here
-    (rebuilding the full topology after every single division would cost O(tissue) each)."""
-    if t._edges is None:
-        e = {}
-        for c, r in enumerate(t.cells):
-            for i in range(len(r)):
-                e[(r[i], r[(i + 1) % len(r)])] = c
-        t._edges = e
-    return t._edges
+    """Directed element ``(a, b) -> cell`` map (:meth:`Tissue.edge_owners`), kept up to date by
+    the edits here."""
+    return t.edge_owners()
 
 
 def _set_ring(t: Tissue, c: int, ring: list) -> None:

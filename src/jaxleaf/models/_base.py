@@ -147,8 +147,9 @@ class AbstractModel(eqx.Module):
 
     def housekeeping(self, state: TissueState, areas, base_area) -> Housekeeping:
         """Default: no growth, no division, types unchanged."""
-        return Housekeeping(target_area=state.target_area,
-                            divide=jnp.zeros_like(state.cell_mask), cell_type=state.cell_type)
+        return Housekeeping(target_area=state.data.target_area,
+                            divide=jnp.zeros_like(state.graph.cell_mask),
+                            cell_type=state.data.cell_type)
 
     # ------------------------------------------------------------------ host
     def on_divide(self, tissue: Tissue, divisions: list) -> None:

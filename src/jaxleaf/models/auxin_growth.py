@@ -50,12 +50,12 @@ class AuxinGrowth(PinModel):
     division_reset: jnp.ndarray = param(0.0)
 
     def housekeeping(self, state, areas, base_area):
-        aux = state.chem[:, 0]
-        grow = state.cell_mask & (state.cell_type == 0)
-        ta = jnp.where(grow, state.target_area + aux / (1 + aux) * self.cell_expansion_rate,
-                       state.target_area)
-        divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+        aux = state.data.chem[:, 0]
+        grow = state.graph.cell_mask & (state.data.cell_type == 0)
+        ta = jnp.where(grow, state.data.target_area + aux / (1 + aux) * self.cell_expansion_rate,
+                       state.data.target_area)
+        divide = state.graph.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
     def on_divide(self, tissue, divisions):
         """``division_reset`` 0 (default): daughters keep the parent's concentrations (jaxleaf's

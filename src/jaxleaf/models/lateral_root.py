@@ -61,10 +61,11 @@ class LateralRoot(AbstractModel):
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
 
     def housekeeping(self, state, areas, base_area):
-        grow = state.cell_mask & active(state.chem[:, 0], state.cell_type)
-        ta = jnp.where(grow, state.target_area + self.cell_expansion_rate, state.target_area)
+        grow = state.graph.cell_mask & active(state.data.chem[:, 0], state.data.cell_type)
+        ta0 = state.data.target_area
+        ta = jnp.where(grow, ta0 + self.cell_expansion_rate, ta0)
         divide = grow & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
     def on_divide(self, tissue, divisions):
         """The plugin's ``OnDivide`` on each division (see the module docstring)."""

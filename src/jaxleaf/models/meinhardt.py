@@ -95,18 +95,18 @@ class Meinhardt(AbstractModel):
         return jnp.zeros_like(c1).at[:, 1].set(-self.D[1] * c1[:, 1])
 
     def housekeeping(self, state, areas, base_area):
-        Y, S = state.chem[:, 0], state.chem[:, 3]
-        n = jnp.sum(state.cell_mask)
+        Y, S = state.data.chem[:, 0], state.data.chem[:, 3]
+        n = jnp.sum(state.graph.cell_mask)
         vessel = Y >= 0.5
         inhibited = (1 - self.vessel_inh_level * S) * self.cell_expansion_rate
         late = jnp.where(vessel, self.vessel_expansion_rate, jnp.maximum(0.0, inhibited))
         limit = self.constituous_expansion_limit
         constant = (limit == 0) | (n < limit)
         rate = jnp.where(constant, self.cell_expansion_rate, late)
-        ta = jnp.where(state.cell_mask, state.target_area + rate, state.target_area)
-        divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
-        ctype = jnp.where(state.cell_mask & vessel, 1, state.cell_type)
-        ctype = ctype.astype(state.cell_type.dtype)
+        ta = jnp.where(state.graph.cell_mask, state.data.target_area + rate, state.data.target_area)
+        divide = state.graph.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
+        ctype = jnp.where(state.graph.cell_mask & vessel, 1, state.data.cell_type)
+        ctype = ctype.astype(state.data.cell_type.dtype)
         return Housekeeping(target_area=ta, divide=divide, cell_type=ctype)
 
     def initial_conditions(self, tissue, seed: int = 0):

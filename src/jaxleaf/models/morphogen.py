@@ -44,11 +44,13 @@ class Morphogen(AbstractModel):
         return jnp.where(m > self.theta1, 2, jnp.where(m > self.theta2, 1, 0))
 
     def housekeeping(self, state, areas, base_area):
-        z = self.zones(state.chem)
-        grow = state.cell_mask & (z >= 1)
-        ta = jnp.where(grow, state.target_area + self.cell_expansion_rate, state.target_area)
-        divide = state.cell_mask & (z == 2) & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+        z = self.zones(state.data.chem)
+        grow = state.graph.cell_mask & (z >= 1)
+        ta0 = state.data.target_area
+        ta = jnp.where(grow, ta0 + self.cell_expansion_rate, ta0)
+        big = areas > self.rel_cell_div_threshold * base_area
+        divide = state.graph.cell_mask & (z == 2) & big
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
     def initial_conditions(self, tissue, seed: int = 0, direction=(0.0, 1.0)):
         """Zero morphogen; the source is kept if the tissue has one, else the margin cell furthest

@@ -61,19 +61,20 @@ class MyModel(AbstractModel):
     i1: jnp.ndarray = param(0.0)
 
     def housekeeping(self, state, areas, base_area):
-        live = state.cell_mask
-        grow = live & (state.cell_type == BUBBLE)
-        ta = jnp.where(grow, state.target_area + self.bubble_expansion_rate, state.target_area)
+        live = state.graph.cell_mask
+        grow = live & (state.data.cell_type == BUBBLE)
+        ta0 = state.data.target_area
+        ta = jnp.where(grow, ta0 + self.bubble_expansion_rate, ta0)
         done = grow & (areas > self.bubble_threshold * base_area)
         ta = jnp.where(done, base_area, ta)
         n = jnp.sum(live).astype(jnp.int32)
         key = jax.random.fold_in(jax.random.PRNGKey(self.bubble_seed.astype(jnp.int32)),
-                                 state.step)
+                                 state.data.step)
         new = next_bubble(key, n)
-        idx = jnp.arange(state.cell_type.shape[0])
-        moved = jnp.where(live, jnp.where(idx == new, BUBBLE, 0), state.cell_type)
+        idx = jnp.arange(state.data.cell_type.shape[0])
+        moved = jnp.where(live, jnp.where(idx == new, BUBBLE, 0), state.data.cell_type)
         switch = jnp.any(done)
-        ctype = jnp.where(switch, moved, state.cell_type).astype(state.cell_type.dtype)
+        ctype = jnp.where(switch, moved, state.data.cell_type).astype(state.data.cell_type.dtype)
         # VirtualLeaf's loop visits cells in index order: a new i1 above the old one is reached
         # in the same housekeeping and grows this step too
         old = jnp.argmax(done)

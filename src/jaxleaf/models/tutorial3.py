@@ -90,12 +90,13 @@ class Tutorial3(AbstractModel):
         return jnp.zeros_like(c1).at[:, 0].set(-out)
 
     def housekeeping(self, state, areas, base_area):
-        live = state.cell_mask
+        live = state.graph.cell_mask
         one = jnp.sum(live) == 1
-        rate = jnp.where(one, self.cell_expansion_rate, state.chem[:, 0] * self.cell_expansion_rate)
-        ta = jnp.where(live, state.target_area + rate, state.target_area)
+        rate = jnp.where(one, self.cell_expansion_rate,
+                         state.data.chem[:, 0] * self.cell_expansion_rate)
+        ta = jnp.where(live, state.data.target_area + rate, state.data.target_area)
         divide = live & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
     def on_divide(self, tissue, divisions):
         """The plugin's ``OnDivide`` on each division in order (module docstring); ``NCells()``

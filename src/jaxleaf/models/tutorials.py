@@ -80,10 +80,10 @@ class Tutorial1A(_NoChemicals):
     cell_expansion_rate: jnp.ndarray = param(5.0)
 
     def housekeeping(self, state, areas, base_area):
-        ta = jnp.where(state.cell_mask, state.target_area + self.cell_expansion_rate,
-                       state.target_area)
-        return Housekeeping(target_area=ta, divide=jnp.zeros_like(state.cell_mask),
-                            cell_type=state.cell_type)
+        ta = jnp.where(state.graph.cell_mask, state.data.target_area + self.cell_expansion_rate,
+                       state.data.target_area)
+        return Housekeeping(target_area=ta, divide=jnp.zeros_like(state.graph.cell_mask),
+                            cell_type=state.data.cell_type)
 
 
 class _Tutorial1B(_NoChemicals):
@@ -93,10 +93,10 @@ class _Tutorial1B(_NoChemicals):
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
 
     def housekeeping(self, state, areas, base_area):
-        ta = jnp.where(state.cell_mask, state.target_area + self.cell_expansion_rate,
-                       state.target_area)
-        divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+        ta = jnp.where(state.graph.cell_mask, state.data.target_area + self.cell_expansion_rate,
+                       state.data.target_area)
+        divide = state.graph.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
 
 class Tutorial1D(_Tutorial1B):

@@ -94,12 +94,12 @@ class Venation(PinModel):
         return pin_rates(self, c1, c2, w, wall)
 
     def housekeeping(self, state, areas, base_area):
-        aux = state.chem[:, 0]
-        ta = jnp.where(state.cell_mask,
-                       state.target_area + aux / (1 + aux) * self.cell_expansion_rate,
-                       state.target_area)
-        divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+        aux = state.data.chem[:, 0]
+        ta = jnp.where(state.graph.cell_mask,
+                       state.data.target_area + aux / (1 + aux) * self.cell_expansion_rate,
+                       state.data.target_area)
+        divide = state.graph.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
     def on_divide(self, tissue, divisions):
         """Tutorial 5's OnDivide: both daughters get ``initval[1]`` cytosolic PIN and (with

@@ -33,9 +33,9 @@ def checkpoint_extra(sim, scene: Scene, start_step: int) -> dict:
     }
     chem = sim.chemistry
     if chem is not None:
-        # Chemistry keeps the cell areas of its last solve (dilution by growth): host state that
-        # the tissue does not carry.
-        ref = getattr(chem, "_ref_area", None)
+        # The cell areas of the last solve (dilution by growth): the tissue carries them
+        # (Tissue.ref_area, None without dilution), a snapshot does not.
+        ref = sim.tissue.ref_area if chem.dilution else None
         extra["chem_has_ref_area"] = np.bool_(ref is not None)
         extra["chem_ref_area"] = np.asarray(ref if ref is not None else np.zeros(0), np.float64)
     return extra

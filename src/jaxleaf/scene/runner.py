@@ -180,11 +180,12 @@ def resume(out, progress: bool = True, stream=None, render: bool | None = None,
                           f"{np.asarray(extra['capacity']).tolist()})") from None
     step = tissue.step
     sim = scene.simulation(tissue)
+    if sim.chemistry is not None and bool(extra.get("chem_has_ref_area", False)):
+        # the dilution reference of the interrupted run (a snapshot's tissue does not hold it)
+        tissue.ref_area = np.asarray(extra["chem_ref_area"], float).copy()
     # The capacity the interrupted run had at this step (Simulation alone would choose fresh
     # headroom: same numbers, different rounding, different program); colours are the tissue's.
     sim.state = pack(tissue, cap, sim.dtype)
-    if sim.chemistry is not None and bool(extra.get("chem_has_ref_area", False)):
-        sim.chemistry._ref_area = np.asarray(extra["chem_ref_area"], float).copy()
     # Drop what came after the checkpoint: frames (none, normally) and summary rows.
     for p in frames:
         if _frame_step(p) > step:

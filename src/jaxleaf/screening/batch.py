@@ -105,15 +105,15 @@ def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
     chems = [sc.chemistry(t) for sc, t in zip(scenes, tissues)]
     dtype = jnp.float32 if scenes[0].data["run"]["dtype"] == "float32" else jnp.float64
     state = pack(tissues[0], None, dtype, headroom=1.0)  # fixed tissue
-    C = state.cell_mask.shape[0]
-    Wc = state.wall_chem.shape
-    chem = np.zeros((len(members),) + state.chem.shape)
+    C = state.graph.cell_mask.shape[0]
+    Wc = state.data.wall_chem.shape
+    chem = np.zeros((len(members),) + state.data.chem.shape)
     wchem = np.zeros((len(members),) + Wc)
     for i, t in enumerate(tissues):
         chem[i, : t.n_cells] = t.chem
         if t.n_wall_chem:
             wchem[i, : len(t.topology.wall_keys)] = t.wall_chem_array()
-    fields = [c.fields(C) for c in chems]
+    fields = [c.fields(t, C) for c, t in zip(chems, tissues)]
     fields = {k: np.stack([np.asarray(f[k]) for f in fields]) for k in fields[0]}
     c0 = chems[0]
     cfg = c0.cfg
@@ -144,10 +144,10 @@ def _run_chemistry_only(spec, members, scenes, out, on_row) -> dict:
             if ok[k]:
                 import equinox as eqx
 
-                st = eqx.tree_at(lambda s: (s.chem, s.wall_chem, s.time), state,
+                st = eqx.tree_at(lambda s: (s.data.chem, s.data.wall_chem, s.data.time), state,
                                  (jnp.asarray(sc_chem[k]), jnp.asarray(sc_w[k]),
-                                  jnp.asarray(tv, state.time.dtype)))
-                unpack_into(st, t)
+                                  jnp.asarray(tv, state.data.time.dtype)))
+                unpack_into(st.data, t)
                 t.step = int(t.step) + steps
                 met = _metrics_or_fail(spec, t)
                 status = met if isinstance(met, str) else "ok"

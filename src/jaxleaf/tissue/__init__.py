@@ -4,7 +4,8 @@
   topology derived from them (half-edges, twins, outline, walls);
 - ``construct``: the built-in starting tissues (one cell, rectangle, grid, hex, random);
 - ``validate``: invariant checks of a Tissue;
-- ``packing``: :class:`TissueState`, a Tissue packed into fixed-capacity padded arrays
+- ``packing``: :class:`TissueState`, a Tissue packed into fixed-capacity padded arrays: the pair
+  of :class:`Graph` (topology, colour tables) and :class:`Data` (positions, chemicals, ...)
   (:func:`pack`, :func:`unpack_into`, :class:`Capacity`);
 - ``colouring``: the node conflict graph colouring that packing stores for the Metropolis sweeps.
 

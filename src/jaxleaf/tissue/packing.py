@@ -8,6 +8,27 @@ Gathers clamp out-of-range indices (results are then masked) and scatters/segmen
 
 The same pytree is jitted, vmapped over a batch (stack members of equal capacity), carried through
 diffrax (as constants of the vector field) and differentiated (positions, chemicals, parameters).
+
+Graph and data (issue #18, after MJX's Model/Data split): a packed tissue is the pair
+:class:`TissueState` ``(graph, data)``.
+
+- :class:`Graph`: the topology (node, half-edge, cell and wall tables and masks, the outline) and
+  the colour tables of the checkerboard sweep; built by :func:`pack` from the host topology and
+  never changed on the device: it changes only when the host topology changes (divisions,
+  yielding) and the tissue is repacked.
+- :class:`Data`: what the device stages read and return: positions, cell chemicals, wall-side
+  chemicals (transporters), target areas and the other per-cell mechanical values, cell types,
+  the per-element stiffnesses and base lengths (plastic), the chemistry's dilution reference
+  areas, time and step. :func:`unpack_into` copies it back into the host tissue.
+
+Kernels take the pair and read each array from its half (``state.graph.he_node``,
+``state.data.pos``); a stage that changes only data returns new data
+(:func:`jaxleaf.chemistry.solver.chemistry_stage` is a pure function of (model, graph, data)).
+Field annotations are jaxtyping shapes in the capacities' names (documentation, not checked at
+run time; a batch adds a leading member axis, a fetched ``Data`` holds numpy arrays). The pair
+is kept, instead of two arguments everywhere, because one pytree is what jit, vmap, a
+batch's stacking, diffrax and the exported programs carry; it has no forwarding attributes, so no
+read hides which half it uses.
 """
 
 from __future__ import annotations
@@ -18,6 +39,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Bool, Float, Int
 
 from ..precision import require_x64
 from .colouring import assign_colours
@@ -65,78 +87,112 @@ class Capacity(NamedTuple):
         return Capacity(*[max(a, b) for a, b in zip(self, other)])
 
 
-class TissueState(eqx.Module):
-    """Padded device arrays of a tissue. Shapes use the capacities of :class:`Capacity`.
+class Graph(eqx.Module):
+    """The topology of a packed tissue: index tables, masks and colour tables. Shapes use the
+    capacities of :class:`Capacity`; index arrays are padded with the sentinel named.
 
-    Positions are in VirtualLeaf length units; chemicals per cell are concentrations (amount per
-    area) unless a model says otherwise; wall chemicals are amounts per membrane side.
+    Changes only when the host topology changes (divisions, yielding) and the tissue is repacked:
+    no device kernel writes it. (``wall_type`` is here because wall types are set on the host and
+    remapped with the walls.)
     """
 
-    pos: jnp.ndarray  # (N, 2)
-    node_mask: jnp.ndarray  # (N,) bool
-    node_fixed: jnp.ndarray  # (N,) bool
-    node_boundary: jnp.ndarray  # (N,) bool
-    he_node: jnp.ndarray  # (E,) int32, sentinel N
-    he_next: jnp.ndarray  # (E,) int32
-    he_prev: jnp.ndarray  # (E,) int32
-    he_cell: jnp.ndarray  # (E,) int32, sentinel C
-    he_previ: jnp.ndarray  # (E,) int32 index of the previous corner's half-edge, sentinel E
-    he_margin: jnp.ndarray  # (E,) bool: the element lies on the outline
-    he_wall: jnp.ndarray  # (E,) int32 wall id, sentinel W
-    he_side: jnp.ndarray  # (E,) int32 0/1 side of the wall the cell is on
-    he_mask: jnp.ndarray  # (E,) bool
-    # VirtualLeaf2021's per-element WallElement values (Tissue.elements; NaN = unset, and in
-    # padding), read only by the ``wall_elements`` energy term:
-    he_stiffness: jnp.ndarray  # (E,)
-    he_base_length: jnp.ndarray  # (E,)
-    cell_mask: jnp.ndarray  # (C,) bool
-    cell_ref: jnp.ndarray  # (C,) int32 reference node (first ring node), for round-off
-    target_area: jnp.ndarray  # (C,)
-    target_length: jnp.ndarray  # (C,)
-    lambda_length: jnp.ndarray  # (C,)
-    cell_type: jnp.ndarray  # (C,) int32
-    chem: jnp.ndarray  # (C, n_chem)
-    wall_cells: jnp.ndarray  # (W, 2) int32, outside and padding = C
-    wall_mask: jnp.ndarray  # (W,) bool
-    wall_type: jnp.ndarray  # (W,) int32
-    wall_chem: jnp.ndarray  # (W, 2, n_wall_chem)
-    colour_nodes: jnp.ndarray  # (G, S) int32 movable nodes of each colour, sentinel N
+    node_mask: Bool[Array, " N"]
+    node_fixed: Bool[Array, " N"]
+    node_boundary: Bool[Array, " N"]
+    he_node: Int[Array, " E"]  # sentinel N
+    he_next: Int[Array, " E"]
+    he_prev: Int[Array, " E"]
+    he_cell: Int[Array, " E"]  # sentinel C
+    he_previ: Int[Array, " E"]  # index of the previous corner's half-edge, sentinel E
+    he_margin: Bool[Array, " E"]  # the element lies on the outline
+    he_wall: Int[Array, " E"]  # wall id, sentinel W
+    he_side: Int[Array, " E"]  # 0/1 side of the wall the cell is on
+    he_mask: Bool[Array, " E"]
+    cell_mask: Bool[Array, " C"]
+    cell_ref: Int[Array, " C"]  # reference node (first ring node), for round-off
+    wall_cells: Int[Array, "W 2"]  # outside and padding = C
+    wall_mask: Bool[Array, " W"]
+    wall_type: Int[Array, " W"]
+    colour_nodes: Int[Array, "G S"]  # movable nodes of each colour, sentinel N
     # Per-colour corner tables (a corner = one cell's view of a moving node), precomputed on the
     # host so the kernel does no index-of-index gathers:
-    col_corners: jnp.ndarray  # (G, Sc) int32 half-edge of the corner, sentinel E
-    col_corner_rank: jnp.ndarray  # (G, Sc) int32 corner node's slot in colour_nodes, sentinel S
-    col_corner_cell: jnp.ndarray  # (G, Sc) int32 cell, sentinel C
-    col_corner_prev: jnp.ndarray  # (G, Sc) int32 previous node in the ring
-    col_corner_next: jnp.ndarray  # (G, Sc) int32 next node in the ring
-    col_corner_mprev: jnp.ndarray  # (G, Sc) bool: element prev -> node is on the margin
-    col_corner_mnext: jnp.ndarray  # (G, Sc) bool: element node -> next is on the margin
+    col_corners: Int[Array, "G Sc"]  # half-edge of the corner, sentinel E
+    col_corner_rank: Int[Array, "G Sc"]  # corner node's slot in colour_nodes, sentinel S
+    col_corner_cell: Int[Array, "G Sc"]  # cell, sentinel C
+    col_corner_prev: Int[Array, "G Sc"]  # previous node in the ring
+    col_corner_next: Int[Array, "G Sc"]  # next node in the ring
+    col_corner_mprev: Bool[Array, "G Sc"]  # element prev -> node is on the margin
+    col_corner_mnext: Bool[Array, "G Sc"]  # element node -> next is on the margin
     # (moving corner, element of the same cell) pairs for the crossing test; elements incident to
     # the moving node are left out on the host.
-    col_pair_rank: jnp.ndarray  # (G, P) int32 slot of the moving node, sentinel S
-    col_pair_a1: jnp.ndarray  # (G, P) int32 corner's previous node
-    col_pair_a2: jnp.ndarray  # (G, P) int32 corner's next node
-    col_pair_u: jnp.ndarray  # (G, P) int32 element start node
-    col_pair_v: jnp.ndarray  # (G, P) int32 element end node
-    col_pair_free1: jnp.ndarray  # (G, P) bool: element not incident to a1 (test a1 -> x')
-    col_pair_free2: jnp.ndarray  # (G, P) bool: element not incident to a2 (test x' -> a2)
-    # (G, Sm) int32 margin nodes of each colour as ranks into colour_nodes, sentinel S
-    colour_margin: jnp.ndarray
-    n_colours: jnp.ndarray  # () int32 colours in use
-    margin_hes: jnp.ndarray  # (B,) int32 margin half-edges, sentinel E
-    out_prev: jnp.ndarray  # (N,) int32 previous outline node (margin nodes), else N
-    out_next: jnp.ndarray  # (N,) int32 next outline node
-    time: jnp.ndarray  # ()
-    step: jnp.ndarray  # () int32
+    col_pair_rank: Int[Array, "G P"]  # slot of the moving node, sentinel S
+    col_pair_a1: Int[Array, "G P"]  # corner's previous node
+    col_pair_a2: Int[Array, "G P"]  # corner's next node
+    col_pair_u: Int[Array, "G P"]  # element start node
+    col_pair_v: Int[Array, "G P"]  # element end node
+    col_pair_free1: Bool[Array, "G P"]  # element not incident to a1 (test a1 -> x')
+    col_pair_free2: Bool[Array, "G P"]  # element not incident to a2 (test x' -> a2)
+    # margin nodes of each colour as ranks into colour_nodes, sentinel S
+    colour_margin: Int[Array, "G Sm"]
+    n_colours: Int[Array, ""]  # colours in use
+    margin_hes: Int[Array, " B"]  # margin half-edges, sentinel E
+    out_prev: Int[Array, " N"]  # previous outline node (margin nodes), else N
+    out_next: Int[Array, " N"]  # next outline node
 
     @property
     def capacity(self) -> Capacity:
         G, S = self.colour_nodes.shape
         return Capacity(
-            N=self.pos.shape[0], E=self.he_node.shape[0], C=self.cell_mask.shape[0],
+            N=self.node_mask.shape[0], E=self.he_node.shape[0], C=self.cell_mask.shape[0],
             W=self.wall_mask.shape[0], G=G, S=S, Sc=self.col_corners.shape[1],
             P=self.col_pair_rank.shape[1], B=self.margin_hes.shape[0],
             Sm=self.colour_margin.shape[1],
         )
+
+
+class Data(eqx.Module):
+    """The dynamic arrays of a packed tissue: what the device stages (relaxation, chemistry,
+    housekeeping) read and return, on the topology of a :class:`Graph`.
+
+    Positions are in VirtualLeaf length units; chemicals per cell are concentrations (amount per
+    area) unless a model says otherwise; wall chemicals are amounts per membrane side.
+    """
+
+    pos: Float[Array, "N 2"]
+    # VirtualLeaf2021's per-element WallElement values (Tissue.elements; NaN = unset, and in
+    # padding), read only by the ``wall_elements`` energy term; the base length grows
+    # plastically during relaxation:
+    he_stiffness: Float[Array, " E"]
+    he_base_length: Float[Array, " E"]
+    target_area: Float[Array, " C"]
+    target_length: Float[Array, " C"]
+    lambda_length: Float[Array, " C"]
+    cell_type: Int[Array, " C"]
+    chem: Float[Array, "C n_chem"]
+    wall_chem: Float[Array, "W 2 n_wall_chem"]
+    # the dilution reference: each cell's area when its concentrations were last set
+    # (Tissue.ref_area; NaN = unset, 0 in padding), see jaxleaf.chemistry.solver
+    ref_area: Float[Array, " C"]
+    time: Float[Array, ""]
+    step: Int[Array, ""]
+
+
+class TissueState(eqx.Module):
+    """A packed tissue: the pair (:class:`Graph`, :class:`Data`), as MJX pairs Model and Data.
+
+    The pair is kept (rather than passing ``graph`` and ``data`` everywhere) because one pytree is
+    what a run carries through ``jit``, ``vmap`` (a batch stacks members' pairs), diffrax and the
+    exported programs; every read names its half (``state.graph.he_node``, ``state.data.pos``),
+    and stages that only change data return new data
+    (:func:`jaxleaf.chemistry.solver.chemistry_stage`).
+    """
+
+    graph: Graph
+    data: Data
+
+    @property
+    def capacity(self) -> Capacity:
+        return self.graph.capacity
 
 
 #: Smallest capacities: small tissues all share one compiled program.
@@ -299,8 +355,15 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
     wchem = np.zeros((W, 2, t.n_wall_chem), fdt)
     wchem[:w] = t.wall_chem_array()
     he_stiff, he_base = t.element_arrays()
-    host = dict(
-        pos=pos,
+    if t.ref_area is None:  # no dilution reference yet (see Chemistry.bind): NaN, "unset"
+        ref_area = padf(np.full(c, np.nan), C)
+    elif len(t.ref_area) != c:
+        raise ValueError(f"pack: the tissue has {c} cells but {len(t.ref_area)} dilution "
+                         "reference areas (Tissue.ref_area; cells divided without "
+                         "split_reference_areas)")
+    else:
+        ref_area = padf(t.ref_area, C)
+    graph = dict(
         node_mask=node_mask,
         node_fixed=padb(t.node_fixed, N),
         node_boundary=padb(topo.node_boundary, N),
@@ -313,19 +376,11 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
         he_wall=padi(topo.he_wall, E, W),
         he_side=padi(topo.he_side, E, 0),
         he_mask=padb(np.ones(m, bool), E),
-        he_stiffness=padf(he_stiff, E, np.nan),
-        he_base_length=padf(he_base, E, np.nan),
         cell_mask=padb(np.ones(c, bool), C),
         cell_ref=padi(topo.he_node[topo.offsets[:-1]], C, N),
-        target_area=padf(t.cell["target_area"], C, 1.0),
-        target_length=padf(t.cell["target_length"], C),
-        lambda_length=padf(t.cell["lambda_length"], C),
-        cell_type=padi(t.cell["cell_type"], C, 0),
-        chem=padf(t.chem, C),
         wall_cells=wc,
         wall_mask=padb(np.ones(w, bool), W),
         wall_type=padi(t.wall_type_array(), W, 0),
-        wall_chem=wchem,
         colour_nodes=colour_nodes,
         col_corners=col_corners,
         col_corner_rank=col_corner_rank,
@@ -346,32 +401,48 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
         margin_hes=margin_hes,
         out_prev=out_prev,
         out_next=out_next,
+    )
+    data = dict(
+        pos=pos,
+        he_stiffness=padf(he_stiff, E, np.nan),
+        he_base_length=padf(he_base, E, np.nan),
+        target_area=padf(t.cell["target_area"], C, 1.0),
+        target_length=padf(t.cell["target_length"], C),
+        lambda_length=padf(t.cell["lambda_length"], C),
+        cell_type=padi(t.cell["cell_type"], C, 0),
+        chem=padf(t.chem, C),
+        wall_chem=wchem,
+        ref_area=ref_area,
         time=np.asarray(t.time, fdt),
         step=np.asarray(t.step, np.int32),
     )
     # One transfer of every array, with no device program: jnp.asarray of a new shape compiles
     # a small conversion program, ~45 of them per capacity level.
-    return TissueState(**jax.device_put(host))
+    graph, data = jax.device_put((graph, data))
+    return TissueState(Graph(**graph), Data(**data))
 
 
-def unpack_into(state: TissueState, t: Tissue) -> Tissue:
-    """Copy the dynamic parts of a state (positions, chemicals, target areas, transporters, wall
-    element base lengths and stiffnesses, time) back into the host tissue it was packed from
-    (same topology)."""
+def unpack_into(data: Data, t: Tissue) -> Tissue:
+    """Copy a state's :class:`Data` (positions, chemicals, target areas, transporters, wall
+    element base lengths and stiffnesses, dilution reference areas, time) back into the host
+    tissue it was packed from (same topology). ``data`` may hold numpy arrays (fetched)."""
     n, c = t.n_nodes, t.n_cells
     # Convert whole arrays, then slice in numpy: slicing a jax array to a new length would
     # compile a new slice program for every tissue size.
-    t.pos = np.array(state.pos, np.float64)[:n]
-    t.chem = np.array(state.chem, np.float64)[:c]
-    t.cell["target_area"] = np.array(state.target_area, np.float64)[:c]
+    t.pos = np.array(data.pos, np.float64)[:n]
+    t.chem = np.array(data.chem, np.float64)[:c]
+    t.cell["target_area"] = np.array(data.target_area, np.float64)[:c]
     if t.n_wall_chem:
-        wchem = np.asarray(state.wall_chem, np.float64)
+        wchem = np.asarray(data.wall_chem, np.float64)
         for w, k in enumerate(t.topology.wall_keys):
             t.wall_state[k] = wchem[w].copy()
     m = len(t.topology.he_node)
-    stiff = np.asarray(state.he_stiffness, np.float64)[:m]
-    base = np.asarray(state.he_base_length, np.float64)[:m]
+    stiff = np.asarray(data.he_stiffness, np.float64)[:m]
+    base = np.asarray(data.he_base_length, np.float64)[:m]
     if t.elements or not (np.isnan(stiff).all() and np.isnan(base).all()):
         t.set_element_arrays(stiff, base)
-    t.time = float(state.time)
+    ref = np.array(data.ref_area, np.float64)[:c]
+    if t.ref_area is not None or not np.isnan(ref).all():
+        t.ref_area = ref
+    t.time = float(data.time)
     return t

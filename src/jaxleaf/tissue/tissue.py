@@ -100,6 +100,11 @@ class Tissue:
             (src/Library/wallelement.h: both start as NaN, "unset"); a missing element is ``(nan,
             nan)``. Used by the ``wall_elements`` energy term (:mod:`jaxleaf.mechanics.energy`);
             :meth:`element_arrays` gives them in half-edge order.
+        ref_area: ``(C,)`` each cell's area when its concentrations were last set, the reference
+            of the chemistry's dilution by growth (set by ``Chemistry.bind``, updated by every
+            solve, split between daughters at divisions by :func:`split_reference_areas`);
+            ``None`` when no chemistry with dilution has been bound. Not stored in snapshots
+            (a checkpoint keeps it in its ``extra``).
     """
 
     pos: np.ndarray
@@ -118,6 +123,7 @@ class Tissue:
     colour: np.ndarray = None  # (N,) node colours for the checkerboard sweep (-1 = none yet)
     elements: dict = None  # (a, b) -> (stiffness, base_length) per directed wall element
     wall_break: np.ndarray = None  # (N,) bool: walls end at this node (VirtualLeaf wall ends)
+    ref_area: np.ndarray = None  # (C,) dilution reference areas (None: not set), see below
     _topo: Topology = dataclasses.field(default=None, repr=False, compare=False)
     _edges: dict = dataclasses.field(default=None, repr=False, compare=False)
 
@@ -163,6 +169,8 @@ class Tissue:
         if self.wall_break is None:
             self.wall_break = np.zeros(n, bool)
         self.wall_break = np.asarray(self.wall_break, bool).reshape(-1)
+        if self.ref_area is not None:
+            self.ref_area = np.asarray(self.ref_area, np.float64).reshape(-1)
 
     # ----------------------------------------------------------------- basic sizes
     @property
@@ -199,6 +207,7 @@ class Tissue:
             colour=self.colour.copy(),
             elements=dict(self.elements),
             wall_break=self.wall_break.copy(),
+            ref_area=None if self.ref_area is None else self.ref_area.copy(),
         )
 
     def touch(self, edges: bool = False) -> None:
@@ -214,6 +223,23 @@ class Tissue:
         if self._topo is None:
             self._topo = derive_topology(self.cells, self.n_nodes, self.wall_break)
         return self._topo
+
+    def set_topology(self, topo: Topology) -> None:
+        """Use ``topo`` (derived from these rings elsewhere, e.g. read and checked by
+        :func:`jaxleaf.io.snapshot.load`) instead of deriving it again."""
+        self._topo = topo
+
+    def edge_owners(self) -> dict:
+        """Directed element ``(a, b) -> cell`` map, built once and kept up to date by the ring
+        edits of :mod:`jaxleaf.mechanics.topology` (rebuilding the full topology after every
+        single division would cost O(tissue) each); reset by ``touch(edges=True)``."""
+        if self._edges is None:
+            e = {}
+            for c, r in enumerate(self.cells):
+                for i in range(len(r)):
+                    e[(r[i], r[(i + 1) % len(r)])] = c
+            self._edges = e
+        return self._edges
 
     # ----------------------------------------------------------------- geometry (host)
     def polygons(self) -> list:
@@ -270,6 +296,28 @@ class Tissue:
         from .validate import validate
 
         validate(self)
+
+
+def split_reference_areas(t: Tissue, divisions: list) -> None:
+    """After host divisions (``DivisionResult`` list, in order): split each parent's dilution
+    reference area (:attr:`Tissue.ref_area`) between parent and daughter in proportion to their
+    current areas, so the amounts ``c * area`` are shared as the cell's geometry is. Nothing to do
+    when the tissue has no reference areas; raises ValueError when they do not match the cells."""
+    if t.ref_area is None:
+        return
+    if len(t.ref_area) + len(divisions) != t.n_cells:
+        raise ValueError(f"split_reference_areas: {len(divisions)} divisions of "
+                         f"{len(t.ref_area)} cells do not give the tissue's {t.n_cells} cells "
+                         "(dilution reference areas lost)")
+    ref = list(t.ref_area)
+    areas = t.areas()
+    for d in divisions:
+        p, q = d.parent, d.daughter
+        tot = areas[p] + areas[q]
+        r = ref[p]
+        ref[p] = r * areas[p] / tot
+        ref.append(r * areas[q] / tot)
+    t.ref_area = np.asarray(ref)
 
 
 def element_values(elements: dict, topo: Topology, n_nodes: int):

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from jaxleaf.io.snapshot import (
+    RUN_FIELDS,
     STORED_FIELDS,
     SnapshotError,
     read_snapshot,
@@ -85,7 +86,9 @@ def test_wall_state_keys_and_types_preserved(tmp_path):
 
 def test_stored_fields_cover_tissue():
     fields = {f.name for f in dataclasses.fields(Tissue) if not f.name.startswith("_")}
-    assert fields <= STORED_FIELDS, f"snapshots do not store Tissue fields {fields - STORED_FIELDS}"
+    known = STORED_FIELDS | RUN_FIELDS
+    assert fields <= known, f"snapshots do not store Tissue fields {fields - known}"
+    assert not STORED_FIELDS & RUN_FIELDS
 
 
 def test_atomic_write_leaves_no_temp(tmp_path):

@@ -65,6 +65,11 @@ STORED_FIELDS = frozenset(
      "wall_state", "wall_type", "base_area", "time", "step", "colour", "elements", "wall_break"}
 )
 
+# Tissue fields deliberately not stored: run state of the chemistry (the dilution reference areas,
+# which a checkpoint keeps in its ``extra``, scene/checkpoint.py), so snapshot files stay as they
+# were before the field existed.
+RUN_FIELDS = frozenset({"ref_area"})
+
 _REQUIRED = (
     "format_version", "nodes", "node_fixed", "node_sam", "node_colour", "cell_offsets",
     "cell_nodes", "chem", "chem_names", "wall_cells", "wall_nodes", "wall_chem", "wall_chem_names",
@@ -82,7 +87,7 @@ def _cell_key(name: str) -> str:
 
 def _snapshot_arrays(tissue: Tissue, extra: dict | None) -> dict:
     unknown = {f.name for f in dataclasses.fields(tissue) if not f.name.startswith("_")}
-    unknown -= STORED_FIELDS
+    unknown -= STORED_FIELDS | RUN_FIELDS
     if unknown:
         warnings.warn(f"write_snapshot: Tissue fields {sorted(unknown)} are not stored",
                       stacklevel=3)

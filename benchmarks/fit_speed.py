@@ -194,9 +194,8 @@ def coverage(n_seeds: int = 20) -> list:
         true_model = get_model(model.name).from_params(merged)
         times = [float(x) for x in cfg.synthetic["times"]]
         ch = Chemistry(true_model)
-        ch.bind(tissue)
         state = pack(tissue, headroom=1.0)
-        fields = ch.fields(state.graph.cell_mask.shape[0])
+        fields = ch.fields(tissue, state.graph.cell_mask.shape[0])
         c, w, t0 = state.data.chem, state.data.wall_chem, float(tissue.time)
         k = list(true_model.cell_chemicals).index(chemical)
         clean = []

@@ -160,7 +160,7 @@ def test_diffrax_solver_object_same_as_name(small):
     state = jaxleaf.pack(t, headroom=1.0)
     chem = jaxleaf.Chemistry(model)
     chem.bind(t)
-    fields = chem.fields(state.graph.cell_mask.shape[0])
+    fields = chem.fields(t, state.graph.cell_mask.shape[0])
     by_name = jaxleaf.integrate(model, state, 20.0, fields=fields, solver="tsit5")
     by_obj = jaxleaf.integrate(model, state, 20.0, fields=fields, solver=diffrax.Tsit5())
     assert bool(by_name.ok) and bool(by_obj.ok)

@@ -369,7 +369,7 @@ def _integrate_clean(model, tissue, times, chemical):
     chem = Chemistry(model)
     chem.bind(tissue)
     state = pack(tissue, headroom=1.0)
-    fields = chem.fields(state.graph.cell_mask.shape[0])
+    fields = chem.fields(tissue, state.graph.cell_mask.shape[0])
     c, w, t0 = state.data.chem, state.data.wall_chem, float(tissue.time)
     k = list(model.cell_chemicals).index(chemical)
     out = []

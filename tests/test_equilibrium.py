@@ -172,7 +172,7 @@ def test_fixed_nodes_forward_mode_and_node_positions():
 
         @eqx.filter_jit
         def f(lam):
-            pp = eqx.tree_at(lambda q: q.data.lambda_length, p, lam)
+            pp = eqx.tree_at(lambda q: q.lambda_length, p, lam)
             return jnp.sum(wn * _shape.node_positions(s, solver(s, pp).pos))
 
         lam = jnp.asarray(100.0)

@@ -444,7 +444,7 @@ def test_division_reusing_an_off_line_node_keeps_daughters_simple():
     assert t.areas().sum() == pytest.approx(a0, rel=1e-12)
     exact = fresh()
     assert divide_cell(exact, 0, 2.7558423228727444, 0.0) is not None
-    np.testing.assert_array_equal(t.pos, exact.data.pos)
+    np.testing.assert_array_equal(t.pos, exact.pos)
     assert t.cells == exact.cells
     # the cut's two end nodes are new nodes on the cut line (no node was reused)
     from jaxleaf.mechanics.topology import division_plan

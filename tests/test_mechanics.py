@@ -354,7 +354,7 @@ def test_float32_relaxation_stays_valid():
 
 def _screen_cases():
     tiny = jl.hex_tissue(3, 3, radius=10.0)
-    tiny.data.pos = tiny.data.pos * 1e-3
+    tiny.pos = tiny.pos * 1e-3
     tiny.cell["target_area"] = tiny.areas()
     return {
         # huge steps at high temperature: the exact test rejects many moves

@@ -13,10 +13,9 @@ import pytest
 import jaxleaf as jl
 from jaxleaf.chemistry.solver import Chemistry, ChemistryError, chemistry_stage
 from jaxleaf.mechanics.geometry import cell_areas
-from jaxleaf.mechanics.topology import divide_cell
+from jaxleaf.mechanics.topology import divide_cell, split_reference_areas
 from jaxleaf.models import Diffusion
 from jaxleaf.tissue.packing import Data, Graph, TissueState, pack, unpack_into
-from jaxleaf.tissue.tissue import split_reference_areas
 
 jl.enable_x64()
 

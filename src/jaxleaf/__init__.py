@@ -18,8 +18,8 @@ Public surface (everything else is private and may change; ``jaxleaf.__all__`` l
   :class:`SceneError`, :class:`LeafMLError`, :class:`SnapshotError`, :class:`ConvertError`,
   :class:`FitError`, :class:`ScreenError`;
 - tissues: :class:`Tissue` (host, numpy), :class:`TissueState` (padded device pytree, the pair of
-  :class:`Graph`, the topology, and :class:`Data`, the dynamic arrays), ``pack``, ``unpack_into``, constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``,
-  ``random_tissue``;
+  :class:`Graph`, the topology, and :class:`Data`, the dynamic arrays), ``pack``, ``unpack_into``,
+  constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``, ``random_tissue``;
 - scenes: ``load_scene``, :class:`Scene`, ``run``, :class:`Result`, ``stats``;
 - mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`,
   :class:`ConstantGrowth`, :class:`Housekeeping`;

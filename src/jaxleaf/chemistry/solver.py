@@ -27,7 +27,7 @@ relaxation's area change is diluted like every later one. The reference is run s
 chemistry state: it lives in the tissue (``Tissue.ref_area``) and in the packed data
 (``Data.ref_area``); :func:`chemistry_stage` returns it updated, and the host topology update
 (``Simulation.update_topology``) splits it at divisions
-(:func:`jaxleaf.tissue.tissue.split_reference_areas`), as it remaps the wall-side amounts.
+(:func:`jaxleaf.mechanics.topology.split_reference_areas`), as it remaps the wall-side amounts.
 
 Geometry (areas, wall lengths) is taken from the relaxed state and held constant over a solve.
 Solver: diffrax, Tsit5 (default) / Dopri5 / Dopri8 / Kvaerno5 (stiff) with a PID controller whose
@@ -38,8 +38,9 @@ repaired silently (a VirtualLeaf defect).
 
 This module is the growth-loop stage: :func:`chemistry_stage`, the pure per-step solve with
 dilution, and :class:`Chemistry`, its configuration and host side (checks, the model's per-cell
-fields, failure diagnosis; it keeps no tissue); the vector field is :mod:`jaxleaf.chemistry.field`, the diffrax solve and the pure API
-:mod:`jaxleaf.chemistry.ode`, the errors :mod:`jaxleaf.chemistry.errors`. Their names are
+fields, failure diagnosis; it keeps no tissue); the vector field is
+:mod:`jaxleaf.chemistry.field`, the diffrax solve and the pure API :mod:`jaxleaf.chemistry.ode`,
+the errors :mod:`jaxleaf.chemistry.errors`. Their names are
 re-exported here, so ``from jaxleaf.chemistry.solver import integrate`` keeps working.
 """
 
@@ -221,7 +222,7 @@ class Chemistry:
 
     def on_divide(self, tissue: Tissue, divisions: list) -> None:
         """After host divisions (the dilution reference areas were split by
-        :func:`jaxleaf.tissue.tissue.split_reference_areas`): let the model distribute
+        :func:`jaxleaf.mechanics.topology.split_reference_areas`): let the model distribute
         chemicals/fields."""
         self.model.on_divide(tissue, divisions)
 

@@ -25,13 +25,13 @@ import numpy as np
 
 from ..errors import SimulationError as SimulationError
 from ..tissue.packing import DEFAULT_HEADROOM, Capacity, pack, unpack_into
-from ..tissue.tissue import Tissue, split_reference_areas
+from ..tissue.tissue import Tissue
 from .energy import Hamiltonian, MechParams
 from .export_cache import grow_loop  # the engine's, or its exported program (cache on)
 from .geometry import cell_areas
 from .growth import ConstantGrowth
 from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
-from .topology import divide_cell, remap_wall_state, yield_walls
+from .topology import divide_cell, remap_wall_state, split_reference_areas, yield_walls
 
 
 @dataclasses.dataclass(frozen=True)
@@ -318,8 +318,8 @@ class Simulation:
         ``divide`` (``(C,)`` bool, host or device array, or ``None``) over their short axes,
         then (``yielding``) yield long walls, and remap the wall-side amounts (shared by length)
         and wall types onto the new walls, split the dilution reference areas
-        (:func:`jaxleaf.tissue.tissue.split_reference_areas`); the chemistry's ``on_divide`` hook
-        sees the divisions. Shared by :class:`BatchSimulation`.
+        (:func:`jaxleaf.mechanics.topology.split_reference_areas`); the chemistry's
+        ``on_divide`` hook sees the divisions. Shared by :class:`BatchSimulation`.
 
         Returns ``(changed, divisions)``: whether the topology changed (the caller repacks) and
         the ``DivisionResult`` list.

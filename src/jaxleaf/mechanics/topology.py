@@ -427,6 +427,28 @@ def wall_ancestry(old_topo: Topology, new_topo: Topology, new_pos: np.ndarray,
     return out
 
 
+def split_reference_areas(t: Tissue, divisions: list) -> None:
+    """After host divisions (``DivisionResult`` list, in order): split each parent's dilution
+    reference area (:attr:`Tissue.ref_area`) between parent and daughter in proportion to their
+    current areas, so the amounts ``c * area`` are shared as the cell's geometry is. Nothing to do
+    when the tissue has no reference areas; raises ValueError when they do not match the cells."""
+    if t.ref_area is None:
+        return
+    if len(t.ref_area) + len(divisions) != t.n_cells:
+        raise ValueError(f"split_reference_areas: {len(divisions)} divisions of "
+                         f"{len(t.ref_area)} cells do not give the tissue's {t.n_cells} cells "
+                         "(dilution reference areas lost)")
+    ref = list(t.ref_area)
+    areas = t.areas()
+    for d in divisions:
+        p, q = d.parent, d.daughter
+        tot = areas[p] + areas[q]
+        r = ref[p]
+        ref[p] = r * areas[p] / tot
+        ref.append(r * areas[q] / tot)
+    t.ref_area = np.asarray(ref)
+
+
 def remap_wall_state(t: Tissue, old_topo: Topology, old_pos: np.ndarray, old_state: dict,
                      old_type: dict, parent_of: np.ndarray) -> None:
     """Carry wall-side amounts and wall types across a topology change, wall by wall.

@@ -102,7 +102,8 @@ class Tissue:
             :meth:`element_arrays` gives them in half-edge order.
         ref_area: ``(C,)`` each cell's area when its concentrations were last set, the reference
             of the chemistry's dilution by growth (set by ``Chemistry.bind``, updated by every
-            solve, split between daughters at divisions by :func:`split_reference_areas`);
+            solve, split between daughters at divisions by
+            :func:`jaxleaf.mechanics.topology.split_reference_areas`);
             ``None`` when no chemistry with dilution has been bound. Not stored in snapshots
             (a checkpoint keeps it in its ``extra``).
     """
@@ -296,28 +297,6 @@ class Tissue:
         from .validate import validate
 
         validate(self)
-
-
-def split_reference_areas(t: Tissue, divisions: list) -> None:
-    """After host divisions (``DivisionResult`` list, in order): split each parent's dilution
-    reference area (:attr:`Tissue.ref_area`) between parent and daughter in proportion to their
-    current areas, so the amounts ``c * area`` are shared as the cell's geometry is. Nothing to do
-    when the tissue has no reference areas; raises ValueError when they do not match the cells."""
-    if t.ref_area is None:
-        return
-    if len(t.ref_area) + len(divisions) != t.n_cells:
-        raise ValueError(f"split_reference_areas: {len(divisions)} divisions of "
-                         f"{len(t.ref_area)} cells do not give the tissue's {t.n_cells} cells "
-                         "(dilution reference areas lost)")
-    ref = list(t.ref_area)
-    areas = t.areas()
-    for d in divisions:
-        p, q = d.parent, d.daughter
-        tot = areas[p] + areas[q]
-        r = ref[p]
-        ref[p] = r * areas[p] / tot
-        ref.append(r * areas[q] / tot)
-    t.ref_area = np.asarray(ref)
 
 
 def element_values(elements: dict, topo: Topology, n_nodes: int):

@@ -59,7 +59,7 @@ class Corner(NamedTuple):
     ``(..., 2)`` are relative to the cell's reference point. ``sums`` are the cell's current sums,
     ``dsums`` their change under the move, ``w_prev``/``w_next`` the stiffness weights of the
     elements ``xp -> x`` and ``x -> xn``; ``s_prev``/``s_next`` and ``bl_prev``/``bl_next`` the
-    per-element stiffness and base length of those two elements (``TissueState.he_stiffness``,
+    per-element stiffness and base length of those two elements (``Data.he_stiffness``,
     ``he_base_length``), gathered only when a term ``needs_elements`` (else None).
     """
 

@@ -420,7 +420,7 @@ class EquilibriumSolver(eqx.Module):
         # the start enters only as a start: no gradient through it
         base = jax.tree_util.tree_map(jax.lax.stop_gradient, state)
         x, st = _solve_fn(self.ham, self.opts, self.gauge)(self.tables, theta, base)
-        pos = _align(state, x, base.pos, self.gauge)
+        pos = _align(state, x, base.data.pos, self.gauge)
         return Equilibrium(pos=pos, energy_start=st[0], energy=st[1], grad_norm=st[2],
                            iterations=st[3].astype(jnp.int32), converged=st[4] > 0,
                            admissible=st[5] > 0)

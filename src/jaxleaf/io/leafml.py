@@ -53,7 +53,9 @@ the element from that node to the next node of the ring; they go to ``tissue.ele
 written back the same way (``nan`` = unset). VirtualLeaf2021 itself does not read them back: its
 ``Cell::XMLRead`` (src/GUI/qtxmlwrite.cpp) applies a value only when it is NaN
 (``if (std::isnan(tmp_stiffness[i]))``), so a loaded element is always unset there; jaxleaf reads
-the values. :func:`mechanics_terms` maps ``compatibility_level`` to jaxleaf's energy effects.
+the values. :func:`mechanics_terms` maps ``compatibility_level`` to jaxleaf's energy effects;
+:func:`asks_for_wall_sliding` tells whether it asks for VirtualLeaf2021's wall sliding, which
+jaxleaf does not have (docs/wall_sliding.md).
 """
 
 from __future__ import annotations
@@ -96,16 +98,41 @@ def map_parameters(params: dict, source=None, warn: bool = True):
 #: (src/Library/parameter.cpp), so a file without the parameter asks for it.
 WALL_STIFFNESS_HAMILTONIAN = 1
 
+#: VirtualLeaf2021's wall sliding switch (src/GUI/mesh.h ``WALL_SLIDING``): a mask, not a bit.
+#: ``Mesh::activateWallReconfigurationing`` tests ``compatibility_level & 3``, so levels 1, 2, 3
+#: and the default 0xFFFF all slide walls (``Mesh::ReconfigurationWallElements``, called in
+#: ``TIMESTEP`` of src/GUI/VirtualLeaf.cpp); only levels with neither of the two low bits (0, 4,
+#: ...) do not. jaxleaf does not slide walls: VirtualLeaf's rule orders the accepted moves by a
+#: value it never sets for the energy-lowering ones (docs/wall_sliding.md).
+WALL_SLIDING = 3
 
-def mechanics_terms(params: dict) -> tuple:
+
+def asks_for_wall_sliding(params: dict) -> bool:
+    """Whether a VirtualLeaf file's parameters switch on VirtualLeaf2021's wall sliding:
+    ``compatibility_level & WALL_SLIDING`` (default 0xFFFF when the file has no such
+    parameter), as ``Mesh::activateWallReconfigurationing`` (src/GUI/mesh.h) tests it."""
+    return bool(int(params.get("compatibility_level", 0xFFFF)) & WALL_SLIDING)
+
+
+def mechanics_terms(params: dict, source=None, warn: bool = True) -> tuple:
     """The energy effects a VirtualLeaf file's parameters ask for: ``("area",
     "wall_elements")`` when its ``compatibility_level`` (default 0xFFFF) has the
     ``WALL_STIFFNESS_HAMILTONIAN`` bit, else the classic ``("area", "wall_springs")``
     (``compatibility_level`` 0). A tissue without element values has the same energy either way
-    (:class:`jaxleaf.mechanics.energy.WallElements`). VirtualLeaf's other bit (2, wall sliding) is
-    not in jaxleaf. Add ``"cell_length"`` yourself where the file's ``lambda_celllength`` is set."""
+    (:class:`jaxleaf.mechanics.energy.WallElements`). Add ``"cell_length"`` yourself where the
+    file's ``lambda_celllength`` is set.
+
+    Wall sliding, which the same levels switch on (:func:`asks_for_wall_sliding`; every level
+    with the ``WALL_STIFFNESS_HAMILTONIAN`` bit also slides), is not in jaxleaf: with ``warn``
+    (default) a level that asks for it is reported in one warning naming ``source`` (e.g. the
+    file), so that a run with these terms does not silently go without it."""
     level = int(params.get("compatibility_level", 0xFFFF))
     spring = "wall_elements" if level & WALL_STIFFNESS_HAMILTONIAN else "wall_springs"
+    if warn and level & WALL_SLIDING:
+        where = f"{source}: " if source is not None else ""
+        warnings.warn(f"{where}compatibility_level {level} asks for VirtualLeaf2021's wall "
+                      f"sliding (compatibility_level & {WALL_SLIDING}), which jaxleaf does not "
+                      "have: the terms run without it (docs/wall_sliding.md)", stacklevel=2)
     return ("area", spring)
 
 

@@ -175,11 +175,11 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
 
     # --- walls of the file
     walls_el = root.find("walls")
-    vl_walls = {}
+    vl_walls, empty = {}, []
     for i, w in enumerate(walls_el.findall("wall") if walls_el is not None else []):
         wi = r.int(w, "index", f"wall number {i}", default=i)
         what = f"wall {wi}"
-        if wi in vl_walls:
+        if wi in vl_walls or wi in empty:
             raise r.err(f"wall index {wi} appears twice")
         c1 = r.ref(w, "c1", what, C, "cell", lo=-1)
         c2 = r.ref(w, "c2", what, C, "cell", lo=-1)
@@ -192,7 +192,22 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
             raise r.err(f"{what}: wall_type={wt!r} is not one of {', '.join(WALL_TYPE_NAMES)}")
         tr = (r.vals(w.find("transporters1"), f"{what} transporters1"),
               r.vals(w.find("transporters2"), f"{what} transporters2"))
+        if n1 == n2:
+            # A wall from a node to itself holds no element. VirtualLeaf2021's wall sliding
+            # leaves one when it shortens a one-element wall (src/Library/cellwallcurve.cpp
+            # CellWallCurve::removeSpike: wallc2c3->replaceNode(c, b) on a wall from c to b),
+            # and writes it with length 0. It describes no wall of the cells: left out with
+            # a warning, unless it carries transporters (they would be lost).
+            if any(np.any(np.asarray(v) != 0) for v in tr):
+                raise r.err(f"{what} runs from node {n1} to itself (no wall element) but carries "
+                            "non-zero transporters, which would be lost")
+            empty.append(wi)
+            continue
         vl_walls[wi] = (c1, c2, n1, n2, WALL_TYPE_NAMES.index(wt), tr)
+    if empty:
+        warn_once("empty", f"{len(empty)} wall(s) run from a node to itself (no wall element, "
+                  f"left by VirtualLeaf2021's wall sliding), left out: wall {empty[0]}"
+                  + (f" and {len(empty) - 1} more" if len(empty) > 1 else ""))
     n_wall_chem = max([len(t) for v in vl_walls.values() for t in v[5]], default=0)
 
     # Cell -> wall refs (by the wall's index attribute): redundant, so only checked.
@@ -201,6 +216,8 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
         who = f"cell {ci}" if ci < C else "boundary_polygon"
         for x in c.findall("wall"):
             wi = r.int(x, "w", who)
+            if wi in empty:
+                continue
             if wi not in vl_walls:
                 raise r.err(f"{who} refers to wall {wi}, which does not exist")
             if own not in vl_walls[wi][:2]:

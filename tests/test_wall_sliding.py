@@ -104,3 +104,32 @@ def test_wall_from_a_node_to_itself_with_transporters_is_refused(tmp_path):
     msg = str(e.value)
     assert "\n" not in msg and msg.startswith(str(slid))
     assert f"wall {index} runs from node 4 to itself" in msg and "would be lost" in msg
+
+
+def test_virtualleaf_output_after_sliding_reads():
+    """VirtualLeaf2021's own output after wall sliding (tests/data/virtualleaf2021_output: Tutorial
+    1B, compatibility_level 2, 64 cells). Its two walls from a node to itself (one between cells
+    that no longer touch, one of a pair that touches elsewhere) are the only walls without a
+    counterpart: they are left out, every other wall of the file is one jaxleaf wall with the
+    file's end nodes."""
+    import gzip
+    from pathlib import Path
+
+    f = Path(__file__).parent / "data" / "virtualleaf2021_output" / "vl_sliding_seed2_64.xml.gz"
+    root = ET.fromstring(gzip.decompress(f.read_bytes()))
+    walls = [tuple(int(w.get(a)) for a in ("index", "c1", "c2", "n1", "n2"))
+             for w in root.find("walls").findall("wall")]
+    empty = [w for w in walls if w[3] == w[4]]
+    assert sorted(w[0] for w in empty) == [4, 9]
+    with pytest.warns(UserWarning, match=r"2 wall\(s\) run from a node to itself .* wall 9 and "
+                      "1 more"):
+        t = read_leafml(f)
+    t.validate()
+    assert t.n_cells == 64
+    topo = t.topology
+    ours = {(k[0], k[1], frozenset(topo.wall_nodes[w].tolist()))
+            for w, k in enumerate(topo.wall_keys)}
+    theirs = {(min(c1, c2) if min(c1, c2) >= 0 else max(c1, c2),
+               max(c1, c2) if min(c1, c2) >= 0 else -1, frozenset((n1, n2)))
+              for _, c1, c2, n1, n2 in walls if n1 != n2}
+    assert ours == theirs and len(theirs) == len(walls) - 2

@@ -33,6 +33,10 @@ Conventions and fixes:
   ``tissue.wall_type``. A file's ``n1``/``n2`` order is not relied on (files written by other
   tools use any order), except to tell apart two walls of a pair with the same two ends. The
   writer writes each jaxleaf wall as one VirtualLeaf wall, so breaks survive a round trip.
+  A file wall from a node to itself (``n1 == n2``, length 0) holds no element: VirtualLeaf2021's
+  wall sliding leaves one wherever it shortens a one-element wall (``CellWallCurve::removeSpike``,
+  src/Library/cellwallcurve.cpp; docs/wall_sliding.md). It is left out with one warning, or
+  refused when it carries non-zero transporters (they would be lost).
 - Cell->wall refs are resolved by the wall's ``index`` attribute, never by position (VirtualLeaf
   reads them as positions; the writer here always writes ``index`` == position, so VirtualLeaf
   reads our files correctly either way). They are redundant with the rings: a ref to a missing wall

@@ -21,8 +21,8 @@ Public surface (everything else is private and may change; ``jaxleaf.__all__`` l
   ``unpack_into``, constructors ``one_cell``, ``rectangle``, ``grid``, ``hex_tissue``,
   ``random_tissue``;
 - scenes: ``load_scene``, :class:`Scene`, ``run``, :class:`Result`, ``stats``;
-- mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation`,
-  :class:`ConstantGrowth`, :class:`Housekeeping`;
+- mechanics: :class:`MechParams`, :class:`Hamiltonian`, ``relax``, :class:`Simulation` (its
+  steps' records: :class:`StepRecord`), :class:`ConstantGrowth`, :class:`Housekeeping`;
 - chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry`` (``solver``: a name or a
   ``diffrax.AbstractSolver``), ``models`` (``MODELS``, ``get_model``; model-writing helpers in
   :mod:`jaxleaf.models`);
@@ -54,6 +54,7 @@ from .io.leafml import LeafMLError as LeafMLError, map_parameters as map_paramet
 from .io.leafml import read_leafml as read_leafml, write_leafml as write_leafml
 from .io.convert import ConvertError as ConvertError, convert as convert
 from .mechanics.metropolis import relax as relax
+from .mechanics.records import StepRecord as StepRecord
 from .precision import enable_x64 as enable_x64
 from .errors import ChemistryError as ChemistryError, FitError as FitError
 from .errors import JaxleafError as JaxleafError, ScreenError as ScreenError

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..arrays import AnyArray, Array, Bool, Float, Int, Scalar
 from ..models._base import AbstractModel
 from ..tissue.packing import TissueState
 from .field import Context, VectorField, geometry_ok, make_context
@@ -78,12 +79,12 @@ class ChemSolution(NamedTuple):
     ``(W, 2, nw)``, ``ok`` (bool: solver succeeded and all live values finite), the diffrax
     ``result`` and the number of accepted/rejected steps."""
 
-    chem: jnp.ndarray
-    wall_chem: jnp.ndarray
-    ok: jnp.ndarray
+    chem: Float[Array, "*batch C n_chem"]
+    wall_chem: Float[Array, "*batch W 2 nw"]
+    ok: Bool[Array, "*batch"]
     result: diffrax.RESULTS
-    num_steps: jnp.ndarray
-    num_rejected: jnp.ndarray
+    num_steps: Int[Array, "*batch"]
+    num_rejected: Int[Array, "*batch"]
 
 
 class MaskedRMSNorm(eqx.Module):
@@ -162,8 +163,11 @@ def _integrate_jit(model, state, fields, chem, wall_chem, t0, t1, dt0, cfg):
     return _diffeqsolve(model, ctx, (chem, wall_chem), t0, t1, cfg, dt0)
 
 
-def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
-              fields: dict | None = None, solver: str | diffrax.AbstractSolver = "tsit5",
+def integrate(model: AbstractModel, state: TissueState, t1: Scalar, *, t0: Scalar = 0.0,
+              chem: Float[AnyArray, "C n_chem"] | None = None,
+              wall_chem: Float[AnyArray, "W 2 nw"] | None = None,
+              fields: dict[str, Float[AnyArray, " C"]] | None = None,
+              solver: str | diffrax.AbstractSolver = "tsit5",
               rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
               convention: str = "physical", dt0: float | None = None,
               fixed_dt: float | None = None) -> ChemSolution:
@@ -189,14 +193,16 @@ def integrate(model: AbstractModel, state: TissueState, t1, *, t0=0.0, chem=None
                           jnp.asarray(t1, dt), h, cfg)
 
 
-def solve_chemistry(model: AbstractModel, state: TissueState, t1, **kw):
+def solve_chemistry(model: AbstractModel, state: TissueState, t1: Scalar, **kw
+                    ) -> tuple[Float[Array, "C n_chem"], Float[Array, "W 2 nw"]]:
     """:func:`integrate`, returning only the solved ``(chem, wall_chem)`` (for fitting)."""
     sol = integrate(model, state, t1, **kw)
     return sol.chem, sol.wall_chem
 
 
-def rates(model: AbstractModel, state: TissueState, fields: dict | None = None,
-          convention: str = "physical"):
+def rates(model: AbstractModel, state: TissueState,
+          fields: dict[str, Float[AnyArray, " C"]] | None = None, convention: str = "physical"
+          ) -> tuple[Float[Array, "C n_chem"], Float[Array, "W 2 nw"]]:
     """The vector field at the state's chemicals: ``(dchem/dt, dwall_chem/dt)`` (jitted)."""
     return _rates_jit(model, state, fields, convention)
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..models._base import AbstractModel
+from ..models._base import AbstractModel, switch_fields
 from .errors import FitError
 
 _NAME = re.compile(r"^([A-Za-z_]\w*)(?:\[(\d+)\])?$")
@@ -104,6 +104,10 @@ def param_specs(model: AbstractModel, params, bounds: dict | None = None) -> tup
         if field not in fields:
             raise FitError(f"unknown parameter {name!r} for model {model.name!r}; allowed: "
                            f"{', '.join(allowed)}", "fit.params")
+        if field in switch_fields(type(model)):
+            raise FitError(f"parameter {name!r} of model {model.name!r} is a switch (a static "
+                           "field that picks a rule), not a differentiable parameter",
+                           "fit.params")
         val = np.asarray(fields[field])
         if idx is None:
             if val.size != 1:

@@ -7,7 +7,8 @@
 - ``growth``: housekeeping rules (:class:`ConstantGrowth`, :class:`Housekeeping`);
 - ``loop``: the device growth loop (``grow_loop``); ``export_cache``: its stored
   ``jax.export`` programs;
-- ``simulate``: :class:`Simulation`, the host side of a run;
+- ``simulate``: :class:`Simulation`, the host side of a run; ``records``: :class:`StepRecord`,
+  what a step returns;
 - ``batch``: :class:`BatchSimulation` and ``integrate_batch`` (the chemistry imported on use);
   ``batch_device``: its stacked states, device mesh and batched kernels; ``batch_members``:
   member status and each member's host work; ``batch_chemistry``: a batch step's chemistry

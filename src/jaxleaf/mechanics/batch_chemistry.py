@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..arrays import AnyArray, Float, Scalar
 from ..tissue.packing import TissueState
 from .batch_device import _member, _Mesh, _over_members, _solve_batch, stack_trees
 from .batch_members import FAILED
@@ -90,8 +91,11 @@ def _integrate_many(models, state, fields, chem, wall_chem, t0, t1, dt0, cfg, mo
     return _over_members(one, (models, dummy if shared else fields, chem, wall_chem), mode, mesh)
 
 
-def integrate_batch(models, state: TissueState, t1, *, t0=0.0, chem=None, wall_chem=None,
-                    fields: dict | None = None, mode: str = "vmap", solver: str = "tsit5",
+def integrate_batch(models, state: TissueState, t1: Scalar, *, t0: Scalar = 0.0,
+                    chem: Float[AnyArray, "*B C n_chem"] | None = None,
+                    wall_chem: Float[AnyArray, "*B W 2 nw"] | None = None,
+                    fields: dict[str, Float[AnyArray, "*B C"]] | None = None,
+                    mode: str = "vmap", solver: str = "tsit5",
                     rtol: float = 1e-6, atol: float = 1e-8, max_steps: int = 4096,
                     convention: str = "physical", dt0=None, devices=None):
     """:func:`jaxleaf.chemistry.solver.integrate` over many parameter sets of one model on one fixed

@@ -27,6 +27,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 
+from ..arrays import AnyArray, Array, Float, Positions, Real
 from ..tissue.packing import TissueState
 from .geometry import CellSums, cell_sums, element_lengths, length_from_sums, safe_norm
 
@@ -36,20 +37,21 @@ class MechParams(eqx.Module):
 
     VirtualLeaf names: lambda_A is fixed to 1 there; ``lambda_length`` is lambda_M;
     ``edge_rest_length`` is L_T (3.09017); ``T`` temperature; ``mc_stepsize`` the proposal size.
+    Each field is a 0-d array (``*batch``: a leading member axis when stacked for a batch).
     """
 
-    lambda_area: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.0)
-    lambda_length: jnp.ndarray = eqx.field(converter=jnp.asarray, default=100.0)
-    edge_rest_length: jnp.ndarray = eqx.field(converter=jnp.asarray, default=3.09017)
-    rel_perimeter_stiffness: jnp.ndarray = eqx.field(converter=jnp.asarray, default=2.0)
-    T: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.0)
-    mc_stepsize: jnp.ndarray = eqx.field(converter=jnp.asarray, default=0.4)
-    energy_threshold: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1000.0)
+    lambda_area: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=1.0)
+    lambda_length: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=100.0)
+    edge_rest_length: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=3.09017)
+    rel_perimeter_stiffness: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=2.0)
+    T: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=1.0)
+    mc_stepsize: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=0.4)
+    energy_threshold: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=1000.0)
     #: VirtualLeaf2021's wall-element mechanics (``wall_elements`` term): the modulus k and the
     #: elastic limit (src/Library/parameter.cpp ``Parameter::Parameter``: 50 and
     #: ``DEFAULT_ELASTIC_LIMIT`` = 1.15, src/Library/parameter.h).
-    elastic_modulus: jnp.ndarray = eqx.field(converter=jnp.asarray, default=50.0)
-    elastic_limit: jnp.ndarray = eqx.field(converter=jnp.asarray, default=1.15)
+    elastic_modulus: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=50.0)
+    elastic_limit: Real[Array, "*batch"] = eqx.field(converter=jnp.asarray, default=1.15)
 
 
 class Corner(NamedTuple):
@@ -84,7 +86,8 @@ class AreaTerm(eqx.Module):
     needs_moments = False
     needs_elements = False
 
-    def full(self, state: TissueState, params: MechParams, sums: CellSums, pos) -> jnp.ndarray:
+    def full(self, state: TissueState, params: MechParams, sums: CellSums,
+             pos: Float[AnyArray, "N 2"]) -> Float[Array, ""]:
         d = sums.a - state.target_area
         return params.lambda_area * jnp.sum(jnp.where(state.cell_mask, d * d, 0.0))
 
@@ -101,7 +104,8 @@ class WallSprings(eqx.Module):
     needs_moments = False
     needs_elements = False
 
-    def full(self, state, params, sums, pos) -> jnp.ndarray:
+    def full(self, state: TissueState, params: MechParams, sums: CellSums,
+             pos: Float[AnyArray, "N 2"]) -> Float[Array, ""]:
         ln = element_lengths(state, pos)
         w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
         d = ln - params.edge_rest_length
@@ -125,7 +129,8 @@ class CellLength(eqx.Module):
     needs_moments = True
     needs_elements = False
 
-    def full(self, state, params, sums, pos) -> jnp.ndarray:
+    def full(self, state: TissueState, params: MechParams, sums: CellSums,
+             pos: Float[AnyArray, "N 2"]) -> Float[Array, ""]:
         e = length_from_sums(sums)
         d = e - state.target_length
         return jnp.sum(jnp.where(state.cell_mask, state.lambda_length * d * d, 0.0))
@@ -173,7 +178,8 @@ class WallElements(eqx.Module):
     needs_moments = False
     needs_elements = True
 
-    def full(self, state, params, sums, pos) -> jnp.ndarray:
+    def full(self, state: TissueState, params: MechParams, sums: CellSums,
+             pos: Float[AnyArray, "N 2"]) -> Float[Array, ""]:
         ln = element_lengths(state, pos)
         w = jnp.where(state.he_margin, params.rel_perimeter_stiffness, 1.0)
         e = _element_energy(params, ln, state.he_stiffness, state.he_base_length, w)
@@ -190,7 +196,8 @@ class WallElements(eqx.Module):
         return params.lambda_length * (dp + dn)
 
 
-def plastic_base_length(state: TissueState, params: MechParams, pos=None) -> jnp.ndarray:
+def plastic_base_length(state: TissueState, params: MechParams,
+                        pos: Positions | None = None) -> Float[Array, " E"]:
     """``(E,)`` base lengths after VirtualLeaf2021's plastic update (src/GUI/mesh.cpp
     ``Mesh::WallRelaxation``, with src/Library/wallelementinfo.cpp ``plasticStretch`` and
     ``updateBaseLength``): an element stretched past the elastic limit, ``l > elastic_limit *
@@ -236,8 +243,9 @@ class Hamiltonian(eqx.Module):
         plastically during a relaxation)."""
         return any(t.needs_elements for t in self.terms)
 
-    def energy(self, state: TissueState, params: MechParams, pos=None) -> jnp.ndarray:
-        """Total energy of the state (scalar)."""
+    def energy(self, state: TissueState, params: MechParams,
+               pos: Positions | None = None) -> Float[Array, ""]:
+        """Total energy of the state (a 0-d array, energy units), at ``pos`` if given."""
         pos = state.pos if pos is None else pos
         sums = cell_sums(state, pos, moments=self.needs_moments)
         return sum((t.full(state, params, sums, pos) for t in self.terms), jnp.zeros((), pos.dtype))

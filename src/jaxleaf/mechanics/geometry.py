@@ -13,6 +13,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..arrays import AnyArray, Array, Float, Positions
 from ..tissue.packing import TissueState
 from ..tissue.tissue import long_axis
 
@@ -25,15 +26,16 @@ class CellSums(NamedTuple):
     computes moments).
     """
 
-    a: jnp.ndarray
-    sx: jnp.ndarray = None
-    sy: jnp.ndarray = None
-    ixx: jnp.ndarray = None
-    ixy: jnp.ndarray = None
-    iyy: jnp.ndarray = None
+    # (C,) per cell; (E,) per element in edge_sums' contributions
+    a: Float[Array, "*n"]
+    sx: Float[Array, "*n"] | None = None
+    sy: Float[Array, "*n"] | None = None
+    ixx: Float[Array, "*n"] | None = None
+    ixy: Float[Array, "*n"] | None = None
+    iyy: Float[Array, "*n"] | None = None
 
 
-def edge_sums(p, q, moments: bool) -> CellSums:
+def edge_sums(p: Float[Array, "*n 2"], q: Float[Array, "*n 2"], moments: bool) -> CellSums:
     """Contribution of the directed edge ``p -> q`` (coordinates relative to the reference)."""
     x, y = p[..., 0], p[..., 1]
     xn, yn = q[..., 0], q[..., 1]
@@ -50,13 +52,14 @@ def edge_sums(p, q, moments: bool) -> CellSums:
     )
 
 
-def reference_points(state: TissueState, pos=None) -> jnp.ndarray:
+def reference_points(state: TissueState, pos: Positions | None = None) -> Float[Array, "C 2"]:
     """``(C, 2)`` reference point of each cell (its first ring node)."""
     pos = state.pos if pos is None else pos
     return pos[state.cell_ref]
 
 
-def cell_sums(state: TissueState, pos=None, ref=None, moments: bool = False) -> CellSums:
+def cell_sums(state: TissueState, pos: Positions | None = None,
+              ref: Float[AnyArray, "C 2"] | None = None, moments: bool = False) -> CellSums:
     """Per-cell Green's sums ``(C,)`` each; padded cells get zeros."""
     pos = state.pos if pos is None else pos
     ref = reference_points(state, pos) if ref is None else ref
@@ -85,7 +88,7 @@ def central_moments(s: CellSums):
     return mxx, mxy, myy
 
 
-def length_from_sums(s: CellSums) -> jnp.ndarray:
+def length_from_sums(s: CellSums) -> Float[Array, "*n"]:
     """Cell length ``e = 4 sqrt(lambda_max / a)`` (the major axis for an ellipse)."""
     mxx, mxy, myy = central_moments(s)
     lam, _, _ = long_axis(mxx, mxy, myy, xp=jnp)
@@ -94,12 +97,12 @@ def length_from_sums(s: CellSums) -> jnp.ndarray:
     return jnp.where(ok, 4 * jnp.sqrt(ratio), 0.0)
 
 
-def cell_areas(state: TissueState, pos=None) -> jnp.ndarray:
+def cell_areas(state: TissueState, pos: Positions | None = None) -> Float[Array, " C"]:
     """``(C,)`` cell areas."""
     return cell_sums(state, pos).a
 
 
-def cell_centroids(state: TissueState, pos=None) -> jnp.ndarray:
+def cell_centroids(state: TissueState, pos: Positions | None = None) -> Float[Array, "C 2"]:
     """``(C, 2)`` centroids (zeros for padded cells)."""
     pos = state.pos if pos is None else pos
     ref = reference_points(state, pos)
@@ -110,19 +113,20 @@ def cell_centroids(state: TissueState, pos=None) -> jnp.ndarray:
     return jnp.where(ok[:, None], c, 0.0)
 
 
-def cell_lengths(state: TissueState, pos=None) -> jnp.ndarray:
+def cell_lengths(state: TissueState, pos: Positions | None = None) -> Float[Array, " C"]:
     """``(C,)`` cell lengths ``4 sqrt(lambda_max / a)``."""
     return length_from_sums(cell_sums(state, pos, moments=True))
 
 
-def cell_axes(state: TissueState, pos=None):
+def cell_axes(state: TissueState, pos: Positions | None = None
+              ) -> tuple[Float[Array, " C"], Float[Array, "C 2"]]:
     """``(C,)`` largest moment eigenvalue and ``(C, 2)`` long-axis unit vectors."""
     s = cell_sums(state, pos, moments=True)
     lam, vx, vy = long_axis(*central_moments(s), xp=jnp)
     return lam, jnp.stack([vx, vy], axis=-1)
 
 
-def safe_norm(v, axis=-1):
+def safe_norm(v: Float[AnyArray, "*v"], axis: int = -1) -> Float[Array, "*norm"]:
     """Euclidean norm with a finite gradient at zero (double where)."""
     if axis in (-1, v.ndim - 1) and v.shape[-1] == 2:
         # per coordinate: a reduction over a trailing axis of 2 was several times slower than
@@ -134,19 +138,20 @@ def safe_norm(v, axis=-1):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
 
 
-def element_lengths(state: TissueState, pos=None) -> jnp.ndarray:
+def element_lengths(state: TissueState, pos: Positions | None = None) -> Float[Array, " E"]:
     """``(E,)`` length of each directed wall element (0 for padding)."""
     pos = state.pos if pos is None else pos
     d = pos[state.he_next] - pos[state.he_node]
     return jnp.where(state.he_mask, safe_norm(d), 0.0)
 
 
-def cell_perimeters(state: TissueState, pos=None) -> jnp.ndarray:
+def cell_perimeters(state: TissueState, pos: Positions | None = None) -> Float[Array, " C"]:
+    """``(C,)`` cell perimeters: the sum of each cell's element lengths."""
     C = state.cell_mask.shape[0]
     return jax.ops.segment_sum(element_lengths(state, pos), state.he_cell, C)
 
 
-def wall_lengths(state: TissueState, pos=None) -> jnp.ndarray:
+def wall_lengths(state: TissueState, pos: Positions | None = None) -> Float[Array, " W"]:
     """``(W,)`` wall lengths: sum over the wall's elements, counted on side 0 only."""
     W = state.wall_mask.shape[0]
     ln = jnp.where(state.he_side == 0, element_lengths(state, pos), 0.0)

@@ -13,6 +13,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 
+from ..arrays import Array, Bool, Float, Int
 from ..tissue.packing import TissueState
 
 
@@ -22,9 +23,9 @@ class Housekeeping(NamedTuple):
     target_area: new target areas. divide: cells to divide now. cell_type: new cell types.
     """
 
-    target_area: jnp.ndarray
-    divide: jnp.ndarray
-    cell_type: jnp.ndarray
+    target_area: Float[Array, " C"]
+    divide: Bool[Array, " C"]
+    cell_type: Int[Array, " C"]
 
 
 class ConstantGrowth(eqx.Module):

@@ -46,18 +46,21 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from ..arrays import Array, ArrayLike, Bool, Float, Int, PRNGKey
 from ..tissue.packing import TissueState
 from .energy import Corner, Hamiltonian, MechParams, plastic_base_length
 from .geometry import CellSums, cell_sums, edge_sums, reference_points
 
 
 class RelaxStats(NamedTuple):
-    sweeps: jnp.ndarray  # () int32
-    proposals: jnp.ndarray  # () int32 node proposals made
-    accepted: jnp.ndarray  # () int32
-    dH: jnp.ndarray  # () accepted energy change over the relaxation
-    last_dH: jnp.ndarray  # () accepted energy change in the last sweep
-    hit_cap: jnp.ndarray  # () bool: stopped by max_sweeps
+    """What :func:`relax` did (0-d arrays; ``*batch``: a member axis in a batch)."""
+
+    sweeps: Int[Array, "*batch"]  # sweeps run
+    proposals: Int[Array, "*batch"]  # node proposals made
+    accepted: Int[Array, "*batch"]  # proposals accepted
+    dH: Float[Array, "*batch"]  # accepted energy change over the relaxation [energy units]
+    last_dH: Float[Array, "*batch"]  # accepted energy change in the last sweep
+    hit_cap: Bool[Array, "*batch"]  # stopped by max_sweeps
 
 
 def _orient(a, b, c):
@@ -408,9 +411,10 @@ def converged(criterion: str, d, n_mov, threshold):
 
 @functools.partial(jax.jit, static_argnames=("ham", "criterion", "proposal", "check_simple",
                                              "screen"))
-def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key, max_sweeps,
-          criterion: str = "virtualleaf", proposal: str = "square", min_sweeps=1,
-          check_simple: bool = True, screen: bool = True):
+def relax(state: TissueState, ham: Hamiltonian, params: MechParams, key: PRNGKey,
+          max_sweeps: Int[ArrayLike, ""], criterion: str = "virtualleaf",
+          proposal: str = "square", min_sweeps: Int[ArrayLike, ""] = 1,
+          check_simple: bool = True, screen: bool = True) -> tuple[TissueState, RelaxStats]:
     """Relax node positions by Metropolis sweeps until the criterion holds (see module docstring).
 
     Args:

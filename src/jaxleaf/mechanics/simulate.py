@@ -31,6 +31,7 @@ from .export_cache import grow_loop  # the engine's, or its exported program (ca
 from .geometry import cell_areas
 from .growth import ConstantGrowth
 from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
+from .records import StepRecord
 from .topology import divide_cell, remap_wall_state, yield_walls
 
 
@@ -96,8 +97,9 @@ class Simulation:
         topology: :class:`TopologyOptions`, or ``None`` for a fixed topology.
         housekeeping: a rule ``(state, areas, base_area) -> Housekeeping``, or ``None`` (no growth
             and no division decisions); default ``"constant"``, :class:`ConstantGrowth` ``()``.
-        chemistry: an object with ``solve(state, step) -> (state, info)`` and optionally
-            ``on_divide(tissue, divisions)``; ``None`` for mechanics only (no ODE is ever built).
+        chemistry: an object with ``solve(state, step) -> (state, info)`` and
+            ``on_divide(tissue, divisions)`` (:class:`jaxleaf.chemistry.solver.Chemistry`);
+            ``None`` for mechanics only (no ODE is ever built).
         seed: run seed. dtype: float dtype of the device state.
         capacity: starting capacity (grown as needed, never shrunk). Without one, a tissue whose
             topology cannot change (``topology`` None or neither division nor yielding) is packed
@@ -143,14 +145,15 @@ class Simulation:
         self.n_packs += 1
         self.host_s += _time.perf_counter() - t0
 
-    def step(self) -> dict:
-        """Run one growth step; returns a record for ``summary.csv``."""
+    def step(self) -> StepRecord:
+        """Run one growth step; returns its :class:`~jaxleaf.mechanics.records.StepRecord`."""
         return self.advance(1)[0]
 
-    def advance(self, n: int) -> list:
+    def advance(self, n: int) -> list[StepRecord]:
         """Run growth steps until ``n`` are done or a division happened (so a caller can stop
         at ``max_cells`` and save frames after topology changes); returns their records (at
-        least one if ``n >= 1``), one per growth step, for ``summary.csv``.
+        least one if ``n >= 1``), one :class:`~jaxleaf.mechanics.records.StepRecord` per growth
+        step (the rows of ``summary.csv``).
 
         Scenes without chemistry run all their steps in :func:`jaxleaf.mechanics.loop.grow_loop` (up
         to :data:`jaxleaf.mechanics.loop.CHUNK` per device call); with chemistry, one step per call.
@@ -159,7 +162,7 @@ class Simulation:
         n = int(n)
         while len(out) < n:
             recs, divided = self._advance_once(n - len(out))
-            out.extend(recs)
+            out.extend(StepRecord.from_dict(r) for r in recs)  # filled as dicts by the stages
             if divided:
                 break
         return out
@@ -337,19 +340,19 @@ class Simulation:
                     changed = True
                     remap_wall_state(t, old_topo, old_pos, old_state, old_type,
                                      np.asarray(parent_of))
-                    if self.chemistry is not None and hasattr(self.chemistry, "on_divide"):
+                    if self.chemistry is not None:
                         self.chemistry.on_divide(t, divisions)
         if yielding and topo_opts is not None and topo_opts.yielding:
             changed = self._yield_host() or changed
         return changed, divisions
 
-    def run(self, steps: int, max_cells: int | None = None, callback=None) -> list:
+    def run(self, steps: int, max_cells: int | None = None, callback=None) -> list[StepRecord]:
         """Run up to ``steps`` growth steps, stopping once the tissue has ``max_cells`` cells.
 
         ``callback(sim, record)`` is called after every step's record (saving frames, progress
         bars; steps between divisions run on the device in one program, so the tissue a callback
         sees is the latest one, not necessarily that step's); returning ``False`` from it stops
-        the run. Returns the list of step records.
+        the run. Returns the list of :class:`~jaxleaf.mechanics.records.StepRecord` s.
         """
         records: list = []
         steps = int(steps)

@@ -4,11 +4,14 @@
 :func:`model_from_params` builds one from VirtualLeaf-named parameters.
 
 Writing a model (README "Writing a model", ``notebooks/write_a_model.ipynb``): subclass
-:class:`AbstractModel` (fields made with :func:`param`; device code sees :class:`CellView`,
-:class:`WallView` and returns :class:`WallRates` / :class:`Housekeeping`), with the host helpers
+:class:`AbstractModel` (fields made with :func:`param`, switches with :func:`switch`; device
+code sees :class:`CellView`, :class:`WallView` and returns :class:`WallRates` /
+:class:`Housekeeping`), with the host helpers
 :func:`set_chemicals`, :func:`margin_cells`, :func:`cell_centroids_host`,
 :func:`set_tip_source_walls`, :func:`wall_neighbours` and the wall types ``WALL_NORMAL``,
-``WALL_SOURCE``, ``WALL_SINK``; a PIN model can subclass :class:`PinModel`.
+``WALL_SOURCE``, ``WALL_SINK``; a PIN model can subclass :class:`PinModel`. Model classes
+follow equinox's abstract/final pattern (:class:`AbstractModel`'s docstring): the registered
+models are final, not to be subclassed; share rules as functions.
 """
 
 from ..mechanics.growth import Housekeeping as Housekeeping
@@ -24,6 +27,7 @@ from ._base import margin_cells as margin_cells
 from ._base import param as param
 from ._base import set_chemicals as set_chemicals
 from ._base import set_tip_source_walls as set_tip_source_walls
+from ._base import switch as switch
 from ._base import wall_neighbours as wall_neighbours
 from ._pin import PinModel as PinModel
 from .auxin_growth import AuxinGrowth as AuxinGrowth
@@ -65,7 +69,7 @@ def model_from_params(name: str, params: dict | None = None) -> AbstractModel:
 
 
 
-__all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "Housekeeping", "param",
+__all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "Housekeeping", "param", "switch",
            "PinModel", "set_chemicals", "margin_cells", "cell_centroids_host",
            "set_tip_source_walls", "wall_neighbours", "WALL_NORMAL", "WALL_SOURCE", "WALL_SINK",
            "MODELS", "get_model", "model_from_params", *sorted(c.__name__ for c in MODELS.values())]

@@ -48,6 +48,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from ..arrays import Array, Bool, Float, Int
 from ..io.stats import cell_neighbours, margin_cells
 from ..mechanics.growth import Housekeeping
 from ..tissue.packing import TissueState
@@ -62,15 +63,15 @@ class CellView(NamedTuple):
     target_area: current target area; fields: the model's ``cell_fields`` by name (float).
     """
 
-    area: jnp.ndarray
-    cell_type: jnp.ndarray
-    boundary: jnp.ndarray
-    mask: jnp.ndarray
-    target_area: jnp.ndarray
-    fields: dict
+    area: Float[Array, " C"]
+    cell_type: Int[Array, " C"]
+    boundary: Bool[Array, " C"]
+    mask: Bool[Array, " C"]
+    target_area: Float[Array, " C"]
+    fields: dict[str, Float[Array, " C"]]
 
     @property
-    def source(self) -> jnp.ndarray:
+    def source(self) -> Float[Array, " C"]:
         """``(C,)`` source flag (``cell_fields`` "source"; zeros if the model has none)."""
         s = self.fields.get("source")
         return jnp.zeros_like(self.area) if s is None else s
@@ -84,19 +85,19 @@ class WallView(NamedTuple):
     margin: side 1 is the outside; mask: live wall.
     """
 
-    length: jnp.ndarray
-    inv_length: jnp.ndarray
-    wall_type: jnp.ndarray
-    internal: jnp.ndarray
-    margin: jnp.ndarray
-    mask: jnp.ndarray
+    length: Float[Array, " W"]
+    inv_length: Float[Array, " W"]
+    wall_type: Int[Array, " W"]
+    internal: Bool[Array, " W"]
+    margin: Bool[Array, " W"]
+    mask: Bool[Array, " W"]
 
     @property
-    def source(self) -> jnp.ndarray:
+    def source(self) -> Float[Array, " W"]:
         return (self.wall_type == WALL_SOURCE).astype(self.length.dtype)
 
     @property
-    def sink(self) -> jnp.ndarray:
+    def sink(self) -> Float[Array, " W"]:
         return (self.wall_type == WALL_SINK).astype(self.length.dtype)
 
 
@@ -106,8 +107,8 @@ class WallRates(NamedTuple):
     (side 0: ``c1``, side 1: ``c2``). Returning ``cytosol = -membrane`` (mapped to the cytosolic
     chemical) conserves the transporter between membrane and cytosol exactly."""
 
-    membrane: jnp.ndarray
-    cytosol: jnp.ndarray | None = None
+    membrane: Float[Array, "W 2 nw"]
+    cytosol: Float[Array, "W 2 n_chem"] | None = None
 
 
 def param(default) -> eqx.field:
@@ -116,9 +117,66 @@ def param(default) -> eqx.field:
     return eqx.field(default=default, converter=lambda x: jnp.asarray(x, dtype=float))
 
 
-class AbstractModel(eqx.Module):
-    """Base of every model (see the module docstring). Subclasses define parameters with
-    :func:`param` and override what they need; the defaults are "nothing happens"."""
+class _Switch:
+    """Converter of a :func:`switch` field: an integral number in ``allowed`` -> ``int``."""
+
+    def __init__(self, allowed: tuple):
+        self.allowed = allowed
+
+    def __call__(self, x) -> int:
+        v = check_switch(x, self.allowed)
+        if v is None:
+            raise ValueError(f"a model switch must be one of {', '.join(map(str, self.allowed))}"
+                             f", got {x!r}")
+        return v
+
+
+def check_switch(x, allowed: tuple) -> int | None:
+    """``x`` as an ``int`` if it is a number with an integral value in ``allowed`` (TOML gives
+    ``1`` or ``1.0``), else ``None`` (the caller names the key: nothing is rounded)."""
+    try:
+        a = np.asarray(x)
+    except Exception:  # noqa: BLE001  (anything that is not array-like is refused)
+        return None
+    if a.shape != () or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
+        return None
+    f = float(a)
+    if not np.isfinite(f) or f != int(f) or int(f) not in allowed:
+        return None
+    return int(f)
+
+
+def switch(default: int, allowed: tuple = (0, 1)) -> eqx.field:
+    """A model switch: a static ``int`` field (``eqx.field(static=True)``), one of ``allowed``.
+
+    A switch picks *which* rule runs (host control flow such as "reset the membranes at a
+    division"), so it is part of the model's pytree structure, not a leaf: it is never traced,
+    vmapped or differentiated (a fit cannot name it), and models that differ in a switch compile
+    separately (a screen runs them in different batches). Given as an integral number
+    (``division_reset = 2`` or ``2.0`` in TOML); any other value is refused, not rounded."""
+    allowed = tuple(int(a) for a in allowed)
+    return eqx.field(default=int(default), static=True, converter=_Switch(allowed),
+                     metadata={"switch": allowed})
+
+
+def switch_fields(cls) -> dict:
+    """``{field name: allowed values}`` of the :func:`switch` fields of a model class."""
+    return {f.name: f.metadata["switch"] for f in dataclasses.fields(cls)
+            if "switch" in f.metadata}
+
+
+class AbstractModel(eqx.Module, is_abstract=True):
+    """Base of every model (see the module docstring); abstract (``AbstractModel()`` raises).
+
+    The abstract/final pattern (equinox's, https://docs.kidger.site/equinox/pattern): a model
+    class is either abstract (subclassed, never instantiated: this class, :class:`PinModel`) or
+    final (instantiated, never subclassed: every registered model). Final classes declare all
+    their fields (made with :func:`param` and :func:`switch`) themselves. The hooks below
+    (:data:`HOOKS`) are declared here with documented defaults ("nothing happens"), so the
+    engine calls them on every model without ``hasattr`` tests; a model implements each hook it
+    needs at most once along its bases (shared rules are functions, e.g. :mod:`._pin`'s), and
+    any other method is never overridden (tests/test_model_pattern.py checks all of this).
+    """
 
     cell_chemicals: ClassVar[tuple[str, ...]] = ()
     wall_chemicals: ClassVar[tuple[str, ...]] = ()
@@ -126,6 +184,13 @@ class AbstractModel(eqx.Module):
     name: ClassVar[str] = "abstract"
     #: VirtualLeaf parameter names that differ from the field names (``transport`` is a method).
     param_aliases: ClassVar[dict] = {"transport": "transport_rate"}
+    #: the hooks a model may implement (once along its bases), with defaults defined here
+    HOOKS: ClassVar[tuple[str, ...]] = ("cell_dynamics", "transport", "boundary_flux",
+                                        "wall_dynamics", "housekeeping", "on_divide",
+                                        "initial_conditions")
+    #: the class-level declarations a model may set (once along its bases)
+    DECLARATIONS: ClassVar[tuple[str, ...]] = ("cell_chemicals", "wall_chemicals", "cell_fields",
+                                               "name", "param_aliases")
 
     # ------------------------------------------------------------------ device (vectorised)
     def cell_dynamics(self, c, cell: CellView):
@@ -183,12 +248,20 @@ class AbstractModel(eqx.Module):
         """
         allowed = cls.param_names()
         fields = {f.name for f in dataclasses.fields(cls)}
+        switches = switch_fields(cls)
         kw = {}
         for k, v in params.items():
             if k not in allowed and k not in fields:
                 raise ValueError(f"unknown parameter {k!r} for model {cls.name!r}; "
                                  f"allowed: {', '.join(allowed)}")
-            kw[cls.param_aliases.get(k, k)] = np.asarray(v, float)
+            f = cls.param_aliases.get(k, k)
+            if f in switches:
+                kw[f] = check_switch(v, switches[f])
+                if kw[f] is None:
+                    raise ValueError(f"parameter {k!r} of model {cls.name!r} is a switch: "
+                                     f"allowed {', '.join(map(str, switches[f]))}, got {v!r}")
+            else:
+                kw[f] = np.asarray(v, float)
         return cls(**kw)
 
 
@@ -239,6 +312,7 @@ def wall_neighbours(tissue: Tissue, c: int) -> list:
     return sorted(cell_neighbours(tissue)[c])
 
 
-__all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "param", "set_chemicals",
+__all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "param", "switch",
+           "switch_fields", "check_switch", "set_chemicals",
            "margin_cells", "cell_centroids_host", "set_tip_source_walls", "wall_neighbours",
            "WALL_NORMAL", "WALL_SOURCE", "WALL_SINK"]

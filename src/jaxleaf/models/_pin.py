@@ -11,6 +11,7 @@ membrane PIN ``P_ij`` (an amount on cell i's side of the wall facing j).
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -64,29 +65,60 @@ def auxin_boundary(model, c1, wall: WallView):
     return jnp.zeros_like(c1).at[:, 0].set(src - snk)  # auxin only, any number of chemicals
 
 
-class PinModel(AbstractModel):
-    """Base of the PIN models (:class:`~jaxleaf.models.Venation`, which overrides the cell
-    dynamics, transport and boundary fluxes with Tutorial 5's exactly,
-    :class:`~jaxleaf.models.LeafVenation`, :class:`~jaxleaf.models.AuxinGrowth`): cell chemicals
-    ``(auxin, pin)``, wall chemical ``pin``, and the shared dynamics; subclasses declare the
-    parameters (``D``, ``k1``, ``k2``, ``r``, ``kr``, ``km``, ``ka``, ``transport_rate``,
-    ``pin_prod``, ``pin_prod_in_epidermis``, ``pin_breakdown``, ``leaf_tip_source``,
-    ``sam_efflux``, ``aux_breakdown``) with their own defaults, and their growth and division;
-    the default initial conditions are "nothing yet, source walls at the tip"
-    (:meth:`initial_conditions`).
+def pin_cell_dynamics(model, c, cell):
+    """``(C, 2)`` PinModel's cell rates: ``d auxin/dt = -aux_breakdown * auxin``, ``dP_i/dt =
+    (pin_prod_in_epidermis at the margin, else pin_prod) * auxin - pin_breakdown * P_i``."""
+    aux, pin = c[:, 0], c[:, 1]
+    prod = jnp.where(cell.boundary, model.pin_prod_in_epidermis, model.pin_prod)
+    return jnp.stack([-model.aux_breakdown * aux, prod * aux - model.pin_breakdown * pin], axis=1)
 
-    Cells: ``d auxin/dt = -aux_breakdown * auxin``; ``dP_i/dt = (pin_prod_in_epidermis at the
-    margin, else pin_prod) * auxin - pin_breakdown * P_i`` (plus the membrane exchange of
-    :func:`pin_rates`); walls: :func:`pin_export`, :func:`auxin_boundary`, :func:`pin_rates`.
+
+def pin_initial_conditions(model, tissue, n_source_walls: int = 2, direction=(0.0, 1.0),
+                           sink_walls: int = 0):
+    """No chemicals anywhere. If the tissue has no source walls yet (generated tissues;
+    VirtualLeaf's leaf files may carry them), the ``n_source_walls`` margin walls furthest along
+    ``direction`` (the leaf tip) become aux_source walls and ``sink_walls`` at the opposite end
+    aux_sink walls. Returns ``tissue``."""
+    set_chemicals(tissue, model.cell_chemicals, model.wall_chemicals)
+    if not any(v == WALL_SOURCE for v in tissue.wall_type.values()):
+        set_tip_source_walls(tissue, n_source_walls, direction, WALL_SOURCE)
+        if sink_walls:
+            set_tip_source_walls(tissue, sink_walls, -np.asarray(direction, float), WALL_SINK)
+    return tissue
+
+
+class PinModel(AbstractModel, is_abstract=True):
+    """Abstract base of a PIN model that uses the shared dynamics as they are
+    (:class:`~jaxleaf.models.AuxinGrowth`; :class:`~jaxleaf.models.Venation` and
+    :class:`~jaxleaf.models.LeafVenation` write their own rules from the same functions, so they
+    derive from :class:`AbstractModel`): cell chemicals ``(auxin, pin)``, wall chemical ``pin``,
+    and the device hooks :func:`pin_cell_dynamics`, :func:`pin_export`, :func:`auxin_boundary`,
+    :func:`pin_rates`. A final subclass declares the parameters listed below (abstract here)
+    with its own defaults, and implements ``housekeeping``, ``on_divide`` and
+    ``initial_conditions`` as it needs (:func:`pin_initial_conditions`: nothing yet, source walls
+    at the tip).
     """
 
     cell_chemicals = ("auxin", "pin")
     wall_chemicals = ("pin",)
 
+    D: eqx.AbstractVar[jnp.ndarray]
+    k1: eqx.AbstractVar[jnp.ndarray]
+    k2: eqx.AbstractVar[jnp.ndarray]
+    r: eqx.AbstractVar[jnp.ndarray]
+    kr: eqx.AbstractVar[jnp.ndarray]
+    km: eqx.AbstractVar[jnp.ndarray]
+    ka: eqx.AbstractVar[jnp.ndarray]
+    transport_rate: eqx.AbstractVar[jnp.ndarray]
+    pin_prod: eqx.AbstractVar[jnp.ndarray]
+    pin_prod_in_epidermis: eqx.AbstractVar[jnp.ndarray]
+    pin_breakdown: eqx.AbstractVar[jnp.ndarray]
+    leaf_tip_source: eqx.AbstractVar[jnp.ndarray]
+    sam_efflux: eqx.AbstractVar[jnp.ndarray]
+    aux_breakdown: eqx.AbstractVar[jnp.ndarray]
+
     def cell_dynamics(self, c, cell):
-        aux, pin = c[:, 0], c[:, 1]
-        prod = jnp.where(cell.boundary, self.pin_prod_in_epidermis, self.pin_prod)
-        return jnp.stack([-self.aux_breakdown * aux, prod * aux - self.pin_breakdown * pin], axis=1)
+        return pin_cell_dynamics(self, c, cell)
 
     def transport(self, c1, c2, w, wall):
         return pin_export(self, c1, c2, w, wall)
@@ -96,16 +128,3 @@ class PinModel(AbstractModel):
 
     def wall_dynamics(self, c1, c2, w, wall) -> WallRates:
         return pin_rates(self, c1, c2, w, wall)
-
-    def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
-                           direction=(0.0, 1.0), sink_walls: int = 0):
-        """No chemicals anywhere. If the tissue has no source walls yet (generated tissues;
-        VirtualLeaf's leaf files may carry them), the ``n_source_walls`` margin walls furthest
-        along ``direction`` (the leaf tip) become aux_source walls and ``sink_walls`` at the
-        opposite end aux_sink walls."""
-        set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals)
-        if not any(v == WALL_SOURCE for v in tissue.wall_type.values()):
-            set_tip_source_walls(tissue, n_source_walls, direction, WALL_SOURCE)
-            if sink_walls:
-                set_tip_source_walls(tissue, sink_walls, -np.asarray(direction, float), WALL_SINK)
-        return tissue

@@ -23,11 +23,14 @@ import jax.numpy as jnp
 
 from ..mechanics.growth import Housekeeping
 from ..tissue.tissue import WALL_SOURCE
-from ._base import param, set_chemicals
+from ._base import param, set_chemicals, switch
 from ._pin import PinModel
 
 
 class AuxinGrowth(PinModel):
+    """Final; the shared PIN dynamics of :class:`PinModel` with AuxinGrowth's growth and
+    division rules (module docstring)."""
+
     name = "auxin_growth"
 
     D: jnp.ndarray = param((1e-6, 0.0))
@@ -47,7 +50,8 @@ class AuxinGrowth(PinModel):
     aux_breakdown: jnp.ndarray = param(1e-4)
     cell_expansion_rate: jnp.ndarray = param(10.0)
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
-    division_reset: jnp.ndarray = param(0.0)
+    #: what a division does to the chemicals, 0, 1 or 2 (:meth:`on_divide`); a switch
+    division_reset: int = switch(0, (0, 1, 2))
 
     def housekeeping(self, state, areas, base_area):
         aux = state.chem[:, 0]
@@ -65,8 +69,8 @@ class AuxinGrowth(PinModel):
         OnDivide without the reset: auxin shared by area (the amount is conserved in the
         virtualleaf convention, where cell values are amounts; in the physical convention mode 0
         already conserves amounts, so 2 would halve them) and a fresh PIN stock."""
-        mode = int(round(float(self.division_reset)))
-        if mode <= 0 or not divisions:
+        mode = self.division_reset
+        if mode == 0 or not divisions:
             return
         areas = tissue.areas() if mode == 2 else None
         for d in divisions:

@@ -41,11 +41,13 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._base import WallRates, param
-from ._pin import PinModel, pin_rates
+from ._base import AbstractModel, WallRates, param
+from ._pin import auxin_boundary, pin_initial_conditions, pin_rates
 
 
-class LeafVenation(PinModel):
+class LeafVenation(AbstractModel):
+    """Final; the PIN rules of :mod:`._pin` with the additions above (module docstring)."""
+
     name = "leaf_venation"
     cell_chemicals = ("auxin", "pin", "aux1", "van3")
     wall_chemicals = ("pin",)
@@ -97,3 +99,12 @@ class LeafVenation(PinModel):
         # On an aux_sink wall the outside counts as holding sam_auxin, so PIN polarises toward
         # the sink; other margin walls face no auxin and only lose PIN.
         return pin_rates(self, c1, c2, w, wall, outside_auxin=self.sam_auxin * wall.sink)
+
+    def boundary_flux(self, c1, w, wall):
+        return auxin_boundary(self, c1, wall)
+
+    def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
+                           direction=(0.0, 1.0), sink_walls: int = 0):
+        """:func:`~jaxleaf.models._pin.pin_initial_conditions`: no chemicals, source walls at
+        the tip if the tissue has none."""
+        return pin_initial_conditions(self, tissue, n_source_walls, direction, sink_walls)

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..mechanics.growth import Housekeeping
-from ._base import AbstractModel, margin_cells, param, set_chemicals
+from ._base import AbstractModel, margin_cells, param, set_chemicals, switch
 
 #: the source cell type (``SetCellType(1)``)
 SOURCE = 1
@@ -66,7 +66,7 @@ class Tutorial3(AbstractModel):
     #: VirtualLeaf's initval (hormone, c1) for :meth:`initial_conditions`
     initval: jnp.ndarray = param((1.0, 0.0))
     #: 0: no-flux outside (jaxleaf's rule); 1: VirtualLeaf's zero-hormone boundary polygon
-    outside_sink: jnp.ndarray = param(0.0)
+    outside_sink: int = switch(0)
     #: seed of OnDivide's coin when both daughters of a source are at the perimeter
     division_seed: jnp.ndarray = param(1.0)
 

@@ -59,12 +59,21 @@ from ._base import AbstractModel, param, set_chemicals
 TUTORIAL1D_BLUE_ABOVE = 1.8
 
 
-class _NoChemicals(AbstractModel):
-    """``NChem`` 0: a file's chemicals are dropped (as :class:`~jaxleaf.models.CellTypes`)."""
+class _NoChemicals(AbstractModel, is_abstract=True):
+    """Abstract: ``NChem`` 0, a file's chemicals are dropped (as
+    :class:`~jaxleaf.models.CellTypes`)."""
 
     def initial_conditions(self, tissue, seed: int = 0):
         set_chemicals(tissue, (), ())
         return tissue
+
+
+def tutorial1b_housekeeping(state, areas, base_area, expansion, threshold) -> Housekeeping:
+    """Tutorial 1B's ``CellHouseKeeping``: every live cell grows ``A_T += expansion``, and
+    divides at ``area > threshold * base_area`` (``(C,)`` arrays; areas in area units)."""
+    ta = jnp.where(state.cell_mask, state.target_area + expansion, state.target_area)
+    divide = state.cell_mask & (areas > threshold * base_area)
+    return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
 
 
 class Tutorial0(_NoChemicals):
@@ -86,23 +95,16 @@ class Tutorial1A(_NoChemicals):
                             cell_type=state.cell_type)
 
 
-class _Tutorial1B(_NoChemicals):
-    """Tutorial 1B's housekeeping: grow, then divide at ``area > thr * base_area``."""
+class Tutorial1D(_NoChemicals):
+    """Tutorial 1D: Tutorial 1B's growth and division; colours by :func:`tutorial1d_colour`."""
 
+    name = "tutorial1d"
     cell_expansion_rate: jnp.ndarray = param(5.0)
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
 
     def housekeeping(self, state, areas, base_area):
-        ta = jnp.where(state.cell_mask, state.target_area + self.cell_expansion_rate,
-                       state.target_area)
-        divide = state.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
-
-
-class Tutorial1D(_Tutorial1B):
-    """Tutorial 1D: Tutorial 1B's growth and division; colours by :func:`tutorial1d_colour`."""
-
-    name = "tutorial1d"
+        return tutorial1b_housekeeping(state, areas, base_area, self.cell_expansion_rate,
+                                       self.rel_cell_div_threshold)
 
 
 def tutorial1d_colour(tissue) -> np.ndarray:
@@ -111,14 +113,20 @@ def tutorial1d_colour(tissue) -> np.ndarray:
     return (tissue.areas() / tissue.base_area > TUTORIAL1D_BLUE_ABOVE).astype(np.int32)
 
 
-class Tutorial1C(_Tutorial1B):
+class Tutorial1C(AbstractModel):
     """Tutorial 1C: Tutorial 1B's growth and division, and ring-ordered element stiffness
-    (:func:`tutorial1c_stiffness`; module docstring for when it is applied)."""
+    (:func:`tutorial1c_stiffness`; module docstring for when it is applied). No chemicals."""
 
     name = "tutorial1c"
+    cell_expansion_rate: jnp.ndarray = param(5.0)
+    rel_cell_div_threshold: jnp.ndarray = param(2.0)
     #: the first element's stiffness and the increment along the ring (hard-coded 2 and 0.1)
     stiffness_start: jnp.ndarray = param(2.0)
     stiffness_step: jnp.ndarray = param(0.1)
+
+    def housekeeping(self, state, areas, base_area):
+        return tutorial1b_housekeeping(state, areas, base_area, self.cell_expansion_rate,
+                                       self.rel_cell_div_threshold)
 
     def set_stiffness(self, tissue) -> None:
         """Give every directed element of ``tissue`` its ring-order stiffness, keeping the
@@ -133,7 +141,8 @@ class Tutorial1C(_Tutorial1B):
             self.set_stiffness(tissue)
 
     def initial_conditions(self, tissue, seed: int = 0):
-        super().initial_conditions(tissue, seed)
+        """No chemicals (``NChem`` 0), and the ring-order stiffness."""
+        set_chemicals(tissue, (), ())
         self.set_stiffness(tissue)
         return tissue
 
@@ -163,5 +172,5 @@ def tutorial1c_stiffness(tissue, start: float = 2.0, step: float = 0.1) -> np.nd
     return np.concatenate([cache[k] for k in lens.tolist()])
 
 
-__all__ = ["Tutorial0", "Tutorial1A", "Tutorial1C", "Tutorial1D", "tutorial1c_stiffness",
-           "tutorial1d_colour"]
+__all__ = ["Tutorial0", "Tutorial1A", "Tutorial1C", "Tutorial1D", "tutorial1b_housekeeping",
+           "tutorial1c_stiffness", "tutorial1d_colour"]

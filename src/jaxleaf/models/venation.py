@@ -43,12 +43,16 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ..mechanics.growth import Housekeeping
-from ._base import WallRates, param, set_chemicals
-from ._pin import PinModel, pin_rates
+from ._base import AbstractModel, WallRates, param, set_chemicals, switch
+from ._pin import pin_initial_conditions, pin_rates
 
 
-class Venation(PinModel):
+class Venation(AbstractModel):
+    """Final; Tutorial 5's rules (module docstring), from the functions of :mod:`._pin`."""
+
     name = "venation"
+    cell_chemicals = ("auxin", "pin")
+    wall_chemicals = ("pin",)
 
     D: jnp.ndarray = param((1e-6, 0.0))
     k1: jnp.ndarray = param(1.0)
@@ -65,9 +69,9 @@ class Venation(PinModel):
     cell_expansion_rate: jnp.ndarray = param(10.0)
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
     #: 1: Tutorial 5 (a division empties the daughters' membranes); 0: Tutorial 4 (keeps them)
-    reset_membrane_pin: jnp.ndarray = param(1.0)
+    reset_membrane_pin: int = switch(1)
     #: 0: no-flux outside (jaxleaf's rule); 1: VirtualLeaf's zero-auxin outside (see docstring)
-    outside_sink: jnp.ndarray = param(0.0)
+    outside_sink: int = switch(0)
 
     def cell_dynamics(self, c, cell):
         return jnp.zeros_like(c).at[:, 0].set(-self.aux_breakdown * c[:, 0])
@@ -110,7 +114,7 @@ class Venation(PinModel):
         for d in divisions:
             tissue.chem[[d.parent, d.daughter], 1] = float(self.initval[1])
             cells.update((d.parent, d.daughter))
-        if float(self.reset_membrane_pin) > 0.5:
+        if self.reset_membrane_pin:
             for k, v in tissue.wall_state.items():
                 for side in (0, 1):
                     if k[side] in cells:
@@ -119,9 +123,9 @@ class Venation(PinModel):
     def initial_conditions(self, tissue, seed: int = 0, n_source_walls: int = 2,
                            direction=(0.0, 1.0)):
         """``initval`` in every cell, empty membranes; a tissue without source walls gets
-        ``n_source_walls`` aux_source walls at its tip (:meth:`PinModel.initial_conditions`)."""
-        super().initial_conditions(tissue, seed=seed, n_source_walls=n_source_walls,
-                                   direction=direction)
+        ``n_source_walls`` aux_source walls at its tip
+        (:func:`~jaxleaf.models._pin.pin_initial_conditions`)."""
+        pin_initial_conditions(self, tissue, n_source_walls=n_source_walls, direction=direction)
         set_chemicals(tissue, self.cell_chemicals, self.wall_chemicals,
                       values=tuple(float(x) for x in self.initval[:2]))
         return tissue

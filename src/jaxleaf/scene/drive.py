@@ -153,7 +153,8 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
                 step = sim.tissue.step
                 n = 1 if sim.chemistry is not None else (
                     min(end_step, (step // every + 1) * every) - step)
-                recs = sim.advance(n)
+                # the typed records as summary rows (the scene adds the tissue's totals)
+                recs = [r.as_dict() for r in sim.advance(n)]
                 in_step = False
                 last = recs[-1]
                 # The totals where the host holds the tissue: every chemistry step; else a

@@ -64,6 +64,18 @@ STATIC_PREFIXES = ("effects.", "tissue.", "chemistry.", "run.dtype", "growth.rul
                    "mechanics.min_sweeps", "mechanics.check_simple")
 
 
+def _model_switch_keys() -> frozenset:
+    """``model.<name>`` of every model switch (:func:`jaxleaf.models.switch`): a static field,
+    part of the compiled program, so members that differ in one run in different batches."""
+    from ..models import MODELS
+    from ..models._base import switch_fields
+
+    return frozenset(f"model.{k}" for m in MODELS.values() for k in switch_fields(m))
+
+
+MODEL_SWITCH_KEYS = _model_switch_keys()
+
+
 # ----------------------------------------------------------------------------- the spec
 @dataclasses.dataclass(frozen=True)
 class Param:
@@ -174,7 +186,8 @@ class ScreenSpec:
 
     def static_key(self, member: Member) -> tuple:
         return tuple((k, repr(v)) for k, v in member.params
-                     if any(k == p or k.startswith(p) for p in STATIC_PREFIXES))
+                     if any(k == p or k.startswith(p) for p in STATIC_PREFIXES)
+                     or k in MODEL_SWITCH_KEYS)
 
     def batches(self, members: list) -> list:
         """Consecutive members with the same static settings, ``batch_size`` at most."""

@@ -180,3 +180,21 @@ def test_switch_helper_rejects_a_bad_allowed_value_at_build_time():
     with pytest.raises(ValueError, match="one of 1, 3"):
         Sw(mode=2)
     assert inspect.isclass(Sw)
+
+
+def test_a_scene_with_a_bad_switch_value_is_refused_naming_the_key(tmp_path):
+    from pathlib import Path
+
+    from jaxleaf.errors import SceneError
+
+    cfg = Path(__file__).resolve().parents[1] / "configs"
+    text = (cfg / "fig5_auxin_growth.toml").read_text()
+    assert "\ndivision_reset = 2.0" in text
+    text = text.replace("\ndivision_reset = 2.0", "\ndivision_reset = 1.5")
+    text = text.replace('leafml = "leaves/', f'leafml = "{cfg}/leaves/')
+    (tmp_path / "bad.toml").write_text(text)
+    with pytest.raises(SceneError, match="model.division_reset: parameter 'division_reset' of "
+                                         "model 'auxin_growth' is a switch: allowed 0, 1, 2, "
+                                         "got 1.5"):
+        jaxleaf.load_scene(tmp_path / "bad.toml")
+

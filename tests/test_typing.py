@@ -10,7 +10,6 @@ import typing
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
 
 beartype = pytest.importorskip("beartype").beartype
@@ -104,6 +103,15 @@ def test_energy_and_relax_signatures(tissue_state):
         trace(relax, s, ham, params, key, jnp.ones(2, jnp.int32), criterion="fixed")
 
 
+def test_equilibrium_result_shapes(tissue_state):
+    from jaxleaf.mechanics.equilibrium import EquilibriumSolver
+
+    _, _, s = tissue_state
+    solver = EquilibriumSolver.for_state(s, None)
+    eq, errors = trace(EquilibriumSolver.__call__, solver, s, MechParams())
+    assert errors == [] and eq.pos.shape == s.pos.shape
+
+
 def test_chemistry_signatures_and_solution_shapes(tissue_state):
     _, m, s = tissue_state
     C, W = s.cell_mask.shape[0], s.wall_mask.shape[0]
@@ -148,7 +156,7 @@ def test_model_views_and_housekeeping_match_their_annotations(tissue_state):
 
 def test_step_records_are_typed_and_keep_their_keys():
     t = jl.one_cell()
-    sim = jl.Simulation(t, seed=1)
+    sim = jl.Simulation(t, mechanics=None, seed=1)  # no relaxation: nothing large to compile
     recs = sim.run(3)
     assert len(recs) == 3 and all(type(r) is StepRecord for r in recs)
     r = recs[-1]
@@ -161,4 +169,4 @@ def test_step_records_are_typed_and_keep_their_keys():
         StepRecord.from_dict({**r.as_dict(), "extra": 1})
     with pytest.raises(KeyError, match="missing energy"):
         StepRecord.from_dict({k: v for k, v in r.as_dict().items() if k != "energy"})
-    assert np.isfinite(r.energy) and isinstance(r.hit_cap, bool)
+    assert r.energy == 0.0 and r.sweeps == 0 and r.hit_cap is False

@@ -47,6 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..arrays import Array, Bool, Float, Int
 from ..precision import require_x64
 from ..tissue.packing import TissueState
 from .energy import Hamiltonian, MechParams
@@ -76,13 +77,13 @@ class Equilibrium(NamedTuple):
     steps accepted; ``converged``: ``grad_norm <= gtol``; ``admissible``: the start passed the
     admissibility test (if not, nothing was moved)."""
 
-    pos: jnp.ndarray
-    energy_start: jnp.ndarray
-    energy: jnp.ndarray
-    grad_norm: jnp.ndarray
-    iterations: jnp.ndarray
-    converged: jnp.ndarray
-    admissible: jnp.ndarray
+    pos: Float[Array, "N 2"]
+    energy_start: Float[Array, ""]
+    energy: Float[Array, ""]
+    grad_norm: Float[Array, ""]
+    iterations: Int[Array, ""]
+    converged: Bool[Array, ""]
+    admissible: Bool[Array, ""]
 
 
 class SimpleTables(eqx.Module):

@@ -6,6 +6,7 @@ dimensions)."""
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import typing
 
 import jax
@@ -22,7 +23,7 @@ from jaxleaf.chemistry.field import make_context  # noqa: E402
 from jaxleaf.mechanics import batch_chemistry, geometry, metropolis  # noqa: E402
 from jaxleaf.mechanics.energy import Hamiltonian, MechParams  # noqa: E402
 from jaxleaf.mechanics.records import StepRecord  # noqa: E402
-from jaxleaf.models import MODELS, Diffusion, Venation  # noqa: E402
+from jaxleaf.models import MODELS, AbstractModel, Diffusion, Venation  # noqa: E402
 
 
 def checked(fn):
@@ -152,6 +153,62 @@ def test_model_views_and_housekeeping_match_their_annotations(tissue_state):
     bad = jl.Housekeeping(target_area=s.target_area, divide=jnp.zeros(C),
                           cell_type=s.cell_type)
     assert [e.split(":")[0] for e in field_errors(bad)] == ["Housekeeping.divide"]
+
+
+def interface_errors(base, impl, *args) -> tuple:
+    """Call ``impl(*args)`` and check the arguments and the result against the annotations of
+    ``base`` (the abstract hook it implements), dimensions shared in one jaxtyping context."""
+    hints = typing.get_type_hints(base)
+    bound = inspect.signature(base).bind(*args)
+    bad = []
+    with jaxtyped("context"):
+        for name, v in bound.arguments.items():
+            if name in hints and not is_bearable(v, hints[name]):
+                bad.append(f"argument {name}: {getattr(v, 'shape', v)} is not {hints[name]}")
+        out = impl(*args)
+        if not is_bearable(out, hints["return"]):
+            bad.append(f"result: {getattr(out, 'shape', out)} is not {hints['return']}")
+        if hasattr(type(out), "_fields"):
+            bad += field_errors(out)
+    return out, bad
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_every_models_device_hooks_keep_the_interface_shapes(name):
+    cls = MODELS[name]
+    model = cls()
+    t = jl.hex_tissue(2, 2, radius=10.0)
+    model.initial_conditions(t)
+    s = jl.pack(t)
+    C = s.cell_mask.shape[0]
+    fields = {f: jnp.zeros(C) for f in cls.cell_fields}
+    errors = []
+
+    def run(st):
+        ctx = make_context(model, st, fields)
+        wc = jnp.minimum(st.wall_cells, C - 1)
+        c1, c2, w = st.chem[wc[:, 0]], st.chem[wc[:, 1]], st.wall_chem
+        for hook, args in (("cell_dynamics", (st.chem, ctx.cell)),
+                           ("transport", (c1, c2, w, ctx.wall)),
+                           ("boundary_flux", (c1, w, ctx.wall)),
+                           ("wall_dynamics", (c1, c2, w, ctx.wall)),
+                           ("housekeeping", (st, geometry.cell_areas(st),
+                                             jnp.asarray(t.base_area)))):
+            _, bad = interface_errors(getattr(AbstractModel, hook), getattr(cls, hook), model,
+                                      *args)
+            errors.extend(f"{hook} {b}" for b in bad)
+        return None
+
+    jax.eval_shape(run, s)
+    assert errors == []
+
+
+def test_the_interface_check_catches_a_hook_of_the_wrong_shape(tissue_state):
+    _, m, s = tissue_state
+    ctx = make_context(m, s, {})
+    _, bad = interface_errors(AbstractModel.cell_dynamics, lambda self, c, cell: c[:, :1], m,
+                              s.chem, ctx.cell)
+    assert len(bad) == 1 and bad[0].startswith("result")
 
 
 def test_step_records_are_typed_and_keep_their_keys():

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 
-from ..arrays import Array, Bool, Float, Int
+from ..arrays import Array, Bool, Float, Int, Scalar
 from ..tissue.packing import TissueState
 
 
@@ -41,7 +41,8 @@ class ConstantGrowth(eqx.Module):
     growth: bool = eqx.field(static=True, default=True)
     division: bool = eqx.field(static=True, default=True)
 
-    def __call__(self, state: TissueState, areas, base_area) -> Housekeeping:
+    def __call__(self, state: TissueState, areas: Float[Array, " C"],
+                 base_area: Scalar) -> Housekeeping:
         ta = state.target_area
         if self.growth:
             ta = jnp.where(state.cell_mask, ta + self.cell_expansion_rate, ta)

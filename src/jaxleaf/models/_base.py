@@ -48,7 +48,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..arrays import Array, Bool, Float, Int
+from ..arrays import Array, Bool, Float, Int, Scalar
 from ..io.stats import cell_neighbours, margin_cells
 from ..mechanics.growth import Housekeeping
 from ..tissue.packing import TissueState
@@ -193,24 +193,31 @@ class AbstractModel(eqx.Module, is_abstract=True):
                                                "name", "param_aliases")
 
     # ------------------------------------------------------------------ device (vectorised)
-    def cell_dynamics(self, c, cell: CellView):
+    # The annotations are the interface every model's hooks keep (tests/test_typing.py checks
+    # each registered model against them); implementations need not repeat them.
+    def cell_dynamics(self, c: Float[Array, "C n_chem"], cell: CellView
+                      ) -> Float[Array, "C n_chem"]:
         """``(C, n_chem)`` rates of change of the concentrations from reactions inside cells."""
         return jnp.zeros_like(c)
 
-    def transport(self, c1, c2, w, wall: WallView):
+    def transport(self, c1: Float[Array, "W n_chem"], c2: Float[Array, "W n_chem"],
+                  w: Float[Array, "W 2 nw"], wall: WallView) -> Float[Array, "W n_chem"]:
         """``(W, n_chem)`` flux from cell 1 to cell 2 per unit wall length (internal walls)."""
         return jnp.zeros_like(c1)
 
-    def boundary_flux(self, c1, w, wall: WallView):
+    def boundary_flux(self, c1: Float[Array, "W n_chem"], w: Float[Array, "W 2 nw"],
+                      wall: WallView) -> Float[Array, "W n_chem"]:
         """``(W, n_chem)`` influx from the outside into the cell of each margin wall, per unit
         length. Default: none (no-flux outside)."""
         return jnp.zeros_like(c1)
 
-    def wall_dynamics(self, c1, c2, w, wall: WallView) -> WallRates:
+    def wall_dynamics(self, c1: Float[Array, "W n_chem"], c2: Float[Array, "W n_chem"],
+                      w: Float[Array, "W 2 nw"], wall: WallView) -> WallRates:
         """Rates of the wall-side chemicals ``w`` ``(W, 2, nw)``; see :class:`WallRates`."""
         return WallRates(membrane=jnp.zeros_like(w))
 
-    def housekeeping(self, state: TissueState, areas, base_area) -> Housekeeping:
+    def housekeeping(self, state: TissueState, areas: Float[Array, " C"],
+                     base_area: Scalar) -> Housekeeping:
         """Default: no growth, no division, types unchanged."""
         return Housekeeping(target_area=state.target_area,
                             divide=jnp.zeros_like(state.cell_mask), cell_type=state.cell_type)

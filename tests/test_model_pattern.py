@@ -70,11 +70,14 @@ def pattern_violations(classes) -> list:
                 bad.append(f"{cls.__qualname__}.{name} overrides the concrete "
                            f"{b.__qualname__}.{name}")
         if not _is_abstract(cls):
-            own = set(vars(cls).get("__annotations__", {}))
-            for f in dataclasses.fields(cls):
-                if f.name not in own:
-                    bad.append(f"{cls.__qualname__}: field {f.name!r} is declared in a base "
+            own = list(vars(cls).get("__annotations__", {}))
+            names = [f.name for f in dataclasses.fields(cls)]
+            for n in names:
+                if n not in own:
+                    bad.append(f"{cls.__qualname__}: field {n!r} is declared in a base "
                                "class, not in the final class")
+            if names != [n for n in own if n in names]:  # e.g. a base declared it as a field
+                bad.append(f"{cls.__qualname__}: fields in the order {names}, not as written")
     return bad
 
 
@@ -113,6 +116,8 @@ def test_registered_models_are_final_and_abstract_bases_cannot_be_built():
     for cls in (AbstractModel, PinModel):
         with pytest.raises(TypeError, match="abstract"):
             cls()
+    # PinModel names the parameters its rules read (eqx.AbstractVar); the final class holds them
+    assert dataclasses.fields(PinModel) == () and "k1" in PinModel.__abstractvars__
 
 
 def test_every_model_has_every_hook_so_the_engine_needs_no_hasattr():

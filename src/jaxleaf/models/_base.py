@@ -39,7 +39,6 @@ across a wall is an amount per time, ``L_wall * transport(...)``, and the cells'
 change by ``flux / area``; in VirtualLeaf's convention the flux is added to the cell value directly.
 """
 
-from __future__ import annotations
 
 import dataclasses
 from typing import ClassVar, NamedTuple
@@ -47,6 +46,7 @@ from typing import ClassVar, NamedTuple
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from equinox import AbstractClassVar
 
 from ..arrays import Array, Bool, Float, Int, Scalar
 from ..io.stats import cell_neighbours, margin_cells
@@ -165,7 +165,7 @@ def switch_fields(cls) -> dict:
             if "switch" in f.metadata}
 
 
-class AbstractModel(eqx.Module, is_abstract=True):
+class AbstractModel(eqx.Module):
     """Base of every model (see the module docstring); abstract (``AbstractModel()`` raises).
 
     The abstract/final pattern (equinox's, https://docs.kidger.site/equinox/pattern): a model
@@ -181,7 +181,8 @@ class AbstractModel(eqx.Module, is_abstract=True):
     cell_chemicals: ClassVar[tuple[str, ...]] = ()
     wall_chemicals: ClassVar[tuple[str, ...]] = ()
     cell_fields: ClassVar[tuple[str, ...]] = ()
-    name: ClassVar[str] = "abstract"
+    #: the registered name (TOML `chemistry.model`); abstract: every final model sets it
+    name: AbstractClassVar[str]
     #: VirtualLeaf parameter names that differ from the field names (``transport`` is a method).
     param_aliases: ClassVar[dict] = {"transport": "transport_rate"}
     #: the hooks a model may implement (once along its bases), with defaults defined here

@@ -9,11 +9,10 @@ Conventions: cell chemical 0 is auxin, cell chemical 1 cytosolic PIN ``P_i``; wa
 membrane PIN ``P_ij`` (an amount on cell i's side of the wall facing j).
 """
 
-from __future__ import annotations
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from equinox import AbstractVar
 
 from ..tissue.tissue import WALL_SINK, WALL_SOURCE
 from ._base import AbstractModel, WallRates, WallView, set_chemicals, set_tip_source_walls
@@ -87,7 +86,7 @@ def pin_initial_conditions(model, tissue, n_source_walls: int = 2, direction=(0.
     return tissue
 
 
-class PinModel(AbstractModel, is_abstract=True):
+class PinModel(AbstractModel):
     """Abstract base of a PIN model that uses the shared dynamics as they are
     (:class:`~jaxleaf.models.AuxinGrowth`; :class:`~jaxleaf.models.Venation` and
     :class:`~jaxleaf.models.LeafVenation` write their own rules from the same functions, so they
@@ -102,20 +101,20 @@ class PinModel(AbstractModel, is_abstract=True):
     cell_chemicals = ("auxin", "pin")
     wall_chemicals = ("pin",)
 
-    D: eqx.AbstractVar[jnp.ndarray]
-    k1: eqx.AbstractVar[jnp.ndarray]
-    k2: eqx.AbstractVar[jnp.ndarray]
-    r: eqx.AbstractVar[jnp.ndarray]
-    kr: eqx.AbstractVar[jnp.ndarray]
-    km: eqx.AbstractVar[jnp.ndarray]
-    ka: eqx.AbstractVar[jnp.ndarray]
-    transport_rate: eqx.AbstractVar[jnp.ndarray]
-    pin_prod: eqx.AbstractVar[jnp.ndarray]
-    pin_prod_in_epidermis: eqx.AbstractVar[jnp.ndarray]
-    pin_breakdown: eqx.AbstractVar[jnp.ndarray]
-    leaf_tip_source: eqx.AbstractVar[jnp.ndarray]
-    sam_efflux: eqx.AbstractVar[jnp.ndarray]
-    aux_breakdown: eqx.AbstractVar[jnp.ndarray]
+    D: AbstractVar[jnp.ndarray]
+    k1: AbstractVar[jnp.ndarray]
+    k2: AbstractVar[jnp.ndarray]
+    r: AbstractVar[jnp.ndarray]
+    kr: AbstractVar[jnp.ndarray]
+    km: AbstractVar[jnp.ndarray]
+    ka: AbstractVar[jnp.ndarray]
+    transport_rate: AbstractVar[jnp.ndarray]
+    pin_prod: AbstractVar[jnp.ndarray]
+    pin_prod_in_epidermis: AbstractVar[jnp.ndarray]
+    pin_breakdown: AbstractVar[jnp.ndarray]
+    leaf_tip_source: AbstractVar[jnp.ndarray]
+    sam_efflux: AbstractVar[jnp.ndarray]
+    aux_breakdown: AbstractVar[jnp.ndarray]
 
     def cell_dynamics(self, c, cell):
         return pin_cell_dynamics(self, c, cell)

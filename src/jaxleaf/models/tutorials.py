@@ -59,7 +59,7 @@ from ._base import AbstractModel, param, set_chemicals
 TUTORIAL1D_BLUE_ABOVE = 1.8
 
 
-class _NoChemicals(AbstractModel, is_abstract=True):
+class _NoChemicals(AbstractModel):
     """Abstract: ``NChem`` 0, a file's chemicals are dropped (as
     :class:`~jaxleaf.models.CellTypes`)."""
 

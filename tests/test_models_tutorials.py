@@ -29,7 +29,7 @@ from jaxleaf.models import (
 from jaxleaf.models._base import margin_cells, set_chemicals
 from jaxleaf.models.my_model import BUBBLE, bubble_cell, bubble_hue, next_bubble
 from jaxleaf.models.tutorial3 import tutorial3_grey
-from jaxleaf.models.tutorials import tutorial1d_colour
+from jaxleaf.models.tutorials import tutorial1c_stiffness, tutorial1d_colour
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -131,8 +131,10 @@ def _cpp_ring(k):
 def test_tutorial1c_stiffness_follows_each_ring_and_shows_in_the_state():
     """Element ring[i] -> ring[i+1] of every cell gets 2 + 0.1 i (accumulated as the C++), its
     twin in the neighbour its own value; base lengths are kept; the packed state carries the
-    values (he_stiffness) for the wall_elements term."""
+    values (he_stiffness) for the wall_elements term. Set by the housekeeping hook, not by the
+    initial conditions (VirtualLeaf's first relaxation has none)."""
     from jaxleaf.io.leafml import read_leafml
+    from jaxleaf.models._base import has_host_housekeeping
 
     t = read_leafml(CONFIGS / "leaves" / "smalltissue.xml.gz")
     M = len(t.topology.he_node)
@@ -140,6 +142,9 @@ def test_tutorial1c_stiffness_follows_each_ring_and_shows_in_the_state():
     t.set_element_arrays(np.full(M, np.nan), base)
     m = Tutorial1C()
     m.initial_conditions(t)
+    assert np.isnan(t.element_arrays()[0]).all()
+    assert has_host_housekeeping(m) and not has_host_housekeeping(Tutorial1A())
+    assert m.after_housekeeping(t) is True
     lens = sorted({len(r) for r in t.cells})
     assert len(lens) >= 2  # rings of different lengths
     stiff, bl = t.element_arrays()
@@ -161,16 +166,18 @@ def test_tutorial1c_stiffness_follows_each_ring_and_shows_in_the_state():
 
 
 def test_tutorial1c_renumbers_the_rings_after_a_division():
-    """After a division (on_divide) every ring is numbered again from its first node, the
-    daughters' included; cells whose rings the division did not change keep their values."""
+    """At the housekeeping after a division every ring is numbered again from its first node,
+    the daughters' included; cells whose rings the division did not change keep their values."""
     t = grid(3, 1, size=10.0, sub=2)
     t.pos[:, 0] *= 2.0  # 20 x 10 cells: cell 0's cut runs from margin to margin
     m = Tutorial1C()
     m.initial_conditions(t)
+    m.after_housekeeping(t)
     before = dict(t.elements)
     r = divide_cell(t, 0, 3.09017, 0.05)
     assert r is not None
     m.on_divide(t, [r])
+    m.after_housekeeping(t)
     for ring in t.cells:
         want = _cpp_ring(len(ring))
         got = [t.elements[(a, ring[(i + 1) % len(ring)])][0] for i, a in enumerate(ring)]
@@ -188,15 +195,47 @@ def test_tutorial1c_renumbers_the_rings_after_a_division():
 
 def test_tutorial1c_scene_uses_the_wall_element_mechanics():
     """configs/tutorial1c.toml: VirtualLeaf's tutorial1_init.xml (one decagon), the
-    wall_elements term with VirtualLeaf2021's default modulus and limit, the stiffness set."""
+    wall_elements term with VirtualLeaf2021's default modulus and limit; no stiffness before
+    the first housekeeping (as VirtualLeaf's first relaxation), the ring values after it."""
     s = _load("tutorial1c")
     t = s.tissue
     assert t.n_cells == 1 and len(t.cells[0]) == 10
     assert "wall_elements" in s.data["effects"]["enabled"]
     assert "wall_springs" not in s.data["effects"]["enabled"]
     stiff, base = t.element_arrays()
-    assert stiff.tolist() == _cpp_ring(10) and np.isnan(base).all()
+    assert np.isnan(stiff).all() and np.isnan(base).all()
     np.testing.assert_allclose(t.base_area, 293.893)
+    sim = _load("tutorial1c", ["run.steps=1"]).simulation()
+    sim.run(1)
+    t = sim.tissue
+    stiff, base = t.element_arrays()
+    assert stiff.tolist() == _cpp_ring(len(t.cells[0])) and np.isfinite(base).all()
+    np.testing.assert_array_equal(np.asarray(sim.state.he_stiffness)[: len(stiff)], stiff)
+
+
+@pytest.mark.slow  # ~35 s on the shared 2-core machine (the yields' repacks compile)
+def test_tutorial1c_assigns_the_stiffness_in_every_housekeeping():
+    """VirtualLeaf's CellHouseKeeping numbers every ring in every housekeeping, so elements a
+    yield inserted during the relaxation have their ring value after the step (before the hook
+    they kept the old values until the next division). Grown fast, with a low yielding
+    threshold (elements longer than 1.5 target lengths), so that walls yield: at
+    the end of every step without a division, every element carries its ring value, and
+    yielding did insert nodes."""
+    sim = _load("tutorial1c", ["model.cell_expansion_rate=40", "model.rel_cell_div_threshold=100",
+                               "topology.yielding_threshold=1.5", "run.steps=3"]).simulation()
+    m = sim.chemistry.model
+    n0 = sim.tissue.n_nodes
+    checked = []
+
+    def check(s, rec):
+        if rec["divisions"] == 0:
+            want = tutorial1c_stiffness(s.tissue)
+            np.testing.assert_array_equal(s.tissue.element_arrays()[0], want)
+            checked.append(rec["step"])
+
+    sim.run(3, callback=check)
+    assert len(checked) == 3 and sim.tissue.n_nodes > n0, (checked, sim.tissue.n_nodes)
+    assert float(m.stiffness_step) == 0.1
 
 
 @pytest.mark.slow

@@ -18,7 +18,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..mechanics.geometry import cell_areas, wall_lengths
+from ..mechanics.geometry import cell_areas, element_lengths, wall_lengths
 from ..models._base import AbstractModel, CellView, WallView
 from ..tissue.packing import TissueState
 from .errors import ChemistryError
@@ -58,12 +58,32 @@ def make_context(model: AbstractModel, state: TissueState, fields: dict | None =
                     boundary=boundary & cm, mask=cm, target_area=state.target_area, fields=fields)
     wc = state.wall_cells
     live = (wc < C) & state.wall_mask[:, None]
+    # (W, 2) areas of both sides' cells (row C of the padded areas: the outside, 0)
+    ext_area = jnp.concatenate([jnp.where(cm, areas, 0.0), jnp.zeros((1,), dt)])
+    side_area = jnp.where(live, ext_area[jnp.minimum(wc, C)], 0.0)
     wall = WallView(length=jnp.where(state.wall_mask, lengths, 0.0),
                     inv_length=_safe_inv(lengths, state.wall_mask), wall_type=state.wall_type,
                     internal=live[:, 0] & live[:, 1], margin=live[:, 0] & ~live[:, 1],
-                    mask=state.wall_mask)
+                    mask=state.wall_mask, area=side_area,
+                    stiffness_length=_stiffness_length(state))
     return Context(cell=cell, wall=wall, wall_cells=wc, side_mask=live,
                    inv_area=_safe_inv(areas, cm))
+
+
+def _stiffness_length(state: TissueState) -> jnp.ndarray:
+    """``(W, 2)`` per wall side, the sum of stiffness x length over that side's wall elements;
+    NaN where one of them has no stiffness (NaN in ``he_stiffness``), so a model can tell
+    "unset" from a value; 0 for the outside and padding. The NaN is put in after the sums
+    (double ``where``), so gradients through the element lengths stay finite."""
+    W = state.wall_mask.shape[0]
+    ln = element_lengths(state)
+    s = state.he_stiffness
+    unset = state.he_mask & ~jnp.isfinite(s)
+    sl = jnp.where(state.he_mask & ~unset, jnp.where(unset, 0.0, s) * ln, 0.0)
+    seg = jnp.where(state.he_mask, state.he_wall * 2 + state.he_side, 2 * W)
+    tot = jax.ops.segment_sum(sl, seg, num_segments=2 * W + 1)[: 2 * W]
+    bad = jax.ops.segment_sum(unset.astype(jnp.int32), seg, num_segments=2 * W + 1)[: 2 * W]
+    return jnp.where(bad > 0, jnp.nan, tot).reshape(W, 2)
 
 
 class VectorField(eqx.Module):

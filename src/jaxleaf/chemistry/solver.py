@@ -45,7 +45,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..models._base import AbstractModel
+from ..models._base import AbstractModel, has_host_housekeeping
 from ..tissue.packing import TissueState
 from ..tissue.tissue import Tissue
 from .errors import ChemistryError as ChemistryError
@@ -150,6 +150,13 @@ class Chemistry:
     def housekeeping(self):
         """The model's housekeeping rule, for ``Simulation(housekeeping=...)``."""
         return self.model.housekeeping
+
+    @property
+    def after_housekeeping(self):
+        """The model's host hook after housekeeping (a bound method), or None when the model
+        has none (:func:`jaxleaf.models._base.has_host_housekeeping`): the Simulation then keeps
+        its device-resident loop."""
+        return self.model.after_housekeeping if has_host_housekeeping(self.model) else None
 
     def bind(self, tissue: Tissue) -> None:
         """Remember the host tissue (modified in place by the Simulation) for the model's

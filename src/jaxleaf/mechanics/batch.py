@@ -126,12 +126,14 @@ class BatchSimulation:
                     if self.mechanics is not None else None)
         self.has_chemistry = s0.chemistry is not None
         self.has_housekeeping = s0.housekeeping is not None
+        #: a host hook after housekeeping (a model's after_housekeeping): one step per call
+        self.has_host_hook = s0.after_housekeeping is not None
         # A "map" batch of growth without chemistry keeps its width as members stop: their
         # slots then run no step (max_steps 0) and cost next to nothing, while each narrower
         # width is one more program per capacity level to compile or load (benchmarks/README.md,
         # "Warm screens"). Lock-step vmap and the chemistry solve do spend work on spare slots.
         self._keep_width = (mode == "map" and not self.has_chemistry
-                            and self.mechanics is not None)
+                            and not self.has_host_hook and self.mechanics is not None)
         self._base_keys = [jax.random.PRNGKey(s.seed) for s in sims]
         self.status = [MemberStatus(steps=int(s.tissue.step)) for s in sims]
         self.records: list[list] = [[] for _ in sims]
@@ -243,7 +245,7 @@ class BatchSimulation:
         stats, bad = None, set()
         put = self._mesh.put  # inputs sharded as the kernels were compiled for
         divide = None
-        in_loop = self.has_housekeeping and not self.has_chemistry
+        in_loop = self.has_housekeeping and not self.has_chemistry and not self.has_host_hook
         if self.mechanics is not None:
             batch, stats, divide, steps = self._relax(batch, slots, first, run, bad, steps,
                                                       in_loop)

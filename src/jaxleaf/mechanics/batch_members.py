@@ -47,7 +47,7 @@ def _signature(sim) -> tuple:
     topo = sim.topology
     tsig = None if topo is None else (topo.division, topo.yielding)
     return (sim.mechanics, tsig, hsig, csig, np.dtype(sim.dtype).name,
-            sim.tissue.n_chem, sim.tissue.n_wall_chem)
+            sim.tissue.n_chem, sim.tissue.n_wall_chem, sim.after_housekeeping is None)
 
 
 class _HostView:
@@ -83,9 +83,10 @@ def yield_member(bs, m: int, host: tuple, j: int):
 
 def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
     """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into
-    its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
-    mechanics; with mechanics the device loop stopped for it) and a repack on a topology
-    change. Returns the steps' records and the repacked state (``None`` if the topology did
+    its tissue, the host hook after housekeeping (:meth:`Simulation.run_after_housekeeping`),
+    then :meth:`Simulation.update_topology` (divisions, and yielding without mechanics; with
+    mechanics the device loop stopped for it) and a repack on a topology change or when the
+    hook changed values. Returns the steps' records and the repacked state (``None`` if the topology did
     not change)."""
     s = bs.sims[m]
     t = s.tissue
@@ -99,8 +100,10 @@ def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
     unpack_into(view, t)
     if bs.has_housekeeping:
         t.cell["cell_type"] = np.array(cell_type, np.int32)[: t.n_cells]
+    hooked = s.run_after_housekeeping()
     changed, divisions = s.update_topology(divide if bs.has_housekeeping else None,
                                            yielding=bs.mechanics is None)
+    changed = changed or hooked
     t.step = step + n_done
     if s.chemistry is None:
         t.time = float(t.step)

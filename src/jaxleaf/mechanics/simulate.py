@@ -3,7 +3,9 @@
 One growth step, as in VirtualLeaf's main loop:
 1. relax node positions by checkerboard Metropolis sweeps (if any energy term is enabled);
 2. solve the reaction-transport system over ``rd_dt`` (if the scene has chemistry);
-3. housekeeping: target-area growth and the division decision (a model or ConstantGrowth);
+3. housekeeping: target-area growth and the division decision (a model or ConstantGrowth),
+   then, for a model with one, its host hook ``after_housekeeping(tissue)`` (per-element stiffness
+   and base lengths, per-cell values, as VirtualLeaf's ``CellHouseKeeping``);
 4. on the host: divisions over the short axis, yielding of long elements, wall remapping,
    colours for new nodes; the state is repacked only when the topology changed, into capacities
    that never shrink (so within capacity nothing recompiles).
@@ -97,7 +99,14 @@ class Simulation:
         housekeeping: a rule ``(state, areas, base_area) -> Housekeeping``, or ``None`` (no growth
             and no division decisions); default ``"constant"``, :class:`ConstantGrowth` ``()``.
         chemistry: an object with ``solve(state, step) -> (state, info)`` and optionally
-            ``on_divide(tissue, divisions)``; ``None`` for mechanics only (no ODE is ever built).
+            ``on_divide(tissue, divisions)`` and ``after_housekeeping``; ``None`` for mechanics
+            only (no ODE is ever built).
+        after_housekeeping: a host hook ``(tissue) -> bool`` run after every step's housekeeping
+            and before its divisions (:meth:`jaxleaf.models.AbstractModel.after_housekeeping`;
+            True: it changed the element values or cell values, and the state is repacked).
+            Default: the chemistry's (its model's hook, None for a model without one). With a
+            hook the device loop ends after every step (as it does with chemistry); without one
+            nothing changes.
         seed: run seed. dtype: float dtype of the device state.
         capacity: starting capacity (grown as needed, never shrunk). Without one, a tissue whose
             topology cannot change (``topology`` None or neither division nor yielding) is packed
@@ -108,7 +117,8 @@ class Simulation:
                  mechanics: MechanicsOptions | None = MechanicsOptions(),
                  topology: TopologyOptions | None = TopologyOptions(),
                  housekeeping: Any = "constant", chemistry: Any = None, seed: int = 0,
-                 dtype=jnp.float64, capacity: Capacity | None = None):
+                 dtype=jnp.float64, capacity: Capacity | None = None,
+                 after_housekeeping: Any = None):
         self.tissue = tissue
         self.params = params if params is not None else MechParams()
         self.mechanics = mechanics
@@ -119,6 +129,9 @@ class Simulation:
         constant = isinstance(housekeeping, str) and housekeeping == "constant"
         self.housekeeping = ConstantGrowth() if constant else housekeeping
         self.chemistry = chemistry
+        if after_housekeeping is None and chemistry is not None:
+            after_housekeeping = getattr(chemistry, "after_housekeeping", None)
+        self.after_housekeeping = after_housekeeping
         self.seed = int(seed)
         self.dtype = dtype
         self.ham = Hamiltonian.from_names(mechanics.terms) if mechanics else None
@@ -173,7 +186,8 @@ class Simulation:
             divisions = self._finish_step(self.state, rec, yield_too=True)
             rec["wall_s"] = _time.perf_counter() - t0
             return [rec], bool(divisions)
-        in_loop = self.chemistry is None  # housekeeping on the device
+        # housekeeping on the device, unless a chemistry solve or a host hook follows every step
+        in_loop = self.chemistry is None and self.after_housekeeping is None
         rule = self.housekeeping if in_loop else None
         k_max = min(n, CHUNK) if in_loop else 1
         opts, thr = loop_args(self)
@@ -238,7 +252,7 @@ class Simulation:
 
     def _finish_step(self, state, rec, yield_too: bool) -> list:
         """The rest of a step after relaxation (one step per call): chemistry, housekeeping,
-        divisions (and, without mechanics, yielding)."""
+        the host hook after housekeeping, divisions (and, without mechanics, yielding)."""
         t = self.tissue
         step = t.step
         if self.chemistry is not None:
@@ -255,16 +269,31 @@ class Simulation:
         unpack_into(state, t)
         if self.housekeeping is not None:
             t.cell["cell_type"] = np.array(hk.cell_type, np.int32)[: t.n_cells]
+        hooked = self.run_after_housekeeping()
         changed, divisions = self.update_topology(divide, yielding=yield_too)
         t.step = step + 1
         if self.chemistry is None:
             t.time += 1.0  # mechanics only: one time unit per growth step, from the file's time
-        if changed:
+        if changed or hooked:
             self._repack()
         else:
             self._sync_step()
         rec.update(time=t.time, cells=t.n_cells, nodes=t.n_nodes, divisions=len(divisions))
         return divisions
+
+    def run_after_housekeeping(self) -> bool:
+        """The host hook after housekeeping on the host tissue (after ``unpack_into``, before
+        the divisions); returns whether it changed anything (the caller repacks). Shared by
+        :class:`BatchSimulation`."""
+        if self.after_housekeeping is None:
+            return False
+        n_cells, topo = self.tissue.n_cells, self.tissue.topology
+        changed = bool(self.after_housekeeping(self.tissue))
+        if self.tissue.n_cells != n_cells or self.tissue.topology is not topo:
+            raise SimulationError("after_housekeeping changed the topology (cells or walls); it "
+                                  "may set element and cell values only (divisions are the "
+                                  "housekeeping's divide flags)")
+        return changed
 
     def _sync_step(self):
         t = self.tissue

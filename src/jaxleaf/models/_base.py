@@ -29,6 +29,12 @@ never loops over cells or looks at padding:
   side's cell), so that e.g. PIN is conserved between membranes and cytosol;
 - :meth:`AbstractModel.housekeeping` ``(state, areas, base_area) -> Housekeeping`` growth of the
   target area, division decision and type changes (vectorised, padded cells masked by the caller);
+- :meth:`AbstractModel.after_housekeeping` ``(tissue) -> bool`` host hook after every step's
+  housekeeping, before its divisions (VirtualLeaf's ``CellHouseKeeping`` setting wall-element
+  stiffness or base lengths, every step): may change per-element values (``Tissue.elements``)
+  and per-cell values on the host tissue; returns whether it changed anything the device state
+  holds. A model that overrides it ends the device loop every step
+  (:func:`has_host_housekeeping`); one that does not keeps the device-resident loop;
 - :meth:`AbstractModel.on_divide` ``(tissue, divisions)`` host hook after divisions (default:
   concentrations copied, i.e. amounts split by area, which
   :func:`jaxleaf.mechanics.topology.divide_cell` already did);
@@ -82,6 +88,11 @@ class WallView(NamedTuple):
     length: wall length; inv_length: ``1 / length`` (0 on padded or zero-length walls);
     wall_type: 0 normal, 1 aux_source, 2 aux_sink; internal: both sides are live cells;
     margin: side 1 is the outside; mask: live wall.
+    area: ``(W, 2)`` the areas of the cells on sides 0 and 1 (0 outside and on padding).
+    stiffness_length: ``(W, 2)`` per side, the sum over that cell's wall elements along the wall
+    of stiffness times element length (``TissueState.he_stiffness``; VirtualLeaf2021's
+    ``getStiffness() * getLength()``); NaN where an element of that side has no stiffness, 0
+    outside and on padding. (Both default to None for views built by hand.)
     """
 
     length: jnp.ndarray
@@ -90,6 +101,8 @@ class WallView(NamedTuple):
     internal: jnp.ndarray
     margin: jnp.ndarray
     mask: jnp.ndarray
+    area: jnp.ndarray | None = None
+    stiffness_length: jnp.ndarray | None = None
 
     @property
     def source(self) -> jnp.ndarray:
@@ -151,6 +164,23 @@ class AbstractModel(eqx.Module):
                             divide=jnp.zeros_like(state.cell_mask), cell_type=state.cell_type)
 
     # ------------------------------------------------------------------ host
+    def after_housekeeping(self, tissue: Tissue) -> bool:
+        """Host hook after each growth step's housekeeping, before its divisions (VirtualLeaf's
+        ``Mesh::DoCellHouseKeeping`` runs every cell's ``CellHouseKeeping``, then the divisions
+        it flagged: src/GUI/mesh.h).
+
+        ``tissue`` holds the step's relaxed geometry, solved chemicals, target areas and cell
+        types. The hook may set per-element values (``Tissue.set_element_arrays``) and per-cell
+        values (``tissue.chem``, ``tissue.cell[...]``); it must not change the topology. Return
+        True when it changed something the device state carries (element stiffness or base
+        length, chemicals, target areas, cell types), so the engine repacks the state.
+
+        The default does nothing, and is never called: only a model that overrides it
+        (:func:`has_host_housekeeping`) makes the engine return to the host after every step;
+        every other model keeps the device-resident loop and its results bit for bit.
+        """
+        return False
+
     def on_divide(self, tissue: Tissue, divisions: list) -> None:
         """Host hook after divisions (``DivisionResult(parent, daughter, new_nodes)`` each).
 
@@ -190,6 +220,12 @@ class AbstractModel(eqx.Module):
                                  f"allowed: {', '.join(allowed)}")
             kw[cls.param_aliases.get(k, k)] = np.asarray(v, float)
         return cls(**kw)
+
+
+def has_host_housekeeping(model) -> bool:
+    """Whether ``model`` (a model, or None) overrides :meth:`AbstractModel.after_housekeeping`."""
+    return (isinstance(model, AbstractModel)
+            and type(model).after_housekeeping is not AbstractModel.after_housekeeping)
 
 
 # ---------------------------------------------------------------------- host helpers
@@ -239,6 +275,7 @@ def wall_neighbours(tissue: Tissue, c: int) -> list:
     return sorted(cell_neighbours(tissue)[c])
 
 
-__all__ = ["AbstractModel", "CellView", "WallView", "WallRates", "param", "set_chemicals",
+__all__ = ["AbstractModel", "has_host_housekeeping", "CellView", "WallView", "WallRates", "param",
+           "set_chemicals",
            "margin_cells", "cell_centroids_host", "set_tip_source_walls", "wall_neighbours",
            "WALL_NORMAL", "WALL_SOURCE", "WALL_SINK"]

@@ -28,20 +28,22 @@ Fig. 2 scenes.)
   instead, the values are carried but no energy term reads them (the model cannot see which
   effects a scene enables; ``configs/tutorial1c.toml`` enables ``wall_elements``).
 
-  What differs, and why (jaxleaf's housekeeping returns target areas, divisions and types, not
-  element values; the only host hook is ``on_divide``): :func:`tutorial1c_stiffness` is applied
-  on the host by :meth:`Tutorial1C.initial_conditions` and after every step with a division
-  (:meth:`Tutorial1C.on_divide`), to every cell. VirtualLeaf assigns it in every housekeeping,
-  cell by cell. So (1) the first relaxation already has the stiffness (VirtualLeaf's has none
-  until the first housekeeping); (2) after a division jaxleaf renumbers all rings at once,
-  where VirtualLeaf's next relaxation still sees the values a division handed on
-  (``Cell::splittWallElementsBetween``) and, in cells processed before a dividing neighbour,
-  the old numbering; (3) after yielding inserts a node, the elements behind it in its ring keep
-  their old values until the next division (VirtualLeaf: the next housekeeping); (4) a ring's
-  first node is the file's for cells read from a file, after a division the one
-  :func:`jaxleaf.mechanics.topology.divide_cell` puts first, not necessarily VirtualLeaf's
-  list head. Exact per-step assignment needs an engine hook (a model host hook after every
-  housekeeping, or element stiffness in :class:`jaxleaf.mechanics.growth.Housekeeping`).
+  When: as in VirtualLeaf, in every housekeeping. :meth:`Tutorial1C.after_housekeeping` (the
+  engine's host hook after each step's housekeeping, before the divisions it flagged, as
+  ``Mesh::DoCellHouseKeeping`` runs ``CellHouseKeeping`` for every cell and divides after)
+  numbers every ring again, so the elements a yield inserted get their ring values at the next
+  housekeeping, as in VirtualLeaf, and :meth:`Tutorial1C.initial_conditions` sets none (the
+  first relaxation, VirtualLeaf's as jaxleaf's, has no stiffness: NaN, the classic springs).
+  A division hands its elements' values on as :func:`jaxleaf.mechanics.topology.divide_cell`
+  does (VirtualLeaf: ``Cell::splittWallElementsBetween``) until the next housekeeping
+  renumbers them. The hook makes the engine return to the host after every step (a scene with
+  chemistry, as ``configs/tutorial1c.toml``, does anyway).
+
+  What still differs: a ring's first node is the file's for cells read from a file, after a
+  division the one :func:`jaxleaf.mechanics.topology.divide_cell` puts first, not necessarily
+  the head of VirtualLeaf's node list; and jaxleaf's step order (relaxation, housekeeping and
+  divisions as VirtualLeaf, but without per-cell sequencing: all cells' housekeeping at once,
+  which for this plugin, whose rules read only the cell itself, is the same).
 
 Defaults are the parameters of the tutorials' leaf file ``tutorial1_init.xml``
 (``cell_expansion_rate`` 5, ``rel_cell_div_threshold`` 2).
@@ -113,7 +115,7 @@ def tutorial1d_colour(tissue) -> np.ndarray:
 
 class Tutorial1C(_Tutorial1B):
     """Tutorial 1C: Tutorial 1B's growth and division, and ring-ordered element stiffness
-    (:func:`tutorial1c_stiffness`; module docstring for when it is applied)."""
+    (:func:`tutorial1c_stiffness`) assigned in every housekeeping (module docstring)."""
 
     name = "tutorial1c"
     #: the first element's stiffness and the increment along the ring (hard-coded 2 and 0.1)
@@ -128,14 +130,10 @@ class Tutorial1C(_Tutorial1B):
                                      float(self.stiffness_step))
         tissue.set_element_arrays(stiff, base)
 
-    def on_divide(self, tissue, divisions):
-        if divisions:
-            self.set_stiffness(tissue)
-
-    def initial_conditions(self, tissue, seed: int = 0):
-        super().initial_conditions(tissue, seed)
+    def after_housekeeping(self, tissue) -> bool:
+        """The plugin's ``LoopWallElements`` stiffness, every housekeeping, every cell."""
         self.set_stiffness(tissue)
-        return tissue
+        return True
 
 
 def _ring_values(k: int, start: float, step: float) -> np.ndarray:

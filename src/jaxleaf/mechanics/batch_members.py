@@ -86,8 +86,8 @@ def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
     its tissue, the host hook after housekeeping (:meth:`Simulation.run_after_housekeeping`),
     then :meth:`Simulation.update_topology` (divisions, and yielding without mechanics; with
     mechanics the device loop stopped for it) and a repack on a topology change or when the
-    hook changed values. Returns the steps' records and the repacked state (``None`` if the topology did
-    not change)."""
+    hook changed values. Returns the steps' records and the repacked state (``None`` if neither
+    the topology nor the hook changed anything)."""
     s = bs.sims[m]
     t = s.tissue
     step = t.step

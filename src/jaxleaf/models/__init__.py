@@ -29,6 +29,7 @@ from ._pin import PinModel as PinModel
 from .auxin_growth import AuxinGrowth as AuxinGrowth
 from .cell_types import CellTypes as CellTypes
 from .diffusion import Diffusion as Diffusion
+from .infection import Infection as Infection
 from .lateral_root import LateralRoot as LateralRoot
 from .leaf_venation import LeafVenation as LeafVenation
 from .meinhardt import Meinhardt as Meinhardt
@@ -49,6 +50,8 @@ MODELS = {
 # VirtualLeaf2021's remaining tutorial plugins and MyModel ("Bubbles")
 MODELS.update({m.name: m for m in (Tutorial0, Tutorial1A, Tutorial1C, Tutorial1D, Tutorial3,
                                    MyModel)})
+# VirtualLeaf2021's Infection plugin (a host hook after housekeeping)
+MODELS[Infection.name] = Infection
 
 
 def get_model(name: str) -> type[AbstractModel]:

@@ -53,6 +53,9 @@ OUT = REPO / "docs" / "images"
 CACHE = REPO / "runs" / "figures"
 #: colour-scale cap (quantile of the cell values) for pictures dominated by a source cell
 CAP = {"fig3_morphogen": 0.97}
+#: a fixed colour range (the scene's output vmin, vmax) for pictures whose source cell would
+#: take the whole scale: Infection's fungus holds ~100x the pathogen of the cells it infects
+FIXED_RANGE = {"infection"}
 
 
 #: picture name -> the jaxleaf.io.stats function giving the cells to draw as a line over it
@@ -81,6 +84,7 @@ FIGURES = {
                    "Tutorial1D: growth, division; area"),
     "tutorial3": ("tutorial3", [], "Tutorial3 (tutorial3_init.xml): hormone"),
     "my_model": ("my_model", [], "MyModel, Bubbles (smalltissue.xml): area"),
+    "infection": ("infection", [], "Infection (pathogen_infection.xml): pathogen"),
 }
 
 
@@ -108,6 +112,9 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
     if name in CAP:
         vrange = (float(np.min(v)), float(np.quantile(v, CAP[name])))
         note = f", colour capped at {vrange[1]:.2g} (max {np.max(v):.2g})"
+    if name in FIXED_RANGE:
+        vrange = (float(o["vmin"]), float(o["vmax"]))
+        note = f", colour {vrange[0]:g}..{vrange[1]:g} (max {np.max(v):.3g})"
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"{name}.png"
     fig = render(t, color_by=o["color_by"], walls_by=o["walls_by"] or None, vrange=vrange,
@@ -159,6 +166,15 @@ def _tutorial_note(name: str, t) -> str:
     if name == "tutorial3":
         c = t.chem[:, 0]
         return f"; t = {t.time:g}; hormone total {c.sum():.4g}, median {np.median(c):.3g}"
+    if name == "infection":
+        from jaxleaf.models.infection import FUNGUS
+
+        p = t.chem[:, 0]
+        inf = (p > 0.05) & (t.cell["cell_type"] != FUNGUS)
+        s, _ = t.element_arrays()
+        return (f"; t = {t.time:g}; {int(inf.sum())} infected cells (pathogen > 0.05), "
+                f"{int((t.cell['cell_type'] == FUNGUS).sum())} fungal; wall element stiffness "
+                f"{np.nanmin(s):.3g}..{np.nanmax(s):.3g}")
     if name == "my_model":
         from jaxleaf.models.my_model import bubble_cell
 

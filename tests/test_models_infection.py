@@ -230,7 +230,7 @@ def test_infection_scene_is_the_plugins_file():
 def test_infection_scene_from_the_cli(tmp_path):
     """``jaxleaf run configs/infection.toml`` for 40 steps: the pathogen has reached cells next
     to the fungus (p > 0.05, walls weakened below 3) and no cell far from it; the fungus grew."""
-    from jaxleaf import cli
+    from jaxleaf.cli import main as cli
     from jaxleaf.io.snapshot import read_snapshot
     from jaxleaf.models.infection import cell_wall_stiffness
 
@@ -253,3 +253,30 @@ def test_infection_scene_from_the_cli(tmp_path):
     assert stiff[np.isin(t.topology.he_cell, inf)].max() < 3.0
     assert np.isfinite(base).all()
     assert t.cell["target_area"][42] == pytest.approx(t0.cell["target_area"][42] + 80.0)
+
+
+@pytest.mark.slow  # ~3 min: relaxation and chemistry compile, batched and alone
+def test_infection_scene_batch_equals_single_runs():
+    """The scene with its wall-element mechanics (where the hook's stiffness and base lengths
+    act on the relaxation too): two seeds as one batch, 4 steps, equal each seed run alone at
+    the batch's capacity, bit for bit."""
+    scenes = [_load([f"run.seed={s}", "run.steps=4"]) for s in (1, 2)]
+    sims = [sc.simulation() for sc in scenes]
+    cap = sims[0].capacity.grow(sims[1].capacity)
+    b = BatchSimulation(sims, capacity=cap)
+    b.run(4)
+    assert [st.label for st in b.status] == ["ok", "ok"] and b.capacity == cap
+    for m, sc in enumerate(scenes):
+        t = sc.initial_tissue()
+        chem = sc.chemistry(t)
+        ref = Simulation(t, params=sc.mech_params(), mechanics=sc.mechanics_options(),
+                         topology=sc.topology_options(), housekeeping=sc.housekeeping(chem),
+                         chemistry=chem, seed=sc.seed, capacity=cap)
+        ref.run(4)
+        got = b.sims[m].tissue
+        assert ref.capacity == cap and got.cells == ref.tissue.cells
+        np.testing.assert_array_equal(got.pos, ref.tissue.pos)
+        np.testing.assert_array_equal(got.chem, ref.tissue.chem)
+        for a, r in zip(got.element_arrays(), ref.tissue.element_arrays()):
+            np.testing.assert_array_equal(a, r)
+    assert not np.array_equal(b.sims[0].tissue.pos, b.sims[1].tissue.pos)

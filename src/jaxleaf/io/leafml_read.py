@@ -94,6 +94,8 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
                     vals.append(float(x) if x is not None else np.nan)
                 except ValueError:
                     raise r.err(f"cell {ci} node {i}: {a}={x!r} is not a number") from None
+            if np.isnan(vals).all():
+                continue  # both unset: the default of a missing element (Tissue.elements)
             elements[(ring[i], ring[(i + 1) % len(ring)])] = tuple(vals)
     bp_el = cells_el.find("boundary_polygon")
     bp = None
@@ -254,6 +256,9 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
         t.touch()
     topo = t.topology
     _match_walls(t, topo, vl_walls, n_wall_chem, r)
+    if n_wall_chem:  # a wall the file does not list has no transporters (as jaxleaf writes it)
+        for k in topo.wall_keys:
+            t.wall_state.setdefault(k, np.zeros((2, n_wall_chem)))
     if with_params:
         params = _read_params(root, r)
         params["edge_rest_length"] = r.float(nodes_el, "target_length", "<nodes>", default=3.09017)

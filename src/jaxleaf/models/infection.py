@@ -1,8 +1,8 @@
 """VirtualLeaf2021's Infection plugin (``src/Models/Infection/Infection.cpp``, ``ModelID``
 "Infection"): a fungal cell makes a pathogenic chemical that spreads into the tissue and
 weakens the walls of the cells it reaches. Its leaf file is ``data/leaves/pathogen_infection.xml``
-(``DefaultLeafML``): 47 cells, 11 of type 0 (xylem, in ``SetCellColor``), 35 of type 1
-(procambium) and one of type 2, the fungus (cell 42), every chemical 0.
+(``DefaultLeafML``): 47 cells, 10 of type 0 (xylem, in ``SetCellColor``), 36 of type 1
+(procambium) and one of type 2, the fungus (cell 42, on the margin), every chemical 0.
 
 Chemicals (``NChem`` 2): cell chemical 0, the pathogen ``p``; chemical 1 is declared but no rule
 uses it. No wall chemicals (``WallDynamics`` is empty), no ``OnDivide`` rule.
@@ -28,8 +28,12 @@ there).
 The outside: VirtualLeaf calls ``CelltoCellTransport`` on margin walls too, with the boundary
 polygon on the other side (src/GUI/mesh.cpp ``Mesh::Derivatives``; its own change goes to a
 dummy). The boundary polygon holds pathogen 0 (it has no ``CellDynamics``), its wall elements
-never get a stiffness (the plugin's ``CellHouseKeeping`` runs on cells only, src/GUI/mesh.h
-``DoCellHouseKeeping``; the file gives them ``nan``), so ``D = diffusion``, and its area is the
+have no stiffness (the file gives them ``nan``; the plugin's ``CellHouseKeeping`` runs on cells
+only, src/GUI/mesh.h ``DoCellHouseKeeping``; a node insertion copies the split element's value,
+src/Library/wallelementinfo.cpp ``WallElementInfo::divide``; a division leaves the boundary
+polygon's elements alone, src/GUI/cell.cpp ``Cell::splittWallElementsBetween`` skips
+``BoundaryPolP()``, and a new ``WallElement`` starts unset, src/Library/wallelement.h), so
+``D = diffusion``, and its area is the
 file's ``<boundary_polygon area>`` (114163), which VirtualLeaf never updates
 (``Mesh::updateAreasOfCells`` skips the boundary polygon). So a margin cell loses ``A_bp / (A +
 A_bp) length diffusion p`` per wall: with ``outside_sink = 1`` jaxleaf applies that drain
@@ -59,10 +63,12 @@ carried through divisions and snapshots, read by nothing yet.
 Where jaxleaf cannot follow the plugin exactly:
 
 - the sums of ``getLengthAndStiffness`` run over the wall's own elements on both sides (both
-  give the wall's length). VirtualLeaf's ``CellBase::LoopWallElementsOfWall``
-  (src/Library/cellbase.h) starts at the first node of the cell's node list that is an end node
-  of the wall and stops at the next one, and always visits the list's closing element: for a
-  wall that runs across the head of the list it visits the cell's other elements instead;
+  give the wall's length; the ``1 +`` is per wall, and jaxleaf's walls are VirtualLeaf's for a
+  file's cells: :mod:`jaxleaf.io.leafml_read` keeps them apart by wall breaks). VirtualLeaf's
+  ``CellBase::LoopWallElementsOfWall`` (src/Library/cellbase.h) starts at the first node of the
+  cell's node list that is an end node of the wall, stops at the next one, and always visits
+  the list's closing element: for a wall that runs across the head of the list it visits the
+  cell's other elements instead;
 - step order: jaxleaf solves the chemistry before the housekeeping (VirtualLeaf after it; README,
   "Where jaxleaf differs"), so each solve sees the stiffness of the previous step's housekeeping
   and, on elements a yield inserted during the relaxation, the value the yield gave them (the

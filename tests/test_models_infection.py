@@ -258,8 +258,10 @@ def test_infection_scene_from_the_cli(tmp_path):
 @pytest.mark.slow  # ~3 min: relaxation and chemistry compile, batched and alone
 def test_infection_scene_batch_equals_single_runs():
     """The scene with its wall-element mechanics (where the hook's stiffness and base lengths
-    act on the relaxation too): two seeds as one batch, 4 steps, equal each seed run alone at
-    the batch's capacity, bit for bit."""
+    act on the relaxation too, and walls yield in the first step): two seeds as one batch, 4
+    steps, equal each seed run alone at the batch's capacity, bit for bit (base lengths to
+    1e-14). Needed the batch's yield to carry the device's element values into the tissue
+    (batch_members.sync_member), as Simulation._yield does."""
     scenes = [_load([f"run.seed={s}", "run.steps=4"]) for s in (1, 2)]
     sims = [sc.simulation() for sc in scenes]
     cap = sims[0].capacity.grow(sims[1].capacity)
@@ -277,6 +279,9 @@ def test_infection_scene_batch_equals_single_runs():
         assert ref.capacity == cap and got.cells == ref.tissue.cells
         np.testing.assert_array_equal(got.pos, ref.tissue.pos)
         np.testing.assert_array_equal(got.chem, ref.tissue.chem)
-        for a, r in zip(got.element_arrays(), ref.tissue.element_arrays()):
-            np.testing.assert_array_equal(a, r)
+        (s_got, b_got), (s_ref, b_ref) = got.element_arrays(), ref.tissue.element_arrays()
+        np.testing.assert_array_equal(s_got, s_ref)
+        # base lengths: the vmapped plastic update rounds some l / elastic_limit 1 ulp apart from
+        # the single run's (also without the hook; positions stay bit for bit)
+        np.testing.assert_allclose(b_got, b_ref, rtol=1e-14, atol=0)
     assert not np.array_equal(b.sims[0].tissue.pos, b.sims[1].tissue.pos)

@@ -199,6 +199,7 @@ def _set_rows(batch, rows: dict, sharding):
 
 
 def _dynamic_host(batch) -> tuple:
-    """``(pos, target_area, cell_type)`` of every row, as numpy (one transfer; indexing device
-    arrays row by row compiled a slice program per shape)."""
-    return tuple(jax.device_get((batch.pos, batch.target_area, batch.cell_type)))
+    """``(pos, target_area, cell_type, he_stiffness, he_base_length)`` of every row, as numpy
+    (one transfer; indexing device arrays row by row compiled a slice program per shape)."""
+    return tuple(jax.device_get((batch.pos, batch.target_area, batch.cell_type,
+                                 batch.he_stiffness, batch.he_base_length)))

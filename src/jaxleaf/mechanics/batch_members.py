@@ -60,13 +60,20 @@ class _HostView:
 
 
 def sync_member(bs, m: int, host: tuple, j: int) -> None:
-    """Row ``j``'s positions, target areas and cell types (``host``: the batch's, as numpy,
-    from :func:`_dynamic_host`) into member ``m``'s tissue."""
+    """Row ``j``'s positions, target areas, cell types and wall-element values (``host``: the
+    batch's, as numpy, from :func:`_dynamic_host`) into member ``m``'s tissue. The element
+    values too, as :meth:`Simulation._yield` does with ``unpack_into``: base lengths grow
+    plastically during the relaxation, and a repack from the tissue would reset them."""
     t = bs.sims[m].tissue
     pos, ta, ct = host[0][j], host[1][j], host[2][j]
     t.pos = np.array(pos, np.float64)[: t.n_nodes]
     t.cell["target_area"] = np.array(ta, np.float64)[: t.n_cells]
     t.cell["cell_type"] = np.array(ct, np.int32)[: t.n_cells]
+    k = len(t.topology.he_node)
+    stiff = np.asarray(host[3][j], np.float64)[:k]
+    base = np.asarray(host[4][j], np.float64)[:k]
+    if t.elements or not (np.isnan(stiff).all() and np.isnan(base).all()):
+        t.set_element_arrays(stiff, base)
 
 
 def yield_member(bs, m: int, host: tuple, j: int):

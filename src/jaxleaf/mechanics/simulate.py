@@ -327,9 +327,12 @@ class Simulation:
                 old_topo, old_pos = t.topology, t.pos.copy()
                 old_state, old_type = dict(t.wall_state), dict(t.wall_type)
                 parent_of = list(range(t.n_cells))
+                # Wall-element runs set the cut points' element values as VirtualLeaf2021.
+                lim = (float(self.params.elastic_limit)
+                       if self.ham is not None and self.ham.needs_elements else None)
                 for c in cells.tolist():
                     r = divide_cell(t, c, float(self.params.edge_rest_length),
-                                    topo_opts.collapse_node_threshold)
+                                    topo_opts.collapse_node_threshold, elastic_limit=lim)
                     if r is not None:
                         divisions.append(r)
                         parent_of.append(c)

@@ -7,9 +7,11 @@ packed state).
 Differences from VirtualLeaf, on purpose (see ../shared/MODEL.md, "defects"):
 - a refused division changes nothing (VirtualLeaf still halves the target area);
 - daughters keep every per-cell property (target length, length weight, type, model fields);
-- transporter amounts of a split wall are shared by length, so they are conserved;
-- a wall element split at a division's cut point gets the parent element's stiffness and
-  base length shared by length, as at yielding (:func:`_split_element_values`).
+- transporter amounts of a split wall are shared by length, so they are conserved.
+
+Wall-element values at a division follow VirtualLeaf2021 in runs with the ``wall_elements``
+effect (:mod:`jaxleaf.mechanics.division_elements`, its slip included); runs without it, whose
+energy never reads them, split them as at yielding (:func:`_split_element_values`).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..tissue.tissue import Tissue, Topology, long_axis, polygon_moments
+from .division_elements import apply_division_rule
 
 
 class DivisionResult(NamedTuple):
@@ -86,13 +89,10 @@ def _split_element_values(t: Tissue, a: int, b: int, v: int) -> None:
     src/Library/wallelementinfo.cpp ``WallElementInfo::divide``): both halves keep the stiffness
     and share the base length in proportion to their lengths (NaN stays NaN).
 
-    VirtualLeaf2021 does otherwise at a division's cut point (src/GUI/cell.cpp
-    ``Cell::splittWallElementsBetween`` via ``WallElementInfo::updateFrom``): there the halves'
-    base length is read from the parent element's *stiffness* (``base_length =
-    original->stiffness()``, a slip) and an unset stiffness becomes the cell's wall stiffness;
-    jaxleaf splits cut-point elements like yielding ones. The new wall's elements start unset
-    (VirtualLeaf sets their base length to ``length / elastic_limit``, the value the next plastic
-    update gives them before any move)."""
+    At a division's cut points VirtualLeaf2021 does otherwise (src/GUI/cell.cpp
+    ``Cell::splittWallElementsBetween``); :func:`divide_cell` follows it in runs with the
+    ``wall_elements`` effect (:mod:`jaxleaf.mechanics.division_elements`) and uses this split
+    only in runs without it, where the values are carried but never read."""
     e = t.elements
     if not e:
         return
@@ -262,7 +262,8 @@ def _cut_is_clean(t: Tissue, ring: list, cuts) -> bool:
     return True
 
 
-def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_threshold: float = 0.05):
+def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_threshold: float = 0.05,
+                elastic_limit: float | None = None):
     """Divide cell ``c`` over its shortest axis. Returns a :class:`DivisionResult`, or ``None`` when
     the division is refused (the cut does not cross exactly two elements, or would leave a
     degenerate daughter); a refused division changes nothing.
@@ -273,8 +274,16 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
     wall gets ``floor(d / L_T / 4 + 0.5)`` interior nodes (VirtualLeaf's rule). Both daughters get
     half the parent's target area and keep every other per-cell field; the daughter on the
     "ring start" side keeps index ``c``, the other gets index ``C`` (appended).
+
+    Wall-element values (``Tissue.elements``): with ``elastic_limit`` (a run with the
+    ``wall_elements`` effect, VirtualLeaf's ``elastic_limit``) the cut points' and the new wall's
+    elements get VirtualLeaf2021's values, and the daughter VirtualLeaf creates loses those it
+    takes over (:func:`jaxleaf.mechanics.division_elements.apply_division_rule`); without it
+    (``None``, classic runs, whose energy does not read them) a split element's halves keep its
+    stiffness and share its base length, as at yielding (:func:`_split_element_values`).
     """
     ring = list(t.cells[c])
+    parent_ring, n_old = list(ring), len(t.pos)
     p = t.pos[ring]
     crossings, cen, axis = division_plan(p)
     if len(crossings) != 2:
@@ -290,6 +299,7 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
     ends = [d if kind == "node" else None for kind, d in cuts]
     # Commit: split elements (in this cell and its neighbours).
     new_nodes = []
+    splits = [None, None]
     for j, (kind, d) in enumerate(cuts):
         if kind == "split":
             a, b, xy = d
@@ -298,7 +308,9 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
             _insert_after_cell(t, c, a, b, v)
             if nb >= 0:
                 _insert_after_cell(t, nb, b, a, v)
-            _split_element_values(t, a, b, v)
+            if elastic_limit is None:
+                _split_element_values(t, a, b, v)
+            splits[j] = (a, b, nb)
             ends[j] = v
             new_nodes.append(v)
     A, B = ends
@@ -318,6 +330,14 @@ def divide_cell(t: Tissue, c: int, edge_rest_length: float, collapse_node_thresh
         raise AssertionError("degenerate daughter after committed division")
     _set_ring(t, c, d1)
     _set_ring(t, len(t.cells), d2)
+    if elastic_limit is not None:
+        # VirtualLeaf finds the cut crossing its ring's closing element first
+        # (Cell::DivideOverAxis starts from nodes.back()); its daughter takes the ring part
+        # after its first cut: d1 (index c) when that is A, d2 otherwise.
+        first = 1 if crossings[-1][0] == len(parent_ring) - 1 else 0
+        daughter, this = (c, len(t.cells) - 1) if first == 0 else (len(t.cells) - 1, c)
+        apply_division_rule(t, this, daughter, parent_ring, [ends[first], ends[1 - first]],
+                            [splits[first], splits[1 - first]], n_old, elastic_limit)
     for name, arr in t.cell.items():
         t.cell[name] = np.append(arr, arr[c])
     t.cell["target_area"][c] /= 2

@@ -276,3 +276,134 @@ def test_scene_with_wall_elements_grows_with_plastic_base_lengths(tmp_path):
     f.write_text('[effects]\nenabled = ["area", "wall_springs", "wall_elements"]\n')
     with pytest.raises(SceneError, match="twice"):
         jl.load_scene(f)
+
+
+def _stack(h):
+    """Three cells stacked bottom to top, 14 wide; the middle one ``h`` tall, with an extra
+    node (8) on its bottom wall at x = -3, so the vertical cut at x = 0 splits the element
+    8 -> 3 at 3/10 of its length. Element values chosen to tell every source apart."""
+    nan = np.nan
+    y0, y1 = -h / 2, h / 2
+    pos = [(-7, y0 - 10), (7, y0 - 10), (-7, y0), (7, y0), (-7, y1), (7, y1), (-7, y1 + 10),
+           (7, y1 + 10), (-3, y0)]
+    cells = [[0, 1, 3, 8, 2], [2, 8, 3, 5, 4], [4, 5, 7, 6]]
+    t = jl.Tissue(pos=np.array(pos, float), cells=cells)
+    el = {(a, b): (1.5, 1.0) for r in cells for a, b in zip(r, r[1:] + r[:1])}
+    el.update({(8, 3): (2.0, 7.0), (3, 8): (nan, 6.0), (5, 4): (nan, 9.0), (4, 5): (3.0, 8.0),
+               (3, 5): (0.7, 10.0), (4, 2): (0.8, 10.0), (2, 8): (0.9, 4.0)})
+    t.elements = el
+    return t
+
+
+# Expected values worked out by hand from VirtualLeaf2021's src/GUI/cell.cpp
+# Cell::splittWallElementsBetween and src/Library/wallelementinfo.cpp (see
+# jaxleaf/mechanics/division_elements.py). The cut makes node 9 = (0, y0) on 8 -> 3 and 10 =
+# (0, y1) on 5 -> 4; VirtualLeaf's daughter is cell 1 ([9, 3, 5, 10, ...]), its parent cell 3
+# ([10, 4, 2, 8, 9, ...]); r = |8 9| / |8 3| = 0.3. updateFrom(old, f) gives (s, s * f) with
+# s = old stiffness, or 1 where NaN (the base_length = stiffness slip); updateBaseLength gives
+# base length / 1.15.
+_L = 1.15
+_EXPECT = {
+    # h = 10: the new wall has one interior node, 11 = (0, 0).
+    10.0: {
+        # first cut (node 9), forward branch: old parent element 8 -> 3 = (2, 7), old
+        # bottom-cell element 3 -> 8 = (NaN, 6), so stiffness 1 there; the bottom cell gets
+        # r on 3 -> 9, as written in VirtualLeaf (not 1 - r)
+        (8, 9): (2.0, 0.6), (9, 3): (2.0, 1.4), (3, 9): (1.0, 0.3), (9, 8): (1.0, 0.7),
+        (9, 11): (np.nan, 5 / _L), (11, 9): (np.nan, 5 / _L),
+        # second cut (node 10): the parent's element at 11 does not exist yet, so the reverse
+        # branch runs with ratio |11 10| / (2 |11 10|) = 1/2 on the old 5 -> 4 = (NaN, 9);
+        # the cell across (VirtualLeaf's first other owner of node 4) is the outline, so the
+        # top cell keeps 4 -> 10 = old 4 -> 5 and gets nothing on 10 -> 5
+        (10, 4): (1.0, 0.5), (5, 10): (1.0, 0.5), (11, 10): (np.nan, 5 / _L),
+        (10, 11): (np.nan, 5 / _L), (4, 10): (3.0, 8.0), (10, 5): None,
+        # the parent keeps its values, the daughter loses those it takes over
+        (4, 2): (0.8, 10.0), (2, 8): (0.9, 4.0), (3, 5): None,
+    },
+    # h = 4: no interior node (floor(4 / 3.09017 / 4 + 0.5) = 0)
+    4.0: {
+        (8, 9): (2.0, 0.6), (9, 3): (2.0, 1.4), (3, 9): (1.0, 0.3),
+        # second cut: the parent's element at 9 (9 -> 10, made by the first cut) exists, so
+        # the forward branch runs on the new wall itself, from it (stiffness NaN -> 1) with
+        # ratio 1/2, and the other cell is node 9's first other owner, the bottom cell, whose
+        # 9 -> 8 gets (1, 1/2) over the first cut's (1, 0.7)
+        (9, 10): (1.0, 0.5), (10, 9): (1.0, 0.5), (9, 8): (1.0, 0.5),
+        (10, 4): (np.nan, 7 / _L), (5, 10): (np.nan, 7 / _L), (4, 10): (3.0, 8.0),
+        (10, 5): None, (4, 2): (0.8, 10.0), (2, 8): (0.9, 4.0), (3, 5): None,
+    },
+}
+
+
+@pytest.mark.parametrize("h", [10.0, 4.0])
+def test_division_sets_cut_point_elements_as_virtualleaf(h):
+    t = _stack(h)
+    r = divide_cell(t, 1, 3.09017, elastic_limit=_L)
+    assert r is not None
+    assert t.cells[1][:4] == [9, 3, 5, 10] and t.cells[3][:5] == [10, 4, 2, 8, 9]
+    assert np.allclose(t.pos[9], (0, -h / 2)) and np.allclose(t.pos[10], (0, h / 2))
+    got = {k: t.elements.get(k) for k in _EXPECT[h]}
+    for k, want in _EXPECT[h].items():
+        if want is None:
+            assert got[k] is None, (k, got[k])
+        else:
+            assert got[k] is not None, k
+            np.testing.assert_allclose(got[k], want, rtol=1e-12, err_msg=str(k))
+    # untouched elements keep their values; the split elements' keys are gone
+    assert t.elements[(0, 1)] == (1.5, 1.0) and t.elements[(5, 7)] == (1.5, 1.0)
+    assert not {(8, 3), (3, 8), (5, 4), (4, 5)} & set(t.elements)
+    t.validate()
+    # without elastic_limit (classic runs) the halves share the parent's values by length
+    t2 = _stack(h)
+    divide_cell(t2, 1, 3.09017)
+    assert t2.elements[(8, 9)] == pytest.approx((2.0, 2.1))
+    assert t2.elements[(9, 3)] == pytest.approx((2.0, 4.9))
+    assert (9, 11 if h == 10.0 else 10) not in t2.elements
+
+
+def test_division_rule_then_exact_dH_and_plastic_update():
+    """Elements stiffened by divisions (and their slipped base lengths) keep the corner dH an
+    exact energy difference; the next plastic update replaces a slipped base length wherever
+    the element is longer than elastic_limit times it."""
+    t = _with_elements(jl.random_tissue(12, 25), seed=5, frac=0.3)
+    assert not (t.element_arrays()[0] == 1.0).any()
+    for c in (0, 3, 7, 11):
+        divide_cell(t, c, 3.09017, elastic_limit=1.15)
+    t.validate()
+    stiff, base = t.element_arrays()
+    assert (stiff == 1.0).any()  # the cell wall stiffness a NaN stiffness falls back to
+    s = pack(t)
+    ham = jl.Hamiltonian.from_names(("area", "wall_elements"))
+    p = _params(T=1e12, mc_stepsize=1.0)
+    ref = reference_points(s)
+    sums = cell_sums(s, s.pos, ref)
+    e0 = ham.energy(s, p)
+    for g in range(int(s.n_colours)):
+        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.pos, ref, sums, g, jax.random.PRNGKey(g))
+        assert int(nacc) > 0
+        np.testing.assert_allclose(float(dh), float(ham.energy(s, p, pos) - e0), rtol=1e-9,
+                                   atol=1e-9 * abs(float(e0)))
+    m = len(t.topology.he_node)
+    ln = np.hypot(*(t.pos[t.topology.he_next] - t.pos[t.topology.he_node]).T)
+    new = np.asarray(plastic_base_length(s, p))[:m]
+    # (the new wall's base lengths, l / 1.15 at the division, sit on the threshold: either)
+    b = np.nan_to_num(base, nan=np.inf)
+    fin = np.isfinite(base)
+    long, short = fin & (ln > 1.15 * b * (1 + 1e-9)), fin & (ln < 1.15 * b * (1 - 1e-9))
+    assert long.any() and short.any()
+    np.testing.assert_allclose(new[long], ln[long] / 1.15, rtol=1e-12)
+    np.testing.assert_array_equal(new[short], base[short])
+    np.testing.assert_allclose(new[fin], np.maximum(base, ln / 1.15)[fin], rtol=1e-12)
+
+
+def test_simulation_uses_the_division_rule_only_with_wall_elements(tmp_path):
+    f = tmp_path / "s.toml"
+    for spring, want in (("wall_elements", 4), ("wall_springs", 0)):
+        f.write_text(f'[effects]\nenabled = ["area", "{spring}", "growth", "division"]\n')
+        sim = jl.load_scene(f).simulation()
+        changed, divs = sim.update_topology(np.ones(sim.tissue.n_cells, bool), yielding=False)
+        assert changed and len(divs) == 1
+        stiff, _ = sim.tissue.element_arrays()
+        # one cell on its own: both cuts on the outline, two stiffened halves per cut
+        assert np.isfinite(stiff).sum() == want
+        if want:
+            assert np.all(stiff[np.isfinite(stiff)] == 1.0)

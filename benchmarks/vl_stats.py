@@ -3,7 +3,7 @@
     python benchmarks/vl_stats.py --prefix /tmp/vl-bench --cells 256 --seeds 1-4
                                   [--mechanics classic,elements] [--engines virtualleaf,jaxleaf]
                                   [--out benchmarks/results/vl_stats_256.jsonl] [--keep DIR]
-    python benchmarks/vl_stats.py --table benchmarks/results/vl_stats_256.jsonl
+    python benchmarks/vl_stats.py --table benchmarks/results/vl_stats_256.jsonl [MORE.jsonl ...]
 
 Issue #19: "a comparison with VirtualLeaf2021's own runs where one is possible: tissue statistics
 of Tutorial 1B with the default (enhanced) mechanics at 256 cells against jaxleaf with the same
@@ -26,12 +26,15 @@ VirtualLeaf's mechanics flags (src/GUI/mesh.h): ``WALL_STIFFNESS_HAMILTONIAN`` i
 so every level with bit 1 set also slides walls (``Mesh::ReconfigurationWallElements``, called in
 ``TIMESTEP`` of src/GUI/VirtualLeaf.cpp); wall elements without sliding cannot be asked for, and
 levels 1 and 0xFFFF run the same mechanics. jaxleaf has no wall sliding: its ``elements`` runs are
-VirtualLeaf's enhanced mechanics less the sliding, and more: VirtualLeaf gives the elements at
-a division's cut points the cell's wall stiffness (src/Library/wallelementinfo.cpp
-``WallElementInfo::updateFrom``: ``original->stiffness()`` falls back to
-``CellBase::GetWallStiffness()``, 1), which makes them count in the wall-element energy; jaxleaf
-keeps them unset (src/jaxleaf/mechanics/topology.py ``_split_element_values``), so in Tutorial 1B
-no jaxleaf element ever has a stiffness. ``element_counts`` shows both in each record.
+VirtualLeaf's enhanced mechanics less the sliding. Both give the elements at a division's cut
+points a stiffness (the element's, else the cell's wall stiffness, 1: src/Library/
+wallelementinfo.cpp ``WallElementInfo::updateFrom``, src/GUI/cell.cpp
+``Cell::splittWallElementsBetween``; jaxleaf: src/jaxleaf/mechanics/division_elements.py),
+which makes them count in the wall-element energy; ``element_counts`` shows how many in each
+record. (Before jaxleaf took that rule it left them unset, and no jaxleaf element of Tutorial
+1B ever had a stiffness: results/vl_stats_256.jsonl's jaxleaf ``elements`` runs;
+results/vl_stats_256_cut.jsonl has them with the rule.) ``--table`` with several files keeps
+each file's runs apart (the file is named in the row).
 
 The final tissue: the benchmark build's ``MainBase::Plot`` writes nothing while ``VL_NO_OUTPUT``
 is set, so here it is unset and ``xml_storage_stride`` is 1: Plot (after each relaxed step's
@@ -194,15 +197,15 @@ def _seeds(text):
     return out
 
 
-def summarize(recs):
-    """``(engine, mechanics) -> {stat: (mean, sd, n)}`` over seeds."""
+def summarize(recs, key=lambda r: (r["engine"], r["mechanics"])):
+    """``key(record) -> {stat: (mean, sd, n)}`` over seeds (key: engine and mechanics)."""
     import numpy as np
 
     groups = {}
     for r in recs:
         if "error" in r:
             continue
-        groups.setdefault((r["engine"], r["mechanics"]), []).append(r)
+        groups.setdefault(key(r), []).append(r)
     out = {}
     for key, rs in sorted(groups.items()):
         out[key] = {}
@@ -212,15 +215,25 @@ def summarize(recs):
     return out
 
 
-def table(path):
-    """Markdown table of a results file: mean +- sample standard deviation over seeds."""
-    with open(path) as f:
-        recs = [json.loads(line) for line in f if line.strip()]
-    rows = ["| engine | mechanics | runs | cells | mean neighbours (interior) | hexagons | "
-            "convexity |", "|---|---|---|---|---|---|---|"]
-    for (e, m), st in summarize(recs).items():
+def table(paths):
+    """Markdown table of results files: mean +- sample standard deviation over seeds; with
+    several files, each file's runs are a group of their own (its name in the row)."""
+    paths = [paths] if isinstance(paths, str) else list(paths)
+    recs = []
+    for path in paths:
+        with open(path) as f:
+            recs += [dict(json.loads(line), _file=os.path.basename(path))
+                     for line in f if line.strip()]
+    many = len(paths) > 1
+    rows = [("| file " if many else "") + "| engine | mechanics | runs | cells | "
+            "mean neighbours (interior) | hexagons | convexity |",
+            ("|---" if many else "") + "|---|---|---|---|---|---|---|"]
+    key = (lambda r: (r["_file"], r["engine"], r["mechanics"])) if many else None
+    for k, st in summarize(recs, *([key] if key else [])).items():
         n = st["cells"][2]
-        rows.append(f"| {e} | {m} | {n} | {st['cells'][0]:.0f} | " + " | ".join(
+        e, m = k[-2:]
+        rows.append((f"| {k[0]} " if many else "") + f"| {e} | {m} | {n} | "
+                    f"{st['cells'][0]:.0f} | " + " | ".join(
             f"{st[k][0]:.3f} +- {st[k][1]:.3f}" for k in
             ("mean_neighbours_interior", "fraction_hexagons", "convexity")) + " |")
     failed = [r for r in recs if "error" in r]
@@ -233,8 +246,8 @@ def table(path):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--prefix", help="benchmarks/virtualleaf.py's build")
-    p.add_argument("--table", default=None, metavar="JSONL",
-                   help="only print a Markdown table of a results file")
+    p.add_argument("--table", default=None, metavar="JSONL", nargs="+",
+                   help="only print a Markdown table of results files")
     p.add_argument("--cells", type=int, default=256)
     p.add_argument("--seeds", default="1-4", help="e.g. 1-4 or 1,3,5")
     p.add_argument("--mechanics", default="classic,elements")

@@ -195,7 +195,8 @@ def test_yielding_and_division_carry_element_values():
     v = new[0]
     assert (a, b) not in t.elements
     assert t.elements[(a, v)] == (1.0, 2.0) and t.elements[(v, b)] == (1.0, 2.0)
-    # division: cut-point halves share by length; the new wall's elements are unset
+    # division without elastic_limit (runs without wall_elements, which never read the values):
+    # cut-point halves share by length; the new wall's elements are unset
     t2 = jl.grid(2, 1, 10.0)
     topo = t2.topology
     M2 = len(topo.he_node)

@@ -86,13 +86,23 @@ def _setpar(xml, name, val):
 def element_counts(t):
     """Directed wall elements of ``t`` with a stiffness / a base length set (finite), and all:
     an element counts in VirtualLeaf2021's wall-element energy only with both (src/GUI/mesh.cpp
-    ``extractWallData``; jaxleaf's ``_element_energy`` in src/jaxleaf/mechanics/energy.py)."""
+    ``extractWallData``; jaxleaf's ``_element_energy`` in src/jaxleaf/mechanics/energy.py).
+    ``corners_both_active``: ring corners (of ``corners``) whose two elements both have both;
+    VirtualLeaf uses the wall-element formula for a moved corner only there (``Mesh::
+    DisplaceNodes``: ``bl_minus_1>0 && bl_plus_1>0``, else the classic springs for both), jaxleaf
+    for every such element; ``active_in_active_corner``: the elements that have both and lie
+    in at least one such corner."""
     import numpy as np
 
     stiff, base = t.element_arrays()
+    act = np.isfinite(stiff) & np.isfinite(base) & (base > 0)
+    both = act & act[t.topology.he_nexti]  # the corner at he_next, between h and its successor
+    in_corner = both | both[t.topology.he_previ]
     return {"elements": int(stiff.size),
             "elements_with_stiffness": int(np.isfinite(stiff).sum()),
-            "elements_with_base_length": int(np.isfinite(base).sum())}
+            "elements_with_base_length": int(np.isfinite(base).sum()),
+            "corners": int(stiff.size), "corners_both_active": int(both.sum()),
+            "active_in_active_corner": int((act & in_corner).sum())}
 
 
 def read_cells(path):

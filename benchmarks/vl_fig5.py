@@ -89,9 +89,9 @@ def build(prefix, dest, jobs=2):
     for name, share in PLUGINS.items():
         d = os.path.join(models, name)
         shutil.copytree(os.path.join(models, "AuxinGrowth"), d)
-        for f in glob.glob(os.path.join(d, "*.o")) + glob.glob(os.path.join(d, "moc_*")) + \
-                glob.glob(os.path.join(d, "Makefile")):
-            os.remove(f)
+        for pat in ("*.o", "moc_*", "Makefile"):  # the copied build's objects
+            for f in glob.glob(os.path.join(d, pat)):
+                os.remove(f)
         with open(os.path.join(d, "AuxinGrowth.pro")) as f:
             pro = f.read()
         os.remove(os.path.join(d, "AuxinGrowth.pro"))
@@ -154,8 +154,8 @@ def frame_stats(t) -> dict:
     rad = np.hypot(*(cen - (cen * area[:, None]).sum(0) / area.sum()).T)
     rn = rad / rad[margin].mean()
     inner = rn < 0.5
-    enrich = float((c[inner].sum() / c.sum()) / inner.mean()) if inner.any() and c.sum() > 0 \
-        else None
+    enrich = round(float((c[inner].sum() / c.sum()) / inner.mean()), 4) \
+        if inner.any() and c.sum() > 0 else None
     imax = int(np.argmax(c))
     maxima = [i for i in range(n) if all(c[i] > c[j] for j in nb[i])]
     big = [i for i in maxima if c[i] > 0.5 * c.max()]
@@ -165,7 +165,7 @@ def frame_stats(t) -> dict:
             "max_depth": int(depth.max()), "n_big": len(big),
             "big_outer": bool(big) and all(rn[i] > 0.5 for i in big),
             "convexity": round(float(area.sum() / hull), 4),
-            "c_max": float(c.max()), "c_mean": float(c.mean())}
+            "c_max": round(float(c.max()), 4), "c_mean": round(float(c.mean()), 4)}
 
 
 def _hull_area(p):
@@ -341,11 +341,17 @@ def table(path):
     with open(path) as f:
         recs = [json.loads(line) for line in f if line.strip()]
     print("engine          variant  lvl seed " + " ".join(f"{c[:12]:>12}" for c in COLUMNS))
+    notes = []
     for r in recs:
         who = r["engine"] if r["engine"] != "jaxleaf" else f"jaxleaf@{r.get('commit')}"
+        if r.get("label"):
+            notes.append(r["label"])
+            who = f"{who[:12]}[{len(notes)}]"
         lvl = r.get("compatibility_level", "-")
         print(f"{who:15s} {r['variant']:8s} {lvl!s:>3} {r['seed']:4d} "
               + " ".join(f"{_fmt(r.get(c)):>12}" for c in COLUMNS))
+    for i, note in enumerate(notes, 1):
+        print(f"[{i}] {note}")
 
 
 def _fmt(v):

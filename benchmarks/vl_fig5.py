@@ -7,12 +7,14 @@ jaxleaf's.
     python benchmarks/vl_fig5.py jaxleaf --seeds 1-3 [--cells 150] [--stride 5] [--out FILE]
     python benchmarks/vl_fig5.py --table benchmarks/results/vl_fig5.jsonl
 
-The question (README, Known problems): the Fig. 5 slow tests (tests/test_models.py
-``test_auxin_growth_later_maxima_at_the_perimeter``, tests/test_scenes_chemistry.py
-``test_fig5_auxin_growth_central_then_perimeter_maxima``) ask for a late phase in which the auxin
-maxima sit in the outer half of the growing tissue and the centre is drained. Does VirtualLeaf's
-own AuxinGrowth show it? This script runs VirtualLeaf on its data/leaves/auxin_growth.xml (the
-file configs/leaves/auxin_growth.xml.gz is, and configs/fig5_auxin_growth.toml starts from),
+The question: Fig. 5's slow tests asked (for seed 1) for a late phase in which the auxin maxima
+sit in the outer half of the growing tissue and the centre is drained, and failed once the
+growth loop took VirtualLeaf's step order (d8108ec). Does VirtualLeaf's own AuxinGrowth show it?
+(Answer, results/vl_fig5.jsonl and benchmarks/README.md: in 5 of its 6 seeds; jaxleaf in 4 of
+5; the tests now check that rate: tests/test_scenes_chemistry.py
+``test_fig5_late_phase_over_seeds_as_in_virtualleaf``.) This script runs VirtualLeaf on its
+data/leaves/auxin_growth.xml (the file configs/leaves/auxin_growth.xml.gz is, and
+configs/fig5_auxin_growth.toml starts from),
 reads its XML output with :func:`jaxleaf.read_leafml` every ``--stride`` steps and computes the
 tests' statistics on every frame (:func:`frame_stats`); ``jaxleaf`` does the same for the
 jaxleaf on ``PYTHONPATH`` (run it with another checkout's ``src`` to compare commits).

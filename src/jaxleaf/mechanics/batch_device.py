@@ -199,6 +199,8 @@ def _set_rows(batch, rows: dict, sharding):
 
 
 def _dynamic_host(batch) -> tuple:
-    """``(pos, target_area, cell_type)`` of every row, as numpy (one transfer; indexing device
-    arrays row by row compiled a slice program per shape)."""
-    return tuple(jax.device_get((batch.data.pos, batch.data.target_area, batch.data.cell_type)))
+    """``(pos, target_area, cell_type, he_stiffness, he_base_length)`` of every row, as numpy
+    (one transfer; indexing device arrays row by row compiled a slice program per shape)."""
+    d = batch.data
+    return tuple(jax.device_get((d.pos, d.target_area, d.cell_type, d.he_stiffness,
+                                 d.he_base_length)))

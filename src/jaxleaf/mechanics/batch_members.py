@@ -47,17 +47,24 @@ def _signature(sim) -> tuple:
     topo = sim.topology
     tsig = None if topo is None else (topo.division, topo.yielding)
     return (sim.mechanics, tsig, hsig, csig, np.dtype(sim.dtype).name,
-            sim.tissue.n_chem, sim.tissue.n_wall_chem)
+            sim.tissue.n_chem, sim.tissue.n_wall_chem, sim.after_housekeeping is None)
 
 
 def sync_member(bs, m: int, host: tuple, j: int) -> None:
-    """Row ``j``'s positions, target areas and cell types (``host``: the batch's, as numpy,
-    from :func:`_dynamic_host`) into member ``m``'s tissue."""
+    """Row ``j``'s positions, target areas, cell types and wall-element values (``host``: the
+    batch's, as numpy, from :func:`_dynamic_host`) into member ``m``'s tissue. The element
+    values too, as :meth:`Simulation._yield` does with ``unpack_into``: base lengths grow
+    plastically during the relaxation, and a repack from the tissue would reset them."""
     t = bs.sims[m].tissue
     pos, ta, ct = host[0][j], host[1][j], host[2][j]
     t.pos = np.array(pos, np.float64)[: t.n_nodes]
     t.cell["target_area"] = np.array(ta, np.float64)[: t.n_cells]
     t.cell["cell_type"] = np.array(ct, np.int32)[: t.n_cells]
+    k = len(t.topology.he_node)
+    stiff = np.asarray(host[3][j], np.float64)[:k]
+    base = np.asarray(host[4][j], np.float64)[:k]
+    if t.elements or not (np.isnan(stiff).all() and np.isnan(base).all()):
+        t.set_element_arrays(stiff, base)
 
 
 def yield_member(bs, m: int, host: tuple, j: int):
@@ -74,11 +81,12 @@ def yield_member(bs, m: int, host: tuple, j: int):
 
 def host_step(bs, m: int, view: Data, divide, n_done: int = 1):
     """Member ``m``'s host part after ``n_done`` growth steps on the device: its :class:`Data`
-    (``view``, numpy) into
-    its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
-    mechanics; with mechanics the device loop stopped for it) and a repack on a topology
-    change. Returns the steps' records and the repacked state (``None`` if the topology did
-    not change)."""
+    (``view``, numpy) into its tissue, the host hook after housekeeping
+    (:meth:`Simulation.run_after_housekeeping`), then :meth:`Simulation.update_topology`
+    (divisions, and yielding without mechanics; with mechanics the device loop stopped for it)
+    and a repack on a topology change or when the hook changed values. Returns the steps'
+    records and the repacked state (``None`` if neither the topology nor the hook changed
+    anything)."""
     s = bs.sims[m]
     t = s.tissue
     step = t.step
@@ -91,8 +99,10 @@ def host_step(bs, m: int, view: Data, divide, n_done: int = 1):
     unpack_into(view, t)
     if bs.has_housekeeping:
         t.cell["cell_type"] = np.array(view.cell_type, np.int32)[: t.n_cells]
+    hooked = s.run_after_housekeeping()
     changed, divisions = s.update_topology(divide if bs.has_housekeeping else None,
                                            yielding=bs.mechanics is None)
+    changed = changed or hooked
     t.step = step + n_done
     if s.chemistry is None:
         t.time = float(t.step)

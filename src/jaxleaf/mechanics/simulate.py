@@ -3,7 +3,9 @@
 One growth step, as in VirtualLeaf's main loop:
 1. relax node positions by checkerboard Metropolis sweeps (if any energy term is enabled);
 2. solve the reaction-transport system over ``rd_dt`` (if the scene has chemistry);
-3. housekeeping: target-area growth and the division decision (a model or ConstantGrowth);
+3. housekeeping: target-area growth and the division decision (a model or ConstantGrowth),
+   then, for a model with one, its host hook ``after_housekeeping(tissue)`` (per-element stiffness
+   and base lengths, per-cell values, as VirtualLeaf's ``CellHouseKeeping``);
 4. on the host: divisions over the short axis, yielding of long elements, wall remapping,
    colours for new nodes; the state is repacked only when the topology changed, into capacities
    that never shrink (so within capacity nothing recompiles).
@@ -31,6 +33,7 @@ from .export_cache import grow_loop  # the engine's, or its exported program (ca
 from .geometry import cell_areas
 from .growth import ConstantGrowth
 from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
+from .records import StepRecord
 from .topology import divide_cell, remap_wall_state, split_reference_areas, yield_walls
 
 
@@ -96,8 +99,15 @@ class Simulation:
         topology: :class:`TopologyOptions`, or ``None`` for a fixed topology.
         housekeeping: a rule ``(state, areas, base_area) -> Housekeeping``, or ``None`` (no growth
             and no division decisions); default ``"constant"``, :class:`ConstantGrowth` ``()``.
-        chemistry: an object with ``solve(state, step, tissue) -> (state, info)`` and optionally
-            ``on_divide(tissue, divisions)``; ``None`` for mechanics only (no ODE is ever built).
+        chemistry: an object with ``solve(state, step, tissue) -> (state, info)`` and
+            ``on_divide(tissue, divisions)`` (:class:`jaxleaf.chemistry.solver.Chemistry`);
+            ``None`` for mechanics only (no ODE is ever built).
+        after_housekeeping: a host hook ``(tissue) -> bool`` run after every step's housekeeping
+            and before its divisions (:meth:`jaxleaf.models.AbstractModel.after_housekeeping`;
+            True: it changed the element values or cell values, and the state is repacked).
+            Default: the chemistry's (its model's hook, None for a model without one). With a
+            hook the device loop ends after every step (as it does with chemistry); without one
+            nothing changes.
         seed: run seed. dtype: float dtype of the device state.
         capacity: starting capacity (grown as needed, never shrunk). Without one, a tissue whose
             topology cannot change (``topology`` None or neither division nor yielding) is packed
@@ -108,7 +118,8 @@ class Simulation:
                  mechanics: MechanicsOptions | None = MechanicsOptions(),
                  topology: TopologyOptions | None = TopologyOptions(),
                  housekeeping: Any = "constant", chemistry: Any = None, seed: int = 0,
-                 dtype=jnp.float64, capacity: Capacity | None = None):
+                 dtype=jnp.float64, capacity: Capacity | None = None,
+                 after_housekeeping: Any = None):
         self.tissue = tissue
         self.params = params if params is not None else MechParams()
         self.mechanics = mechanics
@@ -119,6 +130,9 @@ class Simulation:
         constant = isinstance(housekeeping, str) and housekeeping == "constant"
         self.housekeeping = ConstantGrowth() if constant else housekeeping
         self.chemistry = chemistry
+        if after_housekeeping is None and chemistry is not None:
+            after_housekeeping = getattr(chemistry, "after_housekeeping", None)
+        self.after_housekeeping = after_housekeeping
         self.seed = int(seed)
         self.dtype = dtype
         self.ham = Hamiltonian.from_names(mechanics.terms) if mechanics else None
@@ -143,14 +157,15 @@ class Simulation:
         self.n_packs += 1
         self.host_s += _time.perf_counter() - t0
 
-    def step(self) -> dict:
-        """Run one growth step; returns a record for ``summary.csv``."""
+    def step(self) -> StepRecord:
+        """Run one growth step; returns its :class:`~jaxleaf.mechanics.records.StepRecord`."""
         return self.advance(1)[0]
 
-    def advance(self, n: int) -> list:
+    def advance(self, n: int) -> list[StepRecord]:
         """Run growth steps until ``n`` are done or a division happened (so a caller can stop
         at ``max_cells`` and save frames after topology changes); returns their records (at
-        least one if ``n >= 1``), one per growth step, for ``summary.csv``.
+        least one if ``n >= 1``), one :class:`~jaxleaf.mechanics.records.StepRecord` per growth
+        step (the rows of ``summary.csv``).
 
         Scenes without chemistry run all their steps in :func:`jaxleaf.mechanics.loop.grow_loop` (up
         to :data:`jaxleaf.mechanics.loop.CHUNK` per device call); with chemistry, one step per call.
@@ -159,7 +174,7 @@ class Simulation:
         n = int(n)
         while len(out) < n:
             recs, divided = self._advance_once(n - len(out))
-            out.extend(recs)
+            out.extend(StepRecord.from_dict(r) for r in recs)  # filled as dicts by the stages
             if divided:
                 break
         return out
@@ -173,7 +188,8 @@ class Simulation:
             divisions = self._finish_step(self.state, rec, yield_too=True)
             rec["wall_s"] = _time.perf_counter() - t0
             return [rec], bool(divisions)
-        in_loop = self.chemistry is None  # housekeeping on the device
+        # housekeeping on the device, unless a chemistry solve or a host hook follows every step
+        in_loop = self.chemistry is None and self.after_housekeeping is None
         rule = self.housekeeping if in_loop else None
         k_max = min(n, CHUNK) if in_loop else 1
         opts, thr = loop_args(self)
@@ -239,7 +255,7 @@ class Simulation:
 
     def _finish_step(self, state, rec, yield_too: bool) -> list:
         """The rest of a step after relaxation (one step per call): chemistry, housekeeping,
-        divisions (and, without mechanics, yielding)."""
+        the host hook after housekeeping, divisions (and, without mechanics, yielding)."""
         t = self.tissue
         step = t.step
         if self.chemistry is not None:
@@ -257,16 +273,31 @@ class Simulation:
         unpack_into(state.data, t)
         if self.housekeeping is not None:
             t.cell["cell_type"] = np.array(hk.cell_type, np.int32)[: t.n_cells]
+        hooked = self.run_after_housekeeping()
         changed, divisions = self.update_topology(divide, yielding=yield_too)
         t.step = step + 1
         if self.chemistry is None:
             t.time += 1.0  # mechanics only: one time unit per growth step, from the file's time
-        if changed:
+        if changed or hooked:
             self._repack()
         else:
             self._sync_step()
         rec.update(time=t.time, cells=t.n_cells, nodes=t.n_nodes, divisions=len(divisions))
         return divisions
+
+    def run_after_housekeeping(self) -> bool:
+        """The host hook after housekeeping on the host tissue (after ``unpack_into``, before
+        the divisions); returns whether it changed anything (the caller repacks). Shared by
+        :class:`BatchSimulation`."""
+        if self.after_housekeeping is None:
+            return False
+        n_cells, topo = self.tissue.n_cells, self.tissue.topology
+        changed = bool(self.after_housekeeping(self.tissue))
+        if self.tissue.n_cells != n_cells or self.tissue.topology is not topo:
+            raise SimulationError("after_housekeeping changed the topology (cells or walls); it "
+                                  "may set element and cell values only (divisions are the "
+                                  "housekeeping's divide flags)")
+        return changed
 
     def _sync_step(self):
         t = self.tissue
@@ -333,9 +364,12 @@ class Simulation:
                 old_topo, old_pos = t.topology, t.pos.copy()
                 old_state, old_type = dict(t.wall_state), dict(t.wall_type)
                 parent_of = list(range(t.n_cells))
+                # Wall-element runs set the cut points' element values as VirtualLeaf2021.
+                lim = (float(self.params.elastic_limit)
+                       if self.ham is not None and self.ham.needs_elements else None)
                 for c in cells.tolist():
                     r = divide_cell(t, c, float(self.params.edge_rest_length),
-                                    topo_opts.collapse_node_threshold)
+                                    topo_opts.collapse_node_threshold, elastic_limit=lim)
                     if r is not None:
                         divisions.append(r)
                         parent_of.append(c)
@@ -345,19 +379,19 @@ class Simulation:
                                      np.asarray(parent_of))
                     # the chemistry's dilution reference areas, shared as the geometry is
                     split_reference_areas(t, divisions)
-                    if self.chemistry is not None and hasattr(self.chemistry, "on_divide"):
+                    if self.chemistry is not None:
                         self.chemistry.on_divide(t, divisions)
         if yielding and topo_opts is not None and topo_opts.yielding:
             changed = self.yield_host() or changed
         return changed, divisions
 
-    def run(self, steps: int, max_cells: int | None = None, callback=None) -> list:
+    def run(self, steps: int, max_cells: int | None = None, callback=None) -> list[StepRecord]:
         """Run up to ``steps`` growth steps, stopping once the tissue has ``max_cells`` cells.
 
         ``callback(sim, record)`` is called after every step's record (saving frames, progress
         bars; steps between divisions run on the device in one program, so the tissue a callback
         sees is the latest one, not necessarily that step's); returning ``False`` from it stops
-        the run. Returns the list of step records.
+        the run. Returns the list of :class:`~jaxleaf.mechanics.records.StepRecord` s.
         """
         records: list = []
         steps = int(steps)

@@ -28,20 +28,22 @@ Fig. 2 scenes.)
   instead, the values are carried but no energy term reads them (the model cannot see which
   effects a scene enables; ``configs/tutorial1c.toml`` enables ``wall_elements``).
 
-  What differs, and why (jaxleaf's housekeeping returns target areas, divisions and types, not
-  element values; the only host hook is ``on_divide``): :func:`tutorial1c_stiffness` is applied
-  on the host by :meth:`Tutorial1C.initial_conditions` and after every step with a division
-  (:meth:`Tutorial1C.on_divide`), to every cell. VirtualLeaf assigns it in every housekeeping,
-  cell by cell. So (1) the first relaxation already has the stiffness (VirtualLeaf's has none
-  until the first housekeeping); (2) after a division jaxleaf renumbers all rings at once,
-  where VirtualLeaf's next relaxation still sees the values a division handed on
-  (``Cell::splittWallElementsBetween``) and, in cells processed before a dividing neighbour,
-  the old numbering; (3) after yielding inserts a node, the elements behind it in its ring keep
-  their old values until the next division (VirtualLeaf: the next housekeeping); (4) a ring's
-  first node is the file's for cells read from a file, after a division the one
-  :func:`jaxleaf.mechanics.topology.divide_cell` puts first, not necessarily VirtualLeaf's
-  list head. Exact per-step assignment needs an engine hook (a model host hook after every
-  housekeeping, or element stiffness in :class:`jaxleaf.mechanics.growth.Housekeeping`).
+  When: as in VirtualLeaf, in every housekeeping. :meth:`Tutorial1C.after_housekeeping` (the
+  engine's host hook after each step's housekeeping, before the divisions it flagged, as
+  ``Mesh::DoCellHouseKeeping`` runs ``CellHouseKeeping`` for every cell and divides after)
+  numbers every ring again, so the elements a yield inserted get their ring values at the next
+  housekeeping, as in VirtualLeaf, and :meth:`Tutorial1C.initial_conditions` sets none (the
+  first relaxation, VirtualLeaf's as jaxleaf's, has no stiffness: NaN, the classic springs).
+  A division hands its elements' values on as :func:`jaxleaf.mechanics.topology.divide_cell`
+  does (VirtualLeaf: ``Cell::splittWallElementsBetween``) until the next housekeeping
+  renumbers them. The hook makes the engine return to the host after every step (a scene with
+  chemistry, as ``configs/tutorial1c.toml``, does anyway).
+
+  What still differs: a ring's first node is the file's for cells read from a file, after a
+  division the one :func:`jaxleaf.mechanics.topology.divide_cell` puts first, not necessarily
+  the head of VirtualLeaf's node list; and jaxleaf's step order (relaxation, housekeeping and
+  divisions as VirtualLeaf, but without per-cell sequencing: all cells' housekeeping at once,
+  which for this plugin, whose rules read only the cell itself, is the same).
 
 Defaults are the parameters of the tutorials' leaf file ``tutorial1_init.xml``
 (``cell_expansion_rate`` 5, ``rel_cell_div_threshold`` 2).
@@ -60,11 +62,21 @@ TUTORIAL1D_BLUE_ABOVE = 1.8
 
 
 class _NoChemicals(AbstractModel):
-    """``NChem`` 0: a file's chemicals are dropped (as :class:`~jaxleaf.models.CellTypes`)."""
+    """Abstract: ``NChem`` 0, a file's chemicals are dropped (as
+    :class:`~jaxleaf.models.CellTypes`)."""
 
     def initial_conditions(self, tissue, seed: int = 0):
         set_chemicals(tissue, (), ())
         return tissue
+
+
+def tutorial1b_housekeeping(state, areas, base_area, expansion, threshold) -> Housekeeping:
+    """Tutorial 1B's ``CellHouseKeeping``: every live cell grows ``A_T += expansion``, and
+    divides at ``area > threshold * base_area`` (``(C,)`` arrays; areas in area units)."""
+    ta0 = state.data.target_area
+    ta = jnp.where(state.graph.cell_mask, ta0 + expansion, ta0)
+    divide = state.graph.cell_mask & (areas > threshold * base_area)
+    return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
 
 class Tutorial0(_NoChemicals):
@@ -86,23 +98,16 @@ class Tutorial1A(_NoChemicals):
                             cell_type=state.data.cell_type)
 
 
-class _Tutorial1B(_NoChemicals):
-    """Tutorial 1B's housekeeping: grow, then divide at ``area > thr * base_area``."""
+class Tutorial1D(_NoChemicals):
+    """Tutorial 1D: Tutorial 1B's growth and division; colours by :func:`tutorial1d_colour`."""
 
+    name = "tutorial1d"
     cell_expansion_rate: jnp.ndarray = param(5.0)
     rel_cell_div_threshold: jnp.ndarray = param(2.0)
 
     def housekeeping(self, state, areas, base_area):
-        ta = jnp.where(state.graph.cell_mask, state.data.target_area + self.cell_expansion_rate,
-                       state.data.target_area)
-        divide = state.graph.cell_mask & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
-
-
-class Tutorial1D(_Tutorial1B):
-    """Tutorial 1D: Tutorial 1B's growth and division; colours by :func:`tutorial1d_colour`."""
-
-    name = "tutorial1d"
+        return tutorial1b_housekeeping(state, areas, base_area, self.cell_expansion_rate,
+                                       self.rel_cell_div_threshold)
 
 
 def tutorial1d_colour(tissue) -> np.ndarray:
@@ -111,14 +116,21 @@ def tutorial1d_colour(tissue) -> np.ndarray:
     return (tissue.areas() / tissue.base_area > TUTORIAL1D_BLUE_ABOVE).astype(np.int32)
 
 
-class Tutorial1C(_Tutorial1B):
+class Tutorial1C(AbstractModel):
     """Tutorial 1C: Tutorial 1B's growth and division, and ring-ordered element stiffness
-    (:func:`tutorial1c_stiffness`; module docstring for when it is applied)."""
+    (:func:`tutorial1c_stiffness`) assigned in every housekeeping (module docstring). No
+    chemicals."""
 
     name = "tutorial1c"
+    cell_expansion_rate: jnp.ndarray = param(5.0)
+    rel_cell_div_threshold: jnp.ndarray = param(2.0)
     #: the first element's stiffness and the increment along the ring (hard-coded 2 and 0.1)
     stiffness_start: jnp.ndarray = param(2.0)
     stiffness_step: jnp.ndarray = param(0.1)
+
+    def housekeeping(self, state, areas, base_area):
+        return tutorial1b_housekeeping(state, areas, base_area, self.cell_expansion_rate,
+                                       self.rel_cell_div_threshold)
 
     def set_stiffness(self, tissue) -> None:
         """Give every directed element of ``tissue`` its ring-order stiffness, keeping the
@@ -128,14 +140,15 @@ class Tutorial1C(_Tutorial1B):
                                      float(self.stiffness_step))
         tissue.set_element_arrays(stiff, base)
 
-    def on_divide(self, tissue, divisions):
-        if divisions:
-            self.set_stiffness(tissue)
-
     def initial_conditions(self, tissue, seed: int = 0):
-        super().initial_conditions(tissue, seed)
-        self.set_stiffness(tissue)
+        """No chemicals (``NChem`` 0); no stiffness yet (the first housekeeping sets it)."""
+        set_chemicals(tissue, (), ())
         return tissue
+
+    def after_housekeeping(self, tissue) -> bool:
+        """The plugin's ``LoopWallElements`` stiffness, every housekeeping, every cell."""
+        self.set_stiffness(tissue)
+        return True
 
 
 def _ring_values(k: int, start: float, step: float) -> np.ndarray:
@@ -163,5 +176,5 @@ def tutorial1c_stiffness(tissue, start: float = 2.0, step: float = 0.1) -> np.nd
     return np.concatenate([cache[k] for k in lens.tolist()])
 
 
-__all__ = ["Tutorial0", "Tutorial1A", "Tutorial1C", "Tutorial1D", "tutorial1c_stiffness",
-           "tutorial1d_colour"]
+__all__ = ["Tutorial0", "Tutorial1A", "Tutorial1C", "Tutorial1D", "tutorial1b_housekeeping",
+           "tutorial1c_stiffness", "tutorial1d_colour"]

@@ -24,8 +24,10 @@ Graph and data (issue #18, after MJX's Model/Data split): a packed tissue is the
 Kernels take the pair and read each array from its half (``state.graph.he_node``,
 ``state.data.pos``); a stage that changes only data returns new data
 (:func:`jaxleaf.chemistry.solver.chemistry_stage` is a pure function of (model, graph, data)).
-Field annotations are jaxtyping shapes in the capacities' names (documentation, not checked at
-run time; a batch adds a leading member axis, a fetched ``Data`` holds numpy arrays). The pair
+Field annotations are jaxtyping shapes (:mod:`jaxleaf.arrays`) in the capacities' names, with
+``n_chem`` / ``nw`` the cell / wall-side chemicals (documentation, not checked at run time; a
+batch adds a leading member axis, a fetched ``Data`` holds numpy arrays; ``B`` here is the
+margin-element capacity, not a batch). The pair
 is kept, instead of two arguments everywhere, because one pytree is what jit, vmap, a
 batch's stacking, diffrax and the exported programs carry; it has no forwarding attributes, so no
 read hides which half it uses.
@@ -39,8 +41,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int
 
+from ..arrays import Array, Bool, Float, Int
 from ..precision import require_x64
 from .colouring import assign_colours
 from .tissue import Tissue
@@ -169,7 +171,7 @@ class Data(eqx.Module):
     lambda_length: Float[Array, " C"]
     cell_type: Int[Array, " C"]
     chem: Float[Array, "C n_chem"]
-    wall_chem: Float[Array, "W 2 n_wall_chem"]
+    wall_chem: Float[Array, "W 2 nw"]
     # the dilution reference: each cell's area when its concentrations were last set
     # (Tissue.ref_area; NaN = unset, 0 in padding), see jaxleaf.chemistry.solver
     ref_area: Float[Array, " C"]

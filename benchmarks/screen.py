@@ -43,6 +43,7 @@ one JSON object per line with ``--json``. Runs unchanged on a GPU (``--sizes`` u
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import platform
@@ -508,6 +509,15 @@ def end_to_end(B, cells, workers, emit, cli_members=0, cache=None, workload="gro
 VIRTUALLEAF_SCREEN_S = 33.9
 
 
+def _children_cpu_s() -> float:
+    """User + system CPU seconds of this process's finished (waited-for) child processes and
+    theirs."""
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
 def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2, virtualleaf=None,
                    schedulers=None, batch_size=None):
     """The speed issue's screen, end to end as a user runs it: Fig. 2A/B, margin stiffness
@@ -553,13 +563,21 @@ def vs_virtualleaf(emit, srcs, members=32, cells=128, workers=2, virtualleaf=Non
                            "--quiet", "--no-plot"] + (["--scheduler", sched] if sched else [])
                     if batch_size:
                         cmd += ["--batch-size", str(batch_size)]
+                    c0 = _children_cpu_s()
                     t0 = time.perf_counter()
                     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
                     wall = time.perf_counter() - t0
+                    with open(os.path.join(out, "results.csv"), "rb") as f:  # no wall times
+                        rows_sha = hashlib.sha256(f.read()).hexdigest()[:16]
                     emit({"workload": "vs-virtualleaf screen (Fig. 2A/B, 32 members)",
                           "engine": os.path.abspath(src), "cells": cells, "members": members,
                           "mode": sched or "one process", "cache": rnd, "wall_s": wall,
-                          "batch_size": batch_size or 32,
+                          # the screen process and its Dask workers (reaped before it exits)
+                          "cpu_s": _children_cpu_s() - c0,
+                          "load_avg": [round(x, 2) for x in os.getloadavg()],
+                          "rows_sha256": rows_sha,
+                          # None: the screen's default (32; on Dask split over the workers)
+                          "batch_size": batch_size,
                           "virtualleaf_s": vl_s, "virtualleaf_measured": bool(virtualleaf),
                           "vs_virtualleaf": vl_s / wall})
     finally:

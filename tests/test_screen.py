@@ -2,6 +2,7 @@
 resume, the Dask path (same table), a failing member (the screen notebook: test_notebooks.py)."""
 
 import csv
+import io
 import os
 from pathlib import Path
 
@@ -280,6 +281,30 @@ def test_cli_process_over_host_devices_same_table(files, names):
                     assert ra[k] == rb[k], k
 
 
+def test_default_batch_size_splits_over_workers(files):
+    """No ``batch_size`` in the screen file: 32 here, at most ceil(members / workers) on Dask,
+    within the static-settings grouping; a given batch_size (file or override) is kept."""
+    given = load_screen(files / "screen.toml")
+    assert given.batch_size_given and given.batch_size == 2
+    assert [given.batch_size_for(4, w) for w in (None, 1, 2, 8)] == [2, 2, 2, 2]
+    assert load_screen(files / "screen.toml", batch_size=3).batch_size_for(4, 4) == 3
+    (files / "auto.toml").write_text(
+        SCREEN.replace("batch_size = 2\n", "").replace("seeds = [1, 2]", "seeds = [1, 2, 3]")
+        .replace("[1.0, 2.0]\n", '[1.0, 2.0]\n"mechanics.max_sweeps" = [100, 200]\n'))
+    auto = load_screen(files / "auto.toml")
+    assert not auto.batch_size_given and auto.batch_size == 32
+    members = auto.members()
+    assert len(members) == 12  # stiffness x max_sweeps x seeds; max_sweeps alternates by 3
+    assert [auto.batch_size_for(12, w) for w in (None, 1, 2, 3, 5, 64)] == [32, 32, 6, 4, 3, 1]
+    idx = [[m.index for m in b] for b in auto.batches(members, auto.batch_size_for(12, 2))]
+    assert idx == [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9, 10, 11]]  # the static groups, at most 6
+    idx = [[m.index for m in b] for b in auto.batches(members, auto.batch_size_for(12, 5))]
+    assert idx == [[0, 1, 2], [3, 4, 5], [6, 7, 8], [9, 10, 11]]
+    idx = [[m.index for m in b] for b in auto.batches(members[:6], auto.batch_size_for(6, 3))]
+    assert idx == [[0, 1], [2], [3, 4], [5]]
+    assert len(auto.batches(members)) == 4  # no workers: batch_size 32, the static groups
+
+
 def test_screen_resume_and_dask_same_table(files):
     out = files / "out"
     res = screen(files / "screen.toml", out=out, progress=False)
@@ -304,8 +329,18 @@ def test_screen_resume_and_dask_same_table(files):
                       host="127.0.0.1",
                       dashboard_address=None) as cluster, Client(cluster) as client:
         d = screen(files / "screen.toml", out=files / "dask", scheduler=client, progress=False)
+        # without batch_size: split over the two workers (batches of 2, as batch_size = 2)
+        (files / "auto.toml").write_text(SCREEN.replace("batch_size = 2\n", ""))
+        msg = io.StringIO()
+        a = screen(files / "auto.toml", out=files / "auto", scheduler=client, stream=msg,
+                   plot=False)
+        from jaxleaf.screening.workers import worker_count
+
+        assert worker_count(client) == 2
     assert d.ran == 4
     assert read_csv(files / "dask" / "results.csv") == rows
+    assert a.ran == 4 and "in 2 batch(es) of up to 2;" in msg.getvalue(), msg.getvalue()
+    assert read_csv(files / "auto" / "results.csv") == rows
     # a different screen into the same directory is refused
     (files / "screen.toml").write_text(SCREEN.replace("[1, 2]", "[3]"))
     with pytest.raises(ScreenError, match="different screen"):

@@ -83,9 +83,11 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
             (nothing written, no resume).
         scheduler: ``None`` (batches one after another here), a Dask ``Client``, a scheduler
             address ``"tcp://host:8786"``, or ``"local:N"`` (a LocalCluster of N processes on
-            127.0.0.1). Dask workers need jaxleaf (and user metric modules) importable and, for
-            snapshots, the output directory on a shared file system; rows come back to this
-            process, which stores them.
+            127.0.0.1). Without ``screen.batch_size`` the members are split over the workers
+            (:meth:`ScreenSpec.batch_size_for`; a given batch_size is kept). Dask workers need
+            jaxleaf (and user metric modules) importable and, for snapshots, the output
+            directory on a shared file system; rows come back to this process, which stores
+            them.
         pin: with ``"local:N"`` and N at most the cores this process may use, pin worker ``k``
             to the ``k``-th of them (:func:`jaxleaf.screening.workers.pin_process`; measured
             faster on a CPU).
@@ -110,19 +112,20 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
             store.add(row)
         bar.update(row)
 
-    batches = spec.batches(todo)
+    client, cluster = None, None
+    if todo:
+        from .workers import _client_for, worker_count  # imports Dask
+
+        client, cluster = _client_for(scheduler, pin)
+    # without a given batch_size, split the members over the workers (spec.batch_size_for)
+    size = spec.batch_size_for(len(todo), worker_count(client) if client is not None else None)
+    batches = spec.batches(todo, size)
     if progress and batches:  # the first rows come only after a batch compiled and ran
         (stream or sys.stderr).write(
             f"jaxleaf screen: {len(todo)} to run ({len(done)} done already) in {len(batches)} "
-            f"batch(es) of up to {spec.batch_size}; a row is written as each member finishes "
+            f"batch(es) of up to {size}; a row is written as each member finishes "
             "(the first batch compiles first)\n")
         (stream or sys.stderr).flush()
-    if batches:
-        from .workers import _client_for  # imports Dask
-
-        client, cluster = _client_for(scheduler, pin)
-    else:  # all done
-        client, cluster = None, None
     if cluster is not None and progress and 0 < len(batches) < len(cluster.workers):
         nw = len(cluster.workers)
         (stream or sys.stderr).write(

@@ -9,7 +9,8 @@ Screen file (TOML; paths relative to the screen file)::
     n = 16                     # points for random / lhs (grid: the product of the value lists)
     sample_seed = 0            # seed of the random / lhs sample
     seeds = [1, 2]             # run seeds (run.seed): a list, or an int n for 0 .. n-1
-    batch_size = 32            # members per batch (one vmapped program each)
+    batch_size = 32            # members per batch (one program each); not given: 32, and on
+                               # Dask at most ceil(members / worker threads) (see below)
     mode = "auto"              # "vmap" (lock-step) | "map" (one after another in one program)
                                # | "auto": map on a CPU, vmap on an accelerator (measured best)
     snapshots = false          # write every member's final tissue to DIR/snapshots/
@@ -31,8 +32,15 @@ Screen file (TOML; paths relative to the screen file)::
 
 Members are the sample points times the seeds, numbered in that order (point-major). Batches are
 consecutive members with the same static settings (keys like ``mechanics.criterion`` that change
-the compiled program split batches), ``batch_size`` at most, so the batching, and with it every
-member's result, is the same on one machine and on Dask.
+the compiled program split batches), ``batch_size`` at most. A screen file (or ``--batch-size``)
+that gives ``batch_size`` gets exactly that, wherever it runs. Without it the batches hold at most
+32 members when they run in this process, and at most ``ceil(members to run / workers)`` on Dask
+(``--scheduler local:N``: N workers; a cluster: its worker threads, counted when the screen
+starts), so that every worker gets a batch instead of one batch of 32 on one worker while the
+others idle (:meth:`ScreenSpec.batch_size_for`). Members of a batch share its padded capacity,
+and the Metropolis draws are shaped by it (:mod:`jaxleaf.mechanics.batch`), so a member's row
+can depend on which members share its batch: give ``batch_size`` to get the same rows on one
+machine and on any cluster (measured in benchmarks/README.md, "Screens split over the workers").
 
 What a screen writes (the output directory, resume): :mod:`jaxleaf.screening.store`.
 ``--set section.key=value`` on the command line (``sets`` of :func:`load_screen`) overrides a
@@ -55,6 +63,8 @@ from ..errors import ScreenError as ScreenError
 from .metrics import BUILTIN_METRICS, _user_metric
 
 METHODS = ("grid", "random", "lhs")
+#: Members per batch when the screen file does not say (``screen.batch_size``).
+DEFAULT_BATCH_SIZE = 32
 SCREEN_KEYS = {"scene", "method", "n", "sample_seed", "seeds", "batch_size", "mode", "snapshots"}
 SECTIONS = {"screen", "set", "parameters", "metrics", "plot"}
 #: Scene keys that change the compiled program or the engine objects' structure: members that
@@ -136,6 +146,9 @@ class ScreenSpec:
     plot: tuple  # ((key, value), ...)
     search_path: str = ""
     cli_sets: tuple = ()  # the keys of ``sets`` given on the command line (``--set``)
+    #: ``batch_size`` was given (screen file, ``--batch-size``, ``load_screen(batch_size=...)``);
+    #: ``False``: the default, which :meth:`batch_size_for` lowers to split over workers
+    batch_size_given: bool = True
 
     @property
     def param_keys(self) -> list:
@@ -176,12 +189,24 @@ class ScreenSpec:
         return tuple((k, repr(v)) for k, v in member.params
                      if any(k == p or k.startswith(p) for p in STATIC_PREFIXES))
 
-    def batches(self, members: list) -> list:
-        """Consecutive members with the same static settings, ``batch_size`` at most."""
+    def batch_size_for(self, n_members: int, workers: int | None = None) -> int:
+        """The largest batch for ``n_members`` members to run on ``workers`` parallel workers
+        (``None``: batches run one after another here): ``batch_size`` when it was given,
+        else ``min(batch_size, ceil(n_members / workers))``, so that each worker gets a batch
+        (measured: the 32-member screen of benchmarks/README.md ran one batch of 32 on one of
+        two workers)."""
+        if self.batch_size_given or not workers or workers < 2 or n_members < 1:
+            return self.batch_size
+        return max(1, min(self.batch_size, -(-n_members // workers)))
+
+    def batches(self, members: list, batch_size: int | None = None) -> list:
+        """Consecutive members with the same static settings, ``batch_size`` (default
+        ``self.batch_size``; see :meth:`batch_size_for`) at most."""
+        size = self.batch_size if batch_size is None else int(batch_size)
         out, cur, key = [], [], None
         for m in members:
             k = self.static_key(m)
-            if cur and (k != key or len(cur) >= self.batch_size):
+            if cur and (k != key or len(cur) >= size):
                 out.append(cur)
                 cur = []
             cur.append(m)
@@ -327,7 +352,8 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
     else:
         raise ScreenError(file, "screen.seeds", "expected a non-empty list of integers or a "
                           "count n (seeds 0 .. n-1)")
-    bs = _check_type(file, "screen.batch_size", scr.get("batch_size", 32), (int,), "an integer")
+    bs = _check_type(file, "screen.batch_size", scr.get("batch_size", DEFAULT_BATCH_SIZE),
+                     (int,), "an integer")
     if bs < 1:
         raise ScreenError(file, "screen.batch_size", f"must be >= 1, got {bs}")
     mode = scr.get("mode", "auto")
@@ -391,7 +417,8 @@ def load_screen(path, sets: list | tuple = (), **overrides) -> ScreenSpec:
                       n=int(n), sample_seed=int(sample_seed), seeds=seeds or (),
                       sets=tuple(sets.items()), metrics=tuple(builtin), user_metrics=tuple(user),
                       batch_size=int(bs), mode=mode, snapshots=bool(snaps),
-                      plot=tuple(plot.items()), search_path=search, cli_sets=tuple(cli))
+                      plot=tuple(plot.items()), search_path=search, cli_sets=tuple(cli),
+                      batch_size_given="batch_size" in scr)
     _validate_scenes(spec)
     return spec
 
@@ -424,5 +451,5 @@ def _validate_scenes(spec: ScreenSpec) -> ScreenSpec:
     return spec
 
 
-__all__ = ["BUILTIN_METRICS", "METHODS", "STATIC_PREFIXES", "Member", "Param", "ScreenError",
-           "ScreenSpec", "load_screen"]
+__all__ = ["BUILTIN_METRICS", "DEFAULT_BATCH_SIZE", "METHODS", "STATIC_PREFIXES", "Member",
+           "Param", "ScreenError", "ScreenSpec", "load_screen"]

@@ -72,6 +72,17 @@ class WorkerSetup(WorkerPlugin):
             jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
+def worker_count(client) -> int | None:
+    """Tasks ``client``'s cluster runs at once: the sum of its workers' threads (a ``local:N``
+    cluster: N workers of one thread), counted now; ``None`` when no worker has connected yet
+    (an adaptive cluster before it scales up) or the scheduler cannot say."""
+    try:
+        n = sum(int(v) for v in client.nthreads().values())
+    except Exception:  # noqa: BLE001  (an unreachable scheduler fails later, with its own error)
+        return None
+    return n or None
+
+
 def _client_for(scheduler, pin: bool = True, cache_dir: str | None = None):
     """``(client, cluster)`` for ``scheduler`` (``cluster`` only when started here, to close).
     Local workers are pinned (``pin``) and use ``cache_dir`` (default: this process's JAX
@@ -97,4 +108,4 @@ def _client_for(scheduler, pin: bool = True, cache_dir: str | None = None):
     return Client(scheduler), None
 
 
-__all__ = ["WorkerSetup", "cache_setting", "pin_process"]
+__all__ = ["WorkerSetup", "cache_setting", "pin_process", "worker_count"]

@@ -183,14 +183,14 @@ class BatchSimulation:
         their number needs."""
         run = self.running
         states = {}
-        for m in run:
+        for m in run:  # as numpy: stacked on the host, then one transfer (_stack_states)
             s = self.sims[m]
-            st = pack(s.tissue, self.capacity, s.dtype)
+            st = pack(s.tissue, self.capacity, s.dtype, device=False)
             self.capacity = self.capacity.grow(st.capacity)
             states[m] = st
         for m in run:  # someone grew: repack the others into the grown capacity
             if states[m].capacity != self.capacity:
-                states[m] = pack(self.sims[m].tissue, self.capacity, self.dtype)
+                states[m] = pack(self.sims[m].tissue, self.capacity, self.dtype, device=False)
         w = self._mesh.width(len(run))
         if self._keep_width and self._slots:
             w = max(w, len(self._slots))

@@ -73,20 +73,21 @@ def yield_member(bs, m: int, host: tuple, j: int):
     """Member ``m`` (row ``j``) stopped to yield: its arrays (``host``, as in
     :func:`sync_member`) into its tissue, the host yielding, and its repacked state
     (``None`` if nothing was inserted; a larger capacity than the batch's if it outgrew
-    it)."""
+    it), as numpy arrays."""
     s = bs.sims[m]
     sync_member(bs, m, host, j)
     if not s._yield_host():
         return None
-    return pack(s.tissue, bs.capacity, s.dtype)
+    # numpy: the batch copies the row in on the host (batch_device._set_rows)
+    return pack(s.tissue, bs.capacity, s.dtype, device=False)
 
 
 def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
     """Member ``m``'s host part after ``n_done`` growth steps on the device: the arrays into
     its tissue, then :meth:`Simulation.update_topology` (divisions, and yielding without
     mechanics; with mechanics the device loop stopped for it) and a repack on a topology
-    change. Returns the steps' records and the repacked state (``None`` if the topology did
-    not change)."""
+    change. Returns the steps' records and the repacked state (numpy arrays; ``None`` if the
+    topology did not change)."""
     s = bs.sims[m]
     t = s.tissue
     step = t.step
@@ -104,7 +105,7 @@ def host_step(bs, m: int, view: _HostView, cell_type, divide, n_done: int = 1):
     t.step = step + n_done
     if s.chemistry is None:
         t.time = float(t.step)
-    new_state = pack(t, bs.capacity, s.dtype) if changed else None
+    new_state = pack(t, bs.capacity, s.dtype, device=False) if changed else None
     recs[-1].update(time=t.time, cells=t.n_cells, nodes=t.n_nodes,
                     divisions=len(divisions))
     return recs, new_state

@@ -173,13 +173,15 @@ DEFAULT_HEADROOM = 1.5
 
 
 def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
-         headroom: float = DEFAULT_HEADROOM) -> TissueState:
+         headroom: float = DEFAULT_HEADROOM, device: bool = True) -> TissueState:
     """Pack a host Tissue into a :class:`TissueState` of at least capacity ``cap``.
 
     ``headroom``: on a first pack or an overflow, the sizes that grow with the tissue get this
     factor before rounding up to a power of two (1.5: a growing tissue; 1: a tissue whose topology
     never changes, e.g. a chemistry-only scene, where padding is pure cost: on VirtualLeaf's
     293-cell leaf 1024 cell slots instead of 512, ~1.3x slower solves, benchmarks/README.md).
+    ``device=False``: the same arrays as numpy, not transferred (a row that
+    :class:`jaxleaf.BatchSimulation` copies into its stacked batch on the host anyway).
     """
     if headroom < 1.0:
         raise ValueError(f"headroom must be >= 1, got {headroom}")
@@ -349,6 +351,8 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
         time=np.asarray(t.time, fdt),
         step=np.asarray(t.step, np.int32),
     )
+    if not device:
+        return TissueState(**host)
     # One transfer of every array, with no device program: jnp.asarray of a new shape compiles
     # a small conversion program, ~45 of them per capacity level.
     return TissueState(**jax.device_put(host))

@@ -179,6 +179,20 @@ def test_fixed_topology_is_packed_without_headroom():
     assert jl.Simulation(jl.grid(12, 12)).capacity == loose
 
 
+def test_pack_to_numpy_equals_pack_to_device():
+    """``pack(device=False)`` (BatchSimulation's repacks, copied into its batch on the host) gives
+    numpy leaves with the same values, dtypes and capacity as the device state."""
+    t = jl.grid(3, 2)
+    t.cell["target_area"] = np.linspace(1.0, 2.0, t.n_cells)
+    a, b = pack(t), pack(t, device=False)
+    assert a.capacity == b.capacity
+    la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(la) == len(lb) > 40 and all(isinstance(x, np.ndarray) for x in lb)
+    for x, y in zip(la, lb):
+        assert isinstance(x, jax.Array) and x.dtype == y.dtype
+        np.testing.assert_array_equal(np.asarray(x), y)
+
+
 def test_wall_break_cuts_a_run_and_a_bad_one_is_one_line():
     t = jl.grid(2, 1, sub=3)
     before = t.topology

@@ -135,7 +135,7 @@ def test_after_housekeeping_weakens_the_walls_of_infected_cells():
 def test_only_the_fungus_grows_and_divides():
     t = _tissue(3, 1, fungus=1)
     s = pack(t)
-    a = np.zeros(s.cell_mask.shape[0])
+    a = np.zeros(s.graph.cell_mask.shape[0])
     a[:3] = [2500.0, 2100.0, 1900.0]  # cells 0 and 1 above 2 * base_area: only 1 divides
     hk = Infection().housekeeping(s, jnp.asarray(a), jnp.asarray(1000.0))
     ta = np.asarray(hk.target_area)[:3]
@@ -174,7 +174,7 @@ def test_infection_spreads_from_the_fungus_and_weakens_the_walls_it_reaches():
         inf = (level > 0.1) & (t.cell["cell_type"] != FUNGUS)
         np.testing.assert_allclose(stiff, np.where(inf, 3.0 - level, 3.0)[t.topology.he_cell],
                                    rtol=0, atol=1e-15)
-        np.testing.assert_array_equal(np.asarray(sim.state.he_stiffness)[: len(stiff)], stiff)
+        np.testing.assert_array_equal(np.asarray(sim.state.data.he_stiffness)[: len(stiff)], stiff)
     assert first[0] == -1
     reached = first[1:] > 0
     assert reached[dist[1:] == 1].all() and not reached.all(), first

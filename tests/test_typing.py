@@ -72,12 +72,13 @@ def tissue_state():
 
 def test_geometry_functions_take_and_give_their_annotated_shapes(tissue_state):
     _, _, s = tissue_state
-    C, N = s.cell_mask.shape[0], s.pos.shape[0]
+    C, N = s.graph.cell_mask.shape[0], s.data.pos.shape[0]
     for name, shape in (("cell_areas", (C,)), ("cell_centroids", (C, 2)),
                         ("cell_lengths", (C,)), ("cell_perimeters", (C,)),
-                        ("element_lengths", s.he_mask.shape), ("wall_lengths", s.wall_mask.shape),
+                        ("element_lengths", s.graph.he_mask.shape),
+                        ("wall_lengths", s.graph.wall_mask.shape),
                         ("reference_points", (C, 2))):
-        out, _ = trace(getattr(geometry, name), s, s.pos)
+        out, _ = trace(getattr(geometry, name), s, s.data.pos)
         assert out.shape == shape, name
     (lam, axes), _ = trace(geometry.cell_axes, s)
     assert lam.shape == (C,) and axes.shape == (C, 2)
@@ -85,7 +86,7 @@ def test_geometry_functions_take_and_give_their_annotated_shapes(tissue_state):
     with pytest.raises(TypeCheckError):  # positions must be (N, 2)
         trace(geometry.cell_areas, s, jnp.zeros((N, 3)))
     with pytest.raises(TypeCheckError):  # reference points (C, 2), not (C, 3)
-        trace(geometry.cell_sums, s, s.pos, jnp.zeros((C, 3)))
+        trace(geometry.cell_sums, s, s.data.pos, jnp.zeros((C, 3)))
 
 
 def test_energy_and_relax_signatures(tissue_state):
@@ -95,11 +96,11 @@ def test_energy_and_relax_signatures(tissue_state):
     e, _ = trace(Hamiltonian.energy, ham, s, params)
     assert e.shape == ()
     with pytest.raises(TypeCheckError):  # positions (N, 1)
-        trace(Hamiltonian.energy, ham, s, params, s.pos[:, :1])
+        trace(Hamiltonian.energy, ham, s, params, s.data.pos[:, :1])
     relax = metropolis.relax.__wrapped__  # the function under jax.jit
     key = jax.random.PRNGKey(0)
     (s2, stats), errors = trace(relax, s, ham, params, key, 2, criterion="fixed")
-    assert errors == [] and stats.sweeps.shape == () and s2.pos.shape == s.pos.shape
+    assert errors == [] and stats.sweeps.shape == () and s2.data.pos.shape == s.data.pos.shape
     with pytest.raises(TypeCheckError):  # max_sweeps is an int scalar, not (2,)
         trace(relax, s, ham, params, key, jnp.ones(2, jnp.int32), criterion="fixed")
 
@@ -110,12 +111,12 @@ def test_equilibrium_result_shapes(tissue_state):
     _, _, s = tissue_state
     solver = EquilibriumSolver.for_state(s, None)
     eq, errors = trace(EquilibriumSolver.__call__, solver, s, MechParams())
-    assert errors == [] and eq.pos.shape == s.pos.shape
+    assert errors == [] and eq.pos.shape == s.data.pos.shape
 
 
 def test_chemistry_signatures_and_solution_shapes(tissue_state):
     _, m, s = tissue_state
-    C, W = s.cell_mask.shape[0], s.wall_mask.shape[0]
+    C, W = s.graph.cell_mask.shape[0], s.graph.wall_mask.shape[0]
     d = Diffusion()
     sol, errors = trace(ode.integrate, d, s, 1.0, chem=jnp.ones((C, 1)),
                         wall_chem=jnp.zeros((W, 2, 0)))
@@ -123,11 +124,11 @@ def test_chemistry_signatures_and_solution_shapes(tissue_state):
     with pytest.raises(TypeCheckError):  # (C, n_chem), not (C,)
         trace(ode.integrate, d, s, 1.0, chem=jnp.ones(C))
     (dc, dw), _ = trace(ode.rates, m, s)
-    assert dc.shape == s.chem.shape and dw.shape == s.wall_chem.shape
+    assert dc.shape == s.data.chem.shape and dw.shape == s.data.wall_chem.shape
     with pytest.raises(TypeCheckError):  # a cell field of the wrong length
         trace(ode.rates, m, s, {"source": jnp.zeros(C + 1)})
     (c, w), _ = trace(ode.solve_chemistry, m, s, 0.5)
-    assert c.shape == s.chem.shape and w.shape == s.wall_chem.shape
+    assert c.shape == s.data.chem.shape and w.shape == s.data.wall_chem.shape
     bsol, errors = trace(batch_chemistry.integrate_batch, [d, Diffusion(D=(0.02,))], s, 0.5,
                          chem=jnp.ones((2, C, 1)), wall_chem=jnp.zeros((2, W, 2, 0)))
     assert bsol.chem.shape == (2, C, 1) and errors == []
@@ -135,13 +136,14 @@ def test_chemistry_signatures_and_solution_shapes(tissue_state):
 
 def test_model_views_and_housekeeping_match_their_annotations(tissue_state):
     t, m, s = tissue_state
-    C = s.cell_mask.shape[0]
+    C = s.graph.cell_mask.shape[0]
     base = jnp.asarray(t.base_area)
 
     def views(st):
         ctx = make_context(m, st, {})
-        wc = jnp.minimum(st.wall_cells, C - 1)
-        rates = m.wall_dynamics(st.chem[wc[:, 0]], st.chem[wc[:, 1]], st.wall_chem, ctx.wall)
+        wc = jnp.minimum(st.graph.wall_cells, C - 1)
+        rates = m.wall_dynamics(st.data.chem[wc[:, 0]], st.data.chem[wc[:, 1]], st.data.wall_chem,
+                                ctx.wall)
         return ctx.cell, ctx.wall, rates
 
     assert trace(views, s)[1] == []
@@ -150,8 +152,8 @@ def test_model_views_and_housekeeping_match_their_annotations(tissue_state):
         _, errors = trace(cls.housekeeping, cls(), s, areas, base)
         assert errors == [], name
     # the check can fail: a float divide flag is not a Housekeeping
-    bad = jl.Housekeeping(target_area=s.target_area, divide=jnp.zeros(C),
-                          cell_type=s.cell_type)
+    bad = jl.Housekeeping(target_area=s.data.target_area, divide=jnp.zeros(C),
+                          cell_type=s.data.cell_type)
     assert [e.split(":")[0] for e in field_errors(bad)] == ["Housekeeping.divide"]
 
 
@@ -180,15 +182,15 @@ def test_every_models_device_hooks_keep_the_interface_shapes(name):
     t = jl.hex_tissue(2, 2, radius=10.0)
     model.initial_conditions(t)
     s = jl.pack(t)
-    C = s.cell_mask.shape[0]
+    C = s.graph.cell_mask.shape[0]
     fields = {f: jnp.zeros(C) for f in cls.cell_fields}
     errors = []
 
     def run(st):
         ctx = make_context(model, st, fields)
-        wc = jnp.minimum(st.wall_cells, C - 1)
-        c1, c2, w = st.chem[wc[:, 0]], st.chem[wc[:, 1]], st.wall_chem
-        for hook, args in (("cell_dynamics", (st.chem, ctx.cell)),
+        wc = jnp.minimum(st.graph.wall_cells, C - 1)
+        c1, c2, w = st.data.chem[wc[:, 0]], st.data.chem[wc[:, 1]], st.data.wall_chem
+        for hook, args in (("cell_dynamics", (st.data.chem, ctx.cell)),
                            ("transport", (c1, c2, w, ctx.wall)),
                            ("boundary_flux", (c1, w, ctx.wall)),
                            ("wall_dynamics", (c1, c2, w, ctx.wall)),
@@ -207,7 +209,7 @@ def test_the_interface_check_catches_a_hook_of_the_wrong_shape(tissue_state):
     _, m, s = tissue_state
     ctx = make_context(m, s, {})
     _, bad = interface_errors(AbstractModel.cell_dynamics, lambda self, c, cell: c[:, :1], m,
-                              s.chem, ctx.cell)
+                              s.data.chem, ctx.cell)
     assert len(bad) == 1 and bad[0].startswith("result")
 
 

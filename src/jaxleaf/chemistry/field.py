@@ -41,30 +41,32 @@ def _safe_inv(x, ok):
 
 def make_context(model: AbstractModel, state: TissueState, fields: dict | None = None) -> Context:
     """Geometry and views of a (relaxed) state; ``fields`` the model's padded ``cell_fields``."""
-    C = state.cell_mask.shape[0]
-    dt = state.pos.dtype
+    C = state.graph.cell_mask.shape[0]
+    dt = state.data.pos.dtype
     areas = cell_areas(state)
     lengths = wall_lengths(state)
-    boundary = jax.ops.segment_sum((state.he_margin & state.he_mask).astype(jnp.int32),
-                                   state.he_cell, C) > 0
+    boundary = jax.ops.segment_sum((state.graph.he_margin & state.graph.he_mask).astype(jnp.int32),
+                                   state.graph.he_cell, C) > 0
     fields = dict(fields or {})
     for f in model.cell_fields:
         if f not in fields:
             raise ChemistryError(f"model {model.name!r} needs the per-cell field {f!r}: call "
                                  f"Chemistry.initial_conditions(tissue) or Chemistry.bind(tissue)")
-        fields[f] = jnp.where(state.cell_mask, jnp.asarray(fields[f], dt), 0.0)
-    cm = state.cell_mask
-    cell = CellView(area=jnp.where(cm, areas, 0.0), cell_type=state.cell_type,
-                    boundary=boundary & cm, mask=cm, target_area=state.target_area, fields=fields)
-    wc = state.wall_cells
-    live = (wc < C) & state.wall_mask[:, None]
+        fields[f] = jnp.where(state.graph.cell_mask, jnp.asarray(fields[f], dt), 0.0)
+    cm = state.graph.cell_mask
+    cell = CellView(area=jnp.where(cm, areas, 0.0), cell_type=state.data.cell_type,
+                    boundary=boundary & cm, mask=cm, target_area=state.data.target_area,
+                    fields=fields)
+    wc = state.graph.wall_cells
+    live = (wc < C) & state.graph.wall_mask[:, None]
     # (W, 2) areas of both sides' cells (row C of the padded areas: the outside, 0)
     ext_area = jnp.concatenate([jnp.where(cm, areas, 0.0), jnp.zeros((1,), dt)])
     side_area = jnp.where(live, ext_area[jnp.minimum(wc, C)], 0.0)
-    wall = WallView(length=jnp.where(state.wall_mask, lengths, 0.0),
-                    inv_length=_safe_inv(lengths, state.wall_mask), wall_type=state.wall_type,
+    wall = WallView(length=jnp.where(state.graph.wall_mask, lengths, 0.0),
+                    inv_length=_safe_inv(lengths, state.graph.wall_mask),
+                    wall_type=state.graph.wall_type,
                     internal=live[:, 0] & live[:, 1], margin=live[:, 0] & ~live[:, 1],
-                    mask=state.wall_mask, area=side_area,
+                    mask=state.graph.wall_mask, area=side_area,
                     stiffness_length=_stiffness_length(state))
     return Context(cell=cell, wall=wall, wall_cells=wc, side_mask=live,
                    inv_area=_safe_inv(areas, cm))
@@ -75,12 +77,12 @@ def _stiffness_length(state: TissueState) -> jnp.ndarray:
     NaN where one of them has no stiffness (NaN in ``he_stiffness``), so a model can tell
     "unset" from a value; 0 for the outside and padding. The NaN is put in after the sums
     (double ``where``), so gradients through the element lengths stay finite."""
-    W = state.wall_mask.shape[0]
+    W = state.graph.wall_mask.shape[0]
     ln = element_lengths(state)
-    s = state.he_stiffness
-    unset = state.he_mask & ~jnp.isfinite(s)
-    sl = jnp.where(state.he_mask & ~unset, jnp.where(unset, 0.0, s) * ln, 0.0)
-    seg = jnp.where(state.he_mask, state.he_wall * 2 + state.he_side, 2 * W)
+    s = state.data.he_stiffness
+    unset = state.graph.he_mask & ~jnp.isfinite(s)
+    sl = jnp.where(state.graph.he_mask & ~unset, jnp.where(unset, 0.0, s) * ln, 0.0)
+    seg = jnp.where(state.graph.he_mask, state.graph.he_wall * 2 + state.graph.he_side, 2 * W)
     tot = jax.ops.segment_sum(sl, seg, num_segments=2 * W + 1)[: 2 * W]
     bad = jax.ops.segment_sum(unset.astype(jnp.int32), seg, num_segments=2 * W + 1)[: 2 * W]
     return jnp.where(bad > 0, jnp.nan, tot).reshape(W, 2)

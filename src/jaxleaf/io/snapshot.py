@@ -65,6 +65,11 @@ STORED_FIELDS = frozenset(
      "wall_state", "wall_type", "base_area", "time", "step", "colour", "elements", "wall_break"}
 )
 
+# Tissue fields deliberately not stored: run state of the chemistry (the dilution reference areas,
+# which a checkpoint keeps in its ``extra``, scene/checkpoint.py), so snapshot files stay as they
+# were before the field existed.
+RUN_FIELDS = frozenset({"ref_area"})
+
 _REQUIRED = (
     "format_version", "nodes", "node_fixed", "node_sam", "node_colour", "cell_offsets",
     "cell_nodes", "chem", "chem_names", "wall_cells", "wall_nodes", "wall_chem", "wall_chem_names",
@@ -82,7 +87,7 @@ def _cell_key(name: str) -> str:
 
 def _snapshot_arrays(tissue: Tissue, extra: dict | None) -> dict:
     unknown = {f.name for f in dataclasses.fields(tissue) if not f.name.startswith("_")}
-    unknown -= STORED_FIELDS
+    unknown -= STORED_FIELDS | RUN_FIELDS
     if unknown:
         warnings.warn(f"write_snapshot: Tissue fields {sorted(unknown)} are not stored",
                       stacklevel=3)
@@ -259,7 +264,7 @@ def read_snapshot(path, with_extra: bool = False):
         colour=z["node_colour"].astype(np.int32),
         wall_break=wall_break.astype(bool),
     )
-    t._topo = topo
+    t.set_topology(topo)
     if "element_stiffness" in z or "element_base_length" in z:
         M = len(flat)
         es = z.get("element_stiffness", np.full(M, np.nan))

@@ -50,15 +50,9 @@ def _add_node(t: Tissue, xy) -> int:
 
 
 def edge_owners(t: Tissue) -> dict:
-    """Directed element ``(a, b) -> cell`` map, built once and kept up to date by the edits here
-    (rebuilding the full topology after every single division would cost O(tissue) each)."""
-    if t._edges is None:
-        e = {}
-        for c, r in enumerate(t.cells):
-            for i in range(len(r)):
-                e[(r[i], r[(i + 1) % len(r)])] = c
-        t._edges = e
-    return t._edges
+    """Directed element ``(a, b) -> cell`` map (:meth:`Tissue.edge_owners`), kept up to date by
+    the edits here."""
+    return t.edge_owners()
 
 
 def _set_ring(t: Tissue, c: int, ring: list) -> None:
@@ -451,6 +445,28 @@ def wall_ancestry(old_topo: Topology, new_topo: Topology, new_pos: np.ndarray,
         for j, f, ln in share.get(w, ()):
             out[w].append((j, f, ln / (total[j] or 1.0)))
     return out
+
+
+def split_reference_areas(t: Tissue, divisions: list) -> None:
+    """After host divisions (``DivisionResult`` list, in order): split each parent's dilution
+    reference area (:attr:`Tissue.ref_area`) between parent and daughter in proportion to their
+    current areas, so the amounts ``c * area`` are shared as the cell's geometry is. Nothing to do
+    when the tissue has no reference areas; raises ValueError when they do not match the cells."""
+    if t.ref_area is None:
+        return
+    if len(t.ref_area) + len(divisions) != t.n_cells:
+        raise ValueError(f"split_reference_areas: {len(divisions)} divisions of "
+                         f"{len(t.ref_area)} cells do not give the tissue's {t.n_cells} cells "
+                         "(dilution reference areas lost)")
+    ref = list(t.ref_area)
+    areas = t.areas()
+    for d in divisions:
+        p, q = d.parent, d.daughter
+        tot = areas[p] + areas[q]
+        r = ref[p]
+        ref[p] = r * areas[p] / tot
+        ref.append(r * areas[q] / tot)
+    t.ref_area = np.asarray(ref)
 
 
 def remap_wall_state(t: Tissue, old_topo: Topology, old_pos: np.ndarray, old_state: dict,

@@ -91,7 +91,7 @@ class WallView(NamedTuple):
     margin: side 1 is the outside; mask: live wall.
     area: ``(W, 2)`` the areas of the cells on sides 0 and 1 (0 outside and on padding).
     stiffness_length: ``(W, 2)`` per side, the sum over that cell's wall elements along the wall
-    of stiffness times element length (``TissueState.he_stiffness``; VirtualLeaf2021's
+    of stiffness times element length (``Data.he_stiffness``; VirtualLeaf2021's
     ``getStiffness() * getLength()``); NaN where an element of that side has no stiffness, 0
     outside and on padding. (Both default to None for views built by hand.)
     """
@@ -233,8 +233,9 @@ class AbstractModel(eqx.Module):
     def housekeeping(self, state: TissueState, areas: Float[Array, " C"],
                      base_area: Scalar) -> Housekeeping:
         """Default: no growth, no division, types unchanged."""
-        return Housekeeping(target_area=state.target_area,
-                            divide=jnp.zeros_like(state.cell_mask), cell_type=state.cell_type)
+        return Housekeeping(target_area=state.data.target_area,
+                            divide=jnp.zeros_like(state.graph.cell_mask),
+                            cell_type=state.data.cell_type)
 
     # ------------------------------------------------------------------ host
     def after_housekeeping(self, tissue: Tissue) -> bool:

@@ -159,10 +159,11 @@ class Infection(AbstractModel):
         return jnp.zeros_like(c1).at[:, 0].set(influx)
 
     def housekeeping(self, state, areas, base_area):
-        fungus = state.cell_mask & (state.cell_type == FUNGUS)
-        ta = jnp.where(fungus, state.target_area + self.fungus_expansion, state.target_area)
+        fungus = state.graph.cell_mask & (state.data.cell_type == FUNGUS)
+        ta0 = state.data.target_area
+        ta = jnp.where(fungus, ta0 + self.fungus_expansion, ta0)
         divide = fungus & (areas > self.rel_cell_div_threshold * base_area)
-        return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+        return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
     # ------------------------------------------------------------------ host
     def after_housekeeping(self, tissue) -> bool:

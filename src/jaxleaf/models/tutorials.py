@@ -73,9 +73,10 @@ class _NoChemicals(AbstractModel):
 def tutorial1b_housekeeping(state, areas, base_area, expansion, threshold) -> Housekeeping:
     """Tutorial 1B's ``CellHouseKeeping``: every live cell grows ``A_T += expansion``, and
     divides at ``area > threshold * base_area`` (``(C,)`` arrays; areas in area units)."""
-    ta = jnp.where(state.cell_mask, state.target_area + expansion, state.target_area)
-    divide = state.cell_mask & (areas > threshold * base_area)
-    return Housekeeping(target_area=ta, divide=divide, cell_type=state.cell_type)
+    ta0 = state.data.target_area
+    ta = jnp.where(state.graph.cell_mask, ta0 + expansion, ta0)
+    divide = state.graph.cell_mask & (areas > threshold * base_area)
+    return Housekeeping(target_area=ta, divide=divide, cell_type=state.data.cell_type)
 
 
 class Tutorial0(_NoChemicals):
@@ -91,10 +92,10 @@ class Tutorial1A(_NoChemicals):
     cell_expansion_rate: jnp.ndarray = param(5.0)
 
     def housekeeping(self, state, areas, base_area):
-        ta = jnp.where(state.cell_mask, state.target_area + self.cell_expansion_rate,
-                       state.target_area)
-        return Housekeeping(target_area=ta, divide=jnp.zeros_like(state.cell_mask),
-                            cell_type=state.cell_type)
+        ta = jnp.where(state.graph.cell_mask, state.data.target_area + self.cell_expansion_rate,
+                       state.data.target_area)
+        return Housekeeping(target_area=ta, divide=jnp.zeros_like(state.graph.cell_mask),
+                            cell_type=state.data.cell_type)
 
 
 class Tutorial1D(_NoChemicals):

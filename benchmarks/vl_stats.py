@@ -18,6 +18,10 @@ with ``rseed`` = the seed and ``compatibility_level``:
 * ``elements``: 0xFFFF, VirtualLeaf2021's default, enhanced mechanics (jaxleaf: the same scene
   with the effect ``wall_elements`` in place of ``wall_springs``, ``elastic_modulus`` 50 and
   ``elastic_limit`` 1.15, VirtualLeaf's defaults from src/Library/parameter.cpp);
+* ``elements_corner``: jaxleaf only, ``elements`` with ``mechanics.element_rule`` =
+  ``"virtualleaf_corner"`` (VirtualLeaf2021's per-corner choice of the element formula,
+  src/GUI/mesh.cpp ``Mesh::DisplaceNodes``; jaxleaf's ``energy._corner_rule_dH``); VirtualLeaf's
+  runs of the same mechanics are its ``elements`` runs (results/vl_stats_256_corner_rule.jsonl);
 * VirtualLeaf only: ``level1`` (1, WALL_STIFFNESS_HAMILTONIAN alone) and ``sliding`` (2: wall
   sliding on the classic springs), to tell the two parts of the enhanced mechanics apart.
 
@@ -74,7 +78,10 @@ from virtualleaf import binary, leaf_file, machine  # noqa: E402
 #: VirtualLeaf has it). "level1" asks for WALL_STIFFNESS_HAMILTONIAN alone, which slides walls
 #: too (``& 3``): the same mechanics as 0xFFFF. "sliding" (level 2) slides walls on classic springs.
 MECHANICS = {"classic": (0, "wall_springs"), "elements": (0xFFFF, "wall_elements"),
+             "elements_corner": (0xFFFF, "wall_elements"),
              "level1": (1, None), "sliding": (2, None)}
+#: mechanics name -> jaxleaf's ``mechanics.element_rule`` (others: the default, per_element)
+ELEMENT_RULE = {"elements_corner": "virtualleaf_corner"}
 SCENE = os.path.join(HERE, "..", "configs", "fig2a_stiff_margin.toml")
 
 
@@ -190,12 +197,15 @@ def run_jaxleaf(cells, seed, mechanics):
     spring = MECHANICS[mechanics][1]
     scene = load_scene(SCENE, **{"effects.enabled": ["area", spring, "growth", "division",
                                                      "yielding"],
+                                 "mechanics.element_rule": ELEMENT_RULE.get(mechanics,
+                                                                            "per_element"),
                                  "run.seed": seed, "run.max_cells": cells, "run.steps": 20000})
     t0 = time.perf_counter()
     res = run(scene, out=None, progress=False)
     wall = time.perf_counter() - t0
     t = res.tissue
-    rec = {"engine": "jaxleaf", "mechanics": mechanics, "effect": spring, "seed": seed,
+    rec = {"engine": "jaxleaf", "mechanics": mechanics, "effect": spring,
+           "element_rule": ELEMENT_RULE.get(mechanics, "per_element"), "seed": seed,
            "cells": t.n_cells, "steps": len(next(iter(res.history.values()), [])),
            "wall_s": round(wall, 2), **tissue_stats(t), **element_counts(t)}
     return rec, t
@@ -287,6 +297,8 @@ def main(argv=None):
     for m in mechs:  # sequential: the machine is shared
         for seed in _seeds(a.seeds):
             for e in engines:
+                if e == "virtualleaf" and m in ELEMENT_RULE:
+                    continue  # VirtualLeaf's own rule: its "elements" runs
                 if e == "virtualleaf":
                     try:
                         rec, _ = run_virtualleaf(a.prefix, a.cells, seed, m, a.keep)

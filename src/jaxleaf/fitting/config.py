@@ -316,4 +316,5 @@ def _shape_inputs(cfg: FitConfig):
 
     sc = cfg.scene
     opts = sc.mechanics_options()
-    return sc.initial_tissue(), sc.mech_params(), Hamiltonian.from_names(opts.terms)
+    ham = Hamiltonian.from_names(opts.terms, opts.element_rule)
+    return sc.initial_tissue(), sc.mech_params(), ham

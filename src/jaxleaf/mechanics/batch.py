@@ -122,7 +122,7 @@ class BatchSimulation:
         self.sims = list(sims)
         s0 = sims[0]
         self.mechanics, self.topology, self.dtype = s0.mechanics, s0.topology, s0.dtype
-        self.ham = (Hamiltonian.from_names(self.mechanics.terms)
+        self.ham = (Hamiltonian.from_names(self.mechanics.terms, self.mechanics.element_rule)
                     if self.mechanics is not None else None)
         self.has_chemistry = s0.chemistry is not None
         self.has_housekeeping = s0.housekeeping is not None

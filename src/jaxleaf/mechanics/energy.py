@@ -143,6 +143,13 @@ class CellLength(eqx.Module):
         return state.lambda_length[k.cell] * (d1 * d1 - d0 * d0)
 
 
+def _element_active(stiffness, base):
+    """Where an element's own formula applies: VirtualLeaf2021's ``extractWallData``
+    (src/GUI/mesh.cpp) adds the base length only for a non-NaN stiffness (a NaN base length
+    makes the sum NaN), and ``Mesh::DisplaceNodes`` tests the sum ``> 0``."""
+    return jnp.isfinite(stiffness) & jnp.isfinite(base) & (base > 0)
+
+
 def _element_energy(params, ln, stiffness, base, w):
     """Energy (without lambda_M) of directed elements of lengths ``ln``, per-element
     ``stiffness`` and ``base`` length and margin weight ``w`` (broadcast shapes).
@@ -155,15 +162,62 @@ def _element_energy(params, ln, stiffness, base, w):
     ``elastic_modulus * cell_w * (1 + s) * bl * (l / bl - 1)^2`` (no margin factor), else the
     classic ``w (l - L_T)^2``. (jaxleaf has no per-cell wall stiffness: ``cell_w`` = 1, its
     default in src/Library/cellbase.cpp.) VirtualLeaf decides per moved corner (both elements
-    at the node need a base length); jaxleaf decides per element, so that the corner changes
-    are exact differences of one energy.
+    at the node need a base length); jaxleaf decides per element by default, so that the corner
+    changes are exact differences of one energy (``WallElements(rule="virtualleaf_corner")``
+    decides per corner, :func:`_corner_rule_dH`).
     """
-    active = jnp.isfinite(stiffness) & jnp.isfinite(base) & (base > 0)
+    active = _element_active(stiffness, base)
     b = jnp.where(active, base, 1.0)
     k = jnp.where(active, stiffness, 0.0)
     r = ln / b - 1.0
     d = ln - params.edge_rest_length
     return jnp.where(active, params.elastic_modulus * (1.0 + k) * b * r * r, w * d * d)
+
+
+def _corner_rule_dH(params, k: Corner) -> jnp.ndarray:
+    """``lambda_M`` times VirtualLeaf2021's wall-spring change of one corner move, decided per
+    moved corner (broadcast shape of ``k.x[..., 0]``).
+
+    src/GUI/mesh.cpp ``Mesh::DisplaceNodes`` (with ``activateWallStiffnessHamiltonian``):
+    ``calculateWallStiffness`` loops over the cell's wall elements; the element that ends at
+    the node (``isTo``, ``xp -> x``) feeds ``w_w1``/``bl_minus_1``, the one that starts there
+    (``isFrom``, ``x -> xn``) ``w_w2``/``bl_plus_1``, each through ``extractWallData``
+    (weight from 1 plus the stiffness, base length from 0 plus the base length, both only for
+    a non-NaN stiffness). Then, only if ``bl_minus_1 > 0 && bl_plus_1 > 0``::
+
+        length_dh += k w1 bl1 ((l1'/bl1 - 1)^2 - (l1/bl1 - 1)^2)
+                   + k w2 bl2 ((l2'/bl2 - 1)^2 - (l2/bl2 - 1)^2),  w1,2 = cell_w (1 + s1,2)
+
+    else, for BOTH elements (even one with its own values), the classic
+    ``2 L_T (w1 (l1 - l1') + w2 (l2 - l2')) + w1 (l1'^2 - l1^2) + w2 (l2'^2 - l2^2)``
+    = ``w1 ((l1' - L_T)^2 - (l1 - L_T)^2) + w2 (...)`` with the margin weights ``w1, w2``
+    (times ``cell_w``, 1 in jaxleaf). ``length_dh`` is scaled by ``lambda_length`` there, as
+    here. Unlike the per-element rule, this is not the difference of any energy of the
+    positions: whether an element counts as stiff depends on its neighbour at the moved node.
+    """
+    L = params.edge_rest_length
+    lp0, lp1 = safe_norm(k.x - k.xp), safe_norm(k.x_new - k.xp)
+    ln0, ln1 = safe_norm(k.xn - k.x), safe_norm(k.xn - k.x_new)
+    both = _element_active(k.s_prev, k.bl_prev) & _element_active(k.s_next, k.bl_next)
+    # placeholders where not ``both``, so the unused branch stays finite (no NaN in gradients)
+    bp = jnp.where(both, k.bl_prev, 1.0)
+    bn = jnp.where(both, k.bl_next, 1.0)
+    sp = jnp.where(both, k.s_prev, 0.0)
+    sn = jnp.where(both, k.s_next, 0.0)
+
+    def sq(v):
+        return v * v
+
+    elem = params.elastic_modulus * (
+        (1.0 + sp) * bp * (sq(lp1 / bp - 1.0) - sq(lp0 / bp - 1.0))
+        + (1.0 + sn) * bn * (sq(ln1 / bn - 1.0) - sq(ln0 / bn - 1.0)))
+    classic = (k.w_prev * (sq(lp1 - L) - sq(lp0 - L))
+               + k.w_next * (sq(ln1 - L) - sq(ln0 - L)))
+    return params.lambda_length * jnp.where(both, elem, classic)
+
+
+#: the ``rule`` of :class:`WallElements` (scene key ``mechanics.element_rule``)
+ELEMENT_RULES = ("per_element", "virtualleaf_corner")
 
 
 class WallElements(eqx.Module):
@@ -173,10 +227,34 @@ class WallElements(eqx.Module):
     classic ``lambda_M w_e (l_e - L_T)^2`` of :class:`WallSprings` on every other element (see
     :func:`_element_energy`). It replaces ``wall_springs``: a tissue with no element values
     set has exactly WallSprings' energy. Its base lengths grow plastically between sweeps
-    (:func:`plastic_base_length`, applied by :func:`jaxleaf.mechanics.metropolis.relax`)."""
+    (:func:`plastic_base_length`, applied by :func:`jaxleaf.mechanics.metropolis.relax`).
 
+    ``rule`` (static) says where the element formula applies in a corner move:
+
+    * ``"per_element"`` (default): on each element with its own values; ``corner`` is then
+      exactly the change of ``full`` (the Metropolis kernel's dH is an energy difference).
+    * ``"virtualleaf_corner"``: VirtualLeaf2021's per-corner rule (:func:`_corner_rule_dH`):
+      on both elements at the moved node when both have their values, else the classic springs
+      on both. That dH is the change of no energy of the positions, so ``full`` cannot match
+      it: ``full`` stays the per-element energy (what a run reports as its energy, and what
+      :mod:`jaxleaf.mechanics.equilibrium`, which minimises ``full``, refuses to use: see
+      :attr:`Hamiltonian.exact_dH`). Relaxation only sums corner changes (its criteria use
+      the accepted dH, as VirtualLeaf's), so it runs VirtualLeaf's dynamics.
+    """
+
+    rule: str = eqx.field(static=True, default="per_element")
     needs_moments = False
     needs_elements = True
+
+    def __check_init__(self):
+        if self.rule not in ELEMENT_RULES:
+            raise ValueError(f"unknown wall-element rule {self.rule!r}; allowed: "
+                             + ", ".join(ELEMENT_RULES))
+
+    @property
+    def exact_dH(self) -> bool:
+        """``corner`` is exactly the change of ``full`` (only with the per-element rule)."""
+        return self.rule == "per_element"
 
     def full(self, state: TissueState, params: MechParams, sums: CellSums,
              pos: Float[AnyArray, "N 2"]) -> Float[Array, ""]:
@@ -186,6 +264,9 @@ class WallElements(eqx.Module):
         return params.lambda_length * jnp.sum(jnp.where(state.he_mask, e, 0.0))
 
     def corner(self, state, params, k: Corner) -> jnp.ndarray:
+        if self.rule == "virtualleaf_corner":
+            return _corner_rule_dH(params, k)
+
         def e(a, b, s, bl, w):
             return _element_energy(params, safe_norm(b - a), s, bl, w)
 
@@ -223,7 +304,12 @@ class Hamiltonian(eqx.Module):
     terms: tuple = eqx.field(static=True)
 
     @classmethod
-    def from_names(cls, names) -> Hamiltonian:
+    def from_names(cls, names, element_rule: str = "per_element") -> Hamiltonian:
+        """The terms ``names`` (keys of ``TERMS``); ``element_rule`` is the ``rule`` of the
+        ``wall_elements`` term (:data:`ELEMENT_RULES`; ignored without that term)."""
+        if element_rule not in ELEMENT_RULES:
+            raise ValueError(f"unknown wall-element rule {element_rule!r}; allowed: "
+                             + ", ".join(ELEMENT_RULES))
         unknown = [n for n in names if n not in TERMS]
         if unknown:
             raise ValueError(f"unknown energy term {unknown[0]!r}; allowed: {sorted(TERMS)}")
@@ -231,7 +317,15 @@ class Hamiltonian(eqx.Module):
             raise ValueError("energy terms 'wall_springs' and 'wall_elements' together count the "
                              "wall springs twice; 'wall_elements' includes the classic springs "
                              "of elements without stiffness: enable one of them")
-        return cls(terms=tuple(TERMS[n]() for n in TERMS if n in names))
+        return cls(terms=tuple(WallElements(rule=element_rule) if n == "wall_elements"
+                               else TERMS[n]() for n in TERMS if n in names))
+
+    @property
+    def exact_dH(self) -> bool:
+        """Every term's corner change is exactly the change of its energy (False with
+        ``WallElements(rule="virtualleaf_corner")``): what needs the Metropolis dH to be an
+        energy difference, or minimises ``energy`` in its place, checks this."""
+        return all(getattr(t, "exact_dH", True) for t in self.terms)
 
     @property
     def needs_moments(self) -> bool:

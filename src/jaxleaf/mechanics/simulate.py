@@ -47,6 +47,9 @@ class MechanicsOptions:
     max_sweeps: int = 1000
     min_sweeps: int = 1
     check_simple: bool = True
+    #: where the ``wall_elements`` term applies its element formula: "per_element" (an energy)
+    #: | "virtualleaf_corner" (VirtualLeaf2021's per-corner rule; see energy.WallElements)
+    element_rule: str = "per_element"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,7 +138,8 @@ class Simulation:
         self.after_housekeeping = after_housekeeping
         self.seed = int(seed)
         self.dtype = dtype
-        self.ham = Hamiltonian.from_names(mechanics.terms) if mechanics else None
+        self.ham = (Hamiltonian.from_names(mechanics.terms, mechanics.element_rule)
+                    if mechanics else None)
         self._key = jax.random.PRNGKey(self.seed)
         static = topology is None or not (topology.division or topology.yielding)
         self.state = pack(tissue, capacity, dtype, headroom=1.0 if static else DEFAULT_HEADROOM)

@@ -139,6 +139,10 @@ def resolve(raw: dict, file, base: Path) -> dict:
                          "\"wall_springs\" and \"wall_elements\" together count the wall springs "
                          "twice; \"wall_elements\" holds the classic springs of elements without "
                          "a stiffness: enable one of them")
+    if m["element_rule"] != "per_element" and "wall_elements" not in effects:
+        raise SceneError(file, "mechanics.element_rule",
+                         f"{m['element_rule']!r} needs effect \"wall_elements\" (the rule says "
+                         "where its element formula applies); enable it or drop the key")
     if m["min_sweeps"] > m["max_sweeps"]:
         raise SceneError(file, "mechanics.min_sweeps",
                          f"({m['min_sweeps']}) must not exceed mechanics.max_sweeps "

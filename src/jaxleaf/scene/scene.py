@@ -28,6 +28,8 @@ Layout (VirtualLeaf parameter names and defaults where they exist)::
     rel_perimeter_stiffness = 2.0        # w_e of margin elements (Fig. 2A: 2, Fig. 2B: 1)
     elastic_modulus = 50.0               # effect "wall_elements" (VirtualLeaf2021)
     elastic_limit = 1.15                 # effect "wall_elements": plastic above limit * base
+    element_rule = "per_element"         # effect "wall_elements": "per_element" (an energy) |
+                                         # "virtualleaf_corner" (VirtualLeaf2021's per-corner dH)
     T = 1.0
     mc_stepsize = 0.4
     energy_threshold = 1000.0
@@ -205,7 +207,8 @@ class Scene:
         m = self.data["mechanics"]
         return MechanicsOptions(terms=terms, criterion=m["criterion"], proposal=m["proposal"],
                                 max_sweeps=m["max_sweeps"], min_sweeps=m["min_sweeps"],
-                                check_simple=m["check_simple"])
+                                check_simple=m["check_simple"],
+                                element_rule=m["element_rule"])
 
     def topology_options(self):
         from ..mechanics.simulate import TopologyOptions

@@ -85,6 +85,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "rel_perimeter_stiffness": Key("float", 2.0, lo=0.0),
         "elastic_modulus": Key("float", 50.0, lo=0.0),
         "elastic_limit": Key("float", 1.15, lo=0.0, lo_open=True),
+        "element_rule": Key("str", "per_element", choices=("per_element", "virtualleaf_corner")),
         "T": Key("float", 1.0, lo=0.0),
         "mc_stepsize": Key("float", 0.4, lo=0.0, lo_open=True),
         "energy_threshold": Key("float", 1000.0, lo=0.0),

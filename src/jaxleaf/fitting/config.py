@@ -316,5 +316,10 @@ def _shape_inputs(cfg: FitConfig):
 
     sc = cfg.scene
     opts = sc.mechanics_options()
+    if opts.element_rule != "per_element":
+        # a shape fit polishes to the minimum of the energy; the per-corner rule has none
+        raise FitError(f"{opts.element_rule!r} has no energy to minimise (its corner dH is the "
+                       "change of no energy); a shape fit needs element_rule = \"per_element\"",
+                       "mechanics.element_rule", sc.path)
     ham = Hamiltonian.from_names(opts.terms, opts.element_rule)
     return sc.initial_tissue(), sc.mech_params(), ham

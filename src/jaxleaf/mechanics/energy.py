@@ -12,6 +12,9 @@ per directed element e of stiffness s_e and base (rest) length b_e:
       lambda_M sum_c sum_{e in c} w_e (l_e - L_T)^2                    elsewhere (as WallSprings)
 
 with k = ``elastic_modulus``; base lengths grow plastically (:func:`plastic_base_length`).
+That is jaxleaf's default per-element rule; ``WallElements(rule="virtualleaf_corner")`` (scene
+key ``mechanics.element_rule``) takes VirtualLeaf2021's per-corner rule instead, whose corner
+changes are the differences of no energy (:func:`_corner_rule_dH`).
 
 Each term gives its full energy over a padded state and the exact change ``dH`` of moving one
 corner of one cell (the Metropolis kernel sums corner changes per node). ``w_e`` is

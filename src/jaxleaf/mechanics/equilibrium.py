@@ -412,6 +412,12 @@ class EquilibriumSolver(eqx.Module):
         # gtol 1e-9 and cg_rtol 1e-11 are below float32 round-off: no float32 equilibrium
         require_x64("jaxleaf.equilibrium (Newton-CG to gtol 1e-9)")
         ham = ham or Hamiltonian.from_names(["area", "wall_springs"])
+        if not ham.exact_dH:
+            # Newton on ``ham.energy`` would find the per-element energy's minimum, not a rest
+            # state of the per-corner Metropolis dynamics: refuse rather than answer that
+            raise ValueError("equilibrium minimises the energy; WallElements(rule="
+                             "'virtualleaf_corner') has none (its corner dH is the change of no "
+                             "energy): use rule 'per_element'")
         return cls(ham=ham, opts=Options(**opts), gauge=gauge_of(state),
                    tables=simple_tables(state))
 

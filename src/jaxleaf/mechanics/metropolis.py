@@ -5,9 +5,12 @@ One Monte Carlo step (sweep) visits the colours of the conflict-graph colouring 
 ``x' = x + xi r`` at once (``r`` uniform in the unit square centred at 0, VirtualLeaf's proposal,
 or in the unit disk, the paper's); because no two same-coloured nodes share a cell, the summed
 corner energy changes are the exact dH of each move (tests check this against full energy
-differences). A move is rejected if it makes any cell's area non-positive, if one of the node's new
-elements properly crosses another element of a cell that owns the node, or (margin nodes) if a new
-outline element crosses another outline element. Fixed nodes are not in the colour tables.
+differences; not with ``WallElements(rule="virtualleaf_corner")``, whose corner changes, as
+VirtualLeaf2021's, are the changes of no energy: ``Hamiltonian.exact_dH`` is then False, and
+the reported energy is the per-element one). A move is rejected if it makes any cell's area
+non-positive, if one of the node's new elements properly crosses another element of a cell that
+owns the node, or (margin nodes) if a new outline element crosses another outline element. Fixed
+nodes are not in the colour tables.
 
 Screening (exact, cheaper): the simple-polygon test is most of a sweep's work, yet in a tissue
 whose cells are much larger than a step it never fails. A :class:`SafeCache` holds, measured at

@@ -39,8 +39,9 @@ record. (Before jaxleaf took that rule it left them unset, and no jaxleaf elemen
 1B ever had a stiffness: results/vl_stats_256.jsonl's jaxleaf ``elements`` runs;
 results/vl_stats_256_cut.jsonl has them with the rule; results/vl_stats_256_corners.jsonl has
 both engines' ``elements`` runs again, the same statistics, with the corner counts of
-:func:`element_counts`.) ``--table`` with several files keeps each file's runs apart (the file
-is named in the row).
+:func:`element_counts`; results/vl_stats_256_corner_rule.jsonl has jaxleaf's ``elements_corner``
+runs, VirtualLeaf's per-corner rule.) ``--table`` with several files keeps each file's runs
+apart (the file is named in the row).
 
 The final tissue: the benchmark build's ``MainBase::Plot`` writes nothing while ``VL_NO_OUTPUT``
 is set, so here it is unset and ``xml_storage_stride`` is 1: Plot (after each relaxed step's

@@ -178,6 +178,8 @@ def test_scene_key(tmp_path):
                  '[mechanics]\nelement_rule = "virtualleaf_corner"\n')
     sc = load_scene(f)
     assert sc.mechanics_options().element_rule == "virtualleaf_corner"
+    sim = sc.simulation(sc.initial_tissue())  # the option reaches the run's Hamiltonian
+    assert [t.rule for t in sim.ham.terms if hasattr(t, "rule")] == ["virtualleaf_corner"]
     assert load_scene(f, **{"mechanics.element_rule": "per_element"}
                       ).mechanics_options().element_rule == "per_element"
     f.write_text('[effects]\nenabled = ["area", "wall_springs"]\n'

@@ -190,3 +190,18 @@ def test_scene_key(tmp_path):
                  '[mechanics]\nelement_rule = "corner"\n')
     with pytest.raises(SceneError, match="mechanics.element_rule"):
         load_scene(f)
+
+
+def test_shape_fit_refuses_the_corner_rule():
+    """A shape fit polishes tissues to the energy minimum: with the per-corner rule there is
+    none, so setting it up fails with one line naming the key (the CLI exits 2 on it)."""
+    from pathlib import Path
+
+    from jaxleaf.errors import FitError
+    from jaxleaf.fitting.config import _shape_inputs, load_fit
+
+    cfg = load_fit(Path(__file__).resolve().parents[1] / "configs" / "fit_shape.toml",
+                   sets=['effects.enabled=["area", "wall_elements"]',
+                         'mechanics.element_rule="virtualleaf_corner"'])
+    with pytest.raises(FitError, match="element_rule.*no energy to minimise"):
+        _shape_inputs(cfg)

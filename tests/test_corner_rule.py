@@ -65,11 +65,11 @@ def _colour_move(t, ham, g, key):
     (old positions, new positions, batch dH, state)."""
     s = pack(t)
     ref = reference_points(s)
-    sums = cell_sums(s, s.pos, ref, moments=ham.needs_moments)
-    pos, _, dh, nacc, nprop = colour_batch(s, ham, _params(), s.pos, ref, sums, g, key)
+    sums = cell_sums(s, s.data.pos, ref, moments=ham.needs_moments)
+    pos, _, dh, nacc, nprop = colour_batch(s, ham, _params(), s.data.pos, ref, sums, g, key)
     assert int(nprop) > 3 and int(nacc) == int(nprop)
     n = t.n_nodes
-    return np.asarray(s.pos)[:n], np.asarray(pos)[:n], float(dh), s
+    return np.asarray(s.data.pos)[:n], np.asarray(pos)[:n], float(dh), s
 
 
 def _random_elements(t, rng):

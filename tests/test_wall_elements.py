@@ -251,9 +251,12 @@ def test_compatibility_level_maps_to_effects():
     from jaxleaf.io.leafml import mechanics_terms
 
     assert mechanics_terms({"compatibility_level": 0}) == ("area", "wall_springs")
-    assert mechanics_terms({"compatibility_level": 65535}) == ("area", "wall_elements")
-    assert mechanics_terms({"compatibility_level": 2}) == ("area", "wall_springs")
-    assert mechanics_terms({}) == ("area", "wall_elements")  # VirtualLeaf2021's default 0xFFFF
+    # levels asking for wall sliding (& 3) map the same and say in one warning that it is missing
+    for level, terms in ((65535, ("area", "wall_elements")), (2, ("area", "wall_springs")),
+                         (None, ("area", "wall_elements"))):  # None: VirtualLeaf2021's 0xFFFF
+        with pytest.warns(UserWarning, match="wall sliding"):
+            got = mechanics_terms({} if level is None else {"compatibility_level": level})
+        assert got == terms
 
 
 def test_scene_with_wall_elements_grows_with_plastic_base_lengths(tmp_path):

@@ -171,7 +171,7 @@ def configs() -> list:
 
 
 def coverage(n_seeds: int = 20) -> list:
-    """The procedure of tests/test_fit.py::test_recovery_within_4_se_and_2_se_coverage, with
+    """The procedure of tests/fitting/test_fit.py::test_recovery_within_4_se_and_2_se_coverage, with
     the counts recorded: ``n_seeds`` data sets (2 % multiplicative noise, sigma column) made by
     ``jaxleaf.integrate`` at the truth, fitted at once from the config's start."""
     import numpy as np

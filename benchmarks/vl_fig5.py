@@ -11,7 +11,7 @@ The question: Fig. 5's slow tests asked (for seed 1) for a late phase in which t
 sit in the outer half of the growing tissue and the centre is drained, and failed once the
 growth loop took VirtualLeaf's step order (d8108ec). Does VirtualLeaf's own AuxinGrowth show it?
 (Answer, results/vl_fig5.jsonl and benchmarks/README.md: in 5 of its 6 seeds; jaxleaf in 4 of
-5; the tests now check that rate: tests/test_scenes_chemistry.py
+5; the tests now check that rate: tests/scene/test_scenes_chemistry.py
 ``test_fig5_late_phase_over_seeds_as_in_virtualleaf``.) This script runs VirtualLeaf on its
 data/leaves/auxin_growth.xml (the file configs/leaves/auxin_growth.xml.gz is, and
 configs/fig5_auxin_growth.toml starts from),

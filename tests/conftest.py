@@ -52,8 +52,8 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # caches keep it; the kernel allows `vm.max_map_count` (65530 here) per process. One pytest
 # process that compiles tens of thousands of programs (the slow tier: fuzz tests over many
 # capacities) then dies with a segmentation fault inside XLA's compile, wherever the limit is
-# reached (it did twice, in tests/test_hard_cases.py, after ~53 slow tests). Past a safe share
-# of the limit the caches are cleared between tests, which returns the mappings
+# reached (it did twice, in tests/mechanics/test_hard_cases.py, after ~53 slow tests). Past a
+# safe share of the limit the caches are cleared between tests, which returns the mappings
 # (tests/test_conftest_maps.py checks both facts).
 def _map_count() -> int:
     try:

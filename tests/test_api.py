@@ -10,17 +10,15 @@ import re
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import diffrax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import REPO
 
 import jaxleaf
 import jaxleaf.models
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _code_blocks():
@@ -177,7 +175,7 @@ def test_diffrax_solver_object_same_as_name(small):
 def test_diffrax_adjoint_object_is_the_one_used(small):
     """``fit``'s ``adjoint`` takes a ``diffrax.AbstractAdjoint`` and its solve uses that very
     object: ``diffrax.ForwardMode()`` (no reverse mode, which no name selects) makes the
-    reverse-mode gradient fail where the default adjoint gives one (tests/test_fit.py checks
+    reverse-mode gradient fail where the default adjoint gives one (tests/fitting/test_fit.py checks
     those gradients against central differences); a bad adjoint is one FitError line. (A
     compiled gradient comparison would take ~15 s here.)"""
     from jaxleaf.fitting.data import _device_targets

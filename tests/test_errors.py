@@ -10,11 +10,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import SRC
 
 import jaxleaf
 from jaxleaf import errors
-
-SRC = Path(__file__).resolve().parents[1] / "src" / "jaxleaf"
 
 #: ``{class: (its module before issue #18, its builtin base)}``.
 OLD_HOMES = {

@@ -7,9 +7,8 @@ import inside a function (deferred on purpose, see README "Source layout") or un
 """
 
 import ast
-from pathlib import Path
 
-SRC = Path(__file__).resolve().parents[1] / "src" / "jaxleaf"
+from helpers import SRC
 
 #: The most lines a module may have ("~500": a docstring-heavy module may go a little over).
 MAX_LINES = 520

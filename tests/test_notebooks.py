@@ -12,16 +12,14 @@ injected at test time checks that the kernel's ``sys.executable`` is this interp
 import json
 import os
 import sys
-from pathlib import Path
 
 import pytest
-from _proc_cache import CACHE_DIR
+from helpers import CACHE_DIR, NOTEBOOKS
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 pytest.importorskip("ipykernel")
 
-NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 #: notebook -> the pictures it must show at least
 NAMES = {"quickstart.ipynb": 2, "write_a_model.ipynb": 2, "screen_margin.ipynb": 1}
 KERNEL = "jaxleaf-test"

@@ -4,15 +4,14 @@ known, and the leaf file it gives VirtualLeaf (a valid LeafML with the variant's
 import gzip
 import importlib.util
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO
 
 import jaxleaf
 from jaxleaf import hex_tissue
 
-REPO = Path(__file__).resolve().parents[1]
 LEAF = REPO / "configs" / "leaves" / "auxin_growth.xml.gz"
 
 

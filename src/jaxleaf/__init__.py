@@ -26,7 +26,8 @@ Public surface (everything else is private and may change; ``jaxleaf.__all__`` l
 - chemistry: :class:`Chemistry`, ``integrate``, ``solve_chemistry`` (``solver``: a name or a
   ``diffrax.AbstractSolver``), ``models`` (``MODELS``, ``get_model``; model-writing helpers in
   :mod:`jaxleaf.models`);
-- screening: ``screen``, ``load_screen``, :class:`BatchSimulation`, ``integrate_batch``,
+- screening: ``screen``, ``load_screen``, :class:`BatchSimulation` (its members' records:
+  :class:`BatchStepRecord`), ``integrate_batch``,
   ``use_host_devices``;
 - fitting: ``fit``, ``fit_batch`` (``adjoint``: a name or a ``diffrax.AbstractAdjoint``),
   ``record_history``, :class:`FitResult`, ``read_data``, ``synthetic_columns``,
@@ -55,6 +56,7 @@ from .io.leafml import read_leafml as read_leafml, write_leafml as write_leafml
 from .io.convert import ConvertError as ConvertError, convert as convert
 from .mechanics.metropolis import relax as relax
 from .mechanics.records import StepRecord as StepRecord
+from .mechanics.records import BatchStepRecord as BatchStepRecord
 from .precision import enable_x64 as enable_x64
 from .errors import ChemistryError as ChemistryError, FitError as FitError
 from .errors import JaxleafError as JaxleafError, ScreenError as ScreenError

@@ -83,6 +83,7 @@ from .batch_members import (
 from .energy import Hamiltonian
 from .export_cache import batch_call
 from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
+from .records import BatchStepRecord
 from .simulate import loop_args
 
 
@@ -101,7 +102,8 @@ class BatchSimulation:
 
     Attributes:
         sims: the members (``sims[m].tissue`` is member ``m``'s tissue).
-        status: a :class:`MemberStatus` per member. records: per-member step records.
+        status: a :class:`MemberStatus` per member. records: per-member step records
+            (:class:`~jaxleaf.mechanics.records.BatchStepRecord`).
         capacity: the shared capacity.
     """
 
@@ -292,9 +294,10 @@ class BatchSimulation:
                     self.capacity = self.capacity.grow(new_state.capacity)
                     regrow = True
                 changed_rows[j] = new_state
+            recs = [BatchStepRecord.from_dict(r) for r in recs]
             self.records[m].extend(recs)
             self.status[m].steps = int(self.sims[m].tissue.step)
-            out[m] = rec
+            out[m] = recs[-1]
         # step and time of every row (a repacked row carries them already)
         tt = np.array([self.sims[m].tissue.time for m in slots], np.dtype(self.dtype))
         st_ = np.array([self.sims[m].tissue.step for m in slots], np.int32)

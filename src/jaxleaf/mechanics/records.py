@@ -12,6 +12,37 @@ from __future__ import annotations
 from typing import NamedTuple
 
 
+def _getitem(self, key):
+    """``rec["cells"]`` as ``rec.cells`` (the dict records' keys); an int or slice indexes the
+    tuple as usual."""
+    if isinstance(key, str):
+        if key not in self._fields:
+            raise KeyError(key)
+        return getattr(self, key)
+    return tuple.__getitem__(self, key)
+
+
+def _as_dict(self) -> dict:
+    """``{field: value}`` in field order, without the fields that are ``None`` (no ODE counts
+    without chemistry), e.g. a row of ``summary.csv``."""
+    return {k: v for k, v in zip(self._fields, self) if v is not None}
+
+
+def _from_dict(cls, d: dict):
+    """The record of a step assembled as a dict (the engine fills a step's entries as its
+    stages run); raises ``KeyError`` naming a missing field and ``TypeError`` for a key that is
+    not a field, so nothing is dropped silently."""
+    unknown = set(d) - set(cls._fields)
+    if unknown:
+        raise TypeError(f"step record: unknown entries {sorted(unknown)}; fields: "
+                        f"{', '.join(cls._fields)}")
+    missing = [k for k in cls._fields if k not in d and k not in cls._field_defaults]
+    if missing:
+        raise KeyError(f"step record: missing {', '.join(missing)}")
+    return cls(**d)
+
+
+
 class StepRecord(NamedTuple):
     """One growth step.
 
@@ -48,33 +79,37 @@ class StepRecord(NamedTuple):
     ode_steps: int | None = None
     ode_rejected: int | None = None
 
-    def __getitem__(self, key):
-        """``rec["cells"]`` as ``rec.cells`` (the dict records' keys); an int or slice indexes
-        the tuple as usual."""
-        if isinstance(key, str):
-            if key not in self._fields:
-                raise KeyError(key)
-            return getattr(self, key)
-        return tuple.__getitem__(self, key)
-
-    def as_dict(self) -> dict:
-        """``{field: value}`` in field order, without the fields that are ``None`` (no ODE
-        counts without chemistry), e.g. a row of ``summary.csv``."""
-        return {k: v for k, v in zip(self._fields, self) if v is not None}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> StepRecord:
-        """The record of a step assembled as a dict (the engine fills a step's entries as its
-        stages run); raises ``KeyError`` naming a missing field and ``TypeError`` for a key
-        that is not a field, so nothing is dropped silently."""
-        unknown = set(d) - set(cls._fields)
-        if unknown:
-            raise TypeError(f"step record: unknown entries {sorted(unknown)}; fields: "
-                            f"{', '.join(cls._fields)}")
-        missing = [k for k in cls._fields if k not in d and k not in cls._field_defaults]
-        if missing:
-            raise KeyError(f"step record: missing {', '.join(missing)}")
-        return cls(**d)
+    __getitem__ = _getitem
+    as_dict = _as_dict
+    from_dict = classmethod(_from_dict)
 
 
-__all__ = ["StepRecord"]
+class BatchStepRecord(NamedTuple):
+    """One growth step of one member of a :class:`jaxleaf.BatchSimulation`
+    (``batch.records[m]``): :class:`StepRecord`'s fields that a batch records, same units.
+
+    A batch measures no energy and no per-member wall time. ``sweeps``, ``proposals``,
+    ``accept_rate`` and ``hit_cap`` are the relaxation's when the batch relaxes (every step);
+    without mechanics only a call's first step carries them (0), the others ``None``.
+    ``ode_steps`` and ``ode_rejected`` are the chemistry solve's, on the last step of a call
+    (``None`` otherwise and without chemistry).
+    """
+
+    step: int
+    time: float
+    cells: int
+    nodes: int
+    divisions: int
+    sweeps: int | None = None
+    proposals: int | None = None
+    accept_rate: float | None = None
+    hit_cap: bool | None = None
+    ode_steps: int | None = None
+    ode_rejected: int | None = None
+
+    __getitem__ = _getitem
+    as_dict = _as_dict
+    from_dict = classmethod(_from_dict)
+
+
+__all__ = ["StepRecord", "BatchStepRecord"]

@@ -188,7 +188,7 @@ class AbstractModel(eqx.Module):
     (:data:`HOOKS`) are declared here with documented defaults ("nothing happens"), so the
     engine calls them on every model without ``hasattr`` tests; a model implements each hook it
     needs at most once along its bases (shared rules are functions, e.g. :mod:`._pin`'s), and
-    any other method is never overridden (tests/test_model_pattern.py checks all of this).
+    any other method is never overridden (tests/models/test_model_pattern.py checks all of this).
     """
 
     cell_chemicals: ClassVar[tuple[str, ...]] = ()

@@ -85,7 +85,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..mechanics.growth import Housekeeping
-from ._base import AbstractModel, param, set_chemicals
+from ._base import AbstractModel, param, set_chemicals, switch
 
 #: the fungus, ``c->CellType()==2``
 FUNGUS = 2
@@ -123,7 +123,7 @@ class Infection(AbstractModel):
     level_cap: jnp.ndarray = param(1.2)
     infection_threshold: jnp.ndarray = param(0.1)
     #: 1: VirtualLeaf's boundary polygon drains margin cells; 0: no-flux outside
-    outside_sink: jnp.ndarray = param(0.0)
+    outside_sink: int = switch(0)
     #: the boundary polygon's area (pathogen_infection.xml's 114163; constant in VirtualLeaf)
     boundary_area: jnp.ndarray = param(114163.0)
 

@@ -18,7 +18,7 @@ remains: jaxleaf solves a step's chemistry before housekeeping and divisions, Vi
 The plugin adds fluxes to the cell values without dividing by area: use it with
 ``convention = "virtualleaf"``: in the physical convention (flux / area) its diffusion and sink
 are 240-280x slower on VirtualLeaf's 16-cell start (cell areas 243-283) and A stays in the seed
-cell (tests/test_models.py).
+cell (tests/models/test_models.py).
 
 Growth (``CellHouseKeeping``): while the tissue has fewer than ``constituous_expansion_limit``
 cells (0: always) every cell's target area grows by ``cell_expansion_rate``; then cells with
@@ -33,7 +33,7 @@ reads them with ``chemistry.initial_conditions = false``): Y = 0, A = 0, H = 7e-
 every cell but one margin cell with Y = 1, whose ``rho0 Y`` is the only lasting source of A
 (A = 0 is otherwise stable). :meth:`Meinhardt.initial_conditions` is jaxleaf's own start for
 generated tissues: the homogeneous steady state without Y, ``initval``, perturbed by
-``perturbation``; it has no Y seed and its A decays to 0 (tests/test_models.py).
+``perturbation``; it has no Y seed and its A decays to 0 (tests/models/test_models.py).
 
 ``A^2 S / H`` is divided as written: a live cell with ``H = 0`` is an error of the solve
 (:class:`jaxleaf.chemistry.solver.ChemistryError` naming the step and the cell), never a zero rate.

@@ -35,7 +35,7 @@ Defaults are the parameters of Tutorial 5's leaf file ``tutorial5_init.xml``: ``
 ``k1`` 1, ``k2`` 0.3, ``r`` 1, ``kr`` 1, ``km`` 1, ``ka`` 1, ``transport`` 0.36,
 ``leaf_tip_source`` 0.001, ``aux_breakdown`` 0.005, ``initval`` (0, 1), ``cell_expansion_rate``
 10, ``rel_cell_div_threshold`` 2 (and ``rd_dt`` 10 for the Chemistry). The right-hand side is
-tested against these equations evaluated by hand on a 4-cell tissue (tests/test_models.py).
+tested against these equations evaluated by hand on a 4-cell tissue (tests/models/test_models.py).
 """
 
 from __future__ import annotations

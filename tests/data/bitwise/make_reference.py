@@ -1,4 +1,4 @@
-"""Write the bit-for-bit reference states of tests/test_bitwise.py (issue #18).
+"""Write the bit-for-bit reference states of tests/mechanics/test_bitwise.py (issue #18).
 
 The files ``fig2a.npz`` and ``fig4.npz`` beside this script were produced by running it at
 commit c1a8e3e (main, before the scene/runner/chemistry modules were split), on CPU, float64::

@@ -3,6 +3,7 @@ import os
 
 import numpy as np
 import pytest
+from helpers import DATA as TEST_DATA
 
 from jaxleaf.io.snapshot import (
     RUN_FIELDS,
@@ -150,7 +151,7 @@ def test_tampered_rings_detected(tmp_path):
         read_snapshot(tmp_path / "bad.npz")
 
 
-DATA = os.path.join(os.path.dirname(__file__), "data")
+DATA = str(TEST_DATA)
 
 
 def test_wall_breaks_round_trip(tmp_path):

@@ -9,6 +9,7 @@ import warnings
 import xml.etree.ElementTree as ET
 
 import pytest
+from helpers import DATA
 
 from jaxleaf.io.leafml import (
     LeafMLError,
@@ -113,9 +114,8 @@ def test_virtualleaf_output_after_sliding_reads():
     counterpart: they are left out, every other wall of the file is one jaxleaf wall with the
     file's end nodes."""
     import gzip
-    from pathlib import Path
 
-    f = Path(__file__).parent / "data" / "virtualleaf2021_output" / "vl_sliding_seed2_64.xml.gz"
+    f = DATA / "virtualleaf2021_output" / "vl_sliding_seed2_64.xml.gz"
     root = ET.fromstring(gzip.decompress(f.read_bytes()))
     walls = [tuple(int(w.get(a)) for a in ("index", "c1", "c2", "n1", "n2"))
              for w in root.find("walls").findall("wall")]

@@ -7,6 +7,7 @@ refuses it (the equilibrium solver, shape fits, scenes without ``wall_elements``
 import jax
 import numpy as np
 import pytest
+from helpers import CONFIGS
 
 import jaxleaf as jl
 from jaxleaf.mechanics.geometry import cell_sums, reference_points
@@ -195,12 +196,11 @@ def test_scene_key(tmp_path):
 def test_shape_fit_refuses_the_corner_rule():
     """A shape fit polishes tissues to the energy minimum: with the per-corner rule there is
     none, so setting it up fails with one line naming the key (the CLI exits 2 on it)."""
-    from pathlib import Path
 
     from jaxleaf.errors import FitError
     from jaxleaf.fitting.config import _shape_inputs, load_fit
 
-    cfg = load_fit(Path(__file__).resolve().parents[1] / "configs" / "fit_shape.toml",
+    cfg = load_fit(CONFIGS / "fit_shape.toml",
                    sets=['effects.enabled=["area", "wall_elements"]',
                          'mechanics.element_rule="virtualleaf_corner"'])
     with pytest.raises(FitError, match="element_rule.*no energy to minimise"):

@@ -5,11 +5,11 @@ VirtualLeaf's own lateralRoot.xml (configs/lateral_root.toml, configs/cell_types
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import CONFIGS
 
 from jaxleaf import MechParams, grid, pack
 from jaxleaf.chemistry.solver import Chemistry
@@ -19,8 +19,6 @@ from jaxleaf.models import CellTypes, LateralRoot, get_model
 from jaxleaf.models._base import set_chemicals
 from jaxleaf.models.cell_types import CELL_TYPE_RGB, cell_type_colours, cell_type_rgb
 from jaxleaf.models.lateral_root import _centroid, lateral_root_colour
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def _load(name, sets=()):

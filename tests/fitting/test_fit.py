@@ -4,12 +4,12 @@ rates, padding, growth-history replay, data matching, one-line errors, the noteb
 float64 throughout. Compiles are shared through module-scoped problems of equal shapes.
 """
 
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import REPO
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, Simulation, TopologyOptions, grid, hex_tissue, pack
@@ -33,7 +33,6 @@ from jaxleaf.fitting.problem import _value_and_grad
 from jaxleaf.mechanics.growth import ConstantGrowth
 from jaxleaf.models import AuxinGrowth, Morphogen
 
-REPO = Path(__file__).resolve().parents[1]
 TIMES = [10.0, 30.0, 80.0]
 
 

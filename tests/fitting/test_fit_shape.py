@@ -6,17 +6,15 @@ import csv
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
-from _proc_cache import live_ctrl_c
+from helpers import REPO, live_ctrl_c
 
 import jaxleaf as jl
 from jaxleaf.fitting import FitError, fit_shape, read_shape_data, synthetic_shape_columns
 
-REPO = Path(__file__).resolve().parents[1]
 _CODE = "import sys; from jaxleaf.cli.main import main; sys.exit(main(sys.argv[1:]))"
 
 

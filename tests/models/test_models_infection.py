@@ -7,11 +7,11 @@ from __future__ import annotations
 
 import math
 import warnings
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import CONFIGS
 
 from jaxleaf import Simulation, grid, pack
 from jaxleaf.chemistry.solver import Chemistry, rates
@@ -19,8 +19,6 @@ from jaxleaf.mechanics.batch import BatchSimulation
 from jaxleaf.models import Infection, get_model
 from jaxleaf.models._base import has_host_housekeeping
 from jaxleaf.models.infection import FUNGUS, VETO
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def _load(sets=()):
@@ -85,7 +83,7 @@ def test_infection_derivatives_are_the_plugins():
     t = _tissue(3, 2, fungus=1)
     t.pos[:, 0] *= np.where(t.pos[:, 0] > 50, 1.6, 1.0)  # cells of three widths
     t.chem[:, 0] = [0.3, 5.0, 0.02, 0.0, 1.1, 0.6]
-    m = Infection(outside_sink=1.0)
+    m = Infection(outside_sink=1)
     for stiff, nan_cells in [({c: s for c, s in enumerate([3.0, 3.0, 2.4, 1.8, 2.9, 3.0])}, (4,)),
                              ({c: 3.0 for c in range(6)}, tuple(range(6)))]:
         s_el = np.array([stiff[c] for c in t.topology.he_cell])
@@ -223,7 +221,7 @@ def test_infection_scene_is_the_plugins_file():
     assert t.base_area == 1000.0
     assert "wall_elements" in s.data["effects"]["enabled"]
     m = s.chemistry().model
-    assert float(m.outside_sink) == 1.0 and float(m.boundary_area) == 114163.0
+    assert m.outside_sink == 1 and float(m.boundary_area) == 114163.0
 
 
 @pytest.mark.slow  # ~1-2 min: the scene's first relaxation compiles

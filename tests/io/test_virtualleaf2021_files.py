@@ -10,11 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import DATA as TEST_DATA
 
 from jaxleaf.io.leafml import LeafMLError, read_leafml, write_leafml
 from jaxleaf.tissue.tissue import junction_nodes
 
-DATA = Path(__file__).parent / "data" / "virtualleaf2021"
+DATA = TEST_DATA / "virtualleaf2021"
 FILES = sorted(DATA.glob("*.xml.gz"))
 
 #: Files jaxleaf refuses, with the line it gives (the reasons are in the README there).

@@ -9,12 +9,12 @@ regenerate them and say so.
 """
 
 import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import DATA as TEST_DATA
 
-DATA = Path(__file__).resolve().parent / "data" / "bitwise"
+DATA = TEST_DATA / "bitwise"
 
 
 def _make_reference():

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO
 
 from jaxleaf import load_scene, read_snapshot, run
 from jaxleaf.cli.main import main as cli_main
@@ -20,7 +21,6 @@ from jaxleaf.models._base import margin_cells
 from jaxleaf.scene.scene import SceneError
 from jaxleaf.tissue.tissue import WALL_SOURCE
 
-REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 #: scene -> (model, colour chemical, wall chemical, small overrides for a fast run)
 SCENES = {
@@ -279,7 +279,7 @@ def test_fig5_late_phase_over_seeds_as_in_virtualleaf():
     shipped scene must show it for at least 2 of seeds 1-3 (to 150 cells, a frame every 5 steps,
     the same statistics; measured at 4c10403: seeds 2 and 3, and 4 of seeds 1-5). A single
     seed is no test of it in either engine (jaxleaf's seed 1 drains late, see
-    tests/test_models.py)."""
+    tests/models/test_models.py)."""
     vl_fig5 = _vl_fig5()
     with open(VL_FIG5) as f:
         vl = [r for r in map(json.loads, f) if r["engine"] == "VirtualLeaf2021"

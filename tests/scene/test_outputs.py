@@ -19,12 +19,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _proc_cache import process_env
+from helpers import REPO, process_env
 
 from jaxleaf.io.snapshot import read_snapshot
 from jaxleaf.scene.runner import list_frames
 
-REPO = Path(__file__).resolve().parents[1]
 LEAF = REPO / "configs" / "leaves" / "auxin_growth.xml.gz"  # 4 cells, 2 chemicals, 2 transporters
 
 #: Tutorial 1B growth from VirtualLeaf's 4-cell auxin_growth leaf: mechanics only, but the leaf's

@@ -7,11 +7,11 @@ float32 runs of the Fig. 2 and Fig. 5 scenes, a seeded fuzz of random moves, div
 insertions; long growth to 2000+ cells and the bigger fuzz in the slow tier.
 """
 
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from helpers import REPO
 
 import jaxleaf as jl
 from jaxleaf import MechParams, pack, relax, unpack_into
@@ -22,7 +22,6 @@ from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation, TopologyOpt
 from jaxleaf.mechanics.topology import divide_cell, split_element, yield_walls
 from jaxleaf.models import AuxinGrowth, Morphogen, Venation
 
-REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 L_T = 3.09017
 HAM = jl.Hamiltonian.from_names(("area", "wall_springs"))

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import CONFIGS
 
 import jaxleaf
 from jaxleaf.models import MODELS, AbstractModel, AuxinGrowth, PinModel, Venation, param, switch
@@ -139,7 +140,8 @@ def test_switches_are_static_fields_not_leaves():
     switched = {n: switch_fields(c) for n, c in MODELS.items() if switch_fields(c)}
     assert switched == {"auxin_growth": {"division_reset": (0, 1, 2)},
                         "venation": {"reset_membrane_pin": (0, 1), "outside_sink": (0, 1)},
-                        "tutorial3": {"outside_sink": (0, 1)}}
+                        "tutorial3": {"outside_sink": (0, 1)},
+                        "infection": {"outside_sink": (0, 1)}}
     for name, sw in switched.items():
         cls = MODELS[name]
         m = cls()
@@ -188,11 +190,10 @@ def test_switch_helper_rejects_a_bad_allowed_value_at_build_time():
 
 
 def test_a_scene_with_a_bad_switch_value_is_refused_naming_the_key(tmp_path):
-    from pathlib import Path
 
     from jaxleaf.errors import SceneError
 
-    cfg = Path(__file__).resolve().parents[1] / "configs"
+    cfg = CONFIGS
     text = (cfg / "fig5_auxin_growth.toml").read_text()
     assert "\ndivision_reset = 2.0" in text
     text = text.replace("\ndivision_reset = 2.0", "\ndivision_reset = 1.5")

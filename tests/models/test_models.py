@@ -1,10 +1,10 @@
 """The shipped models (jaxleaf.models): each reproduces its figure's mechanism on a small tissue."""
 
-from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import CONFIGS, SHARED
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
@@ -196,7 +196,7 @@ def test_venation_defaults_are_tutorial5_and_make_no_pin():
         got = getattr(m, Venation.param_aliases.get(k, k))
         got = got[0] if k == "D" else got
         np.testing.assert_array_equal(np.asarray(got), np.asarray(v), err_msg=k)
-    f = Path(__file__).parents[2] / "shared" / "virtualleaf-leaves" / "tutorial5_init.xml"
+    f = SHARED / "virtualleaf-leaves" / "tutorial5_init.xml"
     if f.is_file():
         _, par = jaxleaf.read_leafml(f, with_params=True)
         for k, v in TUTORIAL5.items():
@@ -249,7 +249,7 @@ def test_venation_pin_faces_the_neighbour_with_most_auxin():
     membrane on the wall to its neighbour with the most auxin, and every membrane holds the
     quasi-steady amount of Tutorial 5's PINflux for its neighbour's auxin. This checks the
     polarisation rule, not a venation channel: on this patch auxin falls off smoothly from the
-    tip (Fig. 4 itself: tests/test_scenes_chemistry.py)."""
+    tip (Fig. 4 itself: tests/scene/test_scenes_chemistry.py)."""
     t = hex_tissue(5, 7, radius=10.0)
     m = Venation(D=(0.1, 0.0), leaf_tip_source=0.01, aux_breakdown=1e-4)
     chem = Chemistry(m, rd_dt=1000.0)
@@ -398,7 +398,7 @@ def test_leaf_venation_sink_walls_draw_pin_and_drain_auxin():
 
 
 # ---------------------------------------------------------------------- auxin growth (Fig. 5)
-FIG5_LEAF = Path(__file__).resolve().parents[1] / "configs" / "leaves" / "auxin_growth.xml.gz"
+FIG5_LEAF = CONFIGS / "leaves" / "auxin_growth.xml.gz"
 #: the Fig. 5 model as in configs/fig5_auxin_growth.toml (VirtualLeaf's AuxinGrowth parameters,
 #: VirtualLeaf convention; leaf_tip_source raised, auxin shared at division)
 FIG5_MODEL = {"leaf_tip_source": 5e-4, "transport": 0.36, "D": [1e-6, 0.0],
@@ -514,7 +514,7 @@ def test_auxin_growth_early_central_maximum_and_auxin_driven_growth():
     """Fig. 5, the small cluster (seed 1): auxin accumulates in its centre (the inner cells hold
     more than 1.5x their share; measured 1.58) and cells grow where auxin is. Which cell holds
     the single maximum, and how strong the central phase is, depend on the seed: the shipped
-    scene over five seeds is tests/test_scenes_chemistry.py's slow test."""
+    scene over five seeds is tests/scene/test_scenes_chemistry.py's slow test."""
     hist, t = _fig5_history(40)
     # every margin wall, also those made by divisions, is a source wall
     assert all(t.wall_type.get(k) == WALL_SOURCE for k in t.topology.wall_keys if k[1] == -1)
@@ -535,7 +535,7 @@ def test_auxin_growth_later_maxima_at_the_perimeter():
     has moved to the outer half, and growth follows auxin (clones with more auxin grow more).
     VirtualLeaf's own runs with these settings (benchmarks/results/vl_fig5.jsonl) all end with
     the maximum in the outer half and 4-5 cells deep. How early the centre drains depends on the
-    seed, in VirtualLeaf too: tests/test_scenes_chemistry.py checks the late phase over seeds
+    seed, in VirtualLeaf too: tests/scene/test_scenes_chemistry.py checks the late phase over seeds
     against VirtualLeaf's runs (here, seed 1 keeps its maximum in the centre until ~110 cells
     and its inner cells still hold 0.8x their share at 150)."""
     hist, t = _fig5_history(150)
@@ -645,7 +645,7 @@ def _meinhardt_file_course(convention, t_end=1000.0, dt=10.0, homogeneous=False)
     from jaxleaf.chemistry.solver import integrate
     from jaxleaf.io.leafml import name_chemicals, read_leafml
 
-    t = read_leafml(Path(__file__).resolve().parents[1] / "configs" / "leaves"
+    t = read_leafml(CONFIGS / "leaves"
                     / "meinhardt_init.xml.gz")
     m = Meinhardt()
     if homogeneous:
@@ -742,7 +742,7 @@ def test_meinhardt_scene_grows_a_branching_vessel_network():
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # VirtualLeaf parameters of the leaf file
-        scene = jaxleaf.load_scene(Path(__file__).resolve().parents[1] / "configs"
+        scene = jaxleaf.load_scene(CONFIGS
                                    / "meinhardt.toml")
     t = jaxleaf.run(scene, out=None, progress=False).tissue
     assert t.time == 16500.0 and 300 <= t.n_cells <= 800

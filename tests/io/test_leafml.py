@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import CONFIGS, SHARED
 
 from jaxleaf.io.leafml import LeafMLError, map_parameters, read_leafml, write_leafml
 from jaxleaf.io.snapshot import tissue_diff
@@ -13,11 +14,8 @@ from jaxleaf.tissue.tissue import WALL_SINK, WALL_SOURCE, Tissue
 
 
 def _shared() -> Path | None:
-    here = Path(__file__).resolve()
-    for p in (here.parents[2] / "shared", here.parents[1].parent / "shared"):
-        if (p / "virtualleaf-leaves").is_dir():
-            return p / "virtualleaf-leaves"
-    return None
+    p = SHARED / "virtualleaf-leaves"
+    return p if p.is_dir() else None
 
 
 LEAVES = _shared()
@@ -243,7 +241,7 @@ def test_name_chemicals_reads_the_files_values_in_the_models_order():
     stores one per chemical on every wall); non-zero ones, or other counts, are errors."""
     from jaxleaf.io.leafml import name_chemicals
 
-    src = Path(__file__).resolve().parents[1] / "configs" / "leaves" / "meinhardt_init.xml.gz"
+    src = CONFIGS / "leaves" / "meinhardt_init.xml.gz"
     t = read_leafml(src)
     assert t.chem_names == ("c0", "c1", "c2", "c3") and t.wall_chem_names == ("tr0", "tr1",
                                                                                 "tr2", "tr3")

@@ -9,13 +9,12 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from _proc_cache import live_ctrl_c, process_env
+from helpers import REPO, live_ctrl_c, process_env
 
 from jaxleaf.cli import main as _cli
 from jaxleaf.scene.runner import Progress, run
 from jaxleaf.scene.scene import SceneError, load_scene
 
-REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "configs" / "demo.toml"
 #: A tiny, fast scene: 2x2 grid of big cells that divide within a few steps.
 TINY = """\

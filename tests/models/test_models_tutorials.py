@@ -5,13 +5,13 @@ against their C++ rules written out by hand, and their scenes on the plugins' ow
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import CONFIGS
 
 from jaxleaf import grid, pack
 from jaxleaf.chemistry.solver import rates
@@ -30,8 +30,6 @@ from jaxleaf.models._base import margin_cells, set_chemicals
 from jaxleaf.models.my_model import BUBBLE, bubble_cell, bubble_hue, next_bubble
 from jaxleaf.models.tutorial3 import tutorial3_grey
 from jaxleaf.models.tutorials import tutorial1c_stiffness, tutorial1d_colour
-
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def _load(name, sets=()):

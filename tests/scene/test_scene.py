@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO
 
 from jaxleaf.scene.scene import (
     DEFAULT_EFFECTS,
@@ -20,7 +21,6 @@ from jaxleaf.scene.scene import (
     parse_value,
 )
 
-REPO = Path(__file__).resolve().parents[1]
 CONFIGS = REPO / "configs"
 
 
@@ -452,7 +452,7 @@ def test_leafml_parsed_once_per_file_version(tmp_path):
 
     from jaxleaf.scene import scene as _scene
 
-    root = Path(__file__).parent.parent / "configs" / "leaves" / "tutorial3_init.xml.gz"
+    root = CONFIGS / "leaves" / "tutorial3_init.xml.gz"
     leaf = tmp_path / "leaf.xml"
     leaf.write_bytes(gzip.decompress(root.read_bytes()))
     (tmp_path / "s.toml").write_text('[tissue]\nleafml = "leaf.xml"\n'

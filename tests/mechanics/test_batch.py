@@ -176,7 +176,7 @@ import jax
 import jaxleaf
 jaxleaf.enable_x64()
 from jaxleaf.mechanics.batch import BatchSimulation, integrate_batch
-sys.path.insert(0, sys.argv[1])
+sys.path[:0] = [sys.argv[1], sys.argv[2]]  # the test file's folder and tests/ (helpers)
 from test_batch import CAP, GROW, chem_members, scene
 
 assert len(jax.devices()) == 2, jax.devices()
@@ -226,7 +226,8 @@ def test_batch_sharded_over_two_devices_equals_one_device(tmp_path):
     script.write_text(_SHARDED)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, str(script), str(Path(__file__).parent)], env=env,
+    r = subprocess.run([sys.executable, str(script), str(Path(__file__).parent),
+                        str(Path(__file__).parents[1])], env=env,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
@@ -245,3 +246,20 @@ def test_batch_sharded_over_two_devices_equals_one_device(tmp_path):
         assert sh["ok"] == one["ok"] == [True, True, False]  # padding dropped, failure kept
         assert sh["steps"] == one["steps"]
         np.testing.assert_array_equal(np.array(sh["chem"])[:2], np.array(one["chem"])[:2])
+
+
+def test_batch_records_are_typed_and_refuse_unknown_entries():
+    """A batch member's step records are :class:`BatchStepRecord` s (typed, read by name as the
+    dict records were); a record assembled with an entry that is no field is refused, so
+    nothing is dropped silently."""
+    from jaxleaf.mechanics.records import BatchStepRecord
+
+    rec = BatchStepRecord.from_dict(dict(step=3, time=3.0, cells=2, nodes=9, divisions=1,
+                                         sweeps=4, proposals=40, accept_rate=0.5, hit_cap=False))
+    assert rec["cells"] == rec.cells == 2 and rec.ode_steps is None
+    assert "ode_steps" not in rec.as_dict() and rec.as_dict()["sweeps"] == 4
+    with pytest.raises(TypeError, match="energy"):
+        BatchStepRecord.from_dict(dict(step=1, time=1.0, cells=1, nodes=4, divisions=0,
+                                       energy=0.0))
+    with pytest.raises(KeyError, match="nodes"):
+        BatchStepRecord.from_dict(dict(step=1, time=1.0, cells=1, divisions=0))

@@ -12,18 +12,15 @@ import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-from _proc_cache import live_ctrl_c, process_env
+from helpers import REPO, live_ctrl_c, process_env
 
 from jaxleaf.cli import main as _cli
 from jaxleaf.io.snapshot import read_snapshot, write_snapshot
 from jaxleaf.scene.runner import ResumeError, list_frames, render_outputs, resume, run
 from jaxleaf.scene.scene import load_scene
-
-REPO = Path(__file__).resolve().parents[1]
 
 #: Tutorial 1B from one cell: slow enough to be killed mid-run (at least 200 sweeps a step: the
 #: device loop runs the 48 steps of the plain scene in ~0.2 s, too fast for a signal sent after

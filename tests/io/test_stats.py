@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers import REPO
 
 from jaxleaf.io.stats import convex_hull, format_stats, neighbour_counts, stats
 from jaxleaf.tissue.construct import grid, hex_tissue, one_cell, rectangle
@@ -110,7 +111,7 @@ def test_format_stats_lines():
 
 # ----------------------------------------------------------------------------- Fig. 2 (slow)
 
-CONFIGS = __import__("pathlib").Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = REPO / "configs"
 
 
 def _grow(name, cells=200, seed=1):

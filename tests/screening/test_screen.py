@@ -8,12 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _proc_cache import live_ctrl_c
+from helpers import REPO, live_ctrl_c
 
 from jaxleaf.screening.run import screen
 from jaxleaf.screening.spec import ScreenError, load_screen
-
-REPO = Path(__file__).resolve().parents[1]
 
 SCENE = """
 [tissue]

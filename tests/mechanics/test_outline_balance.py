@@ -13,24 +13,22 @@ proposes or where it goes. With ``4 dmax`` in a state, the same holds in every s
 step away, so the forward and reverse moves see the same kernel: detailed balance is exact.
 
 These tests measure that distance in the states the sampler visits, in the setting of
-tests/test_mechanics.py's checkerboard-vs-sequential test and in the shipped scenes' settings
-(Fig. 2: T 1, step 0.4; Meinhardt: T 10, step 1) on grown tissues: it stays far above
+tests/mechanics/test_mechanics.py's checkerboard-vs-sequential test and in the shipped scenes'
+settings (Fig. 2: T 1, step 0.4; Meinhardt: T 10, step 1) on grown tissues: it stays far above
 ``4 dmax``, so the proposal-dependent rejection never changes an outcome there and the bias is
 zero, below any statistical resolution. The measure itself is checked on a case where it must
 fire.
 """
 
-from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from helpers import REPO
 
 import jaxleaf as jl
 from jaxleaf import pack, read_snapshot
 from jaxleaf.mechanics.energy import MechParams
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _seg_dist(a, b, c, d):
@@ -159,8 +157,8 @@ def test_gap_measure_sees_two_close_same_coloured_margin_nodes():
 
 @pytest.mark.parametrize("seeds", [5, pytest.param(40, marks=pytest.mark.slow)])
 def test_checkerboard_test_setting_proposal_dependent_rejection_never_fires(seeds):
-    """tests/test_mechanics.py's checkerboard-vs-sequential setting (2x2 cells of 6, sub 2,
-    T 20, lambda_length 1, step 0.5; 16 margin nodes, 640 margin proposals per 40-sweep run):
+    """tests/mechanics/test_mechanics.py's checkerboard-vs-sequential setting (2x2 cells of 6,
+    sub 2, T 20, lambda_length 1, step 0.5; 16 margin nodes, 640 margin proposals per 40-sweep run):
     the tissue is floppy enough that some colour steps (under 1 %, 4 runs measured) start
     with two same-coloured margin nodes within 2 dmax, but the proposal-dependent rejection
     never fires: not in 3,200 margin proposals (default tier), nor in 25,600 (slow tier: 95 %

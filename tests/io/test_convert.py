@@ -7,15 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import REPO, SHARED
 
 from jaxleaf import read_leafml, read_snapshot
 from jaxleaf.cli import main as _cli
 from jaxleaf.io.convert import main
 from jaxleaf.io.snapshot import tissue_diff
 
-REPO = Path(__file__).resolve().parents[1]
 SHIPPED = sorted((REPO / "configs" / "leaves").glob("*.xml.gz"))
-SHARED_LEAVES = Path(__file__).resolve().parents[2] / "shared" / "virtualleaf-leaves"
+SHARED_LEAVES = SHARED / "virtualleaf-leaves"
 needs_shared = pytest.mark.skipif(
     not SHARED_LEAVES.is_dir(), reason=f"{SHARED_LEAVES} not found (VirtualLeaf's leaf files "
     "are not beside this checkout)")

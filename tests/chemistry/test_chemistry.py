@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import CONFIGS, REPO
 
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
@@ -104,11 +105,10 @@ def test_conservation_from_a_leafml_file():
     """A tissue read from VirtualLeaf's LeafML file (auxin_growth.xml: 4 cells, its stored auxin
     concentrations as the one chemical of a closed diffusion model) grown through divisions:
     the amount of the file's state, at the file's geometry, is conserved from step 0."""
-    from pathlib import Path
 
     from jaxleaf import read_leafml
 
-    t = read_leafml(Path(__file__).parents[1] / "configs" / "leaves" / "auxin_growth.xml.gz")
+    t = read_leafml(REPO / "configs" / "leaves" / "auxin_growth.xml.gz")
     c0 = t.chem[:, :1].copy()
     chem = Chemistry(Diffusion(D=(0.05,)), rd_dt=5.0)
     chem.initial_conditions(t)  # names the chemical "c", walls empty
@@ -392,9 +392,8 @@ def test_growth_loop_chunks_equal_one_solve_meinhardt():
     """The growth loop restarts the solve every ``rd_dt``: 40 chunks of 5 time units must give the
     same state as one solve over 200 (on a static tissue, Meinhardt's nonlinear model from
     VirtualLeaf's file: restarting the solver every rd_dt changes nothing but rounding)."""
-    from pathlib import Path
 
-    scene = Path(__file__).resolve().parents[1] / "configs" / "meinhardt.toml"
+    scene = CONFIGS / "meinhardt.toml"
     out = []
     for rd_dt, steps in ((5.0, 40), (200.0, 1)):
         s = jaxleaf.load_scene(scene, **{"effects.enabled": ["chemistry"], "chemistry.rd_dt": rd_dt,

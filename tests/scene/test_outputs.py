@@ -303,3 +303,28 @@ def test_view_in_headless_chromium_slider_hover_colour(run_dir, commands, tmp_pa
     area = float(re.search(r"\narea +(\S+)", got["hover"]).group(1))
     assert area == pytest.approx(last.areas()[c], rel=1e-5)
     assert got["recolour"]["changed"] is True
+
+
+def test_clean_interrupted_render_restores_pictures_and_removes_the_stage(tmp_path):
+    """A Ctrl-C inside render_outputs may land before its try (the staging directory stays)
+    or between moving the old pictures aside and renaming the new ones in: the cleanup puts the
+    old pictures back and removes the stage, and never follows the stage's frames link."""
+    from jaxleaf.scene.outputs import clean_interrupted_render
+
+    out = tmp_path / "run"
+    (out / "frames").mkdir(parents=True)
+    (out / "frames" / "000000.npz").write_bytes(b"x")
+    old = out / ".pictures-old-123"
+    old.mkdir()
+    (old / "000000.png").write_bytes(b"png")
+    stage = out / ".render-abc"
+    stage.mkdir()
+    (stage / "frames").symlink_to((out / "frames").resolve(), target_is_directory=True)
+    clean_interrupted_render(out)
+    assert (out / "pictures" / "000000.png").read_bytes() == b"png"
+    assert not list(out.glob(".render-*")) and not list(out.glob(".pictures-old-*"))
+    assert (out / "frames" / "000000.npz").is_file()  # the link was removed, not followed
+    # with the new pictures already in place, a leftover old copy is removed
+    (out / ".pictures-old-9").mkdir()
+    clean_interrupted_render(out)
+    assert (out / "pictures" / "000000.png").is_file() and not list(out.glob(".pictures-old-*"))

@@ -268,6 +268,11 @@ def _cmd_render(a) -> int:
     except ValueError as e:
         msg = str(e)
         return _err(msg if msg.startswith(str(d)) else f"{d}: {msg}")
+    except KeyboardInterrupt:  # the old pictures back, no staging directory left behind
+        from ..scene.outputs import clean_interrupted_render
+
+        clean_interrupted_render(d)
+        raise
     growth = [p for p in pngs if p.name == "growth.png" and p.parent == d]
     frames = [p for p in pngs if p not in growth]
     print(f"pictures: {d / 'pictures'} ({len(frames)} PNG)")

@@ -19,7 +19,13 @@ import numpy as np
 
 from ..errors import RenderInterrupted as RenderInterrupted
 from .checkpoint import checkpoint_extra
-from .outputs import SUMMARY_COLUMNS, _Summary, render_outputs, tissue_totals
+from .outputs import (
+    SUMMARY_COLUMNS,
+    _Summary,
+    clean_interrupted_render,
+    render_outputs,
+    tissue_totals,
+)
 from .progress import Progress
 from .scene import Scene
 
@@ -222,6 +228,7 @@ def _drive(scene: Scene, sim, out: Path | None, *, start_step: int, progress: bo
     except KeyboardInterrupt:
         if out is None:
             raise
+        clean_interrupted_render(out)
         raise RenderInterrupted(out, sim.tissue.step, interrupted) from None
     # A resumed run's history: the earlier rows (read back from summary.csv), then this run's.
     rows = [{k: _parse_cell(v) for k, v in r.items()} for r in summary_rows or []] + records

@@ -109,6 +109,23 @@ def _remove_temporaries(out: Path) -> None:
                     p.unlink(missing_ok=True)
 
 
+def clean_interrupted_render(out: Path) -> None:
+    """After a Ctrl-C inside :func:`render_outputs`: put the previous pictures back if the
+    interrupt came between moving them aside and renaming the new ones in, and remove the
+    staging directory (the interrupt may land before its ``try`` is entered or inside the
+    ``rmtree`` of its ``finally``). The frames and summary are never touched."""
+    out = Path(out)
+    pics = out / "pictures"
+    for old in sorted(out.glob(".pictures-old-*")):
+        if not pics.exists() and old.is_dir():
+            old.rename(pics)
+        else:
+            shutil.rmtree(old, ignore_errors=True)
+    for stage in out.glob(".render-*"):
+        if stage.is_dir() and not stage.is_symlink():
+            shutil.rmtree(stage, ignore_errors=True)  # its frames link is removed, not followed
+
+
 def _clear_outputs(out: Path) -> None:
     _remove_temporaries(out)
     for name in RUN_OUTPUTS:

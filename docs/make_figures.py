@@ -260,7 +260,7 @@ def values_fig4() -> list[str]:
 
 def values_fig5(seeds=(1, 2, 3, 4, 5)) -> list[str]:
     """The Fig. 5 scene's early phase (9-20 cells) for several seeds."""
-    from jaxleaf.io.stats import margin_cells
+    from jaxleaf.io.stats import inner_share, margin_cells, radial_positions
 
     enrich, interior = [], []
     for seed in seeds:
@@ -273,12 +273,10 @@ def values_fig5(seeds=(1, 2, 3, 4, 5)) -> list[str]:
             mc = margin_cells(t)
             if not 8 < t.n_cells <= 20 or mc.all():
                 continue
-            cen = np.array([t.pos[r].mean(axis=0) for r in t.cells])
-            a, c = t.areas(), t.chem[:, 0]
-            r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
-            inner = r / r[mc].mean() < 0.5
-            if inner.any():
-                e.append((c[inner].sum() / c.sum()) / inner.mean())
+            c = t.chem[:, 0]
+            share = inner_share(c, radial_positions(t, mc))
+            if not np.isnan(share):
+                e.append(share)
             m.append(not mc[np.argmax(c)])
         enrich.append(float(np.mean(e)))
         interior.append(float(np.mean(m)))

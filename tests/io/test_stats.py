@@ -175,3 +175,28 @@ def test_polar_file_follows_the_most_loaded_membranes():
     t.wall_type[next(k for k in keys if k[0] == 3 and k[1] == -1)] = WALL_SOURCE
     t.wall_type[next(k for k in keys if k[0] == 0 and k[1] == -1)] = WALL_SOURCE
     assert source_polar_file(t) == [0, 1, 2]  # the longer of the files from cells 0 and 3
+
+
+def test_margin_depth_radial_positions_and_inner_share_by_hand():
+    """The Fig. 5 statistics' helpers on cases with a known answer: depth along a chain of
+    cells, the radius of a 3x3 grid's cells (centre 0, edge midpoints 1/m, corners sqrt(2)/m,
+    m the margin cells' mean), and the inner share of an even and a central concentration."""
+    from jaxleaf import grid
+    from jaxleaf.io.stats import inner_share, margin_cells, margin_depth, radial_positions
+
+    nb = [{1}, {0, 2}, {1, 3}, {2, 4}, {3}, set()]  # a chain and an unreachable cell
+    margin = np.array([True, False, False, False, True, False])
+    assert margin_depth(nb, margin).tolist() == [0, 1, 2, 1, 0, -1]
+    t = grid(3, 3, 10.0)
+    mc = margin_cells(t)
+    rn = radial_positions(t, mc)
+    m = (4 * 1 + 4 * math.sqrt(2)) / 8  # in units of the cell size
+    centre = int(np.argmin(rn))
+    assert rn[centre] == pytest.approx(0.0, abs=1e-12) and not mc[centre]
+    want = sorted([1 / m] * 4 + [math.sqrt(2) / m] * 4)
+    assert sorted(np.round(rn, 9))[1:] == pytest.approx(want)
+    assert inner_share(np.ones(9), rn) == pytest.approx(1.0)  # even: the centre's share
+    c = np.zeros(9)
+    c[centre] = 1.0
+    assert inner_share(c, rn) == pytest.approx(9.0)  # all of it in 1 of 9 cells
+    assert np.isnan(inner_share(np.ones(9), rn, radius=0.0))

@@ -9,7 +9,7 @@ from helpers import CONFIGS, SHARED
 import jaxleaf  # noqa: F401  (float64)
 from jaxleaf import MechParams, grid, hex_tissue, pack
 from jaxleaf.chemistry.solver import Chemistry, ChemistryError, make_context, rates
-from jaxleaf.io.stats import cell_neighbours
+from jaxleaf.io.stats import cell_neighbours, inner_share, margin_depth, radial_positions
 from jaxleaf.mechanics.simulate import MechanicsOptions, Simulation
 from jaxleaf.mechanics.topology import divide_cell
 from jaxleaf.models import AuxinGrowth, LeafVenation, Meinhardt, Morphogen, Turing, Venation
@@ -446,16 +446,9 @@ def _fig5_history(max_cells, seed=1, model=None):
             founder.extend(range(t.n_cells))
         nb = cell_neighbours(t)
         margin = margin_cells(t)
-        depth = np.where(margin, 0, -1)
-        front, k = list(np.nonzero(margin)[0]), 0
-        while front:
-            k += 1
-            front = [j for i in front for j in nb[i] if depth[j] < 0]
-            depth[front] = k
-        cen, a = cell_centroids_host(t), t.areas()
-        r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
-        hist.append(dict(n=t.n_cells, c=t.chem[:, 0].copy(), margin=margin, depth=depth,
-                         rn=r / r[margin].mean(), area=a, nb=nb,
+        hist.append(dict(n=t.n_cells, c=t.chem[:, 0].copy(), margin=margin,
+                         depth=margin_depth(nb, margin), rn=radial_positions(t, margin),
+                         area=t.areas(), nb=nb,
                          founder=np.array(founder if founder else [-1] * t.n_cells)))
 
     sim.run(3000, max_cells=max_cells, callback=record)
@@ -464,8 +457,7 @@ def _fig5_history(max_cells, seed=1, model=None):
 
 def _inner_enrichment(h):
     """Auxin share of the cells within half the tissue radius over their share of the cells."""
-    inner = h["rn"] < 0.5
-    return (h["c"][inner].sum() / h["c"].sum()) / inner.mean() if inner.any() else np.nan
+    return inner_share(h["c"], h["rn"])
 
 
 def _clone_growth_vs_auxin(hist):

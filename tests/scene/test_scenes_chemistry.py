@@ -16,7 +16,13 @@ from helpers import REPO
 
 from jaxleaf import load_scene, read_snapshot, run
 from jaxleaf.cli.main import main as cli_main
-from jaxleaf.io.stats import cell_neighbours, membrane_polarity, source_polar_file
+from jaxleaf.io.stats import (
+    cell_neighbours,
+    inner_share,
+    membrane_polarity,
+    radial_positions,
+    source_polar_file,
+)
 from jaxleaf.models._base import margin_cells
 from jaxleaf.scene.scene import SceneError
 from jaxleaf.tissue.tissue import WALL_SOURCE
@@ -306,12 +312,10 @@ def _fig5_early(seed):
         mc = margin_cells(t)
         if not 8 < t.n_cells <= 20 or mc.all():
             continue
-        cen = np.array([t.pos[r].mean(axis=0) for r in t.cells])
-        a, c = t.areas(), t.chem[:, 0]
-        r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
-        inner = r / r[mc].mean() < 0.5
-        if inner.any():
-            e.append((c[inner].sum() / c.sum()) / inner.mean())
+        c = t.chem[:, 0]
+        share = inner_share(c, radial_positions(t, mc))
+        if not np.isnan(share):
+            e.append(share)
         m.append(not mc[np.argmax(c)])
     assert len(m) >= 5, seed
     return float(np.mean(e)), float(np.mean(m))

@@ -121,6 +121,37 @@ def margin_cells(tissue: Tissue) -> np.ndarray:
     return out
 
 
+def margin_depth(neighbours: list, margin: np.ndarray) -> np.ndarray:
+    """``(C,)`` int: each cell's distance in cells from the outline, breadth first over
+    ``neighbours`` (:func:`cell_neighbours`): 0 on the margin (``margin``, :func:`margin_cells`),
+    -1 where no path leads."""
+    depth = np.where(margin, 0, -1)
+    front, k = list(np.nonzero(margin)[0]), 0
+    while front:
+        k += 1
+        front = [j for i in front for j in neighbours[i] if depth[j] < 0]
+        depth[front] = k
+    return depth
+
+
+def radial_positions(tissue: Tissue, margin: np.ndarray) -> np.ndarray:
+    """``(C,)`` each cell's vertex-mean centre's distance from the area-weighted centre of
+    those centres, over the margin cells' mean distance: 0 at the centre, ~1 at the outline
+    (the Fig. 5 statistics' radius)."""
+    cen = np.array([tissue.pos[r].mean(axis=0) for r in tissue.cells])
+    a = tissue.areas()
+    r = np.hypot(*(cen - (cen * a[:, None]).sum(0) / a.sum()).T)
+    return r / r[margin].mean()
+
+
+def inner_share(conc: np.ndarray, rn: np.ndarray, radius: float = 0.5) -> float:
+    """The cells within ``radius`` (:func:`radial_positions` ``rn``): their share of ``conc``
+    ``(C,)`` over their share of the cells (1: evenly spread, > 1: concentrated inside); NaN
+    when no cell is inside."""
+    inner = rn < radius
+    return (conc[inner].sum() / conc.sum()) / inner.mean() if inner.any() else np.nan
+
+
 def aspect_ratios(tissue: Tissue) -> np.ndarray:
     """``(C,)`` ``sqrt(lambda_max / lambda_min)`` of each cell's second-moment matrix."""
     out = np.empty(tissue.n_cells)

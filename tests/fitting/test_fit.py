@@ -489,6 +489,21 @@ def test_default_cli_fit_converges_with_chi_square(tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_bfgs_reaches_the_lm_optimum(shipped_morphogen):
+    """optimistix's BFGS (the "auto" choice for losses LM cannot take, or > 12 parameters) on
+    the shipped Fig. 3 data stops "converged" (gradient and step tests) at LM's optimum."""
+    cfg, model, tissue, chem = shipped_morphogen
+    lm = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem,
+             uncertainty=False)
+    bf = fit(model, tissue, cfg.data_file, ["D", "aux_breakdown"], chemistry=chem,
+             optimizer="bfgs", uncertainty=False)
+    assert bf.stopped == "converged" and bf.ok, bf.convergence
+    assert bf.convergence.solver == "bfgs" and bf.convergence.grad <= bf.convergence.gtol
+    np.testing.assert_allclose(bf.values, lm.values, rtol=1e-5)
+    assert bf.loss == pytest.approx(lm.loss, rel=1e-8)
+
+
+@pytest.mark.slow
 def test_adam_with_the_old_defaults_stalls_and_says_so(shipped_morphogen):
     """Issue 17's report: Adam (peak learning rate 0.1, warm-up cosine, 400 steps, the
     stalled-loss rule) on the shipped Fig. 3 data stops early above the optimum; it is now

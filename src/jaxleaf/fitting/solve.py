@@ -280,6 +280,8 @@ def _bfgs_init(u, targets, problem, batched, rtol):
 @eqx.filter_jit
 def _bfgs_step(u, state, done, targets, problem, batched, rtol):
     """One BFGS step of every member; members that are ``done (S,)`` keep ``u`` and state."""
+    import optimistix as optx
+
     solver = _bfgs_solver(rtol)
     ax = 0 if batched else None
 
@@ -290,7 +292,9 @@ def _bfgs_step(u, state, done, targets, problem, batched, rtol):
                                         frozenset())
         y = jnp.where(dd, uu, y)
         new = jax.tree.map(lambda a, b: jnp.where(dd, a, b) if eqx.is_array(a) else b, ss, new)
-        return y, new, new.f_info.f, term, result._value
+        # optimistix's public comparison (an ``EnumerationItem`` compares to a ``RESULTS``
+        # member as a bool array), not its private ``_value`` code
+        return y, new, new.f_info.f, term, result != optx.RESULTS.successful
 
     return jax.vmap(one, in_axes=(0, 0, 0, ax))(u, state, done, targets)
 
@@ -316,7 +320,7 @@ def bfgs(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
     stuck = np.zeros(S, int)
     try:  # Ctrl-C: stop with the last accepted point ("interrupted")
         for k in range(1, int(steps) + 1):
-            y, state, f, term, result = _bfgs_step(u, state, jnp.asarray(done), targets, problem,
+            y, state, f, term, failed = _bfgs_step(u, state, jnp.asarray(done), targets, problem,
                                                    batched, rtol)
             y_np, f_np = np.asarray(y, float), np.asarray(f, float)
             moved = np.abs(y_np - prev).max(axis=1)
@@ -331,7 +335,7 @@ def bfgs(problem, u0, targets, batched: bool, steps: int, *, gtol: float = GTOL,
             small = act & (last_step <= xtol)
             stopped[small] = "converged"  # provisional: the gradient test decides (caller)
             done |= small
-            bad = act & ~small & ((np.asarray(result) != 0) | (stuck > 50))
+            bad = act & ~small & (np.asarray(failed) | (stuck > 50))
             stopped[bad] = "stalled"
             done |= bad
             if bar is not None:

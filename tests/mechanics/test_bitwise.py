@@ -59,6 +59,10 @@ def test_run_is_bit_identical_to_reference(name):
     with np.load(DATA / f"{name}.npz") as f:
         ref = {k: f[k] for k in f.files}
     got = MR.final_state(MR.run_scene(name))
+    if "cell_wall_stiffness" not in ref:
+        # the references predate the per-cell wall stiffness field: it must be its default 1
+        ws = got.pop("cell_wall_stiffness")
+        assert ws.dtype == np.float64 and np.array_equal(ws, np.ones_like(ws)), ws
     diff = differences(ref, got)
     assert not diff, (f"{name} ({MR.RUNS[name][0]}, sets {MR.RUNS[name][1]}) differs from "
                       f"{DATA / (name + '.npz')}:\n  " + "\n  ".join(diff))

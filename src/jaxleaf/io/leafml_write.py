@@ -52,7 +52,11 @@ def write_leafml(path, tissue: Tissue, params: dict | None = None) -> Path:
     the boundary polygon, then the walls with ``index`` equal to their position. A wall whose two
     junctions coincide (a lone cell's whole margin) does not exist in VirtualLeaf and is not
     written (its transporters are lost; a warning says so when they are non-zero). Extra per-cell
-    fields of ``tissue.cell`` are written as extra ``<cell>`` attributes (VirtualLeaf ignores them).
+    fields of ``tissue.cell`` are written as extra ``<cell>`` attributes (VirtualLeaf ignores them),
+    except ``wall_stiffness``, which VirtualLeaf2021 neither writes nor reads (its
+    ``Cell::XMLAddCore``, src/GUI/qtxmlwrite.cpp, has no such attribute): a run's per-cell wall
+    stiffness is lost in a LeafML file (a snapshot keeps it), and read back as 1, as VirtualLeaf
+    does.
     """
     path = Path(path)
     params = dict(params or {})
@@ -101,8 +105,11 @@ def write_leafml(path, tissue: Tissue, params: dict | None = None) -> Path:
     def flag(name, c):
         return "true" if name in cf and cf[name][c] else "false"
 
+    # ``wall_stiffness`` (VirtualLeaf2021's CellBase::wall_stiffness) is not written: VirtualLeaf
+    # writes no such attribute (src/GUI/qtxmlwrite.cpp ``Cell::XMLAddCore``) and reads none, so
+    # a file's cells have VirtualLeaf's default 1 there, and here on reading.
     extra = [k for k in cf if k not in _CELL_FLOAT.values() and k not in _CELL_FLAG + _CELL_INT
-             and k != "boundary_type" and k not in _CELL_ATTR_ORDER]
+             and k not in ("boundary_type", "wall_stiffness") and k not in _CELL_ATTR_ORDER]
     for c in range(C):
         a = {
             "index": str(c), "area": _fmt(area[c]), "target_area": _fmt(cf["target_area"][c]),

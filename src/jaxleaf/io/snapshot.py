@@ -15,7 +15,9 @@ array                    shape / dtype           meaning
 ``cell_offsets``         (C+1,) int64            ring ``c`` is ``cell_nodes[off[c]:off[c+1]]``
 ``cell_nodes``           (M,) int64              the rings, counter-clockwise
 ``cell_<name>``          (C,) any                every per-cell field of ``tissue.cell``
-                                                 (``cell_type`` is stored as ``cell_type``)
+                                                 (``cell_type`` is stored as ``cell_type``;
+                                                 ``cell_wall_stiffness``: a snapshot without it,
+                                                 e.g. an older one, reads with 1 everywhere)
 ``chem``                 (C, n_chem) float64     cell chemicals; names in ``chem_names`` (str)
 ``wall_cells``           (W, 2) int64            walls in ``topology.wall_keys`` order, -1 outside
 ``wall_nodes``           (W, 2) int64            junction nodes, in the first cell's CCW order

@@ -35,11 +35,12 @@ What VirtualLeaf2021 does, re-implemented from its source:
   else the reverse branch (outer wall ``a1 -> n -> b2``, old elements at ``b2`` of this and at
   ``a1`` of ``o``) with the roles of the two updateBaseLength and updateFrom pairs swapped.
   ``updateFrom(old, f)`` sets the stiffness to ``old.stiffness()`` (the element's, or the
-  cell's wall stiffness when NaN: ``CellBase::GetWallStiffness``, 1, which jaxleaf has for every
-  cell) and the base length to ``f`` times *the same stiffness* (``base_length =
-  original->stiffness()``, a slip in ``WallElementInfo::updateFrom``: the length is not
-  read); ``updateBaseLength`` sets the base length to ``length / elastic_limit`` and keeps the
-  stiffness. Both create the ``WallElement`` where there is none.
+  cell's wall stiffness when NaN: ``CellBase::GetWallStiffness``, the cell's
+  ``Tissue.cell["wall_stiffness"]``, default 1; for the dividing cell the parent's) and the
+  base length to ``f`` times *the same stiffness* (``base_length = original->stiffness()``, a
+  slip in ``WallElementInfo::updateFrom``: the length is not read); ``updateBaseLength`` sets
+  the base length to ``length / elastic_limit`` and keeps the stiffness. Both create the
+  ``WallElement`` where there is none.
   Consequences jaxleaf reproduces because they follow from the rule: at the second cut node the
   parent's element at ``b1`` is a new-wall node's, which does not exist, so the reverse branch
   runs with ``b1 = a2`` and ``r = 1/2``; with no interior new-wall nodes ``b1`` is the first cut
@@ -66,8 +67,8 @@ import math
 import numpy as np
 
 _NAN = float("nan")
-#: VirtualLeaf's per-cell wall stiffness (src/Library/cellbase.cpp: ``wall_stiffness = 1``);
-#: jaxleaf has no per-cell value, so every cell has this one.
+#: VirtualLeaf's default per-cell wall stiffness (src/Library/cellbase.cpp: ``wall_stiffness =
+#: 1``), used for a tissue without ``Tissue.cell["wall_stiffness"]``.
 CELL_WALL_STIFFNESS = 1.0
 
 
@@ -142,9 +143,10 @@ class _Store:
         return x
 
 
-def _stiffness(copy: list) -> float:
-    """``WallElementInfo::stiffness`` of a backed-up element: its own, else the cell's."""
-    return copy[0] if not math.isnan(copy[0]) else CELL_WALL_STIFFNESS
+def _stiffness(copy: list, cell_w: float) -> float:
+    """``WallElementInfo::stiffness`` of a backed-up element: its own, else its cell's wall
+    stiffness ``cell_w`` (``getCell()->GetWallStiffness()``, src/Library/wallelementinfo.cpp)."""
+    return copy[0] if not math.isnan(copy[0]) else cell_w
 
 
 def apply_division_rule(t, this: int, daughter: int, parent_ring: list, cut_nodes: list,
@@ -182,8 +184,18 @@ def apply_division_rule(t, this: int, daughter: int, parent_ring: list, cut_node
     def length(a, b):
         return float(np.hypot(*(pos[b] - pos[a])))
 
-    def update_from(c, frm, copy, f):
-        s = _stiffness(copy)
+    ws = t.cell.get("wall_stiffness")
+    parent = min(this, daughter)  # the dividing cell's index (the other is appended later)
+
+    def cell_w(c) -> float:
+        """The wall stiffness of cell ``c`` (both daughters carry the parent's, which is
+        ``CellBase::wall_stiffness`` of VirtualLeaf's parent, whose elements are copied)."""
+        if ws is None:
+            return CELL_WALL_STIFFNESS
+        return float(ws[parent] if c in (this, daughter) else ws[c])
+
+    def update_from(c, frm, copy, f, owner):
+        s = _stiffness(copy, cell_w(owner))
         x = st.create(frm, c)
         x[0], x[1] = s, s * f  # base_length = original->stiffness() (VirtualLeaf's slip)
 
@@ -206,21 +218,21 @@ def apply_division_rule(t, this: int, daughter: int, parent_ring: list, cut_node
         lb, la = length(b1, n), length(a2, n)
         r = lb / (lb + la) if lb + la > 0 else 0.5
         if not reverse:
-            update_from(this, b1, copy_this, r)
+            update_from(this, b1, copy_this, r, this)
             update_base(this, n, a1)
             update_base(daughter, b2, n)
-            update_from(daughter, n, copy_this, 1.0 - r)
+            update_from(daughter, n, copy_this, 1.0 - r, this)
             if o is not None and o >= 0:
-                update_from(o, a2, copy_o, r)
-                update_from(o, n, copy_o, 1.0 - r)
+                update_from(o, a2, copy_o, r, o)
+                update_from(o, n, copy_o, 1.0 - r, o)
         else:
             update_base(this, b1, n)
-            update_from(this, n, copy_this, r)
-            update_from(daughter, b2, copy_this, 1.0 - r)
+            update_from(this, n, copy_this, r, this)
+            update_from(daughter, b2, copy_this, 1.0 - r, this)
             update_base(daughter, n, a2)
             if o is not None and o >= 0:
-                update_from(o, a1, copy_o, r)
-                update_from(o, n, copy_o, 1.0 - r)
+                update_from(o, a1, copy_o, r, o)
+                update_from(o, n, copy_o, 1.0 - r, o)
 
     # Write back every ring the division or the rule touched (values read before any write,
     # since the store reads the old ones lazily); the split elements' old keys go.

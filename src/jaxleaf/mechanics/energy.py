@@ -1,24 +1,30 @@
 """The VirtualLeaf Hamiltonian as small composable terms (Merks et al. 2011, Eq. 1).
 
     H = lambda_A sum_c (a_c - A_T,c)^2                      (AreaTerm)
-      + lambda_M sum_c sum_{e in c} w_e (l_e - L_T)^2       (WallSprings; internal elements appear
+      + lambda_M sum_c cw_c sum_{e in c} w_e (l_e - L_T)^2  (WallSprings; internal elements appear
                                                              once per cell, i.e. twice in all)
       + sum_c lambda_E,c (e_c - E_c)^2                      (CellLength; e = 4 sqrt(lambda_max / a))
 
 or, with VirtualLeaf2021's wall-element mechanics (``WallElements``, in place of WallSprings),
 per directed element e of stiffness s_e and base (rest) length b_e:
 
-      lambda_M sum_c sum_{e in c} k (1 + s_e) b_e (l_e / b_e - 1)^2   where s_e, b_e are set
-      lambda_M sum_c sum_{e in c} w_e (l_e - L_T)^2                    elsewhere (as WallSprings)
+      lambda_M sum_c cw_c sum_{e in c} k (1 + s_e) b_e (l_e / b_e - 1)^2   where s_e, b_e are set
+      lambda_M sum_c cw_c sum_{e in c} w_e (l_e - L_T)^2                    elsewhere
 
-with k = ``elastic_modulus``; base lengths grow plastically (:func:`plastic_base_length`).
+with k = ``elastic_modulus`` and cw_c the cell's wall stiffness (below); base lengths grow
+plastically (:func:`plastic_base_length`).
 That is jaxleaf's default per-element rule; ``WallElements(rule="virtualleaf_corner")`` (scene
 key ``mechanics.element_rule``) takes VirtualLeaf2021's per-corner rule instead, whose corner
 changes are the differences of no energy (:func:`_corner_rule_dH`).
 
 Each term gives its full energy over a padded state and the exact change ``dH`` of moving one
 corner of one cell (the Metropolis kernel sums corner changes per node). ``w_e`` is
-``rel_perimeter_stiffness`` for elements on the outline and 1 otherwise. A scene builds a
+``rel_perimeter_stiffness`` for elements on the outline and 1 otherwise, times the owning cell's
+wall stiffness ``cell_w`` (``Data.wall_stiffness``, default 1), which multiplies both spring terms
+(classic and wall-element) of that cell's elements, as VirtualLeaf2021's ``Mesh::DisplaceNodes``
+(src/GUI/mesh.cpp: ``cell_w = c.GetWallStiffness(); w1 *= cell_w; w2 *= cell_w``, and
+``w1 = cell_w * w_w1`` in the element formula) does. An internal element appears once per
+cell, each time with its own cell's ``cell_w``. A scene builds a
 :class:`Hamiltonian` holding only the terms it enables: a term not enabled is not traced, so it
 is not in the compiled program.
 """
@@ -111,6 +117,7 @@ class WallSprings(eqx.Module):
              pos: Float[AnyArray, "N 2"]) -> Float[Array, ""]:
         ln = element_lengths(state, pos)
         w = jnp.where(state.graph.he_margin, params.rel_perimeter_stiffness, 1.0)
+        w = w * _element_cell_w(state)
         d = ln - params.edge_rest_length
         return params.lambda_length * jnp.sum(jnp.where(state.graph.he_mask, w * d * d, 0.0))
 
@@ -123,7 +130,8 @@ class WallSprings(eqx.Module):
 
         dp = e(k.xp, k.x_new) - e(k.xp, k.x)
         dn = e(k.x_new, k.xn) - e(k.x, k.xn)
-        return params.lambda_length * (k.w_prev * dp + k.w_next * dn)
+        cw = state.data.wall_stiffness[k.cell]
+        return params.lambda_length * (k.w_prev * cw * dp + k.w_next * cw * dn)
 
 
 class CellLength(eqx.Module):
@@ -146,6 +154,12 @@ class CellLength(eqx.Module):
         return state.data.lambda_length[k.cell] * (d1 * d1 - d0 * d0)
 
 
+def _element_cell_w(state: TissueState) -> Float[Array, " E"]:
+    """``(E,)`` the wall stiffness ``cell_w`` of each directed element's own cell
+    (``Data.wall_stiffness[he_cell]``; padding elements read a clamped cell, and are masked)."""
+    return state.data.wall_stiffness[state.graph.he_cell]
+
+
 def _element_active(stiffness, base):
     """Where an element's own formula applies: VirtualLeaf2021's ``extractWallData``
     (src/GUI/mesh.cpp) adds the base length only for a non-NaN stiffness (a NaN base length
@@ -163,8 +177,8 @@ def _element_energy(params, ln, stiffness, base, w):
     starts at 1 and its base length to a sum that starts at 0, both only when the stiffness is
     not NaN; where the base length is then positive the element's energy is
     ``elastic_modulus * cell_w * (1 + s) * bl * (l / bl - 1)^2`` (no margin factor), else the
-    classic ``w (l - L_T)^2``. (jaxleaf has no per-cell wall stiffness: ``cell_w`` = 1, its
-    default in src/Library/cellbase.cpp.) VirtualLeaf decides per moved corner (both elements
+    classic ``cell_w * w (l - L_T)^2``; ``cell_w`` (the cell's ``Data.wall_stiffness``) is
+    applied by the callers, on both branches. VirtualLeaf decides per moved corner (both elements
     at the node need a base length); jaxleaf decides per element by default, so that the corner
     changes are exact differences of one energy (``WallElements(rule="virtualleaf_corner")``
     decides per corner, :func:`_corner_rule_dH`).
@@ -194,7 +208,8 @@ def _corner_rule_dH(params, k: Corner) -> jnp.ndarray:
     else, for BOTH elements (even one with its own values), the classic
     ``2 L_T (w1 (l1 - l1') + w2 (l2 - l2')) + w1 (l1'^2 - l1^2) + w2 (l2'^2 - l2^2)``
     = ``w1 ((l1' - L_T)^2 - (l1 - L_T)^2) + w2 (...)`` with the margin weights ``w1, w2``
-    (times ``cell_w``, 1 in jaxleaf). ``length_dh`` is scaled by ``lambda_length`` there, as
+    times ``cell_w`` (the cell's ``Data.wall_stiffness``: a factor on both branches, applied
+    by :meth:`WallElements.corner`). ``length_dh`` is scaled by ``lambda_length`` there, as
     here. Unlike the per-element rule, this is not the difference of any energy of the
     positions: whether an element counts as stiff depends on its neighbour at the moved node.
     """
@@ -264,11 +279,13 @@ class WallElements(eqx.Module):
         ln = element_lengths(state, pos)
         w = jnp.where(state.graph.he_margin, params.rel_perimeter_stiffness, 1.0)
         e = _element_energy(params, ln, state.data.he_stiffness, state.data.he_base_length, w)
+        e = _element_cell_w(state) * e
         return params.lambda_length * jnp.sum(jnp.where(state.graph.he_mask, e, 0.0))
 
     def corner(self, state, params, k: Corner) -> jnp.ndarray:
+        cw = state.data.wall_stiffness[k.cell]
         if self.rule == "virtualleaf_corner":
-            return _corner_rule_dH(params, k)
+            return cw * _corner_rule_dH(params, k)
 
         def e(a, b, s, bl, w):
             return _element_energy(params, safe_norm(b - a), s, bl, w)
@@ -277,7 +294,7 @@ class WallElements(eqx.Module):
               - e(k.xp, k.x, k.s_prev, k.bl_prev, k.w_prev))
         dn = (e(k.x_new, k.xn, k.s_next, k.bl_next, k.w_next)
               - e(k.x, k.xn, k.s_next, k.bl_next, k.w_next))
-        return params.lambda_length * (dp + dn)
+        return params.lambda_length * (cw * dp + cw * dn)
 
 
 def plastic_base_length(state: TissueState, params: MechParams,

@@ -169,6 +169,10 @@ class Data(eqx.Module):
     target_area: Float[Array, " C"]
     target_length: Float[Array, " C"]
     lambda_length: Float[Array, " C"]
+    # VirtualLeaf2021's per-cell wall stiffness ``cell_w`` (Tissue.cell["wall_stiffness"],
+    # default 1; 1 in padding), the factor on the springs of the cell's own elements in both
+    # spring terms (jaxleaf.mechanics.energy); set on the host (a model's after_housekeeping)
+    wall_stiffness: Float[Array, " C"]
     cell_type: Int[Array, " C"]
     chem: Float[Array, "C n_chem"]
     wall_chem: Float[Array, "W 2 nw"]
@@ -413,6 +417,7 @@ def pack(t: Tissue, cap: Capacity | None = None, dtype=jnp.float64,
         target_area=padf(t.cell["target_area"], C, 1.0),
         target_length=padf(t.cell["target_length"], C),
         lambda_length=padf(t.cell["lambda_length"], C),
+        wall_stiffness=padf(t.cell["wall_stiffness"], C, 1.0),
         cell_type=padi(t.cell["cell_type"], C, 0),
         chem=padf(t.chem, C),
         wall_chem=wchem,

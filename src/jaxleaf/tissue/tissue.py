@@ -46,7 +46,11 @@ WALL_NORMAL, WALL_SOURCE, WALL_SINK = 0, 1, 2
 WALL_TYPE_NAMES = ("normal", "aux_source", "aux_sink")
 
 # Per-cell float fields every tissue carries; models may add more via ``cell_fields``.
-CELL_FLOAT_FIELDS = ("target_area", "target_length", "lambda_length")
+# ``wall_stiffness`` is VirtualLeaf2021's per-cell wall stiffness (src/Library/cellbase.h
+# ``CellBase::wall_stiffness``, ``Set/GetWallStiffness``; 1 in ``CellBase::CellBase``,
+# src/Library/cellbase.cpp), the factor ``cell_w`` on the springs of the cell's own wall
+# elements (src/GUI/mesh.cpp ``Mesh::DisplaceNodes``; jaxleaf.mechanics.energy).
+CELL_FLOAT_FIELDS = ("target_area", "target_length", "lambda_length", "wall_stiffness")
 CELL_INT_FIELDS = ("cell_type",)
 
 
@@ -84,7 +88,9 @@ class Tissue:
         node_sam: ``(N,)`` bool, VirtualLeaf's "sam" flag (kept for round trips).
         cells: list of C rings, each a list of node indices, counter-clockwise.
         cell: dict of per-cell arrays ``(C,)``: at least ``target_area``, ``target_length``,
-            ``lambda_length`` (float) and ``cell_type`` (int); models add their own.
+            ``lambda_length``, ``wall_stiffness`` (float; the last VirtualLeaf2021's per-cell
+            factor on the springs of the cell's wall elements, default 1, >= 0) and
+            ``cell_type`` (int); models add their own.
         chem: ``(C, n_chem)`` per-cell chemicals (concentrations by default).
         chem_names: names of the cell chemicals.
         wall_chem_names: names of the wall-side chemicals (transporters).
@@ -147,6 +153,8 @@ class Tissue:
                     cell[f] = areas.copy()
                 elif f == "target_length":
                     cell[f] = np.full(c, 60.0)
+                elif f == "wall_stiffness":  # VirtualLeaf2021's default (CellBase::CellBase)
+                    cell[f] = np.ones(c)
                 else:
                     cell[f] = np.zeros(c)
             cell[f] = np.asarray(cell[f], np.float64)

@@ -46,7 +46,8 @@ def validate(t: Tissue) -> None:
     nodes; finite positions; every directed element used once (internal elements shared by exactly
     two cells in opposite directions); the margin forms one closed outline; every cell has positive
     (CCW) area and is a simple polygon; the outline is simple; walls are consistent (every element
-    maps to one wall whose cells are the element's two sides); per-cell arrays have length C.
+    maps to one wall whose cells are the element's two sides); per-cell arrays have length C,
+    float ones are finite, ``wall_stiffness`` is >= 0.
     """
     N, C = t.n_nodes, t.n_cells
     if not np.all(np.isfinite(t.pos)):
@@ -61,6 +62,10 @@ def validate(t: Tissue) -> None:
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             c = int(np.nonzero(~np.isfinite(arr))[0][0])
             raise TissueError(f"cell {c}: {name} is not finite")
+    ws = t.cell.get("wall_stiffness")
+    if ws is not None and np.any(ws < 0):  # a negative factor turns the springs into repellers
+        c = int(np.nonzero(ws < 0)[0][0])
+        raise TissueError(f"cell {c}: wall_stiffness must be >= 0, got {ws[c]:g}")
     if t.chem.shape[0] != C:
         raise TissueError(f"chem has {t.chem.shape[0]} rows, expected {C} cells")
     if not np.all(np.isfinite(t.chem)):

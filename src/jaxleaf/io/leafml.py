@@ -77,6 +77,7 @@ from ._leafml_common import (  # noqa: F401 (public names of this module, and _f
     _fmt,
 )
 from .leafml_read import read_leafml as read_leafml
+from .leafml_read import read_leafml_parameters as read_leafml_parameters
 from .leafml_write import write_leafml as write_leafml
 
 
@@ -102,6 +103,18 @@ def map_parameters(params: dict, source=None, warn: bool = True):
 #: (src/Library/parameter.cpp), so a file without the parameter asks for it.
 WALL_STIFFNESS_HAMILTONIAN = 1
 
+#: VirtualLeaf2021's ``compatibility_level`` when a file does not set it: 0xFFFF, set in
+#: ``Parameter::Parameter`` (src/Library/parameter.cpp: ``compatibility_level = 0xFFFF``) and
+#: kept by ``Parameter::AssignValToPar``, which assigns only the ``<par>`` names a file has
+#: (``if (!strcmp(namec, "compatibility_level")) compatibility_level = ...toInt(valc)``).
+DEFAULT_COMPATIBILITY_LEVEL = 0xFFFF
+
+
+def compatibility_level(params: dict) -> int:
+    """A VirtualLeaf file's ``compatibility_level`` (its ``<par>``), else VirtualLeaf2021's
+    default :data:`DEFAULT_COMPATIBILITY_LEVEL`."""
+    return int(params.get("compatibility_level", DEFAULT_COMPATIBILITY_LEVEL))
+
 #: VirtualLeaf2021's wall sliding switch (src/GUI/mesh.h ``WALL_SLIDING``): a mask, not a bit.
 #: ``Mesh::activateWallReconfigurationing`` tests ``compatibility_level & 3``, so levels 1, 2, 3
 #: and the default 0xFFFF all slide walls (``Mesh::ReconfigurationWallElements``, called in
@@ -115,7 +128,7 @@ def asks_for_wall_sliding(params: dict) -> bool:
     """Whether a VirtualLeaf file's parameters switch on VirtualLeaf2021's wall sliding:
     ``compatibility_level & WALL_SLIDING`` (default 0xFFFF when the file has no such
     parameter), as ``Mesh::activateWallReconfigurationing`` (src/GUI/mesh.h) tests it."""
-    return bool(int(params.get("compatibility_level", 0xFFFF)) & WALL_SLIDING)
+    return bool(compatibility_level(params) & WALL_SLIDING)
 
 
 def mechanics_terms(params: dict, source=None, warn: bool = True) -> tuple:
@@ -130,7 +143,7 @@ def mechanics_terms(params: dict, source=None, warn: bool = True) -> tuple:
     with the ``WALL_STIFFNESS_HAMILTONIAN`` bit also slides), is not in jaxleaf: with ``warn``
     (default) a level that asks for it is reported in one warning naming ``source`` (e.g. the
     file), so that a run with these terms does not silently go without it."""
-    level = int(params.get("compatibility_level", 0xFFFF))
+    level = compatibility_level(params)
     spring = "wall_elements" if level & WALL_STIFFNESS_HAMILTONIAN else "wall_springs"
     if warn and level & WALL_SLIDING:
         where = f"{source}: " if source is not None else ""

@@ -283,6 +283,21 @@ def read_leafml(path, with_params: bool = False, chem_names=None, wall_chem_name
     return t
 
 
+def read_leafml_parameters(path) -> dict:
+    """Only the ``<parameter>`` block of a LeafML file (plain or gzip-compressed), as
+    :func:`read_leafml` with ``with_params`` gives it, without building the tissue (plus
+    ``edge_rest_length`` from ``<nodes target_length>`` when the file has ``<nodes>``).
+    Raises :class:`LeafMLError` for an unreadable or malformed file."""
+    path = Path(path)
+    r = _Reader(path)
+    root = _parse_root(path, r)
+    params = _read_params(root, r)
+    nodes_el = root.find("nodes")
+    if nodes_el is not None:
+        params["edge_rest_length"] = r.float(nodes_el, "target_length", "<nodes>", default=3.09017)
+    return params
+
+
 def _match_walls(t: Tissue, topo, vl_walls: dict, n_wall_chem: int, r: _Reader) -> None:
     """Give each file wall's transporters and type to the jaxleaf wall it describes: the wall of
     the same cell pair with the same end nodes (as a set; in order only where two walls of a pair

@@ -12,6 +12,7 @@ from .schema import (
     _START_CHECKS,
     DEFAULT_EFFECTS,
     EFFECT_SECTIONS,
+    ENERGY_EFFECTS,
     FREE_SECTIONS,
     OTHER_FILES,
     REQUIRED,
@@ -130,6 +131,7 @@ def resolve(raw: dict, file, base: Path) -> dict:
             elif spec.default is not None:
                 out[k] = list(spec.default) if isinstance(spec.default, list) else spec.default
         data[sec] = out
+    effects = _resolve_compatibility_level(file, raw, data, effects)
     data["effects"]["enabled"] = effects
     data["model"] = dict(raw.get("model", {}))
     # Contradictions between keys.
@@ -151,6 +153,81 @@ def resolve(raw: dict, file, base: Path) -> dict:
         raise SceneError(file, "model", "model parameters given without a [chemistry] section; "
                          "add [chemistry] model = \"...\" and enable effect \"chemistry\"")
     return data
+
+
+_SPRINGS = ("wall_springs", "wall_elements")
+_PARAMS_CACHE: dict = {}
+
+
+def _leafml_parameters(file, path: str) -> dict:
+    """The ``<parameter>`` block of the tissue's LeafML file (errors: one SceneError line),
+    read once per file version (a screen loads its scene once per member)."""
+    from ..io.leafml import read_leafml_parameters
+
+    try:
+        st = Path(path).stat()
+        key = (str(path), st.st_size, st.st_mtime_ns)
+    except OSError:
+        key = None
+    if key is None or key not in _PARAMS_CACHE:
+        try:
+            params = read_leafml_parameters(path)
+        except ValueError as e:  # LeafMLError
+            raise SceneError(file, "tissue.leafml", str(e).splitlines()[0]) from None
+        if key is None:
+            return params
+        if len(_PARAMS_CACHE) >= 8:
+            _PARAMS_CACHE.clear()
+        _PARAMS_CACHE[key] = params
+    return dict(_PARAMS_CACHE[key])
+
+
+def _resolve_compatibility_level(file, raw: dict, data: dict, effects: list) -> list:
+    """``effects.enabled`` with the wall-spring term ``mechanics.compatibility_level`` decides.
+
+    VirtualLeaf2021's level (src/GUI/mesh.h): with the ``WALL_STIFFNESS_HAMILTONIAN`` bit the
+    ``wall_elements`` term, else ``wall_springs`` (:func:`jaxleaf.io.leafml.mechanics_terms`);
+    ``"file"`` takes the ``[tissue] leafml`` file's ``<par name="compatibility_level">``, or
+    VirtualLeaf's default 0xFFFF where the file has none (``Parameter::Parameter``,
+    src/Library/parameter.cpp). The term replaces ``wall_springs`` in the default effects;
+    in a given ``effects.enabled`` it is added, and naming the other spring term is a
+    conflict (one SceneError line). A level that asks for VirtualLeaf2021's wall sliding
+    warns once, naming the file the level came from. No key: ``effects`` unchanged.
+    """
+    level = data["mechanics"].get("compatibility_level")
+    if level is None:
+        return effects
+    from ..io.leafml import compatibility_level, mechanics_terms
+
+    key = "mechanics.compatibility_level"
+    if level == "file":
+        if "leafml" not in data["tissue"]:
+            src = next(iter(data["tissue"]))
+            raise SceneError(file, key, f"\"file\" takes the level from the tissue's LeafML "
+                             f"file, but the tissue is tissue.{src}; give tissue.leafml or an "
+                             "integer level (0 classic, 65535 VirtualLeaf2021's default)")
+        path = data["tissue"]["leafml"]
+        value, source = compatibility_level(_leafml_parameters(file, path)), Path(path).name
+        said = f" ({source}'s level {value})"
+    else:
+        value, source, said = level, file, ""
+    spring = mechanics_terms({"compatibility_level": value}, warn=False)[1]
+    other = _SPRINGS[1 - _SPRINGS.index(spring)]
+    given = "enabled" in raw.get("effects", {})
+    if not given:  # the default effects: the level's term in place of the classic springs
+        out = [spring if e == "wall_springs" else e for e in effects]
+    elif other in effects:
+        raise SceneError(file, "effects.enabled",
+                         f"names {other!r}, but {key} = {level!r}{said} gives {spring!r}; "
+                         f"name {spring!r} or neither spring term, or drop {key}")
+    elif not any(e in effects for e in ENERGY_EFFECTS):
+        raise SceneError(file, key, f"decides the wall-spring term ({spring!r}), but "
+                         f"effects.enabled = {effects} has no mechanics term; add \"area\" "
+                         "(and the spring term) to effects.enabled, or drop the key")
+    else:
+        out = effects if spring in effects else effects + [spring]
+    mechanics_terms({"compatibility_level": value}, source=source)  # the sliding warning, once
+    return out
 
 
 def _resolve_tissue(t: dict, file, base: Path) -> dict:

@@ -30,6 +30,9 @@ Layout (VirtualLeaf parameter names and defaults where they exist)::
     elastic_limit = 1.15                 # effect "wall_elements": plastic above limit * base
     element_rule = "per_element"         # effect "wall_elements": "per_element" (an energy) |
                                          # "virtualleaf_corner" (VirtualLeaf2021's per-corner dH)
+    # compatibility_level = 65535        # optional: VirtualLeaf2021's level picks the spring
+                                         # term (0: "wall_springs"; bit 1: "wall_elements"), or
+                                         # "file": the tissue.leafml file's (65535 if unset)
     T = 1.0
     mc_stepsize = 0.4
     energy_threshold = 1000.0
@@ -77,6 +80,21 @@ Layout (VirtualLeaf parameter names and defaults where they exist)::
     vmax_quantile = 1.0                  # cap the scale at this quantile of the values
     cmap = "viridis"                     # a matplotlib colour map
     overlay = ""                         # "source_polar_file": Fig. 4's channel as a line
+
+``mechanics.compatibility_level`` (VirtualLeaf2021's ``compatibility_level``, src/GUI/mesh.h)
+decides the wall-spring term: a level with the ``WALL_STIFFNESS_HAMILTONIAN`` bit (1) gives
+"wall_elements" (with ``elastic_modulus`` 50 and ``elastic_limit`` 1.15, VirtualLeaf's defaults,
+unless the scene sets them), any other level (0: classic) "wall_springs"; ``"file"`` takes the
+``tissue.leafml`` file's ``<par name="compatibility_level">``, VirtualLeaf's default 65535 when
+the file has none. The term replaces "wall_springs" in the default effects and is added to a
+given ``effects.enabled``, which must not name the other spring term (an error), and needs a
+mechanics term there. Levels with either of the two low bits (1, 2, 3, 65535, ...) also ask for
+VirtualLeaf2021's wall sliding, which jaxleaf does not have: one warning names the file the level
+came from (docs/wall_sliding.md). No other ``<par>`` of a LeafML file is taken (``T``,
+``lambda_length``, ``elastic_modulus``, ... come from the scene or its defaults), as without the
+key; VirtualLeaf2021 itself does not read ``elastic_modulus`` from a file either
+(``Parameter::AssignValToPar``, src/Library/parameter.cpp, has no branch for it). Without the
+key, ``effects.enabled`` alone decides, as before.
 
 Settings of an effect that is not enabled would do nothing, so they are an error: a section of
 the file for such an effect (``[chemistry]``/``[model]``: "chemistry"; ``[cell_length]``;

@@ -47,7 +47,8 @@ _START_CHECKS = {
 
 @dataclasses.dataclass(frozen=True)
 class Key:
-    """One scene key: type ("float", "int", "bool", "str", "list[str]"), default (``None``:
+    """One scene key: type ("float", "int", "bool", "str", "list[str]", "level": an integer
+    >= 0 or ``"file"``), default (``None``:
     optional, no default; ``REQUIRED``: must be given where its effect is on), range, choices."""
 
     kind: str
@@ -86,6 +87,13 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "elastic_modulus": Key("float", 50.0, lo=0.0),
         "elastic_limit": Key("float", 1.15, lo=0.0, lo_open=True),
         "element_rule": Key("str", "per_element", choices=("per_element", "virtualleaf_corner")),
+        "compatibility_level": Key(
+            "level", None,
+            doc="VirtualLeaf2021's compatibility_level deciding the wall-spring term: an integer "
+                ">= 0 (0 classic \"wall_springs\"; with bit 1, WALL_STIFFNESS_HAMILTONIAN, "
+                "\"wall_elements\") or \"file\" (the [tissue] leafml file's <par "
+                "name=\"compatibility_level\">, 65535 when it has none); absent: "
+                "effects.enabled decides"),
         "T": Key("float", 1.0, lo=0.0),
         "mc_stepsize": Key("float", 0.4, lo=0.0, lo_open=True),
         "energy_threshold": Key("float", 1000.0, lo=0.0),
@@ -191,6 +199,12 @@ def check_value(file, key: str, spec: Key, v):
     elif kind == "str":
         if not isinstance(v, str):
             raise bad(f"expected a string, got {_kind_name(v)} ({v!r})")
+    elif kind == "level":  # mechanics.compatibility_level: an integer >= 0 or "file"
+        if v != "file" and (isinstance(v, bool) or not isinstance(v, int) or v < 0):
+            got = f"{v}" if isinstance(v, int) and not isinstance(v, bool) else (
+                f"{_kind_name(v)} ({v!r})")
+            raise bad("expected an integer >= 0 (VirtualLeaf's compatibility_level: 0 classic, "
+                      f"65535 its default) or \"file\" (the [tissue] leafml file's), got {got}")
     elif kind == "list[str]":
         if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
             raise bad(f"expected a list of strings, got {_kind_name(v)} ({v!r})")

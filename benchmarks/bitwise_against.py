@@ -3,7 +3,9 @@ tree (e.g. a frozen main), for changes meant to leave results unchanged that
 tests/mechanics/test_bitwise.py does not cover (its references run the classic springs).
 
     git -C . archive e8126df src | tar -x -C /tmp/base
-    PYTHONPATH=src python benchmarks/bitwise_against.py /tmp/base/src
+    PYTHONPATH=src python benchmarks/bitwise_against.py /tmp/base/src e8126df
+
+(the second argument names the other tree in the record: an archive has no git metadata).
 
 Each tree runs, in its own process, a 2x2 grid (``sub`` 4) with effects area, wall_elements,
 growth, division, yielding for 6 steps (``max_sweeps`` 50, seed 3) under each
@@ -62,10 +64,11 @@ def main(argv) -> int:
     if len(argv) == 2 and argv[0] == "--run":
         _run(argv[1])
         return 0
-    if len(argv) != 1:
+    if len(argv) not in (1, 2):
         print(__doc__)
         return 2
     base = Path(argv[0]).resolve()
+    label = argv[1] if len(argv) == 2 else _commit(base)
     here = (HERE.parent / "src").resolve()
     files = {}
     with tempfile.TemporaryDirectory() as d:
@@ -83,8 +86,9 @@ def main(argv) -> int:
             lines.append({"check": "wall_elements run bit-identical", "rule": rule,
                           "steps": STEPS, "cells": int(a[f"{rule}_cells"][0]),
                           "equal": bool(equal), "this_commit": _commit(HERE.parent),
-                          "other_src": str(base), "machine": f"{platform.machine()} "
-                          f"{os.cpu_count()} cores", "load_avg_1min": load})
+                          "other_src": str(base), "other_commit": label,
+                          "machine": f"{platform.machine()} {os.cpu_count()} cores",
+                          "load_avg_1min": load})
     with open(HERE / "results" / "bitwise_against.jsonl", "a") as f:
         for rec in lines:
             f.write(json.dumps(rec) + "\n")

@@ -10,7 +10,9 @@ tests/mechanics/test_bitwise.py does not cover (its references run the classic s
 Each tree runs, in its own process, a 2x2 grid (``sub`` 4) with effects area, wall_elements,
 growth, division, yielding for 6 steps (``max_sweeps`` 50, seed 3) under each
 ``mechanics.element_rule``; the final positions, element stiffnesses and base lengths are
-compared with ``np.array_equal`` (NaN equal). One jsonl line per rule goes to
+compared with ``np.array_equal`` (NaN equal); there the element formula applies only where
+the division rule set a stiffness, so configs/tutorial1c.toml (every element a stiffness) runs
+too. One jsonl line per run goes to
 ``benchmarks/results/bitwise_against.jsonl`` (machine, load, commits, equal or not).
 """
 
@@ -29,6 +31,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 RULES = ("per_element", "virtualleaf_corner")
 STEPS = 6
+#: and configs/tutorial1c.toml (element stiffnesses set every housekeeping, so the element
+#: formula applies on every element) for this many steps
+T1C_STEPS = 20
 
 
 def _run(out: str) -> None:
@@ -49,6 +54,12 @@ def _run(out: str) -> None:
         stiff, base = t.element_arrays()
         res.update({f"{rule}_pos": t.pos, f"{rule}_stiff": stiff, f"{rule}_base": base,
                     f"{rule}_cells": np.array([t.n_cells])})
+    sc = jl.load_scene(HERE.parent / "configs" / "tutorial1c.toml",
+                       sets=[f"run.steps={T1C_STEPS}"])
+    t = jl.run(sc, progress=False, render=False).tissue
+    stiff, base = t.element_arrays()
+    res.update({"tutorial1c_pos": t.pos, "tutorial1c_stiff": stiff, "tutorial1c_base": base,
+                "tutorial1c_cells": np.array([t.n_cells])})
     np.savez(out, **res)
 
 
@@ -80,11 +91,12 @@ def main(argv) -> int:
         a, b = np.load(files["this"]), np.load(files["other"])
         load = round(os.getloadavg()[0], 2)
         lines = []
-        for rule in RULES:
+        for rule in RULES + ("tutorial1c",):
             keys = [k for k in a.files if k.startswith(rule)]
             equal = all(np.array_equal(a[k], b[k], equal_nan=True) for k in keys)
             lines.append({"check": "wall_elements run bit-identical", "rule": rule,
-                          "steps": STEPS, "cells": int(a[f"{rule}_cells"][0]),
+                          "steps": T1C_STEPS if rule == "tutorial1c" else STEPS,
+                          "cells": int(a[f"{rule}_cells"][0]),
                           "equal": bool(equal), "this_commit": _commit(HERE.parent),
                           "other_src": str(base), "other_commit": label,
                           "machine": f"{platform.machine()} {os.cpu_count()} cores",

@@ -24,7 +24,13 @@ wall stiffness ``cell_w`` (``Data.wall_stiffness``, default 1), which multiplies
 (classic and wall-element) of that cell's elements, as VirtualLeaf2021's ``Mesh::DisplaceNodes``
 (src/GUI/mesh.cpp: ``cell_w = c.GetWallStiffness(); w1 *= cell_w; w2 *= cell_w``, and
 ``w1 = cell_w * w_w1`` in the element formula) does. An internal element appears once per
-cell, each time with its own cell's ``cell_w``. A scene builds a
+cell, each time with its own cell's ``cell_w``. VirtualLeaf2021's other readers of the value do
+not enter the energy: ``Mesh::CellSpecificStiffnessOneSide`` (src/GUI/mesh.cpp, declared in
+mesh.h) is called nowhere in its sources; ``Mesh::ReconfigurationWallElement``, ``getStiffness``
+and ``extractData`` (mesh.cpp) belong to wall sliding, which jaxleaf does not have;
+``WallElementInfo::stiffness`` (src/Library/wallelementinfo.cpp: an element's stiffness, else
+its cell's wall stiffness) feeds drawing (``Cell::Draw``) and a division's ``updateFrom``, which
+:mod:`jaxleaf.mechanics.division_elements` follows. A scene builds a
 :class:`Hamiltonian` holding only the terms it enables: a term not enabled is not traced, so it
 is not in the compiled program.
 """

@@ -245,9 +245,12 @@ class AbstractModel(eqx.Module):
 
         ``tissue`` holds the step's relaxed geometry, solved chemicals, target areas and cell
         types. The hook may set per-element values (``Tissue.set_element_arrays``) and per-cell
-        values (``tissue.chem``, ``tissue.cell[...]``); it must not change the topology. Return
+        values (``tissue.chem``, ``tissue.cell[...]``, e.g. ``tissue.cell["wall_stiffness"]``,
+        VirtualLeaf2021's ``CellBase::SetWallStiffness``: the factor on the springs of the
+        cell's walls, :mod:`jaxleaf.mechanics.energy`); it must not change the topology. Return
         True when it changed something the device state carries (element stiffness or base
-        length, chemicals, target areas, cell types), so the engine repacks the state.
+        length, chemicals, target areas, cell types, wall stiffness), so the engine repacks
+        the state.
 
         The default does nothing, and is never called: only a model that overrides it
         (:func:`has_host_housekeeping`) makes the engine return to the host after every step;

@@ -6,7 +6,10 @@ packed state).
 
 Differences from VirtualLeaf, on purpose (see ../shared/MODEL.md, "defects"):
 - a refused division changes nothing (VirtualLeaf still halves the target area);
-- daughters keep every per-cell property (target length, length weight, type, model fields);
+- daughters keep every per-cell property (target length, length weight, type, wall stiffness,
+  model fields); VirtualLeaf's new daughter is a ``new Cell()`` (src/GUI/cell.cpp
+  ``Cell::DivideOverAxis``) given only the chemicals, type, boundary, half the target area and
+  ``cellvec``, so its ``wall_stiffness`` is 1 (``CellBase::CellBase``);
 - transporter amounts of a split wall are shared by length, so they are conserved.
 
 Wall-element values at a division follow VirtualLeaf2021 in runs with the ``wall_elements``

@@ -46,10 +46,8 @@ WALL_NORMAL, WALL_SOURCE, WALL_SINK = 0, 1, 2
 WALL_TYPE_NAMES = ("normal", "aux_source", "aux_sink")
 
 # Per-cell float fields every tissue carries; models may add more via ``cell_fields``.
-# ``wall_stiffness`` is VirtualLeaf2021's per-cell wall stiffness (src/Library/cellbase.h
-# ``CellBase::wall_stiffness``, ``Set/GetWallStiffness``; 1 in ``CellBase::CellBase``,
-# src/Library/cellbase.cpp), the factor ``cell_w`` on the springs of the cell's own wall
-# elements (src/GUI/mesh.cpp ``Mesh::DisplaceNodes``; jaxleaf.mechanics.energy).
+# ``wall_stiffness``: VirtualLeaf2021's ``CellBase::wall_stiffness`` (src/Library/cellbase.h),
+# the factor on the cell's wall springs (jaxleaf.mechanics.energy).
 CELL_FLOAT_FIELDS = ("target_area", "target_length", "lambda_length", "wall_stiffness")
 CELL_INT_FIELDS = ("cell_type",)
 

@@ -170,6 +170,9 @@ def test_resolved_scene_reloads_to_the_same_terms(tmp_path):
         text = sc.to_toml()
         data = tomllib.loads(text)
         assert data["mechanics"]["compatibility_level"] == level
+        # the written scene (a run's scene.toml) names the resolved spring term
+        assert _springs(sc)[0] in data["effects"]["enabled"]
+        assert {"wall_springs", "wall_elements"} - set(data["effects"]["enabled"]) != set()
         p = tmp_path / "again.toml"
         p.write_text(text)
         with warnings.catch_warnings():

@@ -12,7 +12,8 @@ with Hessian-vector products from JAX (``jax.jvp`` of ``jax.grad``) and conjugat
 Hessian is ever formed. ``theta`` is every mechanical parameter: the traced fields of
 :class:`MechParams` (``lambda_area``, ``lambda_length`` (lambda_M), ``edge_rest_length`` (L_T),
 ``rel_perimeter_stiffness``) and the per-cell fields of the state that enter ``H``
-(``target_area``, ``target_length``, ``lambda_length`` (the cell-length weights)).
+(``target_area``, ``target_length``, ``lambda_length`` (the cell-length weights)); the cells'
+``wall_stiffness`` enters ``H`` too but is held fixed (not in ``theta``).
 
 Solver (:class:`EquilibriumSolver`): Newton steps ``p`` from truncated CG on the masked Hessian
 (Eisenstat-Walker forcing ``|r| <= min(0.5, sqrt|g|) |g|``; on negative curvature CG stops and

@@ -183,7 +183,7 @@ def test_resolved_scene_reloads_to_the_same_terms(tmp_path):
 
 def test_absent_key_changes_nothing():
     """No key: no ``compatibility_level`` in the resolved settings or the written scene, and the
-    effects are exactly what the file names (or the defaults); every shipped config."""
+    effects are exactly what the file names (or the defaults); no shipped config sets it."""
     sc, msgs = _load({})
     assert list(sc.effects) == DEFAULT_EFFECTS and msgs == []
     assert "compatibility_level" not in sc.data["mechanics"]
@@ -192,11 +192,10 @@ def test_absent_key_changes_nothing():
     assert sc.effects == ("area", "wall_elements")
     configs = sorted(CONFIGS.glob("*.toml"))
     assert len(configs) > 5
-    for p in configs:
+    for p in configs:  # none sets the key (loading each one is tests/scene/test_scene.py's)
+        assert "compatibility_level" not in tomllib.loads(p.read_text()).get("mechanics", {}), p
+    for p in (CONFIGS / "demo.toml", CONFIGS / "tutorial1c.toml"):  # a start, a LeafML file
         raw = tomllib.loads(p.read_text())
-        if "fit" in raw or "screen" in raw or "parameters" in raw:
-            continue
-        assert "compatibility_level" not in raw.get("mechanics", {}), p
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             sc = load_scene(p)

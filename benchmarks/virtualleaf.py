@@ -142,23 +142,59 @@ class VirtualLeafFailed(RuntimeError):
 
 def run_one(prefix, cells, seed=1, stiffness=2.0, workdir=None):
     """One VirtualLeaf process growing Tutorial 1B from one cell to ``cells`` cells."""
-    exe, plugin = binary(prefix)
+    _, plugin = binary(prefix)
     work = tempfile.mkdtemp(prefix="vl-run-", dir=workdir)
     try:
         leaf = leaf_file(prefix, os.path.join(work, "leaf.xml"), seed, stiffness)
-        env = dict(os.environ, QT_QPA_PLATFORM="offscreen", VL_NO_OUTPUT="1",
-                   VL_STOP_CELLS=str(cells))
-        t0 = time.perf_counter()
-        r = subprocess.run([exe, "-b", "-m", os.path.basename(plugin), "-l", leaf], cwd=work,
-                           env=env,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        wall = time.perf_counter() - t0
-        if r.returncode != 0:
-            err = r.stderr.strip().splitlines()
-            raise VirtualLeafFailed(wall, r.returncode, " / ".join(err[-2:]))
-        return wall
+        return run_batch(prefix, os.path.basename(plugin), leaf,
+                         env={"VL_NO_OUTPUT": "1", "VL_STOP_CELLS": str(cells)})
     finally:
         shutil.rmtree(work, ignore_errors=True)
+
+
+def run_batch(prefix, plugin, leaf, env=None, output=False):
+    """Run ``VirtualLeaf -b -m PLUGIN -l LEAF`` headless (``QT_QPA_PLATFORM=offscreen``) in
+    ``leaf``'s folder; returns the process's wall time (s). ``plugin`` is a library's file name
+    in ``PREFIX/bin/models`` (VirtualLeaf refuses a path). ``env``: extra environment
+    (``VL_NO_OUTPUT``, ``VL_STOP_CELLS`` of the benchmark build); with ``output`` any
+    ``VL_NO_OUTPUT`` of the caller's environment is dropped, so ``MainBase::Plot`` writes
+    ``leaf.NNNNNN.xml`` (every ``xml_storage_stride``) and a PNG every relaxed step into the
+    file's ``datadir``. Raises :class:`VirtualLeafFailed` on a non-zero exit status (VirtualLeaf
+    aborts on an exception in batch mode)."""
+    exe = os.path.join(prefix, "bin", "VirtualLeaf")
+    lib = os.path.join(prefix, "bin", "models", plugin)
+    for p in (exe, lib):
+        if not os.path.exists(p):
+            raise SystemExit(f"{p}: missing (run `benchmarks/virtualleaf.py build` first)")
+    full = dict(os.environ, QT_QPA_PLATFORM="offscreen", **(env or {}))
+    if output:
+        full.pop("VL_NO_OUTPUT", None)
+    t0 = time.perf_counter()
+    r = subprocess.run([exe, "-b", "-m", plugin, "-l", os.path.abspath(leaf)],
+                       cwd=os.path.dirname(os.path.abspath(leaf)), env=full,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        err = r.stderr.strip().splitlines()
+        raise VirtualLeafFailed(wall, r.returncode, " / ".join(err[-2:]))
+    return wall
+
+
+def set_pars(xml, pars, where="leaf file"):
+    """``xml`` (LeafML text) with its ``<par>`` values replaced: ``pars`` maps a parameter name to
+    its new value. Both attribute orders occur in VirtualLeaf's files (``name`` first in
+    tutorial1_init.xml, ``val`` first in lateralRoot.xml). A name the file lacks raises
+    SystemExit naming it (VirtualLeaf would take its default: nothing is added silently)."""
+    for name, val in pars.items():
+        pats = (re.compile(rf'(<par name="{re.escape(name)}" val=")[^"]*(")'),
+                re.compile(rf'(<par val=")[^"]*(" name="{re.escape(name)}")'))
+        for pat in pats:
+            if pat.search(xml):
+                xml = pat.sub(rf"\g<1>{val}\g<2>", xml, count=1)
+                break
+        else:
+            raise SystemExit(f"{where}: no parameter {name!r}")
+    return xml
 
 
 def _children_cpu():

@@ -64,7 +64,6 @@ import json
 import os
 import re
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -73,7 +72,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from grow import tissue_stats  # noqa: E402  (also puts this checkout's src on sys.path)
-from virtualleaf import binary, leaf_file, machine  # noqa: E402
+from virtualleaf import VirtualLeafFailed, binary, leaf_file, machine, run_batch  # noqa: E402
 
 #: mechanics name -> VirtualLeaf compatibility_level and jaxleaf's spring effect (None: only
 #: VirtualLeaf has it). "level1" asks for WALL_STIFFNESS_HAMILTONIAN alone, which slides walls
@@ -148,7 +147,7 @@ def read_cells(path):
 def run_virtualleaf(prefix, cells, seed, mechanics, keep=None):
     """One VirtualLeaf run to ``cells`` cells; returns ``(record, tissue)`` (the last XML, also
     written gzipped into ``keep`` where given)."""
-    exe, plugin = binary(prefix)
+    _, plugin = binary(prefix)
     level = MECHANICS[mechanics][0]
     work = tempfile.mkdtemp(prefix="vl-stats-")
     try:
@@ -159,16 +158,12 @@ def run_virtualleaf(prefix, cells, seed, mechanics, keep=None):
         xml = _setpar(xml, "xml_storage_stride", 1)
         with open(leaf, "w") as f:
             f.write(xml)
-        env = dict(os.environ, QT_QPA_PLATFORM="offscreen", VL_STOP_CELLS=str(cells))
-        env.pop("VL_NO_OUTPUT", None)
-        t0 = time.perf_counter()
-        r = subprocess.run([exe, "-b", "-m", os.path.basename(plugin), "-l", leaf], cwd=work,
-                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        wall = time.perf_counter() - t0
-        if r.returncode != 0:
-            err = r.stderr.strip().splitlines()
-            raise SystemExit(f"VirtualLeaf seed {seed} {mechanics}: exited {r.returncode} "
-                             f"after {wall:.1f} s: {' / '.join(err[-2:])}")
+        try:
+            wall = run_batch(prefix, os.path.basename(plugin), leaf,
+                             env={"VL_STOP_CELLS": str(cells)}, output=True)
+        except VirtualLeafFailed as e:
+            raise SystemExit(f"VirtualLeaf seed {seed} {mechanics}: exited {e.status} "
+                             f"after {e.wall:.1f} s: {e.message}") from None
         xmls = sorted(glob.glob(os.path.join(work, "leaf.[0-9]*.xml")))
         if not xmls:
             raise SystemExit(f"VirtualLeaf seed {seed} {mechanics}: wrote no leaf.NNNNNN.xml")

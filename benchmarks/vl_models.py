@@ -273,6 +273,8 @@ def run_jaxleaf(model, seed, mechanics, steps, element_rule=None):
             sets += ["mechanics.elastic_modulus=50.0", "mechanics.elastic_limit=1.15"]
             if element_rule:
                 sets.append(f'mechanics.element_rule="{element_rule}"')
+        else:  # the scenes' virtualleaf_corner rule needs wall_elements
+            sets.append('mechanics.element_rule="per_element"')
         s = load_scene(os.path.join(REPO, "configs", MODELS[model][1]), sets=sets)
     rule = s["mechanics"].get("element_rule") if effect == "wall_elements" else None
     out = tempfile.mkdtemp(prefix=f"jx-{model}-")
@@ -354,7 +356,8 @@ def table(paths):
     rows = []
     for key, rs in sorted(groups.items()):
         fin = [r["final"] for r in rs]
-        names = [k for k in fin[0] if isinstance(fin[0][k], (int, float)) and k != "time"]
+        names = [k for k in fin[0]
+                 if isinstance(fin[0][k], (int, float)) and k not in ("time", "step")]
         if key[0] == "lateral_root":
             names = ["cells", "founder_cells", "active", "stopped", "founder_area",
                      "founder_aspect", "founder_offset", "negative_area_cells", "stiff_elements"]

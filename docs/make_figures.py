@@ -142,6 +142,9 @@ def make(name: str, dpi: int = 80, cached: bool = False) -> str:
     if name == "cell_types":
         ty, n = np.unique(t.cell["cell_type"], return_counts=True)
         drawn = "; cell types " + ", ".join(f"{a}: {b}" for a, b in zip(ty, n))
+    if name in ("lateral_root", "cell_types"):  # the wall-element mechanics at work
+        drawn += (f"; {int(np.isfinite(t.element_arrays()[0]).sum())} wall elements with a "
+                  "stiffness")
     drawn += _tutorial_note(name, t)
     fig.savefig(path, dpi=dpi)
     line = (f"{name}: {t.n_cells} cells after {t.step} steps in {wall:.0f} s; "

@@ -18,7 +18,7 @@ from jaxleaf.mechanics.topology import divide_cell
 from jaxleaf.models import CellTypes, LateralRoot, get_model
 from jaxleaf.models._base import set_chemicals
 from jaxleaf.models.cell_types import CELL_TYPE_RGB, cell_type_colours, cell_type_rgb
-from jaxleaf.models.lateral_root import _centroid, lateral_root_colour
+from jaxleaf.models.lateral_root import _centroid, active, lateral_root_colour
 
 
 def _load(name, sets=()):
@@ -89,9 +89,10 @@ def test_lateral_root_on_divide_gives_the_left_daughter_049():
     np.testing.assert_allclose(_centroid(p), [13 / 12, 5 / 12], rtol=1e-14)
 
 
-def _founder_run(steps):
+def _founder_run(steps, terms=("area", "wall_springs"), rule="per_element"):
     """A 3 x 3 grid with an active founder in the middle (c0 = 0, VirtualLeaf's value of a cell
-    without <chem>), growing fast enough to divide every few steps."""
+    without <chem>), growing fast enough to divide every few steps; each division is checked
+    by :func:`_run_checking_divisions`."""
     t = grid(3, 3, size=10.0, sub=2)
     m = LateralRoot(cell_expansion_rate=60.0)
     chem = Chemistry(m, rd_dt=1.0, convention="virtualleaf")
@@ -99,26 +100,96 @@ def _founder_run(steps):
     t.cell["cell_type"][4] = 3
     ta0 = t.cell["target_area"].copy()
     sim = Simulation(t, params=MechParams(mc_stepsize=1.0),
-                     mechanics=MechanicsOptions(criterion="fixed", max_sweeps=15),
+                     mechanics=MechanicsOptions(terms=terms, element_rule=rule,
+                                                criterion="fixed", max_sweeps=15),
                      housekeeping=chem.housekeeping, chemistry=chem, seed=0)
-    recs = sim.run(steps)
-    return t, ta0, recs
+    events = _run_checking_divisions(sim, steps)
+    return sim.tissue, ta0, events
+
+
+def _run_checking_divisions(sim, steps):
+    """Run ``sim`` for ``steps`` growth steps, stopping after every division (``advance``
+    returns there, right after the housekeeping that divided: the positions OnDivide saw), and
+    check each against the plugin: only the one active founder divided, once; its daughters
+    keep type 3; the one with the smaller area-centroid x has c0 = 0.49, the other 1; stopped
+    cells keep 0.49 and never divide; no passive cell divides. Returns the number of
+    divisions."""
+    done = events = 0
+    while done < steps:
+        t = sim.tissue
+        n0 = t.n_cells
+        ctype = t.cell["cell_type"].copy()
+        act = np.nonzero(active(t.chem[:, 0], ctype))[0]
+        stopped = np.nonzero((ctype == 3) & ~active(t.chem[:, 0], ctype))[0]
+        assert len(act) == 1  # one tip at a time
+        done += len(sim.advance(steps - done))
+        t = sim.tissue
+        if t.n_cells == n0:
+            continue
+        events += 1
+        assert t.n_cells == n0 + 1, "only the active founder divides, once per step"
+        new, old = n0, int(act[0])
+        assert t.cell["cell_type"][new] == 3 and t.cell["cell_type"][old] == 3
+        x = {i: _centroid(t.pos[t.cells[i]])[0] for i in (new, old)}
+        left, right = sorted(x, key=x.get)
+        assert t.chem[left, 0] == 0.49 and t.chem[right, 0] == 1.0
+        np.testing.assert_array_equal(t.chem[stopped, 0], 0.49)
+        np.testing.assert_array_equal(t.cell["cell_type"][:n0], ctype)
+    return events
 
 
 @pytest.mark.slow
-def test_lateral_root_founder_divides_into_a_file_with_one_active_tip():
-    """What the model is for: only the founder lineage divides; after every division exactly one
-    type-3 cell is active (c0 = 1) and the others are stopped at 0.49; passive cells keep their
-    target areas."""
-    t, ta0, recs = _founder_run(40)
-    n_div = t.n_cells - 9
-    assert n_div >= 3
+@pytest.mark.parametrize("terms, rule", [
+    (("area", "wall_springs"), "per_element"),
+    (("area", "wall_elements"), "virtualleaf_corner"),  # the scene's mechanics
+])
+def test_lateral_root_founder_divides_into_a_file_with_one_active_tip(terms, rule):
+    """What the model is for, on the classic springs and on VirtualLeaf2021's wall elements:
+    only the founder lineage divides, each division as OnDivide says (the left daughter stops
+    at c0 = 0.49, the right one goes on at 1: checked at every division); at the end exactly
+    one type-3 cell is active; passive cells keep their target areas. With wall elements, the
+    divisions give the elements at their cut points a stiffness (1, the cell's wall stiffness:
+    VirtualLeaf2021's ``WallElementInfo::updateFrom``), so the element formula takes part."""
+    t, ta0, n_div = _founder_run(40, terms, rule)
+    assert n_div >= 3 and n_div == t.n_cells - 9
     ctype = t.cell["cell_type"]
     assert int((ctype == 3).sum()) == 1 + n_div
     c0 = t.chem[ctype == 3, 0]
     assert sorted(c0.tolist()) == [0.49] * n_div + [1.0]
     np.testing.assert_array_equal(t.cell["target_area"][:9][ctype[:9] == 0], ta0[ctype[:9] == 0])
     assert np.all(t.chem[ctype == 0, 0] == 0.0)
+    stiff, base = t.element_arrays()
+    if "wall_elements" in terms:
+        assert np.isfinite(stiff).sum() >= 2 * n_div
+        assert np.all(stiff[np.isfinite(stiff)] == 1.0)
+        assert np.all(np.isfinite(base))  # every element has a base length (plastic update)
+    else:
+        assert not np.isfinite(stiff).any()
+
+
+def test_lateral_root_and_cell_types_scenes_take_the_files_mechanics():
+    """Both scenes run the mechanics VirtualLeaf2021 runs on lateralRoot.xml: its
+    compatibility_level (65535) asks for wall elements (``mechanics_terms``), with the file's
+    elastic_modulus and VirtualLeaf's DEFAULT_ELASTIC_LIMIT 1.15 (the file has no
+    elastic_limit), VirtualLeaf's per-corner rule, and the file's other mechanical values."""
+    from jaxleaf import read_leafml
+    from jaxleaf.io.leafml import mechanics_terms
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        _, par = read_leafml(CONFIGS / "leaves" / "lateralRoot.xml.gz", with_params=True)
+        want = mechanics_terms(par, warn=False)
+    assert want == ("area", "wall_elements") and "elastic_limit" not in par
+    for name in ("lateral_root", "cell_types"):
+        s = _load(name)
+        assert tuple(s.mechanics_options().terms) == want
+        assert s.mechanics_options().element_rule == "virtualleaf_corner"
+        m = s["mechanics"]
+        assert m["elastic_modulus"] == par["elastic_modulus"] == 50.0
+        assert m["elastic_limit"] == 1.15
+        for k in ("lambda_length", "T", "mc_stepsize", "energy_threshold",
+                  "rel_perimeter_stiffness", "edge_rest_length"):
+            assert m[k] == par[k], k
 
 
 def test_lateral_root_scene_reads_the_founder_from_the_file():
@@ -135,20 +206,22 @@ def test_lateral_root_scene_reads_the_founder_from_the_file():
 
 @pytest.mark.slow
 def test_lateral_root_scene_founder_lays_down_stopped_cells():
-    """VirtualLeaf's file, 160 steps: the founder (area 269, A_T += 20 per step) divides past
-    2 * 279.17 and its lineage is one active tip cell and stopped (0.49) cells; nothing else
-    divides."""
-    from jaxleaf import run
-
-    r = run(_load("lateral_root", ["run.steps=160", "run.save_every=160"]), out=None,
-            progress=False, render=False)
-    t = r.tissue
-    n_div = t.n_cells - 164
-    assert n_div >= 2
+    """VirtualLeaf's file on the scene's wall-element mechanics, 160 steps: the founder (area
+    269, A_T += 20 per step) divides past 2 * 279.17, every division as OnDivide says (checked
+    at each one), and its lineage is one active tip cell and stopped (0.49) cells; nothing else
+    divides; the divisions' cut points carry stiffness 1."""
+    s = _load("lateral_root")
+    assert s.mechanics_options().terms == ("area", "wall_elements")
+    sim = s.simulation()
+    n_div = _run_checking_divisions(sim, 160)
+    t = sim.tissue
+    assert n_div >= 2 and n_div == t.n_cells - 164
     ctype = t.cell["cell_type"]
     assert int((ctype == 3).sum()) == 1 + n_div
     assert sorted(t.chem[ctype == 3, 0].tolist()) == [0.49] * n_div + [1.0]
     assert np.all(t.chem[ctype == 0, 0] == 0.0)
+    stiff, _ = t.element_arrays()
+    assert np.isfinite(stiff).sum() >= 2 * n_div and np.all(stiff[np.isfinite(stiff)] == 1.0)
 
 
 # ---------------------------------------------------------------------- CellTypes
@@ -189,3 +262,31 @@ def test_cell_types_scene_keeps_the_files_types():
     assert t.n_cells == 164
     np.testing.assert_array_equal(t.cell["cell_type"], before)
     assert np.nonzero(before == 3)[0].tolist() == [131]
+    assert s.mechanics_options().terms == ("area", "wall_elements")
+    stiff, base = t.element_arrays()
+    assert not np.isfinite(stiff).any() and np.all(np.isfinite(base))
+
+
+@pytest.mark.slow
+def test_cell_types_on_wall_elements_moves_as_the_classic_springs():
+    """CellTypes never divides, so no wall element ever gets a stiffness (VirtualLeaf's own
+    runs of the file: none either, benchmarks/results/vl_cell_types.jsonl) and VirtualLeaf's
+    per-corner rule takes the classic springs at every corner: the scene on ``wall_elements``
+    and on ``wall_springs`` with one seed give the same tissue, move for move, and the types
+    stay the file's."""
+    from jaxleaf import run
+
+    tissues = []
+    for spring in ("wall_elements", "wall_springs"):
+        rule = "virtualleaf_corner" if spring == "wall_elements" else "per_element"
+        s = _load("cell_types", ["run.steps=3", "run.save_every=3", "effects.enabled="
+                                 f'["area", "{spring}", "growth", "division", "yielding", '
+                                 '"chemistry"]', f'mechanics.element_rule="{rule}"'])
+        assert spring in s.mechanics_options().terms
+        tissues.append(run(s, out=None, progress=False, render=False).tissue)
+    a, b = tissues
+    assert a.n_cells == b.n_cells == 164 and a.n_nodes == b.n_nodes
+    assert [list(r) for r in a.cells] == [list(r) for r in b.cells]
+    np.testing.assert_allclose(a.pos, b.pos, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(a.cell["cell_type"], b.cell["cell_type"])
+    assert not np.isfinite(a.element_arrays()[0]).any()

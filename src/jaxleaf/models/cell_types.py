@@ -8,6 +8,12 @@ nothing divides, and **no cell ever changes type**; the types are the file's. ``
 gives types 0-9 fixed colours (:data:`CELL_TYPE_RGB`, 0-255 RGB); any other type is not set
 there and keeps the caller's colour (:func:`cell_type_rgb` returns ``None`` for it).
 
+Mechanics: the scene (``configs/cell_types.toml``) runs VirtualLeaf2021's wall elements, as its
+file's ``compatibility_level`` asks; with no division no element ever gets a stiffness, so the
+element mechanics move as the classic springs (tested). VirtualLeaf's own runs of the file
+give no element a stiffness either (benchmarks/results/vl_cell_types.jsonl), but slide walls,
+which jaxleaf does not (docs/wall_sliding.md).
+
 Deliberate difference: jaxleaf's pictures colour ``cell_type`` with its own categorical
 palette, not :data:`CELL_TYPE_RGB` (the renderer has no per-model palette).
 """

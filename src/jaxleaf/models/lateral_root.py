@@ -25,11 +25,18 @@ down a file of inactive cells on its left and keeps one active tip cell on its r
 :func:`lateral_root_colour` gives that category per cell (0 blue, 1 red, 2 green). jaxleaf's
 pictures colour by ``c0`` instead (the three states are the values 0, 0.49 and >= 1 here).
 
-Deliberate differences: none in the rules. The scene (``configs/lateral_root.toml``) runs with
-jaxleaf's classic mechanics, where VirtualLeaf's file asks for its enhanced wall-element
-mechanics (``compatibility_level`` 65535; README, "Where jaxleaf differs"). Use
-``convention = "virtualleaf"`` (no dilution: ``c0`` is a label; in the physical convention growth
-would dilute it below the 0.5 and 0.001 thresholds).
+Mechanics: nothing in the plugin touches the mechanics beyond ``EnlargeTargetArea`` and
+``Divide`` (no wall or element stiffness, no base length), so the rules are the same on any
+mechanics. The scene (``configs/lateral_root.toml``) runs VirtualLeaf2021's wall elements, as
+the file's ``compatibility_level`` 65535 asks (``wall_elements``, elastic_modulus 50 from the
+file, elastic_limit 1.15, VirtualLeaf's per-corner rule ``virtualleaf_corner``); the file sets no
+element stiffness, so only the elements the founder's divisions give a stiffness
+(:mod:`jaxleaf.mechanics.division_elements`) use the element formula. VirtualLeaf's wall sliding,
+which the same level switches on, jaxleaf does not have (docs/wall_sliding.md).
+
+Deliberate differences: none in the rules. Use ``convention = "virtualleaf"`` (no dilution:
+``c0`` is a label; in the physical convention growth would dilute it below the 0.5 and 0.001
+thresholds).
 """
 
 from __future__ import annotations

@@ -21,7 +21,8 @@ with the file's parameters and ``rseed`` = the seed, ``--steps`` relaxed steps:
   = ``rd_dt`` (``MainBase::Plot`` writes ``leaf.NNNNNN.xml``, NNNNNN the time, after every
   relaxed step's housekeeping and reaction step, and once after reading the file) and
   ``compatibility_level`` 65535 (the file's: wall elements and wall sliding) for ``elements``, 0
-  (VirtualLeaf 2011's springs) for ``classic``.
+  (VirtualLeaf 2011's springs) for ``classic``, 2 (wall sliding on the classic springs; no
+  jaxleaf counterpart) for ``sliding``.
 * jaxleaf: configs/lateral_root.toml or configs/cell_types.toml with ``run.seed``, ``run.steps``
   and a snapshot every step; ``elements`` is the effect ``wall_elements`` with
   ``mechanics.element_rule`` (``--element-rule``, default the scene's), ``elastic_modulus`` 50 (the
@@ -70,7 +71,10 @@ LEAF = os.path.join(REPO, "configs", "leaves", "lateralRoot.xml.gz")
 MODELS = {"lateral_root": ("liblateralRoot.so", "lateral_root.toml"),
           "cell_types": ("libCellTypes.so", "cell_types.toml")}
 #: mechanics -> (VirtualLeaf compatibility_level, jaxleaf spring effect)
-MECHANICS = {"elements": (0xFFFF, "wall_elements"), "classic": (0, "wall_springs")}
+#: (None: VirtualLeaf only; "sliding", level 2 = WALL_SLIDING without the element energy, tells
+#: the two parts of the enhanced mechanics apart, as in vl_stats.py)
+MECHANICS = {"elements": (0xFFFF, "wall_elements"), "classic": (0, "wall_springs"),
+             "sliding": (2, None)}
 FOUNDER = 3  # lateralRoot.cpp: CellType()==3
 RD_DT = 10.0  # the file's rd_dt: VirtualLeaf's time per relaxed step
 
@@ -415,6 +419,8 @@ def main(argv=None):
     for m in a.mechanics.split(","):
         for seed in _seeds(a.seeds):
             for e in engines:
+                if e == "jaxleaf" and MECHANICS[m][1] is None:
+                    continue  # jaxleaf has no wall sliding
                 base = {"model": a.model, "mechanics": m, "seed": seed,
                         "compatibility_level": MECHANICS[m][0]}
                 load0 = os.getloadavg()[0]

@@ -4,12 +4,13 @@ VirtualLeaf's own lateralRoot.xml (configs/lateral_root.toml, configs/cell_types
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import CONFIGS
+from helpers import CONFIGS, REPO
 
 from jaxleaf import MechParams, grid, pack
 from jaxleaf.chemistry.solver import Chemistry
@@ -290,3 +291,33 @@ def test_cell_types_on_wall_elements_moves_as_the_classic_springs():
     np.testing.assert_allclose(a.pos, b.pos, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(a.cell["cell_type"], b.cell["cell_type"])
     assert not np.isfinite(a.element_arrays()[0]).any()
+
+
+# ---------------------------------------------------------------------- VirtualLeaf's own runs
+def _records(name):
+    path = REPO / "benchmarks" / "results" / name
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_virtualleafs_own_runs_follow_the_rules_the_scenes_claim():
+    """benchmarks/vl_models.py's records of VirtualLeaf2021 running its plugins on
+    lateralRoot.xml (3 seeds, enhanced mechanics) say what the scenes' descriptions and tests
+    say of the plugins: LateralRoot's founder divides (9-10 times in 200 steps), every left
+    daughter stops at 0.49 and the right one goes on at 1, one active tip at any time, no other
+    cell divides; CellTypes switches no type and stiffens no wall element. jaxleaf's runs in
+    the same files obey the same rules."""
+    lat = [r for r in _records("vl_lateral_root.jsonl") if "error" not in r]
+    vl = [r for r in lat if r["engine"] == "VirtualLeaf2021" and r["mechanics"] == "elements"]
+    assert len({r["seed"] for r in vl}) >= 3
+    for r in lat:
+        assert r["founder_divisions"] >= 8 and r["other_divisions"] == 0, r["seed"]
+        assert r["left_stops"] == r["founder_divisions"] and r["max_active"] == 1
+        f = r["final"]
+        assert f["founder_cells"] == 1 + r["founder_divisions"] == f["active"] + f["stopped"]
+        assert f["stopped"] == f["stopped_c0_049"]
+    ct = [r for r in _records("vl_cell_types.jsonl") if "error" not in r]
+    assert {r["engine"] for r in ct} == {"VirtualLeaf2021", "jaxleaf"}
+    for r in ct:
+        assert r["type_switches"] == 0 and r["switches_any_step"] == 0
+        assert all(s["stiff_elements"] == 0 and s["cells"] == 164 for s in r["series"])
+        assert r["final"]["type0_cells"] == 163 and r["final"]["type3_cells"] == 1

@@ -189,7 +189,9 @@ for mode in ("vmap", "map"):
         b.run(GROW["run"]["steps"])
         out[mode + " " + name] = {
             "width": int(b._batch.data.pos.shape[0]),
-            "shards": len(b._batch.data.pos.sharding.device_set),
+            # one CPU device: a host-resident batch (numpy rows, BatchSimulation._host)
+            "shards": (len(b._batch.data.pos.sharding.device_set)
+                       if hasattr(b._batch.data.pos, "sharding") else 1),
             "status": [st.label for st in b.status],
             "pos": [s.tissue.pos.tolist() for s in b.sims],
             "cells": [s.tissue.n_cells for s in b.sims]}
@@ -263,3 +265,35 @@ def test_batch_records_are_typed_and_refuse_unknown_entries():
                                        energy=0.0))
     with pytest.raises(KeyError, match="nodes"):
         BatchStepRecord.from_dict(dict(step=1, time=1.0, cells=1, divisions=0))
+
+
+@pytest.mark.slow  # ~1-2 min of compiles on the 2-core machine: make test-slow
+def test_host_resident_batch_equals_device_resident():
+    """On one CPU device the batch's rows stay numpy arrays on the host (BatchSimulation._host:
+    no per-leaf transfers); forcing them onto the device, as before, gives the same members bit
+    for bit, through yields, divisions, a capacity growth (a rebuild mid-run) and a stopped
+    member's slot refilled (row copies)."""
+    import jax
+
+    def run(host):
+        scenes = [scene(GROW, **{"run.seed": s, "growth.cell_expansion_rate": 80.0})
+                  for s in (1, 2)]
+        b = BatchSimulation([s.simulation() for s in scenes], mode="vmap")
+        assert b._host  # the default on a CPU
+        if not host:
+            b._host = False
+            b._placement = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        b.run([20, 26])
+        leaf = b._batch.data.pos
+        assert isinstance(leaf, np.ndarray) == host
+        return b
+
+    h, d = run(True), run(False)
+    assert h.n_rebuilds > 1, "no capacity growth: the rebuild path was not exercised"
+    assert h.capacity == d.capacity and h.n_rebuilds == d.n_rebuilds
+    for m in range(2):
+        a, b = h.sims[m].tissue, d.sims[m].tissue
+        assert a.cells == b.cells and a.n_cells > 1
+        np.testing.assert_array_equal(a.pos, b.pos)
+        np.testing.assert_array_equal(a.cell["target_area"], b.cell["target_area"])
+        assert h.records[m] == d.records[m]

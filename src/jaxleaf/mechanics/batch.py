@@ -67,6 +67,7 @@ from .batch_device import (
     _Mesh,
     _set_rows,
     _stack_states,
+    fetch,
     stack_trees,
 )
 from .batch_members import (
@@ -85,6 +86,11 @@ from .export_cache import batch_call
 from .loop import CHUNK, DIVIDE, NONFINITE, YIELD, Partial
 from .records import BatchStepRecord
 from .simulate import loop_args
+
+#: wall seconds of this process's batched grow-loop calls, from the call to its outputs being
+#: ready (``loop_s``: device work, plus the call's dispatch and, on a level's first call, loading
+#: or compiling its program), and their count (benchmarks/screen_warm.py reads them)
+timers = {"loop_s": 0.0, "loop_calls": 0}
 
 
 class BatchSimulation:
@@ -139,9 +145,15 @@ class BatchSimulation:
         self.status = [MemberStatus(steps=int(s.tissue.step)) for s in sims]
         self.records: list[list] = [[] for _ in sims]
         self._mesh = _Mesh(devices, len(sims))
-        #: where the batch's rows live: sharded over the mesh, or committed to its one device
-        #: (every leaf alike: mixed committed and uncommitted inputs would compile twice)
-        self._placement = (self._mesh.sharding
+        #: a host-resident batch (one CPU device): its rows stay numpy arrays on the host, the
+        #: programs take them as they are and their outputs come back as numpy views, so no
+        #: row update, fetch or put goes through jax's per-leaf Python transfers
+        #: (batch_device._set_rows; benchmarks/README.md, "A warm worker's host work")
+        self._host = self._mesh.n == 1 and self._mesh.devices[0].platform == "cpu"
+        #: where the batch's rows live: the host (None), sharded over the mesh, or committed to
+        #: its one device (every leaf alike: mixed committed and uncommitted inputs would
+        #: compile twice)
+        self._placement = (None if self._host else self._mesh.sharding
                            or jax.sharding.SingleDeviceSharding(self._mesh.devices[0]))
         cap = capacity
         for s in sims:
@@ -206,7 +218,8 @@ class BatchSimulation:
         if self._keep_width and self._slots:
             w = max(w, len(self._slots))
         self._slots = tuple(self._mesh.layout(run, w))
-        self._batch = _stack_states([states[m] for m in self._slots], self._placement)
+        self._batch = _stack_states([states[m] for m in self._slots], self._placement,
+                                    host=self._host)
         self.n_rebuilds += 1
 
     def _refill(self) -> None:
@@ -266,8 +279,10 @@ class BatchSimulation:
             bases = jnp.asarray(np.array([s.tissue.base_area for s in sims], self.dtype))
             batch, divide = _housekeep_batch(put(rules), put(batch), put(bases))
             divide = np.asarray(divide)
+        if self._host:  # the device's outputs back as numpy (views)
+            batch = fetch(batch)
         self._batch = batch
-        host = jax.device_get(batch.data)  # one fetch of every member's data, as numpy
+        host = fetch(batch.data)  # every member's data, as numpy
         out, changed_rows = {}, {}
         regrow = False
         for m in run:
@@ -302,7 +317,8 @@ class BatchSimulation:
         tt = np.array([self.sims[m].tissue.time for m in slots], np.dtype(self.dtype))
         st_ = np.array([self.sims[m].tissue.step for m in slots], np.int32)
         self._batch = eqx.tree_at(lambda s: (s.data.step, s.data.time), self._batch,
-                                  tuple(jax.device_put((st_, tt), self._placement)))
+                                  (st_, tt) if self._host
+                                  else tuple(jax.device_put((st_, tt), self._placement)))
         if regrow:
             self._rebuild()
         elif changed_rows:
@@ -335,6 +351,8 @@ class BatchSimulation:
         bases = np.array([s.tissue.base_area for s in sims], dt)
         B = len(slots)
         parts = Partial(*[np.zeros(B, x.dtype) for x in Partial.zero()])
+        # host-resident: numpy inputs as they are (the call places them); else on the devices
+        arr = (lambda x: x) if self._host else (lambda x: put(jnp.asarray(x)))
         todo = {m for m in run if m not in bad}
         stats, divide = {m: [] for m in todo}, np.zeros((B, self.capacity.C), bool)
         # growth steps each member may run in this call: one, or with the housekeeping on the
@@ -345,21 +363,27 @@ class BatchSimulation:
         while todo:
             n = np.array([want[m] - len(stats[m]) if (m in todo and first[m] == j) else 0
                           for j, m in enumerate(slots)], np.int32)
+            t_call = _time.perf_counter()
             with jax.named_scope("relax"):
                 # through the exported program of this level, width and mode when the
                 # persistent cache is on (one device; export_cache), else the jitted batch
                 out = batch_call(_loop_batch, put(batch), self.ham, put(rules), put(params),
-                                 put(keys), put(jnp.asarray(steps)), put(jnp.asarray(bases)),
-                                 put(jnp.asarray(n)), np.int32(mo.max_sweeps),
-                                 np.int32(mo.min_sweeps), put(jnp.asarray(yt)), put(parts),
+                                 put(keys), arr(steps), arr(bases), arr(n),
+                                 np.int32(mo.max_sweeps), np.int32(mo.min_sweeps), arr(yt),
+                                 put(parts),
                                  opts=tuple(sorted(opts.items())), mode=self.mode,
                                  mesh=self._mesh.mesh)
+            out = jax.block_until_ready(out)  # (the fetch below would wait for it anyway)
+            timers["loop_s"] += _time.perf_counter() - t_call
+            timers["loop_calls"] += 1
+            if self._host:
+                out = fetch(out)
             batch = eqx.tree_at(lambda s: (s.data.pos, s.data.target_area, s.data.cell_type), batch,
                                 (out.pos, out.target_area, out.cell_type))
             if out.base_length is not None:  # wall elements grew plastically
                 batch = eqx.tree_at(lambda s: s.data.he_base_length, batch, out.base_length)
-            h = jax.device_get((out.reason, out.n_steps, out.sweeps, out.proposals,
-                                out.accepted, out.hit_cap, out.partial))
+            h = fetch((out.reason, out.n_steps, out.sweeps, out.proposals,
+                       out.accepted, out.hit_cap, out.partial))
             reason, nst, sw, pr, ac, cap, part_h = h
             parts = Partial(*[np.asarray(x) for x in part_h])
             if in_loop and np.any(reason == DIVIDE):

@@ -60,7 +60,10 @@ def chemistry_step(bs, batch, slots, first, run, bad, infos):
         if not ok[j]:
             t = bs.sims[m].tissue
             try:
-                s0 = eqx.tree_at(lambda s: s.data.chem, _member(batch, j), chem0[j])
+                # as jax arrays: a host-resident batch holds numpy rows, whose indexing
+                # would not clamp the padding's sentinels as the diagnosis's gathers do
+                row = jax.tree.map(jnp.asarray, _member(batch, j))
+                s0 = eqx.tree_at(lambda s: s.data.chem, row, chem0[j])
                 msg = c.diagnose(s0, {k: v[j] for k, v in fields.items()}, _member(sol, j),
                                  t.step, t)
             except Exception as e:  # noqa: BLE001  (the diagnosis must not hide the failure)

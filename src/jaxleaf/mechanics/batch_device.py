@@ -30,12 +30,21 @@ def stack_trees(trees: list):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
 
-def _stack_states(states: list, sharding=None):
-    """Stack member states on the host (one transfer per leaf, not one per member and leaf)."""
+def _stack_states(states: list, sharding=None, host: bool = False):
+    """Stack member states on the host (one transfer per leaf, not one per member and leaf);
+    ``host``: keep the stacked numpy arrays on the host (a host-resident batch, :func:`fetch`)."""
     leaves = [jax.tree.leaves(s) for s in states]
     treedef = jax.tree.structure(states[0])
     out = [np.stack([np.asarray(lv[k]) for lv in leaves]) for k in range(len(leaves[0]))]
-    return jax.tree.unflatten(treedef, jax.device_put(out, sharding))
+    return jax.tree.unflatten(treedef, out if host else jax.device_put(out, sharding))
+
+
+def fetch(tree):
+    """Every array leaf of ``tree`` as numpy, one ``np.asarray`` per leaf: on the CPU backend a
+    zero-copy view of a ready array (read-only: copy before writing). ``jax.device_get`` of a
+    tree costs ~10x more per leaf in Python (its tree map and per-leaf ``copy_to_host_async``;
+    benchmarks/README.md, "A warm worker's host work")."""
+    return jax.tree.map(np.asarray, tree)
 
 
 def _member(tree, j):
@@ -172,35 +181,40 @@ def _housekeep_batch(rules, states, base_areas):
 # and no compiled program. As jitted scatters they compiled once per capacity level and row
 # count (19 programs in an 8-member screen to 32 cells; ~0.3 s each to lower and load from the
 # persistent cache in a warm process), more than the copies cost (benchmarks/README.md, "Warm
-# screens").
+# screens"). A host-resident batch (``sharding`` None: one CPU device, BatchSimulation._host)
+# is not put back at all: the programs take its numpy leaves, the C++ call path places them
+# (~2 us a leaf, against ~0.2 ms a leaf through jax.device_put), and they are copied before a
+# write, never written in place (the device may alias a buffer it was given).
+def _put(out: list, treedef, sharding):
+    return jax.tree.unflatten(treedef, out if sharding is None else jax.device_put(out, sharding))
+
+
 def _copy_rows(batch, dst, src, sharding):
     """Rows ``dst`` of every leaf := rows ``src`` (spare slots repeat a running member)."""
     leaves, treedef = jax.tree.flatten(batch)
     out = []
-    for a in jax.device_get(leaves):
+    for a in leaves:
         a = np.array(a)  # a writable copy
         a[dst] = a[src]
         out.append(a)
-    # one call for every leaf: a device_put per leaf cost ~0.5 ms each (profiled)
-    return jax.tree.unflatten(treedef, jax.device_put(out, sharding))
+    return _put(out, treedef, sharding)
 
 
 def _set_rows(batch, rows: dict, sharding):
     """Rows ``j`` of every leaf := the leaves of the state ``rows[j]``."""
     leaves, treedef = jax.tree.flatten(batch)
     idx = np.array(list(rows), np.intp)
-    new = [jax.device_get(jax.tree.leaves(rows[j])) for j in idx]
+    new = [jax.tree.leaves(rows[j]) for j in idx]
     out = []
-    for k, a in enumerate(jax.device_get(leaves)):
-        a = np.array(a)
+    for k, a in enumerate(leaves):
+        a = np.array(a)  # a writable copy
         a[idx] = np.stack([np.asarray(r[k], a.dtype) for r in new])
         out.append(a)
-    return jax.tree.unflatten(treedef, jax.device_put(out, sharding))
+    return _put(out, treedef, sharding)
 
 
 def _dynamic_host(batch) -> tuple:
     """``(pos, target_area, cell_type, he_stiffness, he_base_length)`` of every row, as numpy
-    (one transfer; indexing device arrays row by row compiled a slice program per shape)."""
+    (whole arrays; indexing device arrays row by row compiled a slice program per shape)."""
     d = batch.data
-    return tuple(jax.device_get((d.pos, d.target_area, d.cell_type, d.he_stiffness,
-                                 d.he_base_length)))
+    return fetch((d.pos, d.target_area, d.cell_type, d.he_stiffness, d.he_base_length))

@@ -52,6 +52,7 @@ if prof:
     pr = cProfile.Profile()
     pr.enable()
 import jax
+t_jax = time.perf_counter() - t0
 from jax._src import monitoring
 ev = {"trace": 0.0, "lower": 0.0, "backend": 0.0, "n_backend": 0}
 def listen(event, duration, **kw):
@@ -74,13 +75,19 @@ if prof:
     pr.disable()
     pr.dump_stats(prof)
 ru = resource.getrusage(resource.RUSAGE_SELF)
-out = {"rc": rc, "import_s": t_import, "screen_s": t_screen,
-       "self_cpu_s": ru.ru_utime + ru.ru_stime}
+# the main thread's CPU time (Python: imports, host work, dispatch); the rest of the process's
+# CPU time is XLA's threads (the device loops, compiles), load-independent unlike wall time
+main_cpu = time.thread_time()
+out = {"rc": rc, "main_thread_cpu_s": main_cpu, "import_jax_s": t_jax, "import_s": t_import,
+       "screen_s": t_screen, "self_cpu_s": ru.ru_utime + ru.ru_stime}
 out.update(ev)
 try:
     from jaxleaf.mechanics import export_cache as ec
     out["export_stats"] = dict(ec.stats)
     out["batch_export_stats"] = dict(getattr(ec, "batch_stats", {}))
+    out["export_times"] = dict(getattr(ec, "times", {}))
+    from jaxleaf.mechanics import batch as _b
+    out["batch_timers"] = dict(getattr(_b, "timers", {}))
 except Exception:
     pass
 with open(sys.argv[1], "w") as f:

@@ -16,7 +16,6 @@ import os
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
-import meshio
 import numpy as np
 
 from ..tissue.tissue import WALL_TYPE_NAMES, Tissue, long_axis, polygon_moments
@@ -135,6 +134,8 @@ def write_vtu(path, tissue: Tissue) -> Path:
     cell_data = {k: [v[g] for g in groups] for k, v in per_cell.items()}
     point_data = {"node_fixed": tissue.node_fixed.astype(np.uint8),
                   "node_boundary": tissue.topology.node_boundary.astype(np.uint8)}
+    import meshio  # here, not at import: ~0.25 s that a run without VTK output never needs
+
     meshio.Mesh(_points(tissue), blocks, point_data=point_data, cell_data=cell_data).write(
         path, file_format="vtu")
     return Path(path)
@@ -158,6 +159,8 @@ def write_wall_vtu(path, tissue: Tissue) -> Path:
     for i, n in enumerate(tissue.wall_chem_names):
         data[f"{n}_1"], data[f"{n}_2"] = tr[w, 0, i], tr[w, 1, i]
     cell_data = {k: [v] for k, v in data.items()}
+    import meshio  # (see write_vtu)
+
     mesh = meshio.Mesh(_points(tissue), [("line", lines)], cell_data=cell_data)
     mesh.write(path, file_format="vtu")
     return Path(path)

@@ -102,17 +102,24 @@ SCALES = ("linear", "log")
 OVERLAYS = ("", "source_polar_file")
 
 
+def _unknown_cmap(cmap: str, colormaps) -> None:
+    close = difflib.get_close_matches(cmap, list(colormaps), n=1, cutoff=0.5)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    raise ValueError(f"unknown colour map {cmap!r}; {hint}allowed: a matplotlib colour map "
+                     "name (viridis, magma, inferno, plasma, cividis, Greys, ...)")
+
+
 def check_scale(cmap: str, scale: str = "linear", overlay: str = "", vmin=None,
                 vmax=None) -> None:
     """Raise ValueError (one line, with what is allowed) for an unknown colour map, scale or
     overlay, or ends of the colour scale that cannot be (log with vmin <= 0, vmax < vmin)."""
-    from matplotlib import colormaps
+    # The default map is matplotlib's own default (every version since 2.0): known without
+    # importing matplotlib, ~0.2-0.4 s that a scene load (a screen worker's) need not spend.
+    if cmap != "viridis":
+        from matplotlib import colormaps
 
-    if cmap not in colormaps:
-        close = difflib.get_close_matches(cmap, list(colormaps), n=1, cutoff=0.5)
-        hint = f"did you mean {close[0]!r}? " if close else ""
-        raise ValueError(f"unknown colour map {cmap!r}; {hint}allowed: a matplotlib colour map "
-                         "name (viridis, magma, inferno, plasma, cividis, Greys, ...)")
+        if cmap not in colormaps:
+            _unknown_cmap(cmap, colormaps)
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}; allowed: {', '.join(SCALES)}")
     if overlay not in OVERLAYS:

@@ -42,6 +42,7 @@ import importlib.util
 import os
 import re
 import shutil
+import time
 from pathlib import Path
 
 import jax
@@ -58,6 +59,10 @@ _programs: dict = {}  # (key, device) -> jitted call of the exported module, or 
 stats = {"exported": 0, "loaded": 0, "jit": 0}
 #: the same for the batched loop (:func:`batch_call`)
 batch_stats = {"exported": 0, "loaded": 0, "jit": 0}
+#: wall seconds spent making programs callable: ``read_s`` reading and deserialising modules,
+#: ``first_s`` their first calls (the XLA compile or persistent-cache load, and one run);
+#: ``export_s`` exporting missing ones (benchmarks/screen_warm.py reads them)
+times = {"read_s": 0.0, "first_s": 0.0, "export_s": 0.0}
 #: ``JAXLEAF_EXPORT`` values
 _OFF, _ON = ("0", "false", "no", "off"), ("", "1", "true", "yes", "on")
 _HEX64 = re.compile(r"[0-9a-f]{64}")
@@ -204,18 +209,26 @@ def _export(path: Path, fn, ham, static, treedef, avals):
     return exp
 
 
+def _signature(leaves) -> tuple:
+    """What :func:`jax.typeof` of every leaf would say (shape, dtype, weak type) without making
+    ``ShapedArray``s: ~5x cheaper for a batch's ~60 leaves, on every call. A leaf without a
+    dtype (a Python scalar) is given by its aval."""
+    return tuple((x.shape, x.dtype, getattr(x, "weak_type", False)) if hasattr(x, "dtype")
+                 else jax.typeof(x) for x in leaves)
+
+
 def _call(fn, tag: str, counters: dict, args: tuple, ham, static: dict):
     """``fn(args[0], ham, *args[1:], **static)`` (``fn`` jitted with ``ham`` and ``static``
     static), through the exported program of its key when the cache is on and the key can be
     trusted (module docstring), else ``fn`` itself. ``counters``: :data:`stats` or
     :data:`batch_stats`."""
     d = module_dir()
-    k = None
+    k = avals = None
     if d is not None:
         leaves, treedef = jax.tree_util.tree_flatten(args)
-        avals = [jax.typeof(x) for x in leaves]
-        memo = (tag, treedef, tuple(avals), ham, tuple(sorted(static.items())))
+        memo = (tag, treedef, _signature(leaves), ham, tuple(sorted(static.items())))
         if memo not in _keys:  # (the key's strings and hash cost ~1 ms a call)
+            avals = [jax.typeof(x) for x in leaves]
             _keys[memo] = program_key(ham, static, treedef, avals, tag)
         k = _keys[memo]
     prog = None
@@ -231,15 +244,22 @@ def _call(fn, tag: str, counters: dict, args: tuple, ham, static: dict):
         return fn(args[0], ham, *args[1:], **static)
     if prog:
         return prog(*leaves)
+    if avals is None:
+        avals = [jax.typeof(x) for x in leaves]
     path = d / f"{k}.jaxexp"
     for attempt in ("read", "export"):
         try:
+            t0 = time.perf_counter()
             exp = (_read(path, avals) if attempt == "read"
                    else _export(path, fn, ham, static, treedef, avals))
+            t1 = time.perf_counter()
+            times["read_s" if attempt == "read" else "export_s"] += t1 - t0
             if exp is None:
                 continue
             prog = jax.jit(exp.call, in_shardings=jax.sharding.SingleDeviceSharding(dev))
             out = prog(*leaves)  # compiles (or loads from the persistent cache)
+            jax.block_until_ready(out)
+            times["first_s"] += time.perf_counter() - t1
         except Exception:
             continue
         counters["loaded" if attempt == "read" else "exported"] += 1

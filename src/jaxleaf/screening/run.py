@@ -112,13 +112,14 @@ def screen(spec, out=None, scheduler=None, progress: bool = True, stream=None,
             store.add(row)
         bar.update(row)
 
-    client, cluster = None, None
-    if todo:
+    client, cluster, n_workers = None, None, None
+    if todo and scheduler is not None:  # (no scheduler: no Dask import, ~0.7-2 s)
         from .workers import _client_for, worker_count  # imports Dask
 
         client, cluster = _client_for(scheduler, pin)
+        n_workers = worker_count(client) if client is not None else None
     # without a given batch_size, split the members over the workers (spec.batch_size_for)
-    size = spec.batch_size_for(len(todo), worker_count(client) if client is not None else None)
+    size = spec.batch_size_for(len(todo), n_workers)
     batches = spec.batches(todo, size)
     if progress and batches:  # the first rows come only after a batch compiled and ran
         (stream or sys.stderr).write(

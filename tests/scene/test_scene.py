@@ -470,3 +470,22 @@ def test_leafml_parsed_once_per_file_version(tmp_path):
     leaf.write_text(text)
     load_scene(tmp_path / "s.toml")
     assert len(_scene._LEAFML_CACHE) == 2
+
+
+def test_scene_load_imports_no_plotting_vtk_or_dask():
+    """Start-up of a run or a screen worker: ``import jaxleaf`` and loading a scene with the
+    default colour map import neither matplotlib (a colour map other than the default is still
+    checked against it, test_outputs), meshio (only writing VTK needs it) nor Dask."""
+    code = textwrap.dedent(f"""
+        import sys
+        import jaxleaf
+        from jaxleaf.scene.scene import load_scene
+        import jaxleaf.screening.run
+        load_scene({str(CONFIGS / 'fig2a_stiff_margin.toml')!r})
+        print(sorted(m for m in sys.modules
+                     if m.split(".")[0] in ("matplotlib", "meshio", "dask", "distributed")))
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env=dict(os.environ, JAXLEAF_CACHE_DIR=""), cwd=REPO, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout

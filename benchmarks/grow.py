@@ -26,6 +26,8 @@ import os
 import sys
 import time
 
+T_START = time.perf_counter()  # (the interpreter's own start-up comes before: see grow_startup.py)
+
 _SRC = os.path.join(os.path.dirname(__file__), "..", "src")
 if "--src" in sys.argv:  # another checkout's engine (side-by-side baselines)
     _SRC = sys.argv[sys.argv.index("--src") + 1]
@@ -117,6 +119,8 @@ def main(argv=None):
         jaxleaf.tissue.packing.CAPACITY_STEPS = a.capacity_steps
     from jaxleaf.tissue.packing import needed_capacity
 
+    # (jax and jaxleaf together: _layout.install() above imports jaxleaf before jax is timed)
+    imports = {"import_s": round(time.perf_counter() - T_START, 3)}
     compile_s = [0.0]
 
     # Measure compilation from JAX's own event durations (tracing + lowering + XLA compile).
@@ -133,6 +137,12 @@ def main(argv=None):
     for _ in range(a.repeat):
         compile_s[0] = 0.0
         out, t = _grow(a, jl, MechanicsOptions, Simulation, needed_capacity, thr, compile_s)
+        out.update(imports)
+        ec = sys.modules.get("jaxleaf.mechanics.export_cache")
+        if ec is not None and hasattr(ec, "times"):  # loading the exported programs (newer engines)
+            out["export_times"] = {k: round(v, 3) for k, v in ec.times.items()}
+        # the main thread's CPU (Python, host work); the device loops run on XLA's threads
+        out["main_thread_cpu_s"] = round(time.thread_time(), 3)
         print(json.dumps(out) if a.json else out, flush=True)
     if a.out:
         os.makedirs(a.out, exist_ok=True)

@@ -41,9 +41,9 @@ def _stack_states(states: list, sharding=None, host: bool = False):
 
 def fetch(tree):
     """Every array leaf of ``tree`` as numpy, one ``np.asarray`` per leaf: on the CPU backend a
-    zero-copy view of a ready array (read-only: copy before writing). ``jax.device_get`` of a
-    tree costs ~10x more per leaf in Python (its tree map and per-leaf ``copy_to_host_async``;
-    benchmarks/README.md, "A warm worker's host work")."""
+    view of a ready array (read-only: copy before writing), and numpy leaves as they are. (Per
+    leaf it costs about what ``jax.device_get`` does; a host-resident batch saves by fetching
+    only the loops' outputs: benchmarks/README.md, "A warm worker's host work".)"""
     return jax.tree.map(np.asarray, tree)
 
 
@@ -183,8 +183,9 @@ def _housekeep_batch(rules, states, base_areas):
 # persistent cache in a warm process), more than the copies cost (benchmarks/README.md, "Warm
 # screens"). A host-resident batch (``sharding`` None: one CPU device, BatchSimulation._host)
 # is not put back at all: the programs take its numpy leaves, the C++ call path places them
-# (~2 us a leaf, against ~0.2 ms a leaf through jax.device_put), and they are copied before a
-# write, never written in place (the device may alias a buffer it was given).
+# (a call with 47 numpy leaves 0.10 ms, one jax.device_put of them 2.8 ms:
+# benchmarks/results/host_transfers.jsonl), and they are copied before a write, never written
+# in place (the device may alias a buffer it was given).
 def _put(out: list, treedef, sharding):
     return jax.tree.unflatten(treedef, out if sharding is None else jax.device_put(out, sharding))
 

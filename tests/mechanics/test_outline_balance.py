@@ -106,8 +106,14 @@ def _walk(tissue, T, step, sweeps, seeds, lambda_length, gap_seeds=None):
     s = pack(tissue)
     ham = jl.Hamiltonian.from_names(("area", "wall_springs"))
     p = MechParams(T=T, mc_stepsize=step, lambda_length=lambda_length)
+    def per_node(g, dx, u):  # colour_batch reads per-node-id draws (N, 2), (N,): scatter slots
+        nodes = s.graph.colour_nodes[g]
+        Ncap = s.data.pos.shape[0]
+        return (jax.numpy.zeros((Ncap, 2), dx.dtype).at[nodes].set(dx, mode="drop"),
+                jax.numpy.zeros(Ncap, u.dtype).at[nodes].set(u, mode="drop"))
+
     batch = jax.jit(lambda pos, sums, ref, g, dx, u: colour_batch(
-        s, ham, p, pos, ref, sums, g, None, draws=(dx, u))[:2])
+        s, ham, p, pos, ref, sums, g, None, draws=per_node(g, dx, u))[:2])
     N = tissue.n_nodes
     cn = np.asarray(s.graph.colour_nodes)
     G, S = int(s.graph.n_colours), cn.shape[1]

@@ -36,8 +36,17 @@ Relaxation repeats sweeps until a criterion holds, or ``max_sweeps`` is reached 
 - ``"per_node"``: the accepted dH of one sweep divided by the number of movable nodes is above
   ``-energy_threshold`` (size independent: each node's share of the relaxation is small).
 
-Randomness: the caller passes a key per relaxation; sweep ``s`` uses ``fold_in(key, s)`` and
-colour ``g`` ``fold_in(sweep_key, g)``, so one seed gives bit-identical runs.
+Randomness: the caller passes a key per relaxation; sweep ``s`` uses ``fold_in(key, s)``, split
+into a colour-order key ``ko`` and a draw key ``kd``. The colour order is the argsort of one
+uniform draw per colour id ``g``, from ``fold_in(ko, g)`` (the ``n_colours`` colours in use; unused
+slots last); node ``i``'s proposal and acceptance draw come from ``fold_in(kd, i)``
+(:func:`node_draws`), drawn for all ``N`` node slots at once and gathered per colour. Node ids and
+colours are the host tissue's (:func:`jaxleaf.tissue.packing.pack` pads after them), so a node's
+numbers depend only on (key, sweep, node id): one seed gives bit-identical runs, and the same
+tissue packed at any capacity (alone, or as a batch member padded to the batch's capacity) draws
+the same numbers (tests/mechanics/test_padding_independence.py). Per-id keys rather than one flat
+draw over ``N``: ``uniform(k, (N,))`` is the prefix of a longer draw only with
+``jax_threefry_partitionable`` on, a user setting (on by default in the jax used here, 0.10).
 """
 
 from __future__ import annotations
@@ -89,18 +98,34 @@ def _segment_hits(a_pos, b_pos, skip1, skip2, eu, ev, pu, pv, emask):
 
 
 def max_step(stepsize, proposal: str):
-    """The longest move :func:`_propose` can make: half the square's diagonal, or the disk's
+    """The longest move :func:`node_draws` can propose: half the square's diagonal, or the disk's
     radius (with a little slack for round-off in the proposal itself)."""
     return stepsize * ((0.5 ** 0.5) if proposal == "square" else 1.0) * (1 + 1e-9)
 
 
-def _propose(key, shape, dtype, stepsize, proposal: str):
+def per_id_uniform(key, n: int, k: int, dtype):
+    """``(n, k)`` uniform draws in [0, 1) whose row ``i`` is ``uniform(fold_in(key, i), (k,))``:
+    a row depends on (key, id ``i``) alone, not on ``n`` (a capacity), under either setting of
+    ``jax_threefry_partitionable`` (one flat draw over ``n`` rows is the prefix of a longer one
+    only with that flag on; tests/mechanics/test_padding_independence.py checks both)."""
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(n, dtype=jnp.uint32))
+    return jax.vmap(lambda kk: jax.random.uniform(kk, (k,), dtype))(keys)
+
+
+def node_draws(key, n: int, dtype, stepsize, proposal: str):
+    """One sweep's random numbers of node ids ``0 .. n-1`` (module docstring, "Randomness"):
+    proposals ``dx`` ``(n, 2)`` [length units] (``"square"``: uniform in the square of side
+    ``stepsize`` centred at 0, VirtualLeaf's; ``"disk"``: uniform in the disk of radius
+    ``stepsize``, the paper's) and acceptance draws ``u`` ``(n,)`` in [0, 1); node ``i``'s three
+    numbers are :func:`per_id_uniform` row ``i``."""
+    d = per_id_uniform(key, n, 3, dtype)
     if proposal == "disk":
-        k1, k2 = jax.random.split(key)
-        r = jnp.sqrt(jax.random.uniform(k1, shape, dtype))
-        t = jax.random.uniform(k2, shape, dtype, 0, 2 * jnp.pi)
-        return stepsize * jnp.stack([r * jnp.cos(t), r * jnp.sin(t)], axis=-1)
-    return stepsize * (jax.random.uniform(key, shape + (2,), dtype) - 0.5)
+        r = jnp.sqrt(d[:, 0])
+        t = (2 * jnp.pi) * d[:, 1]
+        dx = stepsize * jnp.stack([r * jnp.cos(t), r * jnp.sin(t)], axis=-1)
+    else:
+        dx = stepsize * (d[:, :2] - 0.5)
+    return dx, d[:, 2]
 
 
 def _simple_bad(state: TissueState, pos, nodes, x_new, g):
@@ -144,6 +169,15 @@ def _simple_bad(state: TissueState, pos, nodes, x_new, g):
     return bad | jnp.zeros(S, bool).at[mrank].max(hits & mvalid, mode="drop")
 
 
+def _slot_order_sum(x):
+    """The sum of ``x`` ``(S,)`` taken in slot order: a scatter-add into one segment, which
+    XLA:CPU applies one update after another, so the trailing zeros of padded slots leave it
+    bit-identical at every ``S``. (``jnp.sum``'s reduction tree depends on the length: a sweep's
+    dH then differed in its last bit between capacities, and the convergence criterion reads
+    it.)"""
+    return jax.ops.segment_sum(x, jnp.zeros(x.shape, jnp.int32), 1, indices_are_sorted=True)[0]
+
+
 def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, ref, sums, g, key,
                  proposal: str = "square", check_simple: bool = True, draws=None, risky=None):
     """Propose and accept/reject moves of all nodes of colour ``g``.
@@ -152,7 +186,9 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     node's slot) and ``P`` (corner, element of the same cell) pairs for the crossing test; per-node
     results are segment sums / maxima over corners and pairs. Returns the new positions
     ``(N, 2)``, the updated cell sums, and the colour's accepted dH, accepted and proposed counts.
-    ``ref`` ``(C, 2)`` are the reference points the ``sums`` are relative to.
+    ``ref`` ``(C, 2)`` are the reference points the ``sums`` are relative to. ``draws``: the
+    sweep's per-node ``(dx (N, 2), u (N,))`` from :func:`node_draws` (drawn once per sweep: one RNG
+    program per sweep, not per colour); without them they are drawn here from ``key``.
     """
     N = state.data.pos.shape[0]
     E = state.graph.he_node.shape[0]
@@ -162,11 +198,10 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
     S = nodes.shape[0]
     valid = nodes < N
     if draws is None:
-        kp, ku = jax.random.split(key)
-        dx = _propose(kp, nodes.shape, pos.dtype, params.mc_stepsize, proposal)
-        u = jax.random.uniform(ku, nodes.shape, pos.dtype)
-    else:  # drawn for the whole sweep at once (one RNG program per sweep, not per colour)
-        dx, u = draws
+        draws = node_draws(key, N, pos.dtype, params.mc_stepsize, proposal)
+    # Per node id (module docstring, "Randomness"); padded slots (sentinel N, out of range) read
+    # no node's draw and are never accepted.
+    dx, u = draws[0][nodes], draws[1][nodes]
     x = pos[nodes]
     x_new = x + dx
     hc = state.graph.col_corners[g]  # (Sc,)
@@ -222,7 +257,7 @@ def colour_batch(state: TissueState, ham: Hamiltonian, params: MechParams, pos, 
           for v, d in zip(sums, dsums)]
     )
     i32 = jnp.int32
-    return (pos, sums, jnp.sum(jnp.where(acc, dH, 0.0)), jnp.sum(acc, dtype=i32),
+    return (pos, sums, _slot_order_sum(jnp.where(acc, dH, 0.0)), jnp.sum(acc, dtype=i32),
             jnp.sum(valid, dtype=i32))
 
 
@@ -358,14 +393,16 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
     """
     G, S = state.graph.colour_nodes.shape
     N = pos.shape[0]
-    ko, kp, ku = jax.random.split(key, 3)
-    # Random permutation of the colours in use (unused colour slots sort last).
-    prio = jax.random.uniform(ko, (G,), pos.dtype) + (jnp.arange(G) >= state.graph.n_colours)
+    ko, kd = jax.random.split(key)
+    # Random permutation of the colours in use (unused colour slots sort last). Colour ids come
+    # from the host colouring and colour g's draw depends on (key, g) alone, so the order does
+    # not depend on the capacity G.
+    prio = per_id_uniform(ko, G, 1, pos.dtype)[:, 0] + (jnp.arange(G) >= state.graph.n_colours)
     order = jnp.argsort(prio)
-    # Every proposal and acceptance draw of the sweep at once: on a CPU each random-number
-    # program is a fixed cost, which per colour was a sizeable part of a small tissue's sweep.
-    dxs = _propose(kp, (G, S), pos.dtype, params.mc_stepsize, proposal)
-    us = jax.random.uniform(ku, (G, S), pos.dtype)
+    # Every proposal and acceptance draw of the sweep at once, per node id: on a CPU each
+    # random-number program is a fixed cost, which per colour was a sizeable part of a small
+    # tissue's sweep.
+    draws = node_draws(kd, N, pos.dtype, params.mc_stepsize, proposal)
     ref = reference_points(state, pos)
     sums = cell_sums(state, pos, ref, moments=ham.needs_moments)
     screen = check_simple and cache is not None
@@ -393,7 +430,7 @@ def sweep(state: TissueState, ham: Hamiltonian, params: MechParams, pos, key,
         g = order[i]
         pos, sums, d, a, p = colour_batch(
             state, ham, params, pos, ref, sums, g, None, proposal, check_simple,
-            draws=(dxs[g], us[g]), risky=risky[g] if screen else None)
+            draws=draws, risky=risky[g] if screen else None)
         return pos, sums, dh + d, na + a, npr + p
 
     z = jnp.zeros((), jnp.int32)

@@ -1,9 +1,14 @@
 """Write the bit-for-bit reference states of tests/mechanics/test_bitwise.py (issue #18).
 
-The files ``fig2a.npz`` and ``fig4.npz`` beside this script were produced by running it at
-commit c1a8e3e (main, before the scene/runner/chemistry modules were split), on CPU, float64::
+The files beside this script were produced by running it on CPU, float64::
 
-    PYTHONPATH=src .venv/bin/python tests/data/bitwise/make_reference.py
+    PYTHONPATH=src .venv/bin/python tests/data/bitwise/make_reference.py [NAME ...]
+
+``fig4.npz`` at commit c1a8e3e (main, before the scene/runner/chemistry modules were split);
+``fig2a.npz`` again at b349cda (branch rng-per-node, issue #15), whose Metropolis kernel draws
+per colour id and per node id instead of over the padded colour tables: every random trajectory
+changed there, so this run reaches 12 cells at another step. (Fig. 4 has no relaxation: its file
+was unchanged by that commit.)
 
 Each run goes through the public API (``jaxleaf.load_scene`` + ``jaxleaf.run``, no output
 directory) with the overrides in :data:`RUNS`; :func:`final_state` turns the final tissue into
@@ -25,10 +30,11 @@ CONFIGS = HERE.parents[2] / "configs"
 
 #: name -> (scene file, ``sets`` for load_scene). Short runs: a few seconds each after compiling.
 RUNS = {
-    # Fig. 2A (stiff margin) from one cell until it has at least 12 cells (14 at step 311):
-    # growth, division, yielding and Metropolis relaxation. 12, not 24: the tissue stays within
-    # its first device capacity (C = 16), so the run compiles one step program (the one the
-    # demo scene's tests compile too) instead of two: ~15 s less on a loaded 2-core CPU.
+    # Fig. 2A (stiff margin) from one cell until it has at least 12 cells (15 at step 317; 14
+    # at step 311 before b349cda): growth, division, yielding and Metropolis relaxation. 12,
+    # not 24: the tissue stays within its first device capacity (C = 16), so the run compiles
+    # one step program (the one the demo scene's tests compile too) instead of two: ~15 s less
+    # on a loaded 2-core CPU.
     "fig2a": ("fig2a_stiff_margin.toml", ["run.max_cells=12"]),
     # Fig. 4 (venation on the static 293-cell leaf): 4 chemistry steps of rd_dt = 100.
     "fig4": ("fig4_venation.toml", ["run.steps=4"]),

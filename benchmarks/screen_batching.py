@@ -5,11 +5,12 @@ several sizes, in this process, and their rows compared (wall times left out).
 
 The screen is the speed issue's Fig. 2A/B family (``configs/fig2a_stiff_margin.toml``): margin
 stiffness 0.5 / 2 x seeds 1 / 2 (4 members), one cell -> ``--cells`` cells. Members of a batch
-share one padded capacity, grown to the largest member's needs, and the Metropolis kernel's
-random draws are shaped by the capacity (:mod:`jaxleaf.mechanics.batch`), so a member's row may
-change with the members beside it. One JSON line per batch size: its rows (cells, convexity,
-steps per member), whether each member's row equals its row in the first (largest) batch size,
-wall and CPU seconds, the load average.
+share one padded capacity, grown to the largest member's needs; up to e8126df the Metropolis
+kernel's random draws were shaped by the capacity, so a member's row changed with the members
+beside it (results/screen_batching.jsonl); since b349cda they are per node id and it should not
+(tests/mechanics/test_padding_independence.py). One JSON line per batch size: its rows (cells,
+convexity, steps per member), whether each member's row equals its row in the first (largest)
+batch size, wall and CPU seconds, the load average.
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
 """Batched simulation (jaxleaf.mechanics.batch): members run together equal the same members run
 alone.
 
-Equality is bit for bit and needs the *same capacity*: the Metropolis kernel's random draws are
-shaped by the capacity (colour and node tables), so every single-member reference run below is a
-``Simulation(..., capacity=CAP)`` at the batch's capacity, and the capacity is chosen large enough
-that the batch never grows it (checked).
+Equality is bit for bit. The reference runs below are ``Simulation(..., capacity=CAP)`` at the
+batch's capacity, which the batch never grows (checked); since the Metropolis draws are per node
+id the capacity no longer matters (tests/mechanics/test_padding_independence.py runs members
+alone and in batches at other capacities).
 """
 
 import numpy as np

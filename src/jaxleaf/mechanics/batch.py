@@ -21,10 +21,10 @@ nor their seeds. One :meth:`BatchSimulation.step` runs, for all running members 
    and step in jit dispatches and transfers, more than the batched relaxation saves.
 
 All members share one padded :class:`Capacity`: when any member outgrows it, every member is
-repacked into the grown capacity. The random draws of the Metropolis kernel depend on the
-capacity's shapes, so *a member reproduces a single run bit for bit only at the same capacity*:
-compare with ``Simulation(..., capacity=batch.capacity)`` (or a batch of one at that capacity),
-and with a capacity that does not grow during the run (pass ``capacity=`` large enough).
+repacked into the grown capacity. The Metropolis kernel's random draws are per node id, not per
+padded slot (:mod:`jaxleaf.mechanics.metropolis`, "Randomness"), so a member reproduces its
+single run (``Simulation`` at its own capacity) bit for bit at any batch capacity
+(tests/mechanics/test_padding_independence.py).
 
 Members that finish (``steps`` done, ``max_cells`` reached), fail (an exception in their host step,
 a failed chemistry solve) or diverge (non-finite positions) are frozen: their slots at once repeat a

@@ -41,8 +41,7 @@ def main(argv: list | None = None) -> int:
     p.add_argument("--batch-size", type=int,
                    help="override screen.batch_size (members per batch). Neither given: 32, "
                         "and with --scheduler at most ceil(members / workers), so that every "
-                        "worker gets a batch; give it to get the same batches (and rows) "
-                        "wherever the screen runs")
+                        "worker gets a batch (the rows do not depend on it)")
     p.add_argument("--mode", choices=("auto", "vmap", "map"), help="override screen.mode")
     p.add_argument("--no-plot", action="store_true", help="skip plot.png")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress output")

@@ -38,9 +38,9 @@ that gives ``batch_size`` gets exactly that, wherever it runs. Without it the ba
 (``--scheduler local:N``: N workers; a cluster: its worker threads, counted when the screen
 starts), so that every worker gets a batch instead of one batch of 32 on one worker while the
 others idle (:meth:`ScreenSpec.batch_size_for`). Members of a batch share its padded capacity,
-and the Metropolis draws are shaped by it (:mod:`jaxleaf.mechanics.batch`), so a member's row
-can depend on which members share its batch: give ``batch_size`` to get the same rows on one
-machine and on any cluster (measured in benchmarks/README.md, "Screens split over the workers").
+but the Metropolis draws are per node id, not per padded slot
+(:mod:`jaxleaf.mechanics.metropolis`, "Randomness"), so a member's row does not depend on which
+members share its batch nor on ``batch_size`` (tests/mechanics/test_padding_independence.py).
 
 What a screen writes (the output directory, resume): :mod:`jaxleaf.screening.store`.
 ``--set section.key=value`` on the command line (``sets`` of :func:`load_screen`) overrides a

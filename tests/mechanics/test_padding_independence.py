@@ -204,33 +204,46 @@ def test_batch_member_division_survives_another_members_capacity_growth():
 
 SCREEN_SCENE = """
 [tissue]
-start = "one_cell"
+start = "grid"
+nx = 5
+ny = 5
 [effects]
 enabled = ["area", "wall_springs", "growth", "division", "yielding"]
 [mechanics]
 lambda_length = 100.0
-max_sweeps = 200
+T = 5.0
+energy_threshold = 1.0
+max_sweeps = 40
+[growth]
+cell_expansion_rate = 20.0
 [run]
-steps = 14
+steps = 4
+max_cells = 60
 [output]
 pictures = false
 """
 
-# Four members, one of which (rate 120) grows its capacity: the other three stay at the
-# smallest capacity alone and are padded to the grown one in batches of 2 (the third) and 4.
-# They do not divide in these 14 steps, so the batch bug of the xfail test above cannot act.
+# Four members on a 5x5 grid; only the last, with a division threshold below its cells' areas,
+# divides (25 -> 50 cells), which grows the capacity that the other three are padded to in
+# batches of 2 (the third) and 4. Growth, T = 5 and a small energy_threshold make them move (at
+# rest a grid rejects every move). None of the three divides, so the batch bug of the xfail test
+# above cannot act. This screen also gives equal rows on e8126df (checked): there the draws
+# depended on the colour tables' S only (the old flat draws were prefix-stable in G), and the
+# division grows G here, not S; a screen whose S grows (benchmarks/screen_batching.py, 64 cells,
+# minutes per batch size) is too slow for a test. The capacity-sensitive comparisons that fail
+# on e8126df are the relaxation and growth tests above.
 SCREEN = """
 [screen]
 scene = "scene.toml"
 seeds = [1]
 [parameters]
-"growth.cell_expansion_rate" = [40.0, 40.5, 41.0, 120.0]
+"growth.rel_cell_div_threshold" = [10.0, 11.0, 12.0, 0.5]
 [metrics]
 builtin = ["cells", "tissue_area", "convexity", "isoperimetric_ratio", "mean_aspect_ratio"]
 """
 
 
-@pytest.mark.slow  # 100 s on the loaded 2-core machine (load ~8)
+@pytest.mark.slow  # 197 s on the loaded 2-core machine (load ~8)
 def test_screen_rows_do_not_depend_on_batch_size(tmp_path):
     """The same screen with ``batch_size`` 1, 2 and 4 gives the same rows (all but wall_s)."""
     from jaxleaf.screening.run import screen
@@ -244,5 +257,5 @@ def test_screen_rows_do_not_depend_on_batch_size(tmp_path):
         res = screen(spec, out=None, progress=False, plot=False)
         rows[bs] = [{k: v for k, v in r.items() if k != "wall_s"} for r in res.rows]
         assert [r["status"] for r in rows[bs]] == ["ok"] * 4
-    assert rows[1][3]["cells"] > 1 and rows[1][0]["cells"] == 1  # (the premise above)
+    assert rows[1][3]["cells"] > 25 and all(r["cells"] == 25 for r in rows[1][:3])  # premise
     assert rows[1] == rows[2] == rows[4]

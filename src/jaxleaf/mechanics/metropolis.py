@@ -170,11 +170,13 @@ def _simple_bad(state: TissueState, pos, nodes, x_new, g):
 
 
 def _slot_order_sum(x):
-    """The sum of ``x`` ``(S,)`` taken in slot order: a scatter-add into one segment, which
-    XLA:CPU applies one update after another, so the trailing zeros of padded slots leave it
-    bit-identical at every ``S``. (``jnp.sum``'s reduction tree depends on the length: a sweep's
-    dH then differed in its last bit between capacities, and the convergence criterion reads
-    it.)"""
+    """The sum of ``x`` ``(S,)`` as a scatter-add into one segment, which XLA:CPU applies in
+    update order, so the trailing zeros of padded slots leave it bit-identical at every ``S``
+    (checked: tests/mechanics/test_padding_independence.py compares a relaxation's dH at two
+    capacities; not checked on a GPU, where scatter-adds need not run in order). ``jnp.sum``'s
+    reduction tree depends on the length: with it a sweep's dH differed in its last bit between
+    capacities (2.3375648347568054 against ...045 after 60 sweeps), and the convergence criterion
+    reads that dH."""
     return jax.ops.segment_sum(x, jnp.zeros(x.shape, jnp.int32), 1, indices_are_sorted=True)[0]
 
 

@@ -4,8 +4,8 @@ so the same tissue packed at another capacity (alone, or as a batch member padde
 common capacity) relaxes, grows, divides and yields bit for bit alike, and a screen's rows do not
 depend on ``batch_size``.
 
-The relaxation and growth comparisons were checked to fail on e8126df (draws over the padded
-colour tables).
+The relaxation, growth and batch comparisons were checked to fail on e8126df (draws over the
+padded colour tables); the screen comparison was not (see its comment).
 """
 
 import jax
@@ -158,7 +158,7 @@ def _member_scenes():
             jl.load_scene(grid[0], **{"run.seed": 4, **still})]
 
 
-@pytest.mark.slow  # 176 s (vmap) on the loaded 2-core machine: programs at 3 widths
+@pytest.mark.slow  # vmap 176 s, both modes 379 s on the loaded 2-core machine (load ~8)
 @pytest.mark.parametrize("mode", ["vmap", "map"])
 def test_batch_member_is_the_same_alone_and_in_batches_of_2_and_4(mode):
     """Member 0 of batches of 1, 2 and 4 (the others larger: a larger common capacity) ends with

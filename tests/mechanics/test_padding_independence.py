@@ -184,11 +184,6 @@ def test_batch_member_is_the_same_alone_and_in_batches_of_2_and_4(mode):
 
 
 @pytest.mark.slow  # 183 s on the loaded 2-core machine (load ~8)
-@pytest.mark.xfail(strict=True, reason="BatchSimulation._relax: when a member's yield grows the "
-                   "batch capacity, the division flags of members that already ended their step "
-                   "this call are reset (divide = np.zeros(...) after _rebuild), so their "
-                   "division is lost and happens a step later; not a padding effect (same "
-                   "final capacity as alone)")
 def test_batch_member_division_survives_another_members_capacity_growth():
     """Member 0 of GROW beside a second GROW member (seed 4) whose yield at step 12 grows the
     batch's capacity in the call where member 0 divides: member 0 should still equal its run

@@ -432,7 +432,10 @@ class BatchSimulation:
                         sync_member(self, m, host, first[m])
                 self._rebuild()
                 batch = self._batch
-                divide = np.zeros((B, self.capacity.C), bool) if in_loop else divide
+                if in_loop:  # the flags of members that divided in this call carry over
+                    grown = np.zeros((B, self.capacity.C), bool)
+                    grown[:, :divide.shape[1]] = divide
+                    divide = grown
             elif changed:
                 batch = _set_rows(batch, changed, self._placement)
         return batch, stats, divide, steps

@@ -201,3 +201,30 @@ def test_absent_key_changes_nothing():
             sc = load_scene(p)
         named = raw.get("effects", {}).get("enabled", DEFAULT_EFFECTS)
         assert set(sc.effects) == set(named), p
+
+
+@pytest.mark.slow  # 155 s on the loaded 2-core machine (164 cells, 3 steps, two runs)
+def test_lateral_root_file_level_runs_as_the_explicit_scene():
+    """The shipped LateralRoot scene with its spring term taken from its VirtualLeaf file
+    (``compatibility_level = "file"``: lateralRoot.xml's 65535, so ``wall_elements`` with
+    VirtualLeaf's defaults) runs the same three growth steps, bit for bit, as the scene that
+    names ``wall_elements`` itself."""
+    import numpy as np
+
+    path = CONFIGS / "lateral_root.toml"
+    explicit = load_scene(path, **{"run.steps": 3})
+    effects = [e for e in explicit.effects if e != "wall_elements"]
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        from_file = load_scene(path, **{"run.steps": 3, "effects.enabled": effects,
+                                        "mechanics.compatibility_level": "file"})
+    assert any("lateralRoot.xml" in str(x.message) and "wall sliding" in str(x.message)
+               for x in w)
+    assert from_file.mechanics_options().terms == explicit.mechanics_options().terms
+    a, b = explicit.simulation(), from_file.simulation()
+    a.run(3)
+    b.run(3)
+    np.testing.assert_array_equal(a.tissue.pos, b.tissue.pos)
+    assert a.tissue.n_cells == b.tissue.n_cells
+    for x, y in zip(a.tissue.element_arrays(), b.tissue.element_arrays()):
+        np.testing.assert_array_equal(x, y)

@@ -248,6 +248,7 @@ def test_vmap_over_parameter_sets_matches_individual_solves():
         np.testing.assert_allclose(out.chem[i], one.chem, rtol=1e-8, atol=1e-11)
 
 
+@pytest.mark.slow  # 19 s: out of the default tier (fitting tests check gradients there)
 def test_gradient_matches_central_differences():
     """d/d(parameters) and d/d(initial conditions) of a scalar of the solved state, through
     diffrax's RecursiveCheckpointAdjoint, against central finite differences (float64)."""

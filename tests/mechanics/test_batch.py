@@ -108,6 +108,7 @@ def _records(sc, cap):
     return sim.run(sc.steps)
 
 
+@pytest.mark.slow  # 16-30 s: moved out of the default tier to keep it under 10 minutes
 def test_diverged_member_is_frozen_and_others_finish():
     scenes = [scene(GROW, **{"run.seed": s}) for s in (1, 2)]
     sims = [s.simulation() for s in scenes]

@@ -103,6 +103,7 @@ def test_wall_state_shared_by_length_and_conserved():
                                old_state[(0, 1, 0)][0])
 
 
+@pytest.mark.slow  # 16-30 s: moved out of the default tier to keep it under 10 minutes
 def test_random_divisions_keep_tissue_valid():
     """Fuzz: 500 divisions of random cells (with occasional relaxation) stay valid."""
     rng = np.random.default_rng(42)

@@ -303,6 +303,7 @@ def test_default_batch_size_splits_over_workers(files):
     assert len(auto.batches(members)) == 4  # no workers: batch_size 32, the static groups
 
 
+@pytest.mark.slow  # 16-30 s: moved out of the default tier to keep it under 10 minutes
 def test_screen_resume_and_dask_same_table(files):
     out = files / "out"
     res = screen(files / "screen.toml", out=out, progress=False)
@@ -501,6 +502,7 @@ pictures = false
 """
 
 
+@pytest.mark.slow  # 16-30 s: moved out of the default tier to keep it under 10 minutes
 def test_cli_set_ctrl_c_resume_and_stopped_column(tmp_path, monkeypatch):
     """``jaxleaf screen --set``: scene overrides for every member. Ctrl-C after the first member
     finished: one line saying what is kept, status 130, no traceback; the same command then

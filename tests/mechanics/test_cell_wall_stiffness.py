@@ -13,6 +13,7 @@ tests/mechanics/test_bitwise.py (whose references predate the field).
 import jax
 import numpy as np
 import pytest
+from helpers import assert_colour_dh_is_energy_difference
 
 import jaxleaf as jl
 from jaxleaf.io.leafml import read_leafml, write_leafml
@@ -64,16 +65,7 @@ def test_dH_equals_full_energy_difference_with_cell_w(terms):
     assert np.unique(np.asarray(s.data.wall_stiffness)[: t.n_cells]).size == t.n_cells
     ham = jl.Hamiltonian.from_names(terms)
     p = _params()
-    ref = reference_points(s)
-    sums = cell_sums(s, s.data.pos, ref, moments=ham.needs_moments)
-    e0 = ham.energy(s, p)
-    for g in range(int(s.graph.n_colours)):
-        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.data.pos, ref, sums, g,
-                                           jax.random.PRNGKey(g))
-        assert int(nacc) > 0
-        e1 = ham.energy(s, p, pos)
-        np.testing.assert_allclose(float(dh), float(e1 - e0), rtol=1e-9,
-                                   atol=1e-9 * abs(float(e0)))
+    assert_colour_dh_is_energy_difference(s, ham, p)
 
 
 def _by_hand(t, stiff, base, cw, elements: bool) -> float:

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import assert_colour_dh_is_energy_difference
 
 import jaxleaf as jl
 from jaxleaf.mechanics.geometry import cell_areas, cell_sums, reference_points
@@ -34,15 +35,7 @@ def test_colour_batch_dH_equals_full_energy_difference(terms):
     s = pack(t)
     ham = jl.Hamiltonian.from_names(terms)
     p = _params(T=1e12, mc_stepsize=1.0)  # accept (almost) every admissible move
-    ref = reference_points(s)
-    sums = cell_sums(s, s.data.pos, ref, moments=ham.needs_moments)
-    e0 = ham.energy(s, p)
-    for g in range(int(s.graph.n_colours)):
-        key = jax.random.PRNGKey(g)
-        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.data.pos, ref, sums, g, key)
-        assert int(nacc) > 0
-        e1 = ham.energy(s, p, pos)
-        np.testing.assert_allclose(float(dh), float(e1 - e0), rtol=1e-9, atol=1e-9 * abs(float(e0)))
+    assert_colour_dh_is_energy_difference(s, ham, p)
 
 
 def test_single_node_dH_equals_energy_difference_for_random_moves(rng):

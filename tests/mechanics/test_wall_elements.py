@@ -4,6 +4,7 @@ the plastic update, and the element values through division, yielding, snapshots
 import jax
 import numpy as np
 import pytest
+from helpers import assert_colour_dh_is_energy_difference
 
 import jaxleaf as jl
 from jaxleaf.io.leafml import read_leafml, write_leafml
@@ -45,16 +46,7 @@ def test_colour_batch_dH_equals_full_energy_difference(terms):
     assert np.isfinite(np.asarray(s.data.he_stiffness)).sum() > 10
     ham = jl.Hamiltonian.from_names(terms)
     p = _params(T=1e12, mc_stepsize=1.0)
-    ref = reference_points(s)
-    sums = cell_sums(s, s.data.pos, ref, moments=ham.needs_moments)
-    e0 = ham.energy(s, p)
-    for g in range(int(s.graph.n_colours)):
-        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.data.pos, ref, sums, g,
-                                           jax.random.PRNGKey(g))
-        assert int(nacc) > 0
-        e1 = ham.energy(s, p, pos)
-        np.testing.assert_allclose(float(dh), float(e1 - e0), rtol=1e-9,
-                                   atol=1e-9 * abs(float(e0)))
+    assert_colour_dh_is_energy_difference(s, ham, p)
 
 
 def test_single_node_dH_for_random_moves(rng):
@@ -380,15 +372,7 @@ def test_division_rule_then_exact_dH_and_plastic_update():
     s = pack(t)
     ham = jl.Hamiltonian.from_names(("area", "wall_elements"))
     p = _params(T=1e12, mc_stepsize=1.0)
-    ref = reference_points(s)
-    sums = cell_sums(s, s.data.pos, ref)
-    e0 = ham.energy(s, p)
-    for g in range(int(s.graph.n_colours)):
-        pos, _, dh, nacc, _ = colour_batch(s, ham, p, s.data.pos, ref, sums, g,
-                                           jax.random.PRNGKey(g))
-        assert int(nacc) > 0
-        np.testing.assert_allclose(float(dh), float(ham.energy(s, p, pos) - e0), rtol=1e-9,
-                                   atol=1e-9 * abs(float(e0)))
+    assert_colour_dh_is_energy_difference(s, ham, p)
     m = len(t.topology.he_node)
     ln = np.hypot(*(t.pos[t.topology.he_next] - t.pos[t.topology.he_node]).T)
     new = np.asarray(plastic_base_length(s, p))[:m]

@@ -264,6 +264,15 @@ def grow_side_by_side(prefix, cells, repeat=3, seed=1, emit=print):
         shutil.rmtree(cache, ignore_errors=True)
 
 
+def parse_seeds(text):
+    """``"1-3,7"`` -> ``[1, 2, 3, 7]`` (the ``--seeds`` argument of the VirtualLeaf scripts)."""
+    out = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        out.extend(range(int(a), int(b or a) + 1))
+    return out
+
+
 def machine():
     return {"machine": f"{os.uname().machine} {os.cpu_count()} cores",
             "load_avg_1min": os.getloadavg()[0]}

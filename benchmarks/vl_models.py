@@ -64,7 +64,7 @@ REPO = os.path.dirname(HERE)
 sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(REPO, "src"))
 
-from virtualleaf import VirtualLeafFailed, machine, run_batch, set_pars  # noqa: E402
+from virtualleaf import VirtualLeafFailed, machine, parse_seeds, run_batch, set_pars  # noqa: E402
 
 LEAF = os.path.join(REPO, "configs", "leaves", "lateralRoot.xml.gz")
 #: model -> (VirtualLeaf plugin library, jaxleaf scene)
@@ -335,14 +335,6 @@ def _commit(path):
         return "unknown"
 
 
-def _seeds(text):
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out.extend(range(int(a), int(b or a) + 1))
-    return out
-
-
 # ------------------------------------------------------------------ table
 def table(paths):
     """Markdown table: per engine, mechanics and rule, mean +- sd over seeds of the final
@@ -417,7 +409,7 @@ def main(argv=None):
     if a.prefix:
         commits["virtualleaf_commit"] = _commit(a.prefix)
     for m in a.mechanics.split(","):
-        for seed in _seeds(a.seeds):
+        for seed in parse_seeds(a.seeds):
             for e in engines:
                 if e == "jaxleaf" and MECHANICS[m][1] is None:
                     continue  # jaxleaf has no wall sliding

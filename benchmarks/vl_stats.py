@@ -72,7 +72,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 from grow import tissue_stats  # noqa: E402  (also puts this checkout's src on sys.path)
-from virtualleaf import VirtualLeafFailed, binary, leaf_file, machine, run_batch  # noqa: E402
+from virtualleaf import VirtualLeafFailed, binary, leaf_file, machine, parse_seeds, run_batch  # noqa: E402
 
 #: mechanics name -> VirtualLeaf compatibility_level and jaxleaf's spring effect (None: only
 #: VirtualLeaf has it). "level1" asks for WALL_STIFFNESS_HAMILTONIAN alone, which slides walls
@@ -207,14 +207,6 @@ def run_jaxleaf(cells, seed, mechanics):
     return rec, t
 
 
-def _seeds(text):
-    out = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out.extend(range(int(a), int(b or a) + 1))
-    return out
-
-
 def summarize(recs, key=lambda r: (r["engine"], r["mechanics"])):
     """``key(record) -> {stat: (mean, sd, n)}`` over seeds (key: engine and mechanics)."""
     import numpy as np
@@ -291,7 +283,7 @@ def main(argv=None):
     jaxleaf.enable_x64()
     recs = []
     for m in mechs:  # sequential: the machine is shared
-        for seed in _seeds(a.seeds):
+        for seed in parse_seeds(a.seeds):
             for e in engines:
                 if e == "virtualleaf" and m in ELEMENT_RULE:
                     continue  # VirtualLeaf's own rule: its "elements" runs
